@@ -1,0 +1,55 @@
+"""The one config object of the upsampler: every stage reads its parameters from here.
+
+Lengths of the object path are in the unit-cube frame the cloud is normalised into (paper 2.1);
+lengths of the scan path are in metres. Defaults are the paper's values unless noted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass
+class UpsampleConfig:
+    # Seeds sampling (paper 2.1), unit-cube frame.
+    voxel: float = 0.004                 # l: finest voxel side (paper value)
+    band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]
+    tri_neighbours: int = 10             # M: nearest inputs forming the triangles (p1, p2, pm)
+    # Seeds per output point. The paper's fixed l makes 88k-148k seeds per shape whatever r is
+    # (10-20x the 4x target); a coarser l chosen so seeds ~ seed_ratio * N keeps the cost in
+    # step with N. 0 = always the paper's l.
+    seed_ratio: float = 4.0
+    # Each seed moves by a fixed pseudo-random offset of up to +-jitter/2 voxel per axis. Exact
+    # centres (0, the paper) alias on axis-aligned planes (CAD faces, LiDAR ground): their
+    # projections form a regular grid that FPS cannot thin evenly.
+    jitter: float = 1.0
+    # Surface projection (paper 2.2): the neighbourhood size k travels with the model file.
+    # Outlier removal (paper 2.3).
+    outlier_k: int = 30                  # v
+    outlier_lambda: float = 1.5          # lambda
+    # Thinning to exactly N (paper 2.4): "poisson" (sample elimination, more uniform) or "fps".
+    thinning: str = "poisson"
+    # Execution.
+    device: str = "auto"                 # "auto" (CUDA when present), "cpu", "cuda", "cuda:1"
+    batch_size: int = 32768              # seeds per network batch
+    threads: int = 0                     # torch / kNN threads; 0 = all cores
+    seed: int = 0                        # RNG seed: same input + seed -> same output
+    progress: bool = False               # tqdm bar over projection batches
+
+    def replace(self, **changes) -> "UpsampleConfig":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class ScanConfig:
+    """LiDAR scan path (issue 4): patches in metres, each normalised to the object frame."""
+
+    rate: float = 8.0                    # output = floor(rate * input points in range)
+    min_range: float = 0.0               # metres; 0 = no limit
+    max_range: float = 0.0               # metres; 0 = no limit
+    fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
+    upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+
+    def replace(self, **changes) -> "ScanConfig":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Idempotent setup for a fresh machine: Debian libraries open3d needs, a venv, the package.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+need=()
+for p in libusb-1.0-0 libgl1 libgomp1; do
+  dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
+done
+if [ ${#need[@]} -gt 0 ]; then
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${need[@]}"
+fi
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+if ! .venv/bin/python -c "import pipeline, torch, open3d, zmq, pykitti, fpsample, rosbags, pytest" 2>/dev/null; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  # torch first and pinned, so nothing later pulls a CUDA build
+  .venv/bin/python -m pip install -q "torch==2.13.0"
+  .venv/bin/python -m pip install -q -e ".[test]"
+fi
