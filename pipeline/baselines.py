@@ -1,0 +1,100 @@
+"""Training-free reference baselines, ported exactly from `../shared/bench` so that the product's
+benchmark reproduces BENCHMARK.md's baseline rows.
+
+Objects (`bench/objects/midpoint.py`): midpoint with open3d's EXACT farthest point sampling.
+LiDAR (`bench/lidar/baselines.py`): midpoint and mls thinned by fpsample 1.0.2
+`bucket_fps_kdline_sampling(h=7, start_idx=0)`. The two FPS flavours pick different point sets,
+so each baseline keeps its own: swapping them changes the figures. `pipeline.sampling.fps`
+(float32 input, h adapted to N) also picks a different set, so it is not used here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+LIDAR_K = 16   # neighbours of the LiDAR baselines
+LIDAR_UP = 8   # LiDAR upsampling rate
+
+
+# ------------------------------------------------------------------------------ objects
+def fps_exact(pts: np.ndarray, m: int, start: int = 0) -> np.ndarray:
+    """(m,3) float64: exact farthest point sampling of pts (N,3) (open3d, C++), first pick pts[start]."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pts, np.float64)))
+    return np.asarray(pc.farthest_point_down_sample(int(m), start_index=start).points)
+
+
+def object_midpoint(pts: np.ndarray, rate: int) -> np.ndarray:
+    """(rate*n,3): the midpoints of each input point with its k = 2*rate nearest neighbours
+    (itself included, so the input points are candidates too), thinned by exact FPS from candidate 0.
+    Grad-PU's interpolation step without the learned refinement."""
+    pts = np.asarray(pts, np.float64)
+    k = int(2 * rate)
+    _, idx = cKDTree(pts).query(pts, k=k, workers=-1)
+    mids = 0.5 * (pts[:, None, :] + pts[idx])          # (n, k, 3)
+    return fps_exact(mids.reshape(-1, 3), int(len(pts) * rate))
+
+
+def object_midpoint_4x4x(pts: np.ndarray, rate: int) -> np.ndarray:
+    """midpoint 4x, then midpoint (rate/4)x on its output (how Grad-PU builds 16x)."""
+    if rate % 4 or rate < 4:
+        raise ValueError("midpoint_4x4x needs a rate that is a multiple of 4")
+    return object_midpoint(object_midpoint(pts, 4), rate // 4)
+
+
+# ------------------------------------------------------------------------------ LiDAR
+def thin_fps(cand: np.ndarray, n: int) -> np.ndarray:
+    """(n,3): exactly n of the candidates (C,3) by fpsample QuickFPS (h=7, start index 0)."""
+    import fpsample
+
+    if len(cand) <= n:
+        raise ValueError(f"not enough candidates ({len(cand)}) to pick {n}")
+    idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(cand, dtype=np.float64), n, h=7, start_idx=0)
+    return cand[np.asarray(idx)]
+
+
+def lidar_sparse(sp: np.ndarray) -> np.ndarray:
+    """The sparse input itself (accuracy 0 by construction, low recall)."""
+    return np.array(sp, np.float64, copy=True)
+
+
+def lidar_midpoint(sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP) -> np.ndarray:
+    """(up*N,3) metres: the sparse points plus the midpoints of each point with its k nearest
+    neighbours (self excluded, duplicate pairs removed), thinned by FPS."""
+    sp = np.asarray(sp, np.float64)
+    _, nn = cKDTree(sp).query(sp, k=k + 1, workers=-1)
+    i = np.repeat(np.arange(len(sp)), k)
+    j = nn[:, 1:].reshape(-1)
+    a, b = np.minimum(i, j), np.maximum(i, j)
+    pairs = np.unique(a * len(sp) + b)
+    a, b = pairs // len(sp), pairs % len(sp)
+    cand = np.concatenate([sp, 0.5 * (sp[a] + sp[b])])
+    return thin_fps(cand, up * len(sp))
+
+
+def lidar_mls(sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP, m: int = 16,
+              rel_sigma: float = 0.5, seed: int = 0) -> np.ndarray:
+    """(up*N,3) metres, MLS-style plane projection: per sparse point, m Gaussian jitters
+    (sigma = rel_sigma * mean distance to its k neighbours) plus the point itself, all projected
+    onto the PCA plane of its k nearest neighbours (self included); thinned by FPS."""
+    sp = np.asarray(sp, np.float64)
+    dist, nn = cKDTree(sp).query(sp, k=k, workers=-1)
+    nb = sp[nn]                                        # (N,k,3)
+    c = nb.mean(1)
+    X = nb - c[:, None]
+    cov = np.einsum("nki,nkj->nij", X, X) / k
+    _, V = np.linalg.eigh(cov)
+    nrm = V[:, :, 0]                                   # normal = smallest eigenvector
+    sigma = rel_sigma * dist[:, 1:].mean(1)
+    rng = np.random.default_rng(seed)
+    x = sp[:, None] + sigma[:, None, None] * rng.standard_normal((len(sp), m, 3))
+    x = np.concatenate([sp[:, None], x], 1)            # (N,m+1,3), original first
+    off = np.einsum("nmi,ni->nm", x - c[:, None], nrm)
+    q = x - off[..., None] * nrm[:, None]
+    return thin_fps(q.reshape(-1, 3), up * len(sp))
+
+
+OBJECT_BASELINES = {"midpoint": object_midpoint, "midpoint_4x4x": object_midpoint_4x4x}
+LIDAR_BASELINES = {"sparse": lidar_sparse, "midpoint": lidar_midpoint, "mls": lidar_mls}

@@ -1,0 +1,160 @@
+"""`sapcu bench objects` and `sapcu bench lidar`: the benchmarks of BENCHMARK.md, run by the product.
+
+Default data folder: ../shared/data relative to the repository root (override with --data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
+OBJECT_METHODS = ("sapcu", "midpoint", "midpoint_4x4x")
+LIDAR_METHODS = ("sapcu", "sparse", "midpoint", "mls")
+
+
+def register(subparsers) -> None:
+    bench = subparsers.add_parser("bench", help="run the object / LiDAR benchmarks (BENCHMARK.md)",
+                                  description=__doc__.splitlines()[0])
+    sub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
+    sub.required = True
+
+    o = sub.add_parser("objects", help="PU-GAN meshes, 4x / 16x: CD, HD, P2F (x1e-3)")
+    o.add_argument("--rates", type=int, nargs="+", default=[4, 16], choices=[4, 16])
+    o.add_argument("--shapes", nargs="+", default=None, help="dev shape names (default: all)")
+    o.add_argument("--methods", nargs="+", default=list(OBJECT_METHODS), choices=OBJECT_METHODS)
+    o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
+    _common(o)
+    o.set_defaults(func=cmd_objects)
+
+    li = sub.add_parser("lidar", help="KITTI HDL-64E, 8x: F@tau, accuracy, completeness, new-point accuracy")
+    li.add_argument("--protocols", nargs="+", default=["beams", "random"], choices=["beams", "random"])
+    li.add_argument("--scans", nargs="+", default=None, help="e.g. full/000000 or full_000000 (default: all)")
+    li.add_argument("--methods", nargs="*", default=list(LIDAR_METHODS), choices=LIDAR_METHODS,
+                    help="methods run here (give none with --pred-dir to score outputs only)")
+    li.add_argument("--pred-dir", action="append", default=[], metavar="NAME=DIR",
+                    help="also score DIR/<scan>_<protocol>.bin|.npy under the name NAME")
+    li.add_argument("--emit-inputs", default=None, metavar="DIR",
+                    help="write the sparse inputs DIR/<scan>_<protocol>.bin + manifest.json, then exit")
+    li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
+    _common(li)
+    li.set_defaults(func=cmd_lidar)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", default=str(DEFAULT_DATA), help="folder holding pugan/ and kitti/ (default: %(default)s)")
+    p.add_argument("--json", default=None, help="also write the results (raw values, per item) here")
+    p.add_argument("--model", default=None, help="projector weights for the sapcu method (default: shipped)")
+    p.add_argument("--device", default="auto", help="torch device of the sapcu method: auto, cpu, cuda")
+
+
+def _check_data(data: str) -> None:
+    if not Path(data).is_dir():
+        raise InputError(f"data dir {data} does not exist (give --data DIR holding pugan/ and kitti/)")
+
+
+def _sapcu_parts(module: str, name: str, args):
+    """(the product's entry point `module.name`, the neural projector), imported only when the
+    sapcu method runs, so the baselines work without them."""
+    try:
+        from pipeline.projector import load_projector
+
+        fn = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
+    return fn, load_projector(args.model, device=args.device)
+
+
+def _write_json(path: str, res: dict) -> None:
+    Path(path).resolve().parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(res, fh, indent=1)
+    print(f"wrote {path}")
+
+
+def cmd_objects(args) -> int:
+    from pipeline import baselines
+    from pipeline.bench import objects
+
+    _check_data(args.data)
+    objects.pugan_dir(args.data)  # fail on a bad data dir before loading a model
+    methods = {}
+    for m in args.methods:
+        if m == "sapcu":
+            from pipeline.config import UpsampleConfig
+
+            upsample, projector = _sapcu_parts("pipeline.upsample", "upsample", args)
+            cfg = UpsampleConfig(device=args.device)
+
+            def run_sapcu(x, r, projector=projector, cfg=cfg):
+                res = upsample(np.asarray(x, np.float32), r, projector, cfg)
+                return res.points, res.timings
+            methods[m] = run_sapcu
+        else:
+            methods[m] = (lambda fn: lambda x, r: (fn(x, r), {}))(baselines.OBJECT_BASELINES[m])
+    with tempfile.TemporaryDirectory(prefix="sapcu_bench_") as tmp:
+        out = Path(args.out) if args.out else Path(tmp)
+        res = objects.run_objects(args.data, args.rates, methods, out, shapes=args.shapes)
+        if not args.out:
+            for run in res["runs"].values():
+                run["out_dir"] = None  # the temporary dir is gone after this
+    print()
+    print(objects.format_table(res))
+    if args.json:
+        _write_json(args.json, res)
+    # like the reference scorer: exit 3 when any point count is wrong
+    return 0 if all(r["mean"]["all_counts_ok"] for r in res["runs"].values()) else 3
+
+
+def cmd_lidar(args) -> int:
+    from pipeline import baselines
+    from pipeline.bench import lidar
+
+    _check_data(args.data)
+    lidar.kitti_dir(args.data)
+    if args.emit_inputs:
+        man = lidar.emit_inputs(args.data, args.emit_inputs, args.protocols, args.scans)
+        for m in man:
+            print(f"{m['file']}: {m['n_points']} pts -> write {m['n_target']} pts as {m['expected_output']}")
+        return 0
+    pred_dirs = {}
+    for p in args.pred_dir:
+        name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
+        if name in pred_dirs:
+            raise InputError(f"duplicate --pred-dir name {name}")
+        pred_dirs[name] = d
+    if not args.methods and not pred_dirs:
+        raise InputError("nothing to score: give --methods and/or --pred-dir")
+    methods = {}
+    for m in args.methods:
+        if m == "sapcu":
+            from pipeline.config import ScanConfig, UpsampleConfig
+
+            upsample_scan, projector = _sapcu_parts("pipeline.lidar", "upsample_scan", args)
+            cfg = ScanConfig(rate=float(lidar.UP), upsample=UpsampleConfig(device=args.device))
+
+            def run_sapcu(rows, cfg=cfg, projector=projector):
+                t0 = time.perf_counter()
+                res = upsample_scan(np.ascontiguousarray(rows, np.float32), cfg, projector)
+                st = dict(res.timings)
+                st.setdefault("total", time.perf_counter() - t0)
+                return np.asarray(res.points[:, :3], np.float64), st
+            methods[m] = run_sapcu
+        else:
+            methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
+                baselines.LIDAR_BASELINES[m])
+    res = lidar.run_lidar(args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out)
+    print()
+    print(lidar.format_table(res))
+    if args.json:
+        _write_json(args.json, res)
+    return 0

@@ -1,0 +1,343 @@
+"""LiDAR benchmark (KITTI HDL-64E, 8x; BENCHMARK.md "LiDAR"), ported exactly from
+`../shared/bench/lidar/protocol.py` and `run_bench.py`.
+
+A scan is (N,4) float32 KITTI rows (x, y, z metres, reflectance) in firing order. Both the sparse
+input and the GT keep only 2 m <= |p| <= 50 m. 'beams' keeps the estimated rings with
+ring % 8 == 0; 'random' keeps round(M/8) of the M in-range points (default_rng(0)). The GT mesh
+joins consecutive rings zipper-style and keeps the triangles passing the gap, depth-jump and
+grazing tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.metrics import NEW_EPS, SURF_TAUS, MeshDistance, lidar_scores
+
+R_MIN, R_MAX = 2.0, 50.0        # m, 3-D distance from the sensor
+PROTOCOLS = ("beams", "random")
+UP = 8
+SCAN_DIRS = ("full", "fov")     # listing order of the dev split (360 deg scans, then FOV crops)
+
+MESH_MAX_ANG = 0.04             # rad: an edge subtends at most max(0.04 rad, 0.3 m / range)
+MESH_MIN_LAT = 0.3              # m
+MESH_MIN_GRAZE = 1.5            # deg between the triangle plane and the ray to each vertex
+MESH_GROUND_H = 1.73            # m: KITTI Velodyne height above the road
+MESH_JUMP_FACTOR = 2.0          # allowed range jump = this x the flat-ground jump
+MESH_VERSION = "zipper-v2"
+
+
+# ------------------------------------------------------------------------------ protocol
+def load_scan(path: str | os.PathLike) -> np.ndarray:
+    """(N,4) float32 KITTI velodyne rows from a .bin file."""
+    raw = np.fromfile(path, dtype="<f4")
+    if raw.size == 0 or raw.size % 4:
+        raise InputError(f"{path}: not a KITTI .bin (float32 N x 4); {raw.size} values")
+    return raw.reshape(-1, 4)
+
+
+def estimate_rings(xyz: np.ndarray, T: float = 20.0, J: float = 5.0) -> np.ndarray:
+    """(N,) int64 ring id per point (0 = top ring present), from the scan order.
+
+    phi = atan2(y, x) mod 360 deg; a ring starts where phi jumps backwards by more than T deg,
+    but such a jump only counts once the current ring holds a point with J <= phi <= 360 - J
+    (first-point jitter around phi = 0 is ignored). Uses order and azimuth only, not elevation.
+    """
+    phi = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) % 360.0
+    away = np.nonzero((phi >= J) & (phi <= 360.0 - J))[0]
+    cand = np.nonzero(phi[1:] < phi[:-1] - T)[0] + 1
+    # From a ring start s, the next start is the first backwards jump after the ring's first
+    # 'away' point: one step per ring (same result as testing every jump in turn).
+    starts, s = [], 0
+    while True:
+        ai = np.searchsorted(away, s, "left")
+        if ai == len(away):
+            break
+        ci = np.searchsorted(cand, away[ai], "right")
+        if ci == len(cand):
+            break
+        s = int(cand[ci])
+        starts.append(s)
+    ring = np.zeros(len(phi), np.int64)
+    ring[np.asarray(starts, np.int64)] = 1
+    return np.cumsum(ring)
+
+
+def in_range(xyz: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(xyz, axis=1)
+    return (d >= R_MIN) & (d <= R_MAX)
+
+
+def sparse_rows(xyz: np.ndarray, protocol: str, ring: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
+    """Row indices (scan order) of the sparse input of a protocol; xyz (N,3) float64."""
+    rows = np.nonzero(in_range(xyz))[0]
+    if protocol == "beams":
+        ring = estimate_rings(xyz) if ring is None else ring
+        return rows[ring[rows] % UP == 0]
+    if protocol == "random":
+        rng = np.random.default_rng(seed)
+        return rows[np.sort(rng.choice(len(rows), int(round(len(rows) / UP)), replace=False))]
+    raise InputError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
+
+
+def _zipper(ia, pa, ib, pb):
+    """Triangles of the strip between two rings, both closed circles sorted by azimuth (deg).
+    Walks both rings in azimuth order; each step advances the ring whose next point comes
+    first and emits (current a, current b, newly reached point)."""
+    ia2, pa2 = np.r_[ia, ia[:1]], np.r_[pa, pa[:1] + 360.0]
+    ib2, pb2 = np.r_[ib, ib[:1]], np.r_[pb, pb[:1] + 360.0]
+    ev = np.r_[pa2[1:], pb2[1:]]
+    isa = np.r_[np.ones(len(pa2) - 1, bool), np.zeros(len(pb2) - 1, bool)]
+    isa = isa[np.argsort(ev, kind="stable")]
+    i = np.cumsum(isa) - isa              # a-advances before this step = current a position
+    j = np.cumsum(~isa) - ~isa
+    ta = np.stack([ia2[i], ia2[i + isa], ib2[j]], 1)
+    tb = np.stack([ia2[i], ib2[j + ~isa], ib2[j]], 1)
+    return np.where(isa[:, None], ta, tb)
+
+
+def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3)."""
+    phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
+    rings = []
+    for k in range(int(ring.max()) + 1):  # one pass per ring (64), not per point
+        idx = np.nonzero(ring == k)[0]
+        o = np.argsort(phi[idx], kind="stable")
+        rings.append((idx[o], phi[idx][o]))
+    tris = [_zipper(*rings[k], *rings[k + 1]) for k in range(len(rings) - 1)
+            if len(rings[k][0]) and len(rings[k + 1][0])]
+    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+
+
+def triangle_tests(P: np.ndarray, T: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, dict]:
+    """(len(T),) bool keep mask and the per-test masks {gap_ok, jump_ok, graze_ok}, for the
+    triangles T (K,3) over the points P (M,3) metres with ring ids ring (M,) (r = mean range of
+    the edge or triangle):
+    gap: every edge subtends <= max(0.04 rad, 0.3 m / r) from the sensor;
+    depth jump: |r_u - r_v| <= max(0.3 m, 0.04 r, 2 r^2 dtheta / 1.73 m) per edge, dtheta = the
+    difference of the rings' median elevations (flat ground passes, occlusion edges fail);
+    grazing: the plane makes >= 1.5 deg with the ray to each vertex."""
+    r = np.linalg.norm(P, axis=1)
+    el = np.arctan2(P[:, 2], np.linalg.norm(P[:, :2], axis=1))
+    nr = int(ring.max()) + 1
+    med_el = np.array([np.median(el[ring == k]) if np.any(ring == k) else np.nan for k in range(nr)])
+    u = P / r[:, None]
+    A, B, C = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+    n = np.cross(B - A, C - A)
+    nl = np.linalg.norm(n, axis=1)
+    n = n / np.maximum(nl, 1e-300)[:, None]
+    uT = u[T]                                            # (T,3,3)
+    cosang = np.stack([np.einsum("ni,ni->n", uT[:, a], uT[:, b]) for a, b in ((0, 1), (1, 2), (2, 0))], 1)
+    ang = np.arccos(np.clip(cosang, -1, 1)).max(1)
+    gap_ok = ang <= np.maximum(MESH_MAX_ANG, MESH_MIN_LAT / r[T].mean(1))
+    jump_ok = np.ones(len(T), bool)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        ra, rb = r[T[:, a]], r[T[:, b]]
+        re = 0.5 * (ra + rb)
+        dth = np.abs(med_el[ring[T[:, a]]] - med_el[ring[T[:, b]]])
+        lim = np.maximum(np.maximum(MESH_MIN_LAT, MESH_MAX_ANG * re), MESH_JUMP_FACTOR * re ** 2 * dth / MESH_GROUND_H)
+        jump_ok &= np.abs(ra - rb) <= lim
+    graze = np.degrees(np.arcsin(np.clip(np.abs(np.einsum("ni,nki->nk", n, uT)), 0, 1))).min(1)
+    graze_ok = (graze >= MESH_MIN_GRAZE) & (nl > 0)
+    return gap_ok & jump_ok & graze_ok, dict(gap_ok=gap_ok, jump_ok=jump_ok, graze_ok=graze_ok)
+
+
+def build_gt_mesh(xyz: np.ndarray, ring: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """GT mesh of one full-resolution scan xyz (N,3) float64: vertices = the in-range points in
+    scan order (= the GT points), triangles (K,3) int32 = the zipper triangles that pass."""
+    ring = estimate_rings(xyz) if ring is None else ring
+    keep = in_range(xyz)
+    P, rg = xyz[keep], ring[keep]
+    T = candidate_triangles(P, rg)
+    keep, _ = triangle_tests(P, T, rg)
+    return P, T[keep].astype(np.int32)
+
+
+# ------------------------------------------------------------------------------ the run
+def kitti_dir(data: str | os.PathLike) -> Path:
+    root = Path(data) / "kitti"
+    if not root.is_dir():
+        raise InputError(f"data dir {data} has no KITTI split: {root} is missing (give --data DIR holding kitti/)")
+    return root
+
+
+def dev_scans(root: Path) -> list[str]:
+    """Scan names 'full/000000', ... (KITTI .bin files one folder down)."""
+    subs = sorted((d for d in os.listdir(root) if (root / d).is_dir()),
+                  key=lambda d: (SCAN_DIRS.index(d) if d in SCAN_DIRS else len(SCAN_DIRS), d))
+    return [f"{d}/{f[:-4]}" for d in subs for f in sorted(os.listdir(root / d)) if f.endswith(".bin")]
+
+
+def fname(scan: str, protocol: str) -> str:
+    return f"{scan.replace('/', '_')}_{protocol}"
+
+
+def load_pred(d: str | os.PathLike, scan: str, protocol: str) -> np.ndarray:
+    """(P,3) float64 from d/<scan>_<protocol>.bin (KITTI float32 Nx4, 4th column ignored) or .npy."""
+    b, n = Path(d) / (fname(scan, protocol) + ".bin"), Path(d) / (fname(scan, protocol) + ".npy")
+    have = [p for p in (b, n) if p.exists()]
+    if len(have) != 1:
+        raise InputError(f"{'no' if not have else 'both .bin and .npy'} prediction for {scan} {protocol} in {d}")
+    if have[0] == b:
+        return load_scan(b)[:, :3].astype(np.float64)
+    try:
+        a = np.load(n)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read {n}: {exc}") from None
+    if a.ndim != 2 or a.shape[1] < 3 or len(a) == 0:
+        raise InputError(f"{n}: expected an (N,3) array, got {a.shape}")
+    return a[:, :3].astype(np.float64)
+
+
+def emit_inputs(data: str | os.PathLike, out_dir: str | os.PathLike, protocols, scans=None) -> list[dict]:
+    """Write the sparse inputs as out_dir/<scan>_<protocol>.bin (KITTI rows) + manifest.json."""
+    root = kitti_dir(data)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    man = []
+    for name in scans or dev_scans(root):
+        scan = load_scan(root / f"{name}.bin")
+        for proto in protocols:
+            rows = scan[sparse_rows(scan[:, :3].astype(np.float64), proto)]
+            f = fname(name, proto) + ".bin"
+            rows.astype("<f4").tofile(out / f)
+            man.append(dict(file=f, scan=name, protocol=proto, n_points=len(rows), n_target=UP * len(rows),
+                            expected_output=fname(name, proto) + ".bin|.npy"))
+    with open(out / "manifest.json", "w") as fh:
+        json.dump(dict(format="KITTI velodyne: little-endian float32, rows x y z reflectance, firing order",
+                       range_m=[R_MIN, R_MAX], up=UP, inputs=man), fh, indent=1)
+    return man
+
+
+def _peak_rss_mib() -> float:
+    """Process resident-set high-water mark (getrusage ru_maxrss, KiB on Linux), MiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# A method maps the sparse KITTI rows (N,4) float32 to (pred (P,3) float64, stage timings dict).
+Method = Callable[[np.ndarray], tuple[np.ndarray, dict]]
+
+
+def run_lidar(data: str | os.PathLike, protocols, methods: dict[str, Method], pred_dirs: dict[str, str] | None = None,
+              scans: list[str] | None = None, out_dir: str | os.PathLike | None = None,
+              log: Callable[[str], None] = print) -> dict:
+    """Score every (scan, protocol, method); returns {"per_scan": [...], "summary": [...], "meta": {...}}.
+
+    out_dir: when given, each method's output is also written as out_dir/<method>/<scan>_<protocol>.npy
+    (float64, exact), which `bench/lidar/run_bench.py --methods none --pred-dir` scores alike.
+    """
+    root = kitti_dir(data)
+    known = dev_scans(root)
+    names = [s.replace("_", "/", 1) if "/" not in s else s for s in (scans or known)]
+    unknown = [s for s in names if s not in known]
+    if unknown:
+        raise InputError(f"unknown scan(s) {' '.join(unknown)}; {root} has: {' '.join(known)}")
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad:
+        raise InputError(f"unknown protocol(s) {' '.join(bad)}; choose from {' '.join(PROTOCOLS)}")
+    pred_dirs = dict(pred_dirs or {})
+    clash = sorted(set(pred_dirs) & set(methods))
+    if clash:
+        raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods")
+    for name, d in pred_dirs.items():  # fail before the long run, not half-way through it
+        for s in names:
+            for p in protocols:
+                load_pred(d, s, p)
+    rows = []
+    for name in names:
+        scan = load_scan(root / f"{name}.bin")
+        xyz = scan[:, :3].astype(np.float64)
+        ring = estimate_rings(xyz)
+        V, T = build_gt_mesh(xyz, ring)
+        mesh = MeshDistance(V, T)
+        gt = V  # the in-range points, as the protocol defines the GT
+        for proto in protocols:
+            idx = sparse_rows(xyz, proto, ring)
+            sp_rows, sp = scan[idx], xyz[idx]
+            for meth in list(methods) + list(pred_dirs):
+                stages, rss = {}, {}
+                if meth in methods:
+                    rss0 = _peak_rss_mib()
+                    t0 = time.perf_counter()
+                    pred, stages = methods[meth](sp_rows)
+                    dt = time.perf_counter() - t0
+                    rss = dict(peak_rss_mib=_peak_rss_mib(), peak_rss_growth_mib=_peak_rss_mib() - rss0)
+                    if out_dir is not None:
+                        (Path(out_dir) / meth).mkdir(parents=True, exist_ok=True)
+                        np.save(Path(out_dir) / meth / (fname(name, proto) + ".npy"), pred)
+                else:
+                    pred, dt = load_pred(pred_dirs[meth], name, proto), float("nan")
+                m = lidar_scores(pred, gt, sp, mesh)
+                row = dict(scan=name, protocol=proto, method=meth, n_raw=len(scan), n_rings=int(ring.max()) + 1,
+                           n_gt=len(gt), n_sparse=len(sp), n_mesh_tri=len(T), seconds=dt,
+                           stage_seconds={k: float(v) for k, v in (stages or {}).items()}, **rss, **m)
+                rows.append(row)
+                log(f"{name:12s} {proto:6s} {meth:8s} gt={len(gt):6d} sparse={len(sp):5d} pred={len(pred):6d} "
+                    f"acc={m['acc_mean']:.4f} comp={m['comp_mean']:.4f} F.1={m['sf@0.1']:.4f} t={dt:.2f}s")
+    return dict(meta=_meta(), per_scan=rows, summary=summarise(rows))
+
+
+SUMMARY_COLS = (["acc_mean", "acc_median", "acc_p95", "comp_mean", "new_frac", "new_acc_mean",
+                 "new_acc_median", "new_acc_p95", "ratio", "seconds", "cd"]
+                + [f"{p}@{t}" for p in ("acc_prec", "comp_rec", "sf", "new_acc_prec") for t in SURF_TAUS])
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Plain means over scans per (protocol, method); NaN entries propagate, as in the reference."""
+    out = []
+    for key in dict.fromkeys((r["protocol"], r["method"]) for r in rows):
+        rs = [r for r in rows if (r["protocol"], r["method"]) == key]
+        s = dict(protocol=key[0], method=key[1], n_scans=len(rs),
+                 **{c: float(np.mean([r[c] for r in rs])) for c in SUMMARY_COLS})
+        stages = sorted({k for r in rs for k in r["stage_seconds"]})
+        s["stage_seconds"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in rs])) for k in stages}
+        if "peak_rss_mib" in rs[0]:
+            s["peak_rss_mib"] = max(r["peak_rss_mib"] for r in rs)
+            s["peak_rss_growth_mib"] = max(r["peak_rss_growth_mib"] for r in rs)
+        out.append(s)
+    return out
+
+
+def _meta() -> dict:
+    return dict(range_m=[R_MIN, R_MAX], up=UP, protocols=list(PROTOCOLS),
+                mesh=dict(version=MESH_VERSION, max_ang_rad=MESH_MAX_ANG, min_lat_m=MESH_MIN_LAT,
+                          min_graze_deg=MESH_MIN_GRAZE, ground_h_m=MESH_GROUND_H, jump_factor=MESH_JUMP_FACTOR),
+                acc="min(dist to GT mesh [open3d RaycastingScene], NN dist to GT points), pred->GT",
+                comp="NN dist GT point -> pred", sf="2PR/(P+R), P=acc_prec@tau, R=comp_rec@tau",
+                new_points=f"pred points with NN dist to sparse input > {NEW_EPS} m",
+                memory="peak_rss_mib: process RSS high-water (getrusage ru_maxrss) after the call; "
+                       "peak_rss_growth_mib: how much the call raised that high-water mark",
+                means="per protocol/method: plain mean over scans; NaN entries propagate")
+
+
+def _f(v, d=4) -> str:
+    return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{d}f}"
+
+
+def format_table(res: dict) -> str:
+    """Markdown: the headline table, then per-stage timings / peak memory of methods reporting stages."""
+    L = ["LiDAR 8x, mean over scans (metres; s/scan = the method call only)", "",
+         "| protocol | method | F@0.05 | F@0.1 | F@0.2 | P@0.1 | R@0.1 | compl mean | acc mean | new pts "
+         "| new acc mean | new P@0.1 | pred/sparse | s/scan |", "|---|" + "---|" * 13]
+    for s in res["summary"]:
+        L.append(f"| {s['protocol']} | {s['method']} | " + " | ".join(_f(s[c]) for c in (
+            "sf@0.05", "sf@0.1", "sf@0.2", "acc_prec@0.1", "comp_rec@0.1", "comp_mean", "acc_mean"))
+            + f" | {s['new_frac'] * 100:.0f} % | {_f(s['new_acc_mean'])} | {_f(s['new_acc_prec@0.1'])} | "
+            f"{s['ratio']:.2f} | {_f(s['seconds'], 2)} |")
+    staged = [s for s in res["summary"] if s["stage_seconds"]]
+    if staged:
+        L += ["", "Per-stage seconds per scan (ScanResult.timings) and memory "
+                  "(process peak RSS after the call / the call's rise of that peak, MiB)", ""]
+        for s in staged:
+            st = ", ".join(f"{k} {v:.2f}" for k, v in s["stage_seconds"].items())
+            L.append(f"- {s['protocol']} / {s['method']}: {st}; peak RSS {s.get('peak_rss_mib', float('nan')):.0f} MiB "
+                     f"(+{s.get('peak_rss_growth_mib', float('nan')):.0f} MiB)")
+    return "\n".join(L)

@@ -1,0 +1,138 @@
+"""Object benchmark (PU-GAN protocol, BENCHMARK.md "Objects"): 2048 points in, rate*2048 out.
+
+Layout of the data folder (`DATA/pugan/`): meshes/NAME.off, input_2048/NAME.xyz, gt_4x/NAME.xyz,
+gt_16x/NAME.xyz, all in the mesh frame. Each method's outputs are written as
+OUT/<method>_<rate>x/NAME.xyz (%.6f, the reference's format) and the scores are computed on
+the files as written, so `bench/objects/score.py --pred OUT/<method>_<rate>x --rate R` gives
+the same figures.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.metrics import MeshDistance, object_scores, object_split_mean
+
+N_INPUT = 2048
+GT_DIRS = {4: "gt_4x", 16: "gt_16x"}
+XYZ_FMT = "%.6f"
+
+# Grad-PU (pretrained PU-GAN checkpoint, CPU port): BENCHMARK.md's dev-split figures, x1e-3.
+# Fixed reference rows: Grad-PU is not run by this command.
+GRADPU_ROWS = {4: dict(CD=0.258, HD=2.568, P2F=1.864, seconds=4.8),
+               16: dict(CD=0.119, HD=2.545, P2F=2.086, seconds=29.9)}
+GRADPU_LABEL = "Grad-PU, pretrained, 14 dev shapes (BENCHMARK.md, not run here)"
+
+Method = Callable[[np.ndarray, int], tuple[np.ndarray, dict]]
+
+
+def pugan_dir(data: str | os.PathLike) -> Path:
+    """DATA/pugan after checking it holds what the protocol reads."""
+    root = Path(data) / "pugan"
+    missing = [d for d in ("meshes", "input_2048", *GT_DIRS.values()) if not (root / d).is_dir()]
+    if missing:
+        raise InputError(f"data dir {data} has no PU-GAN split: {root} lacks {', '.join(missing)} "
+                         f"(give --data DIR holding pugan/)")
+    return root
+
+
+def dev_shapes(root: Path) -> list[str]:
+    return sorted(f[:-4] for f in os.listdir(root / "meshes") if f.endswith(".off"))
+
+
+def load_xyz(path: str | os.PathLike) -> np.ndarray:
+    """(N,3) float64 from a whitespace text file (first 3 columns), as the reference reads it."""
+    try:
+        a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read points from {path}: {exc}") from None
+    if a.shape[1] < 3:
+        raise InputError(f"{path}: expected at least 3 columns, got shape {a.shape}")
+    return a[:, :3]
+
+
+def run_objects(data: str | os.PathLike, rates: list[int], methods: dict[str, Method], out_dir: Path,
+                shapes: list[str] | None = None, log: Callable[[str], None] = print) -> dict:
+    """Run and score every (rate, method) on the chosen shapes.
+
+    methods: name -> f(points (2048,3) float64, rate) -> (points (M,3), stage timings dict).
+    Returns {"runs": {"<method>_<rate>x": {...per_shape, mean...}}, ...}; values raw (not x1e-3).
+    """
+    root = pugan_dir(data)
+    known = dev_shapes(root)
+    names = list(shapes) if shapes else known
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise InputError(f"unknown shape(s) {' '.join(unknown)}; {root / 'meshes'} has: {' '.join(known)}")
+    bad_rates = [r for r in rates if r not in GT_DIRS]
+    if bad_rates:
+        raise InputError(f"rate(s) {bad_rates} have no ground truth; choose from {sorted(GT_DIRS)}")
+    inputs = {s: load_xyz(root / "input_2048" / f"{s}.xyz") for s in names}
+    meshes = {s: MeshDistance.from_file(root / "meshes" / f"{s}.off") for s in names}
+    runs = {}
+    for rate in rates:
+        gts = {s: load_xyz(root / GT_DIRS[rate] / f"{s}.xyz") for s in names}
+        for meth, fn in methods.items():
+            if meth == "midpoint_4x4x" and rate == 4:
+                log("midpoint_4x4x is a 16x method: skipped at 4x")
+                continue
+            key = f"{meth}_{rate}x"
+            run_dir = out_dir / key
+            run_dir.mkdir(parents=True, exist_ok=True)
+            per, pooled, stages = {}, [], {}
+            for s in names:
+                t0 = time.perf_counter()
+                pred, timings = fn(inputs[s], rate)
+                dt = time.perf_counter() - t0
+                path = run_dir / f"{s}.xyz"
+                np.savetxt(path, np.asarray(pred, np.float64)[:, :3], fmt=XYZ_FMT)
+                # score the file as written (6 decimals), exactly what the reference scorer reads
+                r, p2f = object_scores(load_xyz(path), gts[s], meshes[s])
+                r.update(count_ok=r["n_pred"] == rate * N_INPUT, seconds=dt)
+                per[s] = r
+                pooled.append(p2f)
+                for k, v in (timings or {}).items():
+                    stages[k] = stages.get(k, 0.0) + float(v) / len(names)
+                log(f"{key:18s} {s:10s} CD={r['CD'] * 1e3:7.3f} HD={r['HD'] * 1e3:7.3f} "
+                    f"P2F={r['P2F'] * 1e3:7.3f} n={r['n_pred']}{'' if r['count_ok'] else ' !'} {dt:6.2f}s")
+            mean = object_split_mean(per, pooled)
+            mean.update(all_counts_ok=all(r["count_ok"] for r in per.values()),
+                        seconds_per_shape=float(np.mean([r["seconds"] for r in per.values()])))
+            runs[key] = dict(method=meth, rate=rate, out_dir=str(run_dir.resolve()),
+                             expected_points=rate * N_INPUT, per_shape=per, mean=mean,
+                             stage_seconds_per_shape=stages)
+    return dict(data=str(root.resolve()), shapes=names, runs=runs,
+                convention="CD/HD: squared NN distances, pred and gt each in their own unit sphere; "
+                           "P2F: Euclidean point-to-mesh distance in the mesh frame; CD/HD averaged over "
+                           "shapes, P2F pooled over all points; raw values (tables x1e-3)",
+                reference_rows={f"gradpu_{r}x": dict(label=GRADPU_LABEL, rate=r, x1e3=v)
+                                for r, v in GRADPU_ROWS.items()})
+
+
+def format_table(res: dict) -> str:
+    """Markdown table, one row per rate and method, values x1e-3."""
+    L = [f"Objects, {len(res['shapes'])} shapes (x1e-3; s/shape = the method call only)", "",
+         "| rate | method | CD | HD | P2F | s/shape | counts |", "|---|---|---|---|---|---|---|"]
+    rates = sorted({r["rate"] for r in res["runs"].values()})
+    for rate in rates:
+        for run in (r for r in res["runs"].values() if r["rate"] == rate):
+            m = run["mean"]
+            L.append(f"| {rate}x | {run['method']} | {m['CD'] * 1e3:.3f} | {m['HD'] * 1e3:.3f} | "
+                     f"{m['P2F'] * 1e3:.3f} | {m['seconds_per_shape']:.2f} | "
+                     f"{'ok' if m['all_counts_ok'] else 'WRONG'} |")
+        if rate in GRADPU_ROWS:
+            g = GRADPU_ROWS[rate]
+            L.append(f"| {rate}x | {GRADPU_LABEL} | {g['CD']:.3f} | {g['HD']:.3f} | {g['P2F']:.3f} | "
+                     f"{g['seconds']:.1f} | – |")
+    for run in res["runs"].values():
+        bad = [s for s, r in run["per_shape"].items() if not r["count_ok"]]
+        if bad:
+            L.append(f"\nWRONG POINT COUNT in {run['method']} {run['rate']}x "
+                     f"(expected {run['expected_points']}): {' '.join(bad)}")
+    return "\n".join(L)

@@ -1,0 +1,270 @@
+"""Benchmarks inside the product: metrics, protocols and the `sapcu bench` commands.
+
+Synthetic data only (a meshed sphere as a fake PU-GAN folder, a flat-ground multi-ring scan as
+a fake KITTI folder); one test compares with the reference scorer when ../shared exists.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline import cli
+from pipeline.bench import lidar, objects
+from pipeline.metrics import MeshDistance, lidar_scores, object_scores
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+H = 1.73  # m, sensor height above the synthetic ground
+
+
+# ------------------------------------------------------------------------------ fixtures
+def square_mesh(z=0.0, n=11, size=1.0):
+    """Grid triangulation of [0,size]^2 at height z: vertices (n*n,3), triangles."""
+    g = np.linspace(0, size, n)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    V = np.c_[X.ravel(), Y.ravel(), np.full(n * n, z)]
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+    a = (i * n + j).ravel()
+    T = np.r_[np.c_[a, a + n, a + 1], np.c_[a + 1, a + n, a + n + 1]]
+    return V, T
+
+
+def ground_scan(n_rings=64, az_step=1.0, el_top=-3.0, el_step=0.3, jitter=True):
+    """KITTI-ordered (N,4) float32 scan of flat ground H below the sensor: ring by ring, top ring
+    first, azimuth running 0 -> 360 deg. With jitter each ring starts 0.1, 359.9, 0.3, ... deg
+    (the first-point jitter the ring estimation must ignore)."""
+    az = np.arange(0.0, 360.0, az_step) + 0.1
+    if jitter:
+        az = np.r_[az[0], 359.9, az[1:]]
+    rows = []
+    for k in range(n_rings):
+        el = np.radians(el_top - k * el_step)
+        d = H / np.tan(-el)
+        phi = np.radians(az)
+        refl = np.full(len(az), k / n_rings)
+        rows.append(np.c_[d * np.cos(phi), d * np.sin(phi), np.full(len(az), -H), refl])
+    return np.concatenate(rows).astype(np.float32), len(az)
+
+
+@pytest.fixture(scope="module")
+def fake_pugan(tmp_path_factory):
+    """DATA/pugan with one shape 'ball': a unit icosphere-ish mesh, 2048 inputs, 8192 GT."""
+    root = tmp_path_factory.mktemp("data")
+    p = root / "pugan"
+    for d in ("meshes", "input_2048", "gt_4x", "gt_16x"):
+        (p / d).mkdir(parents=True)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=30)
+    o3d.io.write_triangle_mesh(str(p / "meshes" / "ball.off"), mesh)
+    o3d.utility.random.seed(1)
+    for d, n in (("input_2048", 2048), ("gt_4x", 8192)):
+        pts = np.asarray(mesh.sample_points_uniformly(n).points)
+        np.savetxt(p / d / "ball.xyz", pts, fmt="%.6f")
+    return root
+
+
+@pytest.fixture(scope="module")
+def fake_kitti(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    (root / "kitti" / "full").mkdir(parents=True)
+    scan, _ = ground_scan()
+    scan.tofile(root / "kitti" / "full" / "000000.bin")
+    return root
+
+
+# ------------------------------------------------------------------------------ object metrics
+def test_cd_hd_zero_for_identical_sets_and_invariant_to_scale_and_shift():
+    rng = np.random.default_rng(0)
+    gt = rng.normal(size=(500, 3))
+    mesh = MeshDistance(*square_mesh())
+    r, _ = object_scores(gt, gt, mesh)
+    assert r["CD"] == 0 and r["HD"] == 0
+    r, _ = object_scores(3.0 * gt + [5, -2, 1], gt, mesh)  # each set goes to its own unit sphere
+    assert r["CD"] < 1e-20 and r["HD"] < 1e-20
+
+
+def test_cd_hd_hand_computed_case():
+    # Both sets have centroid 0 and furthest point 1, so the unit-sphere step leaves them alone.
+    gt = np.array([[-1.0, 0, 0], [1.0, 0, 0]])
+    pred = np.array([[-1.0, 0, 0], [1.0, 0, 0], [0.0, 0, 0]])
+    r, _ = object_scores(pred, gt, MeshDistance(*square_mesh()))
+    # d_pg (squared) = 0, 0, 1 -> mean 1/3, max 1; d_gp = 0, 0. Sums, no 1/2.
+    assert r["CD"] == pytest.approx(1 / 3) and r["HD"] == pytest.approx(1.0)
+    assert r["n_pred"] == 3 and r["n_gt"] == 2
+
+
+def test_p2f_is_euclidean_distance_to_the_mesh_in_the_mesh_frame():
+    mesh = MeshDistance(*square_mesh())
+    above = np.c_[np.random.default_rng(1).uniform(0.1, 0.9, (50, 2)), np.full(50, 0.1)]
+    r, d = object_scores(above, above, mesh)
+    assert np.allclose(d, 0.1, atol=1e-6) and r["P2F"] == pytest.approx(0.1, abs=1e-6)
+    _, d = object_scores(np.array([[2.0, 0.5, 0.0], [0.5, 0.5, -0.3]]), above, mesh)
+    assert np.allclose(d, [1.0, 0.3], atol=1e-6)   # off the edge: to the edge; below: straight up
+
+
+# ------------------------------------------------------------------------------ LiDAR metrics
+def test_lidar_scores_offset_plane_and_copies():
+    V, T = square_mesh(n=51)
+    mesh = MeshDistance(V, T)
+    sparse = V[::8]
+    exact = lidar_scores(V.copy(), V, sparse, mesh)
+    assert exact["acc_mean"] == 0 and exact["comp_mean"] == 0 and exact["sf@0.05"] == 1.0
+    assert exact["new_frac"] == pytest.approx(1 - len(sparse) / len(V))
+    lifted = lidar_scores(V + [0, 0, 0.07], V, sparse, mesh)
+    assert lifted["acc_mean"] == pytest.approx(0.07, abs=1e-6)
+    assert lifted["comp_mean"] == pytest.approx(0.07, abs=1e-9)
+    assert lifted["acc_prec@0.05"] == 0 and lifted["acc_prec@0.1"] == 1
+    assert lifted["sf@0.05"] == 0 and lifted["sf@0.1"] == 1 and lifted["new_frac"] == 1
+    copy = lidar_scores(sparse.copy(), V, sparse, mesh)
+    assert copy["new_n"] == 0 and np.isnan(copy["new_acc_mean"]) and copy["acc_mean"] == 0
+
+
+# ------------------------------------------------------------------------------ LiDAR protocol
+def test_ring_estimation_full_scan_and_fov_crop():
+    scan, per_ring = ground_scan(n_rings=64)
+    ring = lidar.estimate_rings(scan[:, :3].astype(np.float64))
+    assert ring.max() + 1 == 64
+    assert np.array_equal(np.bincount(ring), np.full(64, per_ring))
+    # A camera-FOV crop (|azimuth| <= 41 deg) of the first 46 rings, order preserved.
+    phi = np.degrees(np.arctan2(scan[:, 1], scan[:, 0])) % 360
+    crop = scan[((phi <= 41) | (phi >= 319)) & (np.arange(len(scan)) < 46 * per_ring)]
+    assert lidar.estimate_rings(crop[:, :3].astype(np.float64)).max() + 1 == 46
+
+
+def test_ring_estimation_is_not_fooled_by_first_point_jitter():
+    scan, _ = ground_scan(n_rings=5, jitter=True)
+    ring = lidar.estimate_rings(scan[:, :3].astype(np.float64))
+    assert ring.max() + 1 == 5     # naive "every backwards jump" would give 10
+
+
+def test_beams_keeps_every_eighth_ring_and_random_an_eighth_in_range():
+    scan, per_ring = ground_scan(n_rings=64)
+    scan[:5, :3] *= 100.0          # out of range (> 50 m): never sparse, never GT
+    xyz = scan[:, :3].astype(np.float64)
+    ring = lidar.estimate_rings(xyz)
+    rows = lidar.sparse_rows(xyz, "beams", ring)
+    assert set(np.unique(ring[rows])) == set(range(0, 64, 8))
+    assert len(rows) == 8 * per_ring - 5 and not np.isin(np.arange(5), rows).any()
+    rnd = lidar.sparse_rows(xyz, "random")
+    n_in = int(lidar.in_range(xyz).sum())
+    assert len(rnd) == round(n_in / 8) and np.all(np.diff(rnd) > 0) and lidar.in_range(xyz[rnd]).all()
+
+
+def test_gt_mesh_keeps_flat_ground_and_drops_a_depth_jump():
+    scan, per_ring = ground_scan(n_rings=8, jitter=False)
+    xyz = scan[:, :3].astype(np.float64)
+    ring = lidar.estimate_rings(xyz)
+    T = lidar.candidate_triangles(xyz, ring)
+    keep, parts = lidar.triangle_tests(xyz, T, ring)
+    assert keep.all()                                   # flat ground: every triangle kept
+    # Push a run of ring-3 points 1.6x further along their rays (an occlusion edge).
+    moved = np.nonzero(ring == 3)[0][90:100]
+    xyz2 = xyz.copy()
+    xyz2[moved] *= 1.6
+    keep2, parts2 = lidar.triangle_tests(xyz2, T, ring)
+    touches = np.isin(T, moved).any(1) & ~np.isin(T, moved).all(1)
+    assert touches.any() and not keep2[touches].any() and not parts2["jump_ok"][touches].any()
+    assert keep2[~np.isin(T, moved).any(1)].all()       # the rest of the ground stays
+    V, Tk = lidar.build_gt_mesh(xyz2, ring)
+    assert len(V) == len(xyz2) and len(Tk) == (~touches).sum() and not np.isin(Tk, moved).any()
+
+
+# ------------------------------------------------------------------------------ commands
+def test_cli_missing_data_dir_is_one_line_and_exit_2(tmp_path, capsys):
+    for sub in ("objects", "lidar"):
+        code = cli.main(["bench", sub, "--data", str(tmp_path / "nope"), "--methods", "midpoint"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and "does not exist" in err
+    code = cli.main(["bench", "objects", "--data", str(tmp_path), "--methods", "midpoint"])
+    assert code == 2 and "no PU-GAN split" in capsys.readouterr().err
+
+
+def test_bench_objects_midpoint_on_a_fake_split(fake_pugan, tmp_path, capsys):
+    out, js = tmp_path / "out", tmp_path / "res.json"
+    code = cli.main(["bench", "objects", "--data", str(fake_pugan), "--rates", "4", "--methods", "midpoint",
+                     "--out", str(out), "--json", str(js)])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "| 4x | midpoint |" in table and "(BENCHMARK.md, not run here)" in table
+    pred = np.loadtxt(out / "midpoint_4x" / "ball.xyz")
+    assert pred.shape == (8192, 3)
+    res = json.loads(js.read_text())["runs"]["midpoint_4x"]
+    shape = res["per_shape"]["ball"]
+    assert shape["count_ok"] and shape["seconds"] > 0
+    # midpoints of sphere samples sit just inside the (faceted) sphere: small P2F; densifying
+    # lowers CD against the GT below that of the sparse input itself
+    assert 0 < shape["P2F"] < 0.02
+    p = fake_pugan / "pugan"
+    sparse, _ = object_scores(np.loadtxt(p / "input_2048" / "ball.xyz"), np.loadtxt(p / "gt_4x" / "ball.xyz"),
+                              MeshDistance.from_file(p / "meshes" / "ball.off"))
+    assert 0 < shape["CD"] < 0.9 * sparse["CD"]
+
+
+def test_wrong_point_count_is_flagged(fake_pugan, tmp_path):
+    def short(x, r):
+        return x[:100], {}
+
+    res = objects.run_objects(fake_pugan, [4], {"short": short}, tmp_path, log=lambda s: None)
+    assert not res["runs"]["short_4x"]["mean"]["all_counts_ok"]
+    assert "WRONG POINT COUNT" in objects.format_table(res)
+
+
+def test_bench_lidar_baselines_pred_dir_and_emit_inputs(fake_kitti, tmp_path, capsys):
+    out, js = tmp_path / "out", tmp_path / "res.json"
+    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "sparse", "midpoint",
+                     "--protocols", "beams", "--out", str(out), "--json", str(js)])
+    assert code == 0
+    summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
+    assert summ["sparse"]["acc_mean"] == 0 and summ["sparse"]["new_frac"] == 0
+    assert summ["midpoint"]["ratio"] == 8.0
+    assert summ["midpoint"]["new_acc_mean"] < 0.01     # midpoints of ground points lie on the ground
+    assert summ["midpoint"]["comp_rec@0.1"] > summ["sparse"]["comp_rec@0.1"]
+    # The written outputs, scored as external predictions, give the same figures.
+    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "--protocols", "beams",
+                     "--pred-dir", f"mid={out / 'midpoint'}", "--json", str(js)])
+    assert code == 0
+    again = json.loads(js.read_text())["summary"][0]
+    assert again["method"] == "mid" and again["sf@0.1"] == summ["midpoint"]["sf@0.1"]
+    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--emit-inputs", str(tmp_path / "in")])
+    man = json.loads((tmp_path / "in" / "manifest.json").read_text())["inputs"]
+    sp = np.fromfile(tmp_path / "in" / "full_000000_beams.bin", np.float32).reshape(-1, 4)
+    assert code == 0 and len(man) == 2 and man[0]["n_points"] == len(sp) and sp[:, 3].max() > 0
+    capsys.readouterr()
+    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "--pred-dir", f"x={tmp_path}"])
+    assert code == 2 and "no prediction" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not (SHARED / "bench" / "objects" / "score.py").exists(), reason="no ../shared")
+def test_object_metrics_match_the_reference_scorer():
+    spec = importlib.util.spec_from_file_location("ref_score", SHARED / "bench" / "objects" / "score.py")
+    ref = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ref)
+    root = SHARED / "data" / "pugan"
+    pred = ref.load_points(str(root / "gt_16x" / "m32.xyz"))[::3]   # any cloud near the surface
+    gt = ref.load_points(str(root / "gt_4x" / "m32.xyz"))
+    mesh_path = str(root / "meshes" / "m32.off")
+    want, want_p2f = ref.evaluate(pred, gt, mesh_path)
+    got, got_p2f = object_scores(pred, gt, MeshDistance.from_file(mesh_path))
+    assert np.array_equal(got_p2f, want_p2f)
+    for k in ("CD", "HD", "P2F", "P2F_std", "n_pred", "n_gt"):
+        assert got[k] == want[k], k
+
+
+def test_run_lidar_reports_stage_timings_and_peak_memory(fake_kitti):
+    from pipeline.baselines import lidar_midpoint
+
+    def staged(rows):  # a method that reports its own stages, as ScanResult.timings does
+        t0 = time.perf_counter()
+        pred = lidar_midpoint(rows[:, :3].astype(np.float64))
+        return pred, {"midpoints+fps": time.perf_counter() - t0}
+
+    res = lidar.run_lidar(fake_kitti, ["random"], {"staged": staged}, log=lambda s: None)
+    s = res["summary"][0]
+    assert s["stage_seconds"]["midpoints+fps"] > 0 and s["peak_rss_mib"] > 0 and s["peak_rss_growth_mib"] >= 0
+    assert res["per_scan"][0]["n_rings"] == 64
+    assert "random / staged: midpoints+fps" in lidar.format_table(res)
