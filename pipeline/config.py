@@ -49,6 +49,9 @@ class ScanConfig:
     min_range: float = 0.0               # metres; 0 = no limit
     max_range: float = 0.0               # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
+    patch_points: int = 256              # points owned per patch
+    patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
+    max_gap: float = 1.5                 # new points at most this many input spacings from the input
     upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
 
     def replace(self, **changes) -> "ScanConfig":

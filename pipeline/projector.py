@@ -46,7 +46,8 @@ class UnitCube:
         lo, hi = points[:, :3].min(0), points[:, :3].max(0)
         return UnitCube(((lo + hi) / 2).astype(np.float64), float(max((hi - lo).max(), 1e-12)))
 
-    def to_unit(self, p: np.ndarray) -> np.ndarray:
+    def to_unit(self, p: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
+        """`ref` (unused here) is where p came from: frames made of several patches need it."""
         return ((p[:, :3] - self.centre) / self.scale).astype(np.float32)
 
     def from_unit(self, p: np.ndarray) -> np.ndarray:
@@ -140,7 +141,7 @@ class OracleProjector:
         t0 = time.perf_counter()
         world = frame.from_unit(seeds) if frame is not None else seeds
         cp = self.surface.closest_point(world)
-        out = frame.to_unit(cp) if frame is not None else cp.astype(np.float32)
+        out = frame.to_unit(cp, ref=seeds) if frame is not None else cp.astype(np.float32)
         if timings is not None:
             timings["oracle"] = timings.get("oracle", 0.0) + time.perf_counter() - t0
         return out

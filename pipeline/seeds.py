@@ -3,8 +3,8 @@
 Frame: the unit cube the cloud is normalised into. The approximate distance of a centre c is the
 minimum distance to the triangles (p1, p2, pm), m = 3..M, of its M nearest input points.
 Like the reference code, only voxels reachable from the input points' voxels are visited: a
-breadth-first flood fill over face neighbours that stops past D_u, one vectorised
-frontier at a time.
+breadth-first flood fill over face neighbours that stops past D_u, one vectorised layer at a
+time.
 """
 
 from __future__ import annotations
@@ -17,19 +17,27 @@ from pipeline.neighbours import knn
 
 # Face neighbours suffice: the shell {dist <= D_u} is several voxels thick, so it is
 # 6-connected, and 6 instead of 26 candidates per voxel makes the fill 4x cheaper.
-_OFFSETS = np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)], np.int64)
 _BITS = 21  # per-axis bits of a packed voxel key
 _BIAS = 1 << (_BITS - 1)
 
 
-def approximate_distance(centres: np.ndarray, cloud: np.ndarray, tree: cKDTree, m: int) -> np.ndarray:
-    """Approximate distance to the surface (Q,) of centres (Q, 3), from the M nearest inputs."""
-    _, idx = knn(tree, centres, m)
+def approximate_distance(centres: np.ndarray, cloud: np.ndarray, tree: cKDTree, m: int,
+                         below: float = 0.0) -> np.ndarray:
+    """Approximate distance to the surface (Q,) of centres (Q, 3), from the M nearest inputs.
+
+    Every triangle has the nearest input p1 as a vertex, so the distance is at most |c - p1|:
+    where that is already below `below` (D_l, when only band membership matters) it is returned
+    as is, and the triangles are skipped.
+    """
+    dist, idx = knn(tree, centres, m)
+    out = dist[:, 0].astype(np.float32)
+    todo = out >= below
     # float32 is exact enough (errors ~1e-7 of the unit cube) and 4x faster than float64 here.
-    p = centres.astype(np.float32)[:, None, :]
-    tri = cloud.astype(np.float32)[idx]                  # (Q, M, 3), near to far
+    p = centres[todo].astype(np.float32)[:, None, :]
+    tri = cloud.astype(np.float32)[idx[todo]]          # (Q, M, 3), near to far
     a, b, c = tri[:, :1], tri[:, 1:2], tri[:, 2:]
-    return point_triangle_distance(p, a, b, c).min(axis=1)
+    out[todo] = point_triangle_distance(p, a, b, c).min(axis=1)
+    return out
 
 
 def _pack(ijk: np.ndarray) -> np.ndarray:
@@ -63,46 +71,39 @@ def voxel_points(keys: np.ndarray, voxel: float, jitter: float, salt: int) -> np
     return pos * voxel
 
 
+# Packed-key offsets of the 6 face neighbours.
+_STEPS = np.array([1 << (2 * _BITS), -(1 << (2 * _BITS)), 1 << _BITS, -(1 << _BITS), 1, -1], np.int64)
+
+
 def sample_seeds(
     cloud: np.ndarray, tree: cKDTree, voxel: float, band: tuple[float, float], m: int,
     jitter: float = 0.0, salt: int = 0,
 ) -> np.ndarray:
     """Seeds (S, 3) float32: centres of voxels of side `voxel` with distance in `band`.
 
-    cloud (n, 3) in the unit-cube frame, tree over it, m = M of the paper. `jitter` > 0 moves
-    each centre by a fixed pseudo-random offset (a fraction of the voxel): exact centres project
-    onto an axis-aligned face as a regular grid that FPS cannot thin evenly (aliasing).
-    The visited set is a dense boolean grid over the cloud's bounds plus the band, so each
-    frontier step is O(frontier) with no sorting.
+    cloud (n, 3) in the unit-cube frame (or a stack of them), tree over it, m = M of the paper.
+    `jitter` > 0 moves each centre by a fixed pseudo-random offset (a fraction of the voxel):
+    exact centres project onto an axis-aligned face as a regular grid that FPS cannot thin
+    evenly (aliasing).
+
+    Breadth-first by layers: a neighbour of layer L can only be in layer L - 1, L or new, so
+    each step checks the two previous layers instead of a global visited set (O(F log F) per
+    layer of F voxels, any grid size). A voxel farther than D_u is never expanded, so at worst
+    it is evaluated twice; a voxel within D_u, hence every seed, is visited once.
     """
     d_lo, d_hi = band
-    pad = int(np.ceil(d_hi / voxel)) + 3
-    lo = np.floor(cloud.min(0) / voxel).astype(np.int64) - pad
-    dims = np.floor(cloud.max(0) / voxel).astype(np.int64) - lo + pad + 1
-    if np.prod(dims) > 400_000_000:
-        raise ValueError(f"voxel {voxel} too fine for a {dims.tolist()} grid")
-    strides = np.array([dims[1] * dims[2], dims[2], 1], np.int64)
-    steps = _OFFSETS @ strides                          # linear index offsets of the 6 neighbours
-    visited = np.zeros(int(np.prod(dims)), bool)
-    stamp = np.zeros(int(np.prod(dims)), np.int32)      # scratch for O(n) de-duplication
-
-    def dedup_unvisited(lin: np.ndarray) -> np.ndarray:
-        lin = lin[~visited[lin]]
-        order = np.arange(len(lin), dtype=np.int32)
-        stamp[lin] = order                               # last write wins: one survivor per voxel
-        lin = lin[stamp[lin] == order]
-        visited[lin] = True
-        return lin
-
-    frontier = dedup_unvisited((np.floor(cloud / voxel).astype(np.int64) - lo) @ strides)
+    if np.abs(cloud).max() / voxel + 8 > _BIAS:
+        raise ValueError(f"voxel {voxel} too fine for the key packing")
+    prev = np.zeros(0, np.int64)
+    layer = np.unique(_pack(np.floor(cloud / voxel).astype(np.int64)))
     seeds = []
-    while len(frontier):
-        ijk = np.stack([frontier // strides[0], (frontier // strides[1]) % dims[1], frontier % dims[2]], 1) + lo
-        centres = voxel_points(_pack(ijk), voxel, jitter, salt)
-        dist = approximate_distance(centres, cloud, tree, m)
+    while len(layer):
+        centres = voxel_points(layer, voxel, jitter, salt)
+        dist = approximate_distance(centres, cloud, tree, m, below=d_lo)
         seeds.append(centres[(dist >= d_lo) & (dist <= d_hi)])
-        grow = frontier[dist <= d_hi]
-        if not len(grow):
-            break
-        frontier = dedup_unvisited((grow[:, None] + steps[None]).ravel())
+        grow = layer[dist <= d_hi]
+        nxt = np.unique((grow[:, None] + _STEPS[None]).ravel())
+        nxt = nxt[~np.isin(nxt, layer, assume_unique=True)]
+        nxt = nxt[~np.isin(nxt, prev, assume_unique=True)]
+        prev, layer = layer, nxt
     return np.concatenate(seeds).astype(np.float32) if seeds else np.zeros((0, 3), np.float32)

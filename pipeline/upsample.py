@@ -17,7 +17,7 @@ import numpy as np
 from pipeline.config import UpsampleConfig
 from pipeline.errors import InputError
 from pipeline.io import validate_cloud
-from pipeline.neighbours import build_tree, knn
+from pipeline.neighbours import build_tree
 from pipeline.outliers import outlier_mask
 from pipeline.projector import UnitCube
 from pipeline.sampling import estimate_area, fps, poisson_eliminate
@@ -41,19 +41,17 @@ def target_count(n: int, rate: float) -> int:
     return int(math.floor(rate * n + 1e-9))
 
 
-def choose_grid(cloud: np.ndarray, tree, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
+def choose_grid(cloud: np.ndarray, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
     """Voxel side and seed band so that about cfg.seed_ratio * target seeds are produced.
 
     Seeds ~ 2 A t / l^3 for a surface of area A, band width t and voxel l (a shell on both sides
-    of the surface). A is estimated from the input spacing. The band keeps the paper's centre and
-    is widened to at least one voxel, so a coarser grid still covers the shell without holes.
+    of the surface). A is estimated from the input's kNN density. The band keeps the paper's
+    centre and is widened to at least one voxel, so a coarser grid still covers the shell.
     """
     base = (cfg.voxel, _band_for(cfg.voxel, cfg.band))
     if cfg.seed_ratio <= 0:
         return base
-    dist, _ = knn(tree, cloud, 2)
-    spacing = float(np.mean(dist[:, 1]))
-    area = 1.6 * len(cloud) * spacing**2
+    area = estimate_area(cloud)
     want = cfg.seed_ratio * target
     t0 = cfg.band[1] - cfg.band[0]
     voxel = (2 * area * t0 / want) ** (1 / 3)
@@ -87,7 +85,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         frame = UnitCube.fit(points)
         cloud = frame.to_unit(points)
         tree = build_tree(cloud)
-        voxel, band = choose_grid(cloud, tree, target, cfg)
+        voxel, band = choose_grid(cloud, target, cfg)
 
     for attempt in range(1, MAX_TRIES + 1):
         with timer.stage("seeds"):

@@ -32,7 +32,7 @@ def test_seeds_lie_in_the_band(inputs, name):
     frame = UnitCube.fit(inputs[name])
     cloud = frame.to_unit(inputs[name])
     tree = build_tree(cloud)
-    voxel, band = choose_grid(cloud, tree, 4 * len(cloud), cfg)
+    voxel, band = choose_grid(cloud, 4 * len(cloud), cfg)
     seeds = sample_seeds(cloud, tree, voxel, band, cfg.tri_neighbours, cfg.jitter, 0)
     assert len(seeds) > 4 * len(cloud)
     approx = approximate_distance(seeds, cloud, tree, cfg.tri_neighbours)

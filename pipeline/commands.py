@@ -1,0 +1,175 @@
+"""`sapcu upsample`, `sapcu upsample-scan`, `sapcu train`, `sapcu demo`: the pipeline's commands."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from pipeline.config import ScanConfig, UpsampleConfig
+from pipeline.errors import InputError
+from pipeline.timing import format_timings
+
+log = logging.getLogger("sapcu")
+
+
+def _add_exec_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="model file (default: the shipped pipeline/models/sapcu_default.pt)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output for a seed)")
+    p.add_argument("--seed-ratio", type=float, default=UpsampleConfig.seed_ratio,
+                   help="seeds per output point (0 = the paper's fixed voxel l=0.004)")
+
+
+def _upsample_config(args) -> UpsampleConfig:
+    if args.batch_size < 1:
+        raise InputError("--batch-size must be >= 1")
+    if args.seed_ratio < 0:
+        raise InputError("--seed-ratio must be >= 0")
+    return UpsampleConfig(device=args.device, batch_size=args.batch_size, threads=args.threads,
+                          seed=args.seed, seed_ratio=args.seed_ratio, progress=sys.stderr.isatty())
+
+
+def _apply_threads(threads: int) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("upsample", help="upsample an object point cloud by any rate r >= 1")
+    p.add_argument("input", help=".xyz/.txt, .ply, .pcd, .npy or KITTI .bin")
+    p.add_argument("-r", "--rate", type=float, default=4.0, help="upsampling rate (output = floor(r * n))")
+    p.add_argument("-o", "--output", required=True, help="output file (format from the suffix)")
+    p.add_argument("--oracle", choices=["sphere", "torus", "box"], help="project onto an analytic surface instead of the networks (testing)")
+    _add_exec_options(p)
+    p.set_defaults(func=cmd_upsample)
+
+    p = sub.add_parser("upsample-scan", help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8)")
+    p.add_argument("input", help="KITTI .bin, .npy, .pcd or .ply")
+    p.add_argument("-r", "--rate", type=float, default=8.0)
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--min-range", type=float, default=0.0, help="metres; drop closer points (0 = no limit)")
+    p.add_argument("--max-range", type=float, default=0.0, help="metres; drop farther points (0 = no limit)")
+    p.add_argument("--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees")
+    _add_exec_options(p)
+    p.set_defaults(func=cmd_upsample_scan)
+
+    p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
+    from pipeline.train import TrainConfig
+
+    d = TrainConfig()
+    p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--no-cosine", action="store_true", help="constant learning rate")
+    p.add_argument("--shapes", type=int, default=d.shapes, help="procedural shapes in the library")
+    p.add_argument("--clouds", type=int, default=d.clouds, help="pretext draws (sparse clouds) in the pool")
+    p.add_argument("--seeds-per-cloud", type=int, default=d.seeds_per_cloud)
+    p.add_argument("--mesh-dir", help="folder of extra meshes (.off/.obj/.ply/.stl)")
+    p.add_argument("--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="dgcnn = the paper's architecture")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/train.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--threads", type=int, default=0)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("-r", "--rate", type=float, default=4.0)
+    _add_exec_options(p)
+    p.set_defaults(func=cmd_demo)
+
+
+def _projector(args):
+    from pipeline.projector import load_projector
+
+    return load_projector(args.model, device=args.device)
+
+
+def _oracle(name: str):
+    from pipeline.projector import OracleProjector
+    from pipeline.surfaces import Box, Sphere, Torus
+
+    return OracleProjector({"sphere": Sphere(), "torus": Torus(), "box": Box()}[name])
+
+
+def cmd_upsample(args) -> int:
+    from pipeline.io import read_points, write_points
+    from pipeline.upsample import upsample
+
+    cfg = _upsample_config(args)
+    _apply_threads(args.threads)
+    pts = read_points(args.input)
+    projector = _oracle(args.oracle) if args.oracle else _projector(args)
+    t0 = time.perf_counter()
+    res = upsample(pts, args.rate, projector, cfg)
+    res.timings["total"] = time.perf_counter() - t0
+    write_points(args.output, res.points)
+    print(f"{args.input}: {len(pts)} -> {len(res.points)} points ({res.seeds} seeds, voxel {res.voxel:.4f}) -> {args.output}")
+    print(format_timings(res.timings))
+    return 0
+
+
+def cmd_upsample_scan(args) -> int:
+    from pipeline.io import read_points, write_points
+    from pipeline.lidar import upsample_scan
+
+    ucfg = _upsample_config(args)
+    _apply_threads(args.threads)
+    if args.min_range < 0 or args.max_range < 0:
+        raise InputError("--min-range/--max-range must be >= 0")
+    cfg = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
+                     fov_deg=tuple(args.fov) if args.fov else None, upsample=ucfg)
+    scan = read_points(args.input, channels=4)
+    res = upsample_scan(scan, cfg, _projector(args))
+    write_points(args.output, res.points)
+    print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
+    print(format_timings(res.timings))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from pipeline.networks import NetSpec
+    from pipeline.train import TrainConfig, train
+
+    spec = NetSpec() if args.encoder == "pointnet" else NetSpec.paper()
+    if args.steps < 1 or args.batch < 1 or args.lr <= 0:
+        raise InputError("--steps and --batch must be >= 1 and --lr > 0")
+    cfg = TrainConfig(out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, cosine=not args.no_cosine,
+                      shapes=args.shapes, clouds=args.clouds, seeds_per_cloud=args.seeds_per_cloud,
+                      mesh_dir=args.mesh_dir, spec=spec.to_dict(), seed=args.seed, device=args.device,
+                      threads=args.threads)
+    t0 = time.perf_counter()
+    model = train(cfg, resume=args.resume, progress=sys.stderr.isatty())
+    print(f"trained in {time.perf_counter() - t0:.0f} s -> {model} (losses: {Path(cfg.out) / 'loss.csv'}, plot: {Path(cfg.out) / 'loss.png'})")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """The README's main command for objects: bundled shape -> 4x -> .xyz + PNG."""
+    import numpy as np
+
+    from pipeline.io import write_points
+    from pipeline.upsample import upsample
+    from pipeline.viz import save_side_by_side
+
+    sample = Path(__file__).parent / "data" / "sample_shape.xyz"
+    pts = np.loadtxt(sample, dtype=np.float32)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = _upsample_config(args)
+    t0 = time.perf_counter()
+    res = upsample(pts, args.rate, _projector(args), cfg)
+    res.timings["total"] = time.perf_counter() - t0
+    write_points(out / "upsampled.xyz", res.points)
+    save_side_by_side(pts, res.points, out / "input_vs_output.png", titles=(f"input ({len(pts)})", f"{args.rate:g}x ({len(res.points)})"))
+    print(f"{sample.name}: {len(pts)} -> {len(res.points)} points -> {out / 'upsampled.xyz'}, {out / 'input_vs_output.png'}")
+    print(format_timings(res.timings))
+    return 0

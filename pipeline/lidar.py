@@ -1,0 +1,168 @@
+"""The scan pipeline: a LiDAR scan in, r times its points out, on the scanned surfaces.
+
+    region of interest -> patches (view embedding, ring stretch, unit cubes, stacked)
+      -> seeds (one flood fill over the stack) -> projection (all patches in one batched pass)
+      -> outliers -> back to metres, keep points in their owning patch (removes overlap seams)
+      -> de-duplicate -> thin new points by FPS in the stack -> reflectance from input neighbours
+
+The input points are kept (they are measurements); FPS picks exactly floor(r * n) - n new
+points. FPS runs in the stack, where every patch has the same scale, so the output density
+follows the input's (near ground stays denser than far walls), as the sensor's would.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+from pipeline.io import validate_cloud
+from pipeline.neighbours import build_tree, knn
+from pipeline.outliers import outlier_mask
+from pipeline.patches import split_patches
+from pipeline.sampling import fps
+from pipeline.seeds import sample_seeds
+from pipeline.timing import StageTimer
+from pipeline.upsample import MAX_TRIES, _band_for, choose_grid, target_count
+
+DEDUP_EPS = 1e-3     # metres: closer new points are duplicates
+
+
+@dataclass
+class ScanResult:
+    points: np.ndarray                                 # (M, 4) float32: x, y, z metres, reflectance
+    timings: dict[str, float] = field(default_factory=dict)
+    kept_input: int = 0                                # input points in the region of interest
+    seeds: int = 0
+    patches: int = 0
+
+
+def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
+    """Points (N,) inside the range limits and azimuth window of cfg."""
+    rng = np.linalg.norm(scan[:, :3], axis=1)
+    keep = np.ones(len(scan), bool)
+    if cfg.min_range > 0:
+        keep &= rng >= cfg.min_range
+    if cfg.max_range > 0:
+        keep &= rng <= cfg.max_range
+    if cfg.fov_deg is not None:
+        az = np.degrees(np.arctan2(scan[:, 1], scan[:, 0]))
+        lo, hi = cfg.fov_deg
+        keep &= (az >= lo) & (az <= hi) if lo <= hi else (az >= lo) | (az <= hi)
+    return keep
+
+
+def patch_median(values: np.ndarray, patch: np.ndarray, count: int) -> np.ndarray:
+    """Median (count,) of values (M,) grouped by patch id (M,), one sort for all patches."""
+    order = np.lexsort((values, patch))
+    sizes = np.bincount(patch, minlength=count)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    out = np.ones(count)
+    out[sizes > 0] = values[order][(starts + sizes // 2)[sizes > 0]]
+    return out
+
+
+def dedup(points: np.ndarray, eps: float, against: np.ndarray | None = None) -> np.ndarray:
+    """Indices of points (M, 3) to keep so that no two kept points, and no kept point and a
+    point of `against` (K, 3), are closer than eps: of each close pair the later one goes."""
+    drop = np.zeros(len(points), bool)
+    pairs = build_tree(points).query_pairs(eps, output_type="ndarray")
+    drop[pairs.max(axis=1) if len(pairs) else []] = True
+    if against is not None and len(against):
+        dist, _ = knn(build_tree(against), points, 1)
+        drop |= dist[:, 0] < eps
+    return np.flatnonzero(~drop)
+
+
+def interpolate_reflectance(src: np.ndarray, values: np.ndarray, dst: np.ndarray, k: int = 3) -> np.ndarray:
+    """Inverse-distance reflectance (M,) at dst (M, 3) from the k nearest src (n, 3) points."""
+    dist, idx = knn(build_tree(src), dst, k)
+    w = 1.0 / np.maximum(dist, 1e-6)
+    return ((values[idx] * w).sum(1) / w.sum(1)).astype(np.float32)
+
+
+def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None) -> ScanResult:
+    """Upsample a scan (N, 4) float32 (x, y, z metres, reflectance) to (floor(r * n), 4), n the
+    points in the region of interest. `projector` defaults to the shipped model."""
+    cfg = cfg or ScanConfig()
+    ucfg = cfg.upsample
+    if not (math.isfinite(cfg.rate) and cfg.rate >= 1):
+        raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
+    scan = validate_cloud(scan, min_points=1, what="scan")
+    if scan.shape[1] < 4:
+        scan = np.hstack([scan[:, :3], np.zeros((len(scan), 1), np.float32)])
+    if projector is None:
+        from pipeline.projector import load_projector
+
+        projector = load_projector(device=ucfg.device)
+    timer = StageTimer()
+    t_start = time.perf_counter()
+
+    with timer.stage("region"):
+        pts = scan[region_mask(scan, cfg)]
+        n = len(pts)
+        if n < ucfg.tri_neighbours + 2:
+            raise InputError(f"scan: {n} points in the region of interest, need at least {ucfg.tri_neighbours + 2}")
+        target_new = target_count(n, cfg.rate) - n
+
+    with timer.stage("patches"):
+        patches = split_patches(pts[:, :3], cfg.patch_points, cfg.patch_overlap)
+        stack = patches.to_stack(pts[patches.index], patches.patch)
+        tree = build_tree(stack)
+        # Each patch's input spacing in the stack: sqrt of the area per input point (kNN
+        # density). It is the unit of the thinning space, where every patch has the same input
+        # density, and of the gap test; unlike the nearest-neighbour distance it is not fooled
+        # by rings (dense along, sparse across).
+        nn, _ = knn(tree, stack, 11)
+        spacing = np.sqrt(patch_median(np.pi * nn[:, -1].astype(np.float64) ** 2 / 10, patches.patch, len(patches.centres)))
+        spacing = np.maximum(spacing, 1e-9)
+        # Ownership keeps ~n / members of what the patches project: ask for that much more.
+        voxel, band = choose_grid(stack, max(int(target_new * len(patches.index) / n), 1), ucfg)
+
+    for attempt in range(1, MAX_TRIES + 1):
+        with timer.stage("seeds"):
+            seeds = sample_seeds(stack, tree, voxel, band, ucfg.tri_neighbours, ucfg.jitter, ucfg.seed)
+        proj_times: dict[str, float] = {}
+        projected = projector.project(seeds, stack, tree, patches, batch_size=ucfg.batch_size,
+                                      timings=proj_times, progress=ucfg.progress)
+        timer.merge(proj_times)
+        with timer.stage("merge"):
+            projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]
+            ids = patches.patch_of(projected)
+            ids = np.clip(ids, 0, len(patches.centres) - 1)
+            world = patches.from_stack(projected)
+            # Keep a point only in the patch that owns its location: overlaps give context to the
+            # projection near patch borders, but must not double the density there (seams).
+            from pipeline.patches import view_embedding
+
+            _, own = knn(build_tree(patches.centres), view_embedding(world), 1)
+            # ... and only near the input: no extrapolation past the scanned part of a surface.
+            gap, _ = knn(tree, projected, 1)
+            near = gap[:, 0] <= cfg.max_gap * spacing[ids]
+            mine = (own[:, 0] == ids) & near
+            world, projected, ids = world[mine], projected[mine], ids[mine]
+            keep = dedup(world, DEDUP_EPS, against=pts[:, :3])
+            world, projected, ids = world[keep], projected[keep], ids[keep]
+        if len(world) >= target_new:
+            break
+        voxel = voxel / (1.25 * (target_new / max(len(world), 1)) ** (1 / 3))
+        band = _band_for(voxel, ucfg.band)
+    else:
+        raise InputError(f"scan: only {len(world)} new points after {MAX_TRIES} refinements, {target_new} needed")
+
+    with timer.stage("thin"):
+        # Thinning space: each patch in units of its own input spacing, patches far apart, so
+        # FPS gives every patch new points in proportion to its input points.
+        local = (projected - patches.cell[ids]) / spacing[ids, None]
+        thin_space = local + patches.cell[ids] * (4.0 / spacing.min())
+        start = int(np.random.default_rng(ucfg.seed).integers(max(len(projected), 1)))
+        chosen = fps(thin_space, target_new, start=start)
+        new_xyz = world[chosen].astype(np.float32)
+        refl = interpolate_reflectance(pts[:, :3], pts[:, 3], new_xyz)
+        out = np.vstack([pts, np.hstack([new_xyz, refl[:, None]])]).astype(np.float32)
+    timer.seconds["total"] = time.perf_counter() - t_start
+    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds), patches=len(patches.centres))

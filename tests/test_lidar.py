@@ -1,0 +1,109 @@
+"""The scan pipeline on synthetic scans of analytic surfaces, projected by the oracle: patches
+cover every point, output lands on the surfaces with the exact count, no duplicates, gaps
+between rings filled, reflectance kept in range."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+from pipeline.lidar import DEDUP_EPS, region_mask, upsample_scan
+from pipeline.patches import split_patches
+from pipeline.projector import OracleProjector
+from pipeline.surfaces import Box, Cylinder, Plane, Union
+from replay.simulate import Raycaster, Sensor
+
+SCENE = Union((
+    Plane(-1.73, (-40, 40), (-40, 40)),                 # ground
+    Box((1.0, 2.0, 0.8), (8.0, 3.0, -0.93)),            # a car-sized box
+    Cylinder(0.3, -5.0, 4.0, (-1.73, 3.0)),             # a pole
+    Box((0.5, 10.0, 3.0), (-15.0, 0.0, 1.27)),          # a wall
+))
+
+
+def synthetic_scan(rings: int = 12, step_deg: float = 0.5) -> np.ndarray:
+    """(N, 4) float32 scan of SCENE: sparse rings like a 1-in-8 beam subset, reflectance by height."""
+    sensor = Sensor(elevations_deg=list(np.linspace(2.0, -24.9, rings)), azimuth_step_deg=step_deg)
+    dirs = sensor.directions()
+    t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
+    ok = np.isfinite(t) & (t < 30)
+    pts = SCENE.closest_point(dirs[ok] * t[ok, None])        # exactly on the analytic surfaces
+    refl = np.clip(0.1 + 0.2 * (pts[:, 2] + 1.73), 0, 1)
+    return np.hstack([pts, refl[:, None]]).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return synthetic_scan()
+
+
+@pytest.fixture(scope="module")
+def result(scan):
+    return upsample_scan(scan, ScanConfig(rate=8), OracleProjector(SCENE))
+
+
+def test_patches_cover_every_point(scan):
+    p = split_patches(scan[:, :3], patch_points=256)
+    assert set(np.unique(p.index)) == set(range(len(scan)))
+    # each point is a member of the patch that owns it
+    members = set(zip(p.index.tolist(), p.patch.tolist()))
+    assert all((i, o) in members for i, o in enumerate(p.owner.tolist()))
+    # the frames round-trip: metres -> stack -> metres
+    back = p.from_stack(p.to_stack(scan[p.index], p.patch))
+    np.testing.assert_allclose(back, scan[p.index, :3], atol=1e-3)
+
+
+def test_output_on_surfaces_exact_count(scan, result):
+    assert result.points.shape == (8 * len(scan), 4) and result.points.dtype == np.float32
+    dist = SCENE.distance(result.points[:, :3])
+    assert dist.mean() < 1e-3 and np.percentile(dist, 99) < 1e-2
+    np.testing.assert_array_equal(result.points[: len(scan)], scan)   # the input is kept
+
+
+def test_no_duplicates(result):
+    d = cKDTree(result.points[:, :3]).query(result.points[:, :3], 2)[0][:, 1]
+    assert d.min() >= DEDUP_EPS * 0.999
+
+
+def test_gaps_between_rings_are_filled(scan, result):
+    """New ground points must lie between the rings, not only on them."""
+    new = result.points[len(scan):, :3]
+    ground = new[np.abs(new[:, 2] + 1.73) < 1e-3]
+    el_new = np.degrees(np.arctan2(ground[:, 2], np.linalg.norm(ground[:, :2], axis=1)))
+    rings = np.unique(np.round(np.degrees(np.arctan2(scan[:, 2], np.linalg.norm(scan[:, :2], axis=1))), 3))
+    off_ring = np.abs(el_new[:, None] - rings[None]).min(1)
+    ring_gap = np.median(np.diff(rings))
+    assert len(ground) > 0.3 * len(new)
+    assert np.mean(off_ring > 0.25 * ring_gap) > 0.3
+
+
+def test_reflectance_in_range(scan, result):
+    r = result.points[len(scan):, 3]
+    assert r.min() >= scan[:, 3].min() - 1e-6 and r.max() <= scan[:, 3].max() + 1e-6
+    # interpolated from neighbours: new points near the wall get the wall's reflectance
+    tree = cKDTree(scan[:, :3])
+    _, nearest = tree.query(result.points[len(scan):, :3])
+    assert np.corrcoef(r, scan[nearest, 3])[0, 1] > 0.9
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.5])
+def test_exact_count_for_other_rates(scan, rate):
+    res = upsample_scan(scan, ScanConfig(rate=rate), OracleProjector(SCENE))
+    assert len(res.points) == int(np.floor(rate * len(scan)))
+
+
+def test_region_of_interest(scan):
+    cfg = ScanConfig(rate=2, min_range=3.0, max_range=20.0, fov_deg=(-45.0, 45.0))
+    mask = region_mask(scan, cfg)
+    res = upsample_scan(scan, cfg, OracleProjector(SCENE))
+    assert len(res.points) == 2 * mask.sum()
+    rng = np.linalg.norm(res.points[: mask.sum(), :3], axis=1)
+    assert rng.min() >= 3.0 and rng.max() <= 20.0
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 4), np.float32), np.full((100, 4), np.nan, np.float32),
+                                 np.ones((100, 2), np.float32)])
+def test_bad_scans_are_rejected(bad):
+    with pytest.raises(InputError):
+        upsample_scan(bad, ScanConfig(), OracleProjector(SCENE))
