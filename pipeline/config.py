@@ -52,7 +52,10 @@ class ScanConfig:
     patch_points: int = 256              # points owned per patch
     patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
     max_gap: float = 1.5                 # new points at most this many input spacings from the input
-    upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+    # Scans: fewer seeds per output point (the filters after projection keep about half, and FPS
+    # from ~1.5x candidates is even enough for LiDAR) and FPS, whose bucket variant scales to a
+    # million candidates.
+    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=3.0, thinning="fps"))
 
     def replace(self, **changes) -> "ScanConfig":
         return dataclasses.replace(self, **changes)

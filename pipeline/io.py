@@ -7,7 +7,10 @@ Formats: .xyz/.txt (whitespace text, >= 3 columns), .npy, KITTI .bin (float32 N 
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +34,22 @@ def read_points(path: str | os.PathLike, channels: int | None = None) -> np.ndar
     suffix = _suffix(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: file is empty")
     try:
         if suffix in (".xyz", ".txt"):
-            pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")        # "input contained no data": handled below
+                pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            if pts.size == 0:
+                raise InputError(f"{path}: the cloud is empty (no numeric rows)")
         elif suffix == ".npy":
             pts = np.load(path, allow_pickle=False)
         elif suffix == ".bin":
-            raw = np.fromfile(path, dtype="<f4")
-            if raw.size % 4:
-                raise InputError(f"{path}: {raw.size * 4} bytes is not a whole number of KITTI points (16 bytes each)")
-            pts = raw.reshape(-1, 4)
+            size = path.stat().st_size
+            if size % 16:
+                raise InputError(f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each)")
+            pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
         else:
             pts = _read_open3d(path)
     except InputError:
@@ -59,16 +68,30 @@ def read_points(path: str | os.PathLike, channels: int | None = None) -> np.ndar
 def _read_open3d(path: Path) -> np.ndarray:
     import open3d as o3d
 
-    if path.stat().st_size == 0:
-        raise InputError(f"{path}: file is empty")
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in cloud.point:
-        return np.zeros((0, 3), np.float32)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), _quiet_stderr():
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point or len(cloud.point.positions) == 0:
+        raise InputError(f"{path}: no points could be read (not a valid {path.suffix} file?)")
     xyz = cloud.point.positions.numpy().astype(np.float32)
     if "intensity" in cloud.point:
         inten = cloud.point.intensity.numpy().reshape(-1, 1).astype(np.float32)
         return np.hstack([xyz, inten])
     return xyz
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence C-level stderr (open3d's file readers print parse errors themselves); the
+    InputError raised afterwards is the one line the user sees."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _with_channels(pts: np.ndarray, channels: int) -> np.ndarray:

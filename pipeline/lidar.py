@@ -27,7 +27,7 @@ from pipeline.patches import split_patches
 from pipeline.sampling import fps
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
-from pipeline.upsample import MAX_TRIES, _band_for, choose_grid, target_count
+from pipeline.upsample import MAX_TRIES, _band_for, choose_grid, refine_voxel, target_count
 
 DEDUP_EPS = 1e-3     # metres: closer new points are duplicates
 
@@ -120,12 +120,14 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         nn, _ = knn(tree, stack, 11)
         spacing = np.sqrt(patch_median(np.pi * nn[:, -1].astype(np.float64) ** 2 / 10, patches.patch, len(patches.centres)))
         spacing = np.maximum(spacing, 1e-9)
-        # Ownership keeps ~n / members of what the patches project: ask for that much more.
+        # Seeds are only made in each patch's own part, ~n / members of the stack's surface.
         voxel, band = choose_grid(stack, max(int(target_new * len(patches.index) / n), 1), ucfg)
 
     for attempt in range(1, MAX_TRIES + 1):
         with timer.stage("seeds"):
-            seeds = sample_seeds(stack, tree, voxel, band, ucfg.tri_neighbours, ucfg.jitter, ucfg.seed)
+            # Fill only (a little beyond) each patch's own part: the rest would be dropped below.
+            seeds = sample_seeds(stack, tree, voxel, band, ucfg.tri_neighbours, ucfg.jitter, ucfg.seed,
+                                 region=lambda c: patches.owned(c, margin=1.15))
         proj_times: dict[str, float] = {}
         projected = projector.project(seeds, stack, tree, patches, batch_size=ucfg.batch_size,
                                       timings=proj_times, progress=ucfg.progress)
@@ -137,19 +139,16 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             world = patches.from_stack(projected)
             # Keep a point only in the patch that owns its location: overlaps give context to the
             # projection near patch borders, but must not double the density there (seams).
-            from pipeline.patches import view_embedding
-
-            _, own = knn(build_tree(patches.centres), view_embedding(world), 1)
             # ... and only near the input: no extrapolation past the scanned part of a surface.
             gap, _ = knn(tree, projected, 1)
             near = gap[:, 0] <= cfg.max_gap * spacing[ids]
-            mine = (own[:, 0] == ids) & near
+            mine = patches.owned(projected) & near
             world, projected, ids = world[mine], projected[mine], ids[mine]
             keep = dedup(world, DEDUP_EPS, against=pts[:, :3])
             world, projected, ids = world[keep], projected[keep], ids[keep]
         if len(world) >= target_new:
             break
-        voxel = voxel / (1.25 * (target_new / max(len(world), 1)) ** (1 / 3))
+        voxel = refine_voxel(voxel, target_new, len(world))
         band = _band_for(voxel, ucfg.band)
     else:
         raise InputError(f"scan: only {len(world)} new points after {MAX_TRIES} refinements, {target_new} needed")

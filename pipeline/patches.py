@@ -72,6 +72,21 @@ class Patches:
         local = (stacked.astype(np.float64) - self.cell[ids]) * self.scale[ids, None]
         return self.stretch(local, ids, inverse=True) + self.origin[ids]
 
+    def owned(self, stacked: np.ndarray, margin: float = 1.0) -> np.ndarray:
+        """(M,) bool: stack points whose world position belongs to their own patch, i.e. their
+        own centre is at most `margin` times as far (in the view embedding) as the nearest."""
+        ids = np.clip(self.patch_of(stacked), 0, len(self.centres) - 1)
+        emb = view_embedding(self.from_stack(stacked))
+        nearest, _ = knn(self.centre_tree, emb, 1)
+        own = np.linalg.norm(emb - self.centres[ids], axis=1)
+        return own <= margin * nearest[:, 0] * (1 + 1e-5) + 1e-9      # knn distances are float32
+
+    @property
+    def centre_tree(self):
+        if getattr(self, "_centre_tree", None) is None:
+            self._centre_tree = build_tree(self.centres)
+        return self._centre_tree
+
     @property
     def grid(self) -> int:
         return int(np.ceil(len(self.centres) ** (1 / 3) - 1e-9))

@@ -77,14 +77,15 @@ _STEPS = np.array([1 << (2 * _BITS), -(1 << (2 * _BITS)), 1 << _BITS, -(1 << _BI
 
 def sample_seeds(
     cloud: np.ndarray, tree: cKDTree, voxel: float, band: tuple[float, float], m: int,
-    jitter: float = 0.0, salt: int = 0,
+    jitter: float = 0.0, salt: int = 0, region=None,
 ) -> np.ndarray:
     """Seeds (S, 3) float32: centres of voxels of side `voxel` with distance in `band`.
 
     cloud (n, 3) in the unit-cube frame (or a stack of them), tree over it, m = M of the paper.
     `jitter` > 0 moves each centre by a fixed pseudo-random offset (a fraction of the voxel):
     exact centres project onto an axis-aligned face as a regular grid that FPS cannot thin
-    evenly (aliasing).
+    evenly (aliasing). `region`, a function (Q, 3) -> bool (Q,), restricts the fill to where it
+    is True (the scan path: a patch's own part of the scene; elsewhere seeds would be wasted).
 
     Breadth-first by layers: a neighbour of layer L can only be in layer L - 1, L or new, so
     each step checks the two previous layers instead of a global visited set (O(F log F) per
@@ -99,6 +100,9 @@ def sample_seeds(
     seeds = []
     while len(layer):
         centres = voxel_points(layer, voxel, jitter, salt)
+        if region is not None:
+            inside = region(centres)
+            layer, centres = layer[inside], centres[inside]
         dist = approximate_distance(centres, cloud, tree, m, below=d_lo)
         seeds.append(centres[(dist >= d_lo) & (dist <= d_hi)])
         grow = layer[dist <= d_hi]

@@ -194,7 +194,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
         (loss_n + loss_d).backward()
         opt.step()
         step += 1
-        acc += [float(loss_n), float(loss_d), angle, rel]
+        acc += [loss_n.item(), loss_d.item(), angle, rel]
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             m = acc / max(1, (step - 1) % cfg.log_every + 1)

@@ -61,6 +61,12 @@ def choose_grid(cloud: np.ndarray, target: int, cfg: UpsampleConfig) -> tuple[fl
     return voxel, _band_for(voxel, cfg.band)
 
 
+def refine_voxel(voxel: float, needed: int, got: int) -> float:
+    """A finer voxel for a retry: seeds grow as l^-2 (band as wide as a voxel) to l^-3, so
+    aim for 1.3x the shortfall with the l^-2 law (never overshooting too coarse)."""
+    return voxel / math.sqrt(1.3 * needed / max(got, 1))
+
+
 def _band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
     lo, hi = band
     half = max(hi - lo, voxel) / 2
@@ -99,9 +105,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
             kept = projected[outlier_mask(projected, cfg.outlier_k, cfg.outlier_lambda)]
         if len(kept) >= target:
             break
-        # Too few: a finer grid gives ~ (l_old / l_new)^2..3 times more seeds.
-        shortfall = target / max(len(kept), 1)
-        voxel = voxel / (1.25 * shortfall ** (1 / 3))
+        voxel = refine_voxel(voxel, target, len(kept))
         band = _band_for(voxel, cfg.band)
     else:
         raise InputError(
