@@ -28,6 +28,9 @@ class UpsampleConfig:
     # Outlier removal (paper 2.3).
     outlier_k: int = 30                  # v
     outlier_lambda: float = 1.5          # lambda
+    # The input points join the projected ones as candidates for thinning: they are exact
+    # surface samples (the paper keeps only projections).
+    with_input: bool = True
     # Thinning to exactly N (paper 2.4): "poisson" (sample elimination, more uniform) or "fps".
     thinning: str = "poisson"
     # Execution.

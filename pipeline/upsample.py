@@ -103,7 +103,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         timer.merge(proj_times)
         with timer.stage("outliers"):
             kept = projected[outlier_mask(projected, cfg.outlier_k, cfg.outlier_lambda)]
-        if len(kept) >= target:
+        if len(kept) + (len(points) if cfg.with_input else 0) >= target:
             break
         voxel = refine_voxel(voxel, target, len(kept))
         band = _band_for(voxel, cfg.band)
@@ -115,6 +115,8 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
 
     with timer.stage("thin"):
         world = frame.from_unit(kept)
+        if cfg.with_input:
+            world = np.vstack([points.astype(np.float64), world])
         if cfg.thinning == "poisson":
             # 0.8: a safe under-estimate of the area (see poisson_eliminate)
             out = poisson_eliminate(world, target, 0.8 * estimate_area(points)).astype(np.float32)

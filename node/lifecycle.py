@@ -1,0 +1,53 @@
+"""Process lifecycle shared by the long-running commands (node, replay, view, record).
+
+`python -m node.lifecycle COMMAND ...` runs `sapcu COMMAND ...` with SIGINT/SIGTERM caught from
+its first instruction: a stop request that comes while the CLI is still importing (seconds, for
+torch/open3d) is remembered and honoured as soon as the command calls stop_on_signals(), instead
+of a KeyboardInterrupt traceback. The launcher starts its processes this way, with both signals
+blocked until then, so not even one sent during interpreter start-up is lost or fatal.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+_pending = False  # a stop signal arrived before stop_on_signals() was called
+
+
+def _early(signum, frame):
+    global _pending
+    _pending = True
+
+
+def stop_on_signals() -> threading.Event:
+    """An Event set by SIGINT or SIGTERM, so loops finish their current item and exit 0.
+
+    Only the main thread may install handlers; elsewhere (e.g. a test thread) the event is
+    returned without handlers and the caller sets it.
+    """
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        if _pending:
+            stop.set()
+    return stop
+
+
+def main() -> int:
+    from node import lifecycle  # the importable module (not this __main__ copy) holds the flag
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lifecycle._early)
+    # The launcher starts us with both blocked (so one sent during interpreter start-up waits):
+    # now that the handler is in place, let a pending one in.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    from pipeline.cli import main as cli_main
+
+    return cli_main(sys.argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

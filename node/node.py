@@ -1,0 +1,285 @@
+"""The upsampler node: SUB input scans -> pipeline.lidar.upsample_scan -> PUB upsampled clouds.
+
+Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
+  receiver  - SUB: receives, validates (node.wire.decode) and puts the scan into a 1-slot queue;
+              a scan still waiting when a newer one arrives is dropped and counted (newest wins),
+              so a slow upsampler always works on the freshest scan and latency stays bounded;
+  worker    - the calling thread: takes the newest scan, upsamples, hands the encoded cloud on;
+              it also PUSHes flow-control credits (one per scan taken) when a credit endpoint is set;
+  publisher - XPUB: sends output clouds and the 1 Hz stats message.
+Receiving overlaps processing: the next scan arrives while the current one is being upsampled.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from node import sockets, wire
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+
+log = logging.getLogger("sapcu.node")
+
+
+@dataclass
+class NodeParams:
+    """Every node parameter; the CLI and the launch/config files use the same names."""
+
+    input: str = "tcp://127.0.0.1:5555"           # endpoint to connect the SUB to
+    output: str = "tcp://127.0.0.1:5556"          # endpoint to bind the XPUB on
+    input_topic: str = wire.TOPIC_POINTS
+    output_topic: str = wire.TOPIC_UPSAMPLED
+    stats_topic: str = wire.TOPIC_STATS
+    credit: str = ""                              # flow-control endpoint of the replay ("" = none)
+    wait_subscribers: int = 0                     # output subscribers to wait for before the first credit
+    stats_period: float = 1.0                     # seconds
+    max_frames: int = 0                           # stop after this many outputs (0 = run until stopped)
+    name: str = "upsampler"
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    model: str = ""                               # projector file ("" = the shipped model)
+    socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
+
+
+class LatestSlot:
+    """A 1-slot queue where put() replaces (and reports) an item nobody took yet."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.item = None
+        self.refunds = 0  # credits to give back for messages that never reached the slot
+
+    def put(self, item) -> bool:
+        """Store item; True when it replaced (dropped) an older one."""
+        with self.cond:
+            dropped = self.item is not None
+            self.item = item
+            self.cond.notify()
+            return dropped
+
+    def refund(self) -> None:
+        with self.cond:
+            self.refunds += 1
+            self.cond.notify()
+
+    def take(self, timeout: float):
+        """(item or None, refunds owed) after waiting up to timeout seconds."""
+        with self.cond:
+            if self.item is None and not self.refunds:
+                self.cond.wait(timeout)
+            item, self.item = self.item, None
+            refunds, self.refunds = self.refunds, 0
+            return item, refunds
+
+
+class Counters:
+    """Thread-safe counts and per-period latency samples for the stats message."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.total = dict(frames_in=0, frames_out=0, dropped=0, rejected=0, failed=0, points_in=0, points_out=0)
+        self.period = dict(points_in=0, points_out=0, frames_out=0)
+        self.samples: list[dict[str, float]] = []
+        self.last: dict[str, float] = {}
+        self.t_period = time.monotonic()
+        self.t_start = self.t_period
+
+    def add(self, **counts) -> None:
+        with self.lock:
+            for k, v in counts.items():
+                self.total[k] += v
+                if k in self.period:
+                    self.period[k] += v
+
+    def sample(self, latencies_ms: dict[str, float]) -> None:
+        with self.lock:
+            self.samples.append(latencies_ms)
+            self.last = latencies_ms
+
+    def snapshot(self, name: str) -> dict:
+        """Stats dict for one period (means/max over its frames) and totals; resets the period."""
+        with self.lock:
+            now = time.monotonic()
+            dt = max(now - self.t_period, 1e-9)
+            samples, self.samples = self.samples, []
+            period, self.period = self.period, dict(points_in=0, points_out=0, frames_out=0)
+            self.t_period = now
+            totals = dict(self.total)
+        keys = list(dict.fromkeys(k for s in samples for k in s))
+        mean = {k: float(np.mean([s[k] for s in samples if k in s])) for k in keys}
+        peak = {k: float(np.max([s[k] for s in samples if k in s])) for k in keys}
+        return {
+            "node": name,
+            "time_ns": time.time_ns(),
+            "uptime_s": round(now - self.t_start, 3),
+            "period_s": round(dt, 3),
+            **totals,
+            "fps_out": period["frames_out"] / dt,
+            "points_per_s_in": period["points_in"] / dt,
+            "points_per_s_out": period["points_out"] / dt,
+            "latency_ms": mean,        # per stage; "end_to_end" = receive -> publish in this node
+            "latency_ms_max": peak,
+            "latency_ms_last": dict(self.last),  # the latest output frame, whatever the period
+        }
+
+
+def scan_array(cloud: wire.Cloud) -> np.ndarray:
+    """(N, 4) float32 x, y, z, reflectance from a decoded cloud; InputError for other layouts."""
+    if cloud.fields[:3] != ("x", "y", "z") or len(cloud.fields) not in (3, 4):
+        raise InputError(f"fields {list(cloud.fields)} are not x, y, z[, intensity]")
+    if len(cloud.fields) == 3:  # no reflectance channel: carry zeros
+        return np.concatenate([cloud.points, np.zeros((cloud.n_points, 1), np.float32)], 1)
+    return cloud.points
+
+
+class UpsamplerNode:
+    def __init__(self, params: NodeParams, projector=None):
+        """projector: a loaded projector, or None for params.model (default: the shipped model)."""
+        self.p = params
+        self.projector = projector
+        self.counters = Counters()
+        self.slot = LatestSlot()
+        self.out: queue.Queue = queue.Queue()
+        self.subscribed = threading.Event()
+        self.error: BaseException | None = None
+
+    # -- threads -----------------------------------------------------------------------------
+
+    def _receive(self, stop: threading.Event, sub) -> None:
+        while not stop.is_set():
+            frames = sockets.recv_frames(sub, 100)
+            if frames is None:
+                continue
+            t_recv = time.perf_counter()
+            if wire.topic_of(frames) != self.p.input_topic:
+                continue  # a longer topic sharing the subscription prefix: not ours
+            try:
+                cloud = wire.decode(frames)
+            except wire.WireError as exc:
+                self.counters.add(rejected=1)
+                log.warning("rejected message on %s: %s", self.p.input_topic, exc)
+                self.slot.refund()
+                continue
+            self.counters.add(frames_in=1, points_in=cloud.n_points)
+            decode_ms = (time.perf_counter() - t_recv) * 1e3
+            if self.slot.put((cloud, frames, t_recv, decode_ms)):
+                self.counters.add(dropped=1)
+
+    def _publish(self, done: threading.Event, pub) -> None:
+        next_stats = time.monotonic() + self.p.stats_period
+        while True:
+            if not self.subscribed.is_set():
+                pub.poll_subscriptions(0)
+                if pub.subscribers(self.p.output_topic) >= self.p.wait_subscribers:
+                    self.subscribed.set()
+            try:
+                item = self.out.get(timeout=max(0.0, min(0.05, next_stats - time.monotonic())))
+            except queue.Empty:
+                item = None
+            if item is not None:
+                msg, t_recv, lat = item
+                pub.send(msg)
+                lat["end_to_end"] = (time.perf_counter() - t_recv) * 1e3
+                self.counters.sample(lat)
+                self.counters.add(frames_out=1)
+            if time.monotonic() >= next_stats:
+                pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
+                next_stats += self.p.stats_period
+            if done.is_set() and self.out.empty():
+                pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
+                return
+
+    # -- worker ------------------------------------------------------------------------------
+
+    def _process(self, cloud: wire.Cloud, t_recv: float, decode_ms: float, upsample_scan):
+        t0 = time.perf_counter()
+        lat = {"decode": decode_ms, "queue": (t0 - t_recv) * 1e3 - decode_ms}
+        try:
+            result = upsample_scan(scan_array(cloud), self.p.scan, self.projector)
+        except InputError as exc:
+            self.counters.add(rejected=1)
+            log.warning("rejected scan seq %d: %s", cloud.seq, exc)
+            return None
+        except Exception as exc:  # a bug must not stop the stream: log one line, count, go on
+            self.counters.add(failed=1)
+            log.error("upsampling seq %d failed: %s: %s", cloud.seq, type(exc).__name__, exc)
+            return None
+        t1 = time.perf_counter()
+        lat.update({k: v * 1e3 for k, v in result.timings.items() if k != "total"})
+        lat["upsample"] = (t1 - t0) * 1e3
+        fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
+        try:
+            msg = wire.encode(self.p.output_topic, result.points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
+                              frame_id=cloud.frame_id, fields=fields)
+        except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
+            self.counters.add(failed=1)
+            log.error("output of seq %d not publishable: %s", cloud.seq, exc)
+            return None
+        lat["encode"] = (time.perf_counter() - t1) * 1e3
+        self.counters.add(points_out=int(result.points.shape[0]))
+        return msg, lat
+
+    def run(self, stop: threading.Event) -> dict:
+        """Run until stop is set (or max_frames outputs); returns the final counters."""
+        from pipeline.lidar import upsample_scan
+
+        p = self.p
+        if self.projector is None:  # load once, not per scan (upsample_scan's default is the same model)
+            from pipeline.projector import load_projector
+
+            self.projector = load_projector(p.model or None, device=p.scan.upsample.device)
+        sub = sockets.make_sub(p.input, [p.input_topic], opts=p.socket)
+        try:
+            pub = sockets.make_pub(p.output, opts=p.socket)
+        except InputError:
+            sub.close(0)
+            raise
+        credit = sockets.make_credit_source(p.credit, opts=p.socket) if p.credit else None
+        done = threading.Event()
+        rx = threading.Thread(target=self._receive, args=(stop, sub), name="receiver", daemon=True)
+        tx = threading.Thread(target=self._publish, args=(done, pub), name="publisher", daemon=True)
+        rx.start()
+        tx.start()
+        published = 0
+        try:
+            while not stop.is_set() and not self.subscribed.wait(0.05):
+                pass
+            if credit is not None and not stop.is_set():
+                sockets.send_credit(credit)
+            log.info("%s: %s -> %s (%s), rate %.3g", p.name, p.input, p.output, p.output_topic, p.scan.rate)
+            while not stop.is_set():
+                item, refunds = self.slot.take(0.1)
+                for _ in range(refunds if credit is not None else 0):
+                    sockets.send_credit(credit)
+                if item is None:
+                    continue
+                if credit is not None:  # ask for the next scan now so it arrives while we work
+                    sockets.send_credit(credit)
+                cloud, frames, t_recv, decode_ms = item
+                out = self._process(cloud, t_recv, decode_ms, upsample_scan)
+                del frames, cloud  # release the zero-copy receive buffers
+                if out is not None:
+                    self.out.put((out[0], t_recv, out[1]))
+                    published += 1
+                    if p.max_frames and published >= p.max_frames:
+                        break
+        finally:
+            stop.set()
+            rx.join(2.0)
+            leftover, _ = self.slot.take(0)
+            if leftover is not None:  # in-flight when stopped: dropped, and counted
+                self.counters.add(dropped=1)
+            done.set()
+            tx.join(5.0)
+            sub.close(0)
+            pub.close()
+            if credit is not None:
+                credit.close(0)
+        totals = dict(self.counters.total)
+        log.info("%s stopped: %s", p.name, " ".join(f"{k}={v}" for k, v in totals.items()))
+        return totals

@@ -1,0 +1,247 @@
+"""The one wire format of the streaming system (spec: docs/wire_format.md).
+
+A point cloud is a ZeroMQ multipart message of exactly three frames:
+
+    [topic (utf-8), header (compact JSON, utf-8), data (raw little-endian point buffer)]
+
+The header mirrors sensor_msgs/PointCloud2 (fields, point_step, row_step, ...), plus seq and an
+integer nanosecond stamp. Encoding is deterministic (fixed key order, compact separators), so
+decode -> encode reproduces the bytes exactly; the bag round trip relies on that.
+
+A stats message is two frames: [topic, JSON object with "schema": "sapcu.stats"].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+SCHEMA = "sapcu.pointcloud2"
+STATS_SCHEMA = "sapcu.stats"
+VERSION = 1
+
+# PointCloud2 datatype codes (sensor_msgs/msg/PointField). Only FLOAT32 is carried today; the
+# others are listed so an error can name what it got.
+DATATYPES = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32", 7: "FLOAT32", 8: "FLOAT64"}
+FLOAT32 = 7
+DEFAULT_FIELDS = ("x", "y", "z", "intensity")
+
+# Default topics (ROS-style names); a subscriber must compare the topic frame exactly, because
+# ZeroMQ subscriptions match by prefix ("/sapcu/points" also matches "/sapcu/points_upsampled").
+TOPIC_POINTS = "/sapcu/points"
+TOPIC_UPSAMPLED = "/sapcu/points_upsampled"
+TOPIC_STATS = "/sapcu/stats"
+
+_HEADER_KEYS = (
+    "schema", "version", "seq", "stamp_ns", "frame_id", "height", "width", "fields",
+    "point_step", "row_step", "is_bigendian", "is_dense",
+)
+_FIELD_KEYS = ("name", "offset", "datatype", "count")
+MAX_HEADER_BYTES = 65536
+
+
+class WireError(InputError):
+    """A message that does not follow docs/wire_format.md; the text is a one-line reason."""
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A decoded point-cloud message.
+
+    points: (N, C) float32, a read-only view on the received buffer (no copy); x, y, z in metres.
+    """
+
+    topic: str
+    seq: int
+    stamp_ns: int
+    frame_id: str
+    fields: tuple[str, ...]
+    points: np.ndarray
+    height: int = 1
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
+
+
+def encode(
+    topic: str,
+    points: np.ndarray,
+    *,
+    seq: int,
+    stamp_ns: int,
+    frame_id: str = "velodyne",
+    fields: tuple[str, ...] | list[str] = DEFAULT_FIELDS,
+    height: int = 1,
+) -> list[bytes | memoryview]:
+    """Encode an (N, C) float32 array (C == len(fields)) as the 3-frame message.
+
+    The data frame is a memoryview on the (contiguous, little-endian) array: no copy when the
+    input already is float32 C-contiguous.
+    """
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    fields = tuple(fields)
+    if pts.ndim != 2 or pts.shape[1] != len(fields):
+        raise WireError(f"points must be (N, {len(fields)}) for fields {fields}, got shape {pts.shape}")
+    if len(set(fields)) != len(fields) or not all(isinstance(f, str) and f for f in fields):
+        raise WireError(f"field names must be distinct non-empty strings, got {fields}")
+    n, c = pts.shape
+    if height < 1 or n % height:
+        raise WireError(f"{n} points do not fill {height} rows")
+    if not np.isfinite(pts).all():  # receivers reject them; fail at the source instead
+        raise WireError("points hold NaN or infinite values")
+    header = _header(seq, stamp_ns, frame_id, fields, n // height, height, True)
+    return [topic.encode("utf-8"), header, memoryview(pts).cast("B")]
+
+
+def _header(seq, stamp_ns, frame_id, fields, width, height, dense) -> bytes:
+    step = 4 * len(fields)
+    head = {
+        "schema": SCHEMA,
+        "version": VERSION,
+        "seq": int(seq),
+        "stamp_ns": int(stamp_ns),
+        "frame_id": str(frame_id),
+        "height": int(height),
+        "width": int(width),
+        "fields": [{"name": f, "offset": 4 * i, "datatype": FLOAT32, "count": 1} for i, f in enumerate(fields)],
+        "point_step": step,
+        "row_step": step * int(width),
+        "is_bigendian": False,
+        "is_dense": dense,
+    }
+    return json.dumps(head, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+
+
+def _frame_bytes(frame) -> memoryview:
+    """A memoryview on a zmq.Frame (copy=False receive), bytes or memoryview, without copying."""
+    buf = getattr(frame, "buffer", frame)
+    return memoryview(buf).cast("B") if not isinstance(buf, memoryview) or buf.format != "B" else buf
+
+
+def decode(frames, *, require_finite: bool = True) -> Cloud:
+    """Validate and decode a received 3-frame message into a Cloud (zero-copy view).
+
+    frames: list of zmq.Frame (from recv_multipart(copy=False)), bytes or memoryviews.
+    Raises WireError with a one-line reason for anything that does not follow the spec.
+    """
+    if len(frames) != 3:
+        raise WireError(f"expected 3 frames (topic, header, data), got {len(frames)}")
+    topic_b, head_b, data = (_frame_bytes(f) for f in frames)
+    try:
+        topic = bytes(topic_b).decode("utf-8")
+    except UnicodeDecodeError:
+        raise WireError("topic frame is not utf-8") from None
+    if len(head_b) > MAX_HEADER_BYTES:
+        raise WireError(f"header frame is {len(head_b)} bytes, limit {MAX_HEADER_BYTES}")
+    try:
+        head = json.loads(bytes(head_b).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise WireError(f"header frame is not utf-8 JSON ({exc.__class__.__name__})") from None
+    if not isinstance(head, dict):
+        raise WireError("header is not a JSON object")
+    if head.get("schema") != SCHEMA:
+        raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}")
+    if head.get("version") != VERSION:
+        raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})")
+    missing = [k for k in _HEADER_KEYS if k not in head]
+    if missing:
+        raise WireError(f"header lacks {', '.join(missing)}")
+    for key in ("seq", "stamp_ns", "height", "width", "point_step", "row_step"):
+        if not _is_uint(head[key]):
+            raise WireError(f"header {key} must be a non-negative integer, got {head[key]!r}")
+    if not isinstance(head["frame_id"], str):
+        raise WireError("header frame_id must be a string")
+    if not isinstance(head["is_bigendian"], bool) or not isinstance(head["is_dense"], bool):
+        raise WireError("header is_bigendian and is_dense must be booleans")
+    if head["is_bigendian"]:
+        raise WireError("big-endian point data is not supported")
+    names = _check_fields(head["fields"], head["point_step"])
+    width, height, step = head["width"], head["height"], head["point_step"]
+    if head["row_step"] != width * step:
+        raise WireError(f"row_step {head['row_step']} != width {width} * point_step {step}")
+    expected = width * height * step
+    if len(data) != expected:
+        raise WireError(f"data frame is {len(data)} bytes, header says {width}x{height}x{step} = {expected}")
+    points = np.frombuffer(data, dtype="<f4").reshape(width * height, len(names))
+    points.flags.writeable = False  # the receive buffer may be shared: never mutate it in place
+    if require_finite and not np.isfinite(points).all():
+        raise WireError("point data holds NaN or infinite values")
+    return Cloud(topic, head["seq"], head["stamp_ns"], head["frame_id"], names, points, height)
+
+
+def _is_uint(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _check_fields(fields, point_step) -> tuple[str, ...]:
+    """Accept exactly the layout encode() writes: count-1 FLOAT32 fields packed at 4*i."""
+    if not isinstance(fields, list) or not fields:
+        raise WireError("header fields must be a non-empty list")
+    names = []
+    for i, f in enumerate(fields):
+        if not isinstance(f, dict) or any(k not in f for k in _FIELD_KEYS):
+            raise WireError(f"field {i} must have {', '.join(_FIELD_KEYS)}")
+        if not isinstance(f["name"], str) or not f["name"]:
+            raise WireError(f"field {i} name must be a non-empty string")
+        if f["datatype"] != FLOAT32:
+            got = DATATYPES.get(f["datatype"], repr(f["datatype"]))
+            raise WireError(f"field {f['name']!r} has datatype {got}; only FLOAT32 (7) is supported")
+        if f["count"] != 1:
+            raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported")
+        if f["offset"] != 4 * i:
+            raise WireError(f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index")
+        names.append(f["name"])
+    if len(set(names)) != len(names):
+        raise WireError(f"duplicate field names {names}")
+    if point_step != 4 * len(names):
+        raise WireError(f"point_step {point_step} != 4 * {len(names)} fields")
+    return tuple(names)
+
+
+# --- stats -------------------------------------------------------------------------------------
+
+
+def encode_stats(topic: str, stats: dict) -> list[bytes]:
+    """A 2-frame stats message; non-finite floats become null so the JSON stays standard."""
+    body = {"schema": STATS_SCHEMA, "version": VERSION, **_finite(stats)}
+    return [topic.encode("utf-8"), json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")]
+
+
+def decode_stats(frames) -> tuple[str, dict]:
+    """(topic, stats dict) from a 2-frame stats message; WireError when it is not one."""
+    if len(frames) != 2:
+        raise WireError(f"expected 2 frames (topic, stats JSON), got {len(frames)}")
+    try:
+        topic = bytes(_frame_bytes(frames[0])).decode("utf-8")
+        body = json.loads(bytes(_frame_bytes(frames[1])).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise WireError("stats message is not utf-8 JSON") from None
+    if not isinstance(body, dict) or body.get("schema") != STATS_SCHEMA:
+        raise WireError("not a sapcu.stats message")
+    return topic, body
+
+
+def _finite(obj):
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def topic_of(frames) -> str:
+    """The topic of any received message (first frame), '' when it is not utf-8."""
+    try:
+        return bytes(_frame_bytes(frames[0])).decode("utf-8")
+    except (UnicodeDecodeError, IndexError):
+        return ""

@@ -1,0 +1,101 @@
+"""`sapcu replay` (publish a dataset or the simulated drive) and `sapcu record` (topics -> rosbag2)."""
+
+from __future__ import annotations
+
+import logging
+
+from node import wire
+from node.commands import add_socket_args, socket_options
+from node.params import parse_with_params
+from pipeline.errors import InputError
+
+log = logging.getLogger("sapcu.replay")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("replay", help="publish scans: simulated drive (default), KITTI raw/odometry/.bin folder, rosbag2")
+    p.add_argument("--params", help="TOML file of these parameters (same names); the command line wins")
+    p.add_argument("--source", choices=["sim", "raw", "odometry", "folder", "bag"], default="sim")
+    p.add_argument("--path", default="", help="dataset root (raw/odometry), .bin folder, or bag")
+    p.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
+    p.add_argument("--drive", default="", help="KITTI raw drive number, e.g. 0001")
+    p.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
+    p.add_argument("--bag-topics", nargs="*", default=None, help="bag topics to publish (default: all PointCloud2)")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5555", help="endpoint to publish on")
+    p.add_argument("--topic", default=wire.TOPIC_POINTS)
+    p.add_argument("--frame-id", default="velodyne")
+    p.add_argument("--rate", type=float, default=0.0,
+                   help="replay clock, Hz: stamps of a .bin folder (default 10) and the publish pace unless --pull; "
+                        "default: the recorded timestamps")
+    p.add_argument("--pull", action="store_true", help="publish one frame per consumer credit (as fast as it takes them)")
+    p.add_argument("--credit", default="tcp://127.0.0.1:5559", help="flow-control endpoint bound with --pull")
+    p.add_argument("--loop", action="store_true")
+    p.add_argument("--start", type=int, default=0, help="first frame index")
+    p.add_argument("--stop", type=int, default=None, help="frame index to stop before")
+    p.add_argument("--wait-subscribers", type=int, default=None,
+                   help="subscribers to wait for before the first frame (default 1 with --pull, else 0)")
+    p.add_argument("--wait-timeout", type=float, default=0.0, help="seconds to wait for them (0 = forever)")
+    g = p.add_argument_group("simulated drive (--source sim)")
+    g.add_argument("--frames", type=int, default=20, help="frames in the drive")
+    g.add_argument("--seed", type=int, default=0, help="street and noise seed")
+    g.add_argument("--beams", type=int, default=64, help="lasers, spread over the HDL-64E's elevations")
+    g.add_argument("--azimuth-step", type=float, default=0.1728, help="degrees between firings")
+    g.add_argument("--sim-fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees")
+    g.add_argument("--sim-max-range", type=float, default=120.0, help="metres")
+    g.add_argument("--write-drive", default="", metavar="ROOT",
+                   help="write the drive in KITTI raw layout under ROOT (date 2011_09_30, drive 0001) and exit")
+    add_socket_args(p)
+    p.set_defaults(func=run_replay, _parser=p)
+
+    r = subparsers.add_parser("record", help="record topics to a rosbag2 bag (MCAP, sensor_msgs/msg/PointCloud2)")
+    r.add_argument("output", help="bag folder to create")
+    r.add_argument("--connect", nargs="+", default=["tcp://127.0.0.1:5555"], help="publisher endpoints")
+    r.add_argument("--topics", nargs="+", default=[wire.TOPIC_POINTS], help="exact topics to record")
+    r.add_argument("--max-messages", type=int, default=0, help="stop after this many (0 = until stopped)")
+    r.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until stopped)")
+    add_socket_args(r)
+    r.set_defaults(func=run_record)
+
+
+def run_replay(args) -> int:
+    from node.lifecycle import stop_on_signals
+
+    stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
+    from replay.datasets import open_dataset
+    from replay.replay import ReplayOptions, replay
+
+    args = parse_with_params(args._parser, args, "replay")
+    if args.rate < 0 or args.frames < 1 or args.start < 0:
+        raise InputError("--rate >= 0, --frames >= 1 and --start >= 0 are required")
+    if args.write_drive:
+        if args.source != "sim":
+            raise InputError("--write-drive writes the simulated drive; use it with --source sim")
+        from replay.simulate import write_drive
+
+        ds = open_dataset(args)
+        print(write_drive(ds.drive, args.write_drive))
+        return 0
+    ds = open_dataset(args)
+    wait = args.wait_subscribers if args.wait_subscribers is not None else (1 if args.pull else 0)
+    opts = ReplayOptions(
+        endpoint=args.bind, topic=args.topic, frame_id=args.frame_id,
+        pace="pull" if args.pull else ("fixed" if args.rate else "recorded"), rate_hz=args.rate or 10.0,
+        credit_endpoint=args.credit, loop=args.loop, start=args.start, stop=args.stop,
+        wait_subscribers=wait, wait_timeout_s=args.wait_timeout, socket=socket_options(args),
+    )
+    replay(ds, opts, stop)
+    return 0
+
+
+def run_record(args) -> int:
+    from node.lifecycle import stop_on_signals
+
+    stop = stop_on_signals()
+    from replay.bag import record
+
+    if args.max_messages < 0 or args.duration < 0:
+        raise InputError("--max-messages and --duration must be >= 0")
+    counts = record(args.output, args.connect, args.topics, stop=stop, max_messages=args.max_messages,
+                    duration_s=args.duration, opts=socket_options(args))
+    log.info("recorded %d message(s) to %s, %d rejected", counts["recorded"], args.output, counts["rejected"])
+    return 0

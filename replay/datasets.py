@@ -1,0 +1,230 @@
+"""Dataloaders behind one interface: `len(ds)`, `ds.frame(i) -> Frame`, `ds.iter(start, stop)`.
+
+Formats: KITTI raw drives (pykitti.raw), KITTI odometry sequences (pykitti.odometry), plain
+folders of KITTI .bin files (stamps from a given rate), rosbag2 bags (PointCloud2), and the
+simulated drive (replay/simulate.py).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from node.wire import DEFAULT_FIELDS
+from pipeline.errors import InputError
+
+_EPOCH = dt.datetime(1970, 1, 1)
+
+
+@dataclass
+class Frame:
+    """One scan to publish.
+
+    points: (N, C) float32; x, y, z metres (+ reflectance 0..1 for the default 4 fields).
+    stamp_ns: header stamp (int ns). clock_ns: the time used to pace a replay (bag log time for
+    bags, the stamp otherwise). seq/topic: only set by sources that recorded them (bags).
+    """
+
+    points: np.ndarray
+    stamp_ns: int
+    index: int
+    fields: tuple[str, ...] = DEFAULT_FIELDS
+    frame_id: str = "velodyne"
+    seq: int | None = None
+    topic: str | None = None
+    clock_ns: int | None = None
+    height: int = 1
+
+    @property
+    def pace_ns(self) -> int:
+        return self.stamp_ns if self.clock_ns is None else self.clock_ns
+
+
+class Dataset:
+    """Base: subclasses set self.n and implement frame(i)."""
+
+    n: int = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def frame(self, i: int) -> Frame:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def iter(self, start: int = 0, stop: int | None = None):
+        stop = self.n if stop is None else min(stop, self.n)
+        if not 0 <= start < max(stop, 1) or start >= self.n:
+            raise InputError(f"start index {start} is outside the {self.n} frames (stop {stop})")
+        for i in range(start, stop):
+            yield self.frame(i)
+
+    def __iter__(self):
+        return self.iter()
+
+
+def _check_scan(points: np.ndarray, what: str) -> np.ndarray:
+    if points.ndim != 2 or points.shape[1] != 4 or points.shape[0] == 0:
+        raise InputError(f"{what}: expected a non-empty (N, 4) float32 scan, got shape {points.shape}")
+    if not np.isfinite(points).all():
+        raise InputError(f"{what}: scan holds NaN or infinite values")
+    return points
+
+
+def _load_bin(path: str) -> np.ndarray:
+    size = os.path.getsize(path)
+    if size == 0 or size % 16:
+        raise InputError(f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each)")
+    return _check_scan(np.fromfile(path, dtype="<f4").reshape(-1, 4), path)
+
+
+class KittiRaw(Dataset):
+    """A KITTI raw drive: <root>/<date>/<date>_drive_<drive>_sync (pykitti.raw).
+
+    Stamps come from velodyne_points/timestamps.txt (nanoseconds) when present, else pykitti's
+    oxts timestamps (microseconds).
+    """
+
+    def __init__(self, root: str, date: str, drive: str):
+        import pykitti
+
+        try:
+            self.raw = pykitti.raw(str(root), date, drive)
+        except (FileNotFoundError, KeyError, ValueError) as exc:
+            raise InputError(f"cannot read KITTI raw drive {date} {drive} under {root}: {exc}") from None
+        self.n = len(self.raw.velo_files)
+        if self.n == 0:
+            raise InputError(f"KITTI raw drive {date} {drive} under {root} has no velodyne .bin files")
+        velo_ts = Path(self.raw.data_path) / "velodyne_points" / "timestamps.txt"
+        if velo_ts.is_file():
+            lines = [l for l in velo_ts.read_text().splitlines() if l.strip()]
+            self.stamps = [_parse_kitti_time(l) for l in lines]
+        else:
+            self.stamps = [int((t - _EPOCH).total_seconds() * 1e6) * 1000 for t in self.raw.timestamps]
+        if len(self.stamps) < self.n:
+            raise InputError(f"{velo_ts}: {len(self.stamps)} timestamps for {self.n} scans")
+
+    def frame(self, i: int) -> Frame:
+        return Frame(_load_bin(self.raw.velo_files[i]), self.stamps[i], i)
+
+
+def _parse_kitti_time(line: str) -> int:
+    """'2011-09-26 13:02:25.964389445' -> int ns since the epoch (UTC), nanoseconds kept."""
+    try:
+        day, frac = line.strip().split(".")
+        secs = dt.datetime.strptime(day, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.timezone.utc).timestamp()
+        return int(secs) * 1_000_000_000 + int(frac.ljust(9, "0")[:9])
+    except ValueError:
+        raise InputError(f"bad KITTI timestamp {line.strip()!r}") from None
+
+
+class KittiOdometry(Dataset):
+    """A KITTI odometry sequence: <root>/sequences/<seq>/velodyne/*.bin + times.txt (pykitti)."""
+
+    def __init__(self, root: str, sequence: str):
+        import pykitti
+
+        try:
+            self.odo = pykitti.odometry(str(root), sequence)
+        except (FileNotFoundError, KeyError, ValueError) as exc:
+            raise InputError(f"cannot read KITTI odometry sequence {sequence} under {root}: {exc}") from None
+        self.n = len(self.odo.velo_files)
+        if self.n == 0:
+            raise InputError(f"odometry sequence {sequence} under {root} has no velodyne .bin files")
+        self.stamps = [int(round(t.total_seconds() * 1e9)) for t in self.odo.timestamps]
+
+    def frame(self, i: int) -> Frame:
+        return Frame(_load_bin(self.odo.velo_files[i]), self.stamps[i], i)
+
+
+class BinFolder(Dataset):
+    """A plain folder of KITTI .bin scans, sorted by name; stamps i / rate_hz from start_ns."""
+
+    def __init__(self, folder: str, rate_hz: float = 10.0, start_ns: int = 0):
+        if not Path(folder).is_dir():
+            raise InputError(f"{folder} is not a folder of .bin scans")
+        if not rate_hz > 0:
+            raise InputError(f"--rate must be > 0 Hz, got {rate_hz}")
+        self.files = sorted(str(p) for p in Path(folder).glob("*.bin"))
+        self.n = len(self.files)
+        if self.n == 0:
+            raise InputError(f"{folder} holds no .bin files")
+        self.rate_hz, self.start_ns = rate_hz, start_ns
+
+    def frame(self, i: int) -> Frame:
+        return Frame(_load_bin(self.files[i]), self.start_ns + int(round(i * 1e9 / self.rate_hz)), i)
+
+
+class SimDrive(Dataset):
+    """The simulated drive, generated in memory frame by frame (replay/simulate.py)."""
+
+    def __init__(self, drive):
+        self.drive = drive
+        self.n = drive.n_frames
+
+    def frame(self, i: int) -> Frame:
+        return Frame(self.drive.scan(i), self.drive.stamp_ns(i), i)
+
+
+class Bag(Dataset):
+    """PointCloud2 messages of a rosbag2 bag (replay/bag.py), in log-time order, streamed."""
+
+    def __init__(self, path: str, topics: list[str] | None = None):
+        from replay.bag import bag_index
+
+        self.path, self.topics = path, topics
+        self.n, _ = bag_index(path, topics)
+        if self.n == 0:
+            raise InputError(f"{path} holds no PointCloud2 messages" + (f" on {topics}" if topics else ""))
+
+    def iter(self, start: int = 0, stop: int | None = None):
+        from replay.bag import iter_bag
+
+        if not 0 <= start < self.n:
+            raise InputError(f"start index {start} is outside the {self.n} messages")
+        return iter_bag(self.path, self.topics, start, stop)
+
+    def frame(self, i: int) -> Frame:
+        return next(iter(self.iter(i, i + 1)))
+
+
+def open_dataset(args) -> Dataset:
+    """The dataset an argparse namespace names (see replay/commands.py for the options)."""
+    src = args.source
+    if src == "sim":
+        from replay.simulate import Drive
+
+        return SimDrive(Drive(n_frames=args.frames, seed=args.seed, sensor=sim_sensor(args)))
+    if not args.path:
+        raise InputError(f"--source {src} needs --path")
+    if src == "folder":
+        return BinFolder(args.path, args.rate or 10.0)
+    if src == "raw":
+        if not (args.date and args.drive):
+            raise InputError("--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)")
+        return KittiRaw(args.path, args.date, args.drive)
+    if src == "odometry":
+        if not args.sequence:
+            raise InputError("--source odometry needs --sequence (e.g. 00)")
+        return KittiOdometry(args.path, args.sequence)
+    if src == "bag":
+        return Bag(args.path, args.bag_topics)
+    raise InputError(f"unknown --source {src!r}")
+
+
+def sim_sensor(args):
+    """The simulator's Sensor from CLI options (beams, azimuth step, fov, max range)."""
+    from replay.simulate import Sensor, _hdl64_elevations
+
+    el = _hdl64_elevations()
+    if args.beams and args.beams != 64:
+        if not 1 <= args.beams <= 64:
+            raise InputError(f"--beams must be 1..64, got {args.beams}")
+        el = list(np.linspace(el[0], el[-1], args.beams).round(4))
+    if not args.azimuth_step > 0:
+        raise InputError(f"--azimuth-step must be > 0 degrees, got {args.azimuth_step}")
+    fov = tuple(args.sim_fov) if args.sim_fov else (-180.0, 180.0)
+    return Sensor(elevations_deg=el, azimuth_step_deg=args.azimuth_step, fov_deg=fov, max_range=args.sim_max_range)

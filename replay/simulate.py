@@ -1,0 +1,250 @@
+"""Simulated drive: an HDL-64E-like sensor ray-cast into a procedural street (the embedded default).
+
+The street mesh is `pipeline.shapes.street_scene(seed)`, a pure function of the seed, so a
+benchmark can rebuild it (`drive_from_meta`) or read `scene.ply`, and score exact
+point-to-surface distances (`surface_distance`).
+
+World frame (that of pipeline.shapes.street_scene): x along the street, y left, z up, road top
+at z = -1.73 m, so the sensor (1.73 m above the road, like KITTI's Velodyne) drives along the
+x axis through x = 0, centred on the drive. Scans are in the sensor frame, like KITTI.
+`write_drive` stores a drive in KITTI raw layout (pykitti.raw reads it) plus `sim.json` (seed,
+sensor, exact poses) and `scene.ply`.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from pipeline.errors import InputError
+from pipeline.shapes import street_scene
+
+def _hdl64_elevations() -> list[float]:
+    # Two blocks of 32 lasers like the HDL-64E: upper +2 .. -8.33 deg, lower -8.83 .. -24.9 deg.
+    return list(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]).round(4))
+
+
+@dataclass
+class Sensor:
+    """Spinning multi-beam LiDAR model; angles in degrees, lengths in metres."""
+
+    elevations_deg: list[float] = field(default_factory=_hdl64_elevations)
+    azimuth_step_deg: float = 0.1728   # HDL-64E at 10 Hz (0.08 deg at 5 Hz)
+    fov_deg: tuple[float, float] = (-180.0, 180.0)  # azimuth window, atan2(y, x)
+    rate_hz: float = 10.0
+    min_range: float = 0.9
+    max_range: float = 120.0
+    range_noise: float = 0.02          # 1-sigma, metres
+    dropout: float = 0.01              # probability a return is lost
+    speed: float = 8.0                 # car speed, m/s
+
+    def directions(self) -> np.ndarray:
+        """(B*A, 3) float32 unit ray directions, laser by laser (top laser first), like KITTI."""
+        el = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))[:, None]
+        lo, hi = self.fov_deg
+        az = np.radians(np.arange(hi, lo, -self.azimuth_step_deg))[None, :]
+        d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) + 0 * az), -1)
+        return d.reshape(-1, 3).astype(np.float32)
+
+
+# --- scene ----------------------------------------------------------------------------------
+
+
+def street_mesh(seed: int, length: float = 100.0) -> o3d.geometry.TriangleMesh:
+    """The street for a seed covering a drive of `length` metres centred on x = 0, with 30 m of
+    margin each way (pipeline.shapes.street_scene; a pure function of the seed)."""
+    return street_scene(int(seed), half_length=max(30.0, length / 2 + 30.0))
+
+
+class Raycaster:
+    """One open3d RaycastingScene over a mesh; scans and exact distances share it."""
+
+    def __init__(self, mesh: o3d.geometry.TriangleMesh):
+        self.mesh = mesh
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(t_hit (R,) metres, inf on a miss; normals (R, 3)) for rays origins + t * dirs."""
+        rays = np.concatenate([np.broadcast_to(origins, dirs.shape), dirs], 1).astype(np.float32)
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
+        return ans["t_hit"].numpy(), ans["primitive_normals"].numpy()
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float32 unsigned distance (metres) of world points (N, 3) to the mesh surface."""
+        q = o3d.core.Tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32))
+        return self.scene.compute_distance(q).numpy()
+
+
+# --- drive ------------------------------------------------------------------------------------
+
+
+@dataclass
+class Drive:
+    """A simulated drive: frames are generated on demand, deterministically from the seed."""
+
+    n_frames: int = 20
+    seed: int = 0
+    sensor: Sensor = field(default_factory=Sensor)
+    start_ns: int = 1_317_376_800_000_000_000  # 2011-09-30 10:00:00 UTC, KITTI-era clock
+    lane_y: float = 0.0                        # the scene puts the sensor's lane at y = 0
+
+    def __post_init__(self):
+        if self.n_frames < 1:
+            raise InputError(f"a simulated drive needs at least 1 frame, got {self.n_frames}")
+        self._caster: Raycaster | None = None
+        self._dirs = self.sensor.directions()
+
+    @property
+    def caster(self) -> Raycaster:
+        if self._caster is None:
+            self._caster = Raycaster(street_mesh(self.seed, self.length))
+        return self._caster
+
+    @property
+    def length(self) -> float:
+        return self.n_frames * self.sensor.speed / self.sensor.rate_hz
+
+    def stamp_ns(self, i: int) -> int:
+        return self.start_ns + int(round(i * 1e9 / self.sensor.rate_hz))
+
+    def pose(self, i: int) -> np.ndarray:
+        """(4, 4) float64 T_world_velo of frame i (straight drive along +x centred on x = 0)."""
+        T = np.eye(4)
+        step = self.sensor.speed / self.sensor.rate_hz
+        T[:3, 3] = (i * step - (self.n_frames - 1) * step / 2, self.lane_y, 0.0)
+        return T
+
+    def scan(self, i: int) -> np.ndarray:
+        """(N, 4) float32 scan of frame i in the sensor frame: x, y, z metres, reflectance 0..1."""
+        s = self.sensor
+        rng = np.random.default_rng([self.seed, i])
+        origin = self.pose(i)[:3, 3].astype(np.float32)
+        t, normals = self.caster.cast(origin[None, :], self._dirs)
+        r = t + rng.normal(0.0, s.range_noise, t.shape).astype(np.float32)
+        keep = np.isfinite(t) & (r >= s.min_range) & (r <= s.max_range) & (rng.random(t.shape) >= s.dropout)
+        d, r, n = self._dirs[keep], r[keep], normals[keep]
+        cos_inc = np.abs((d * n).sum(1))
+        # Reflectance falls with incidence and range, like KITTI's 0..1 values; a little speckle.
+        refl = 0.15 + 0.6 * cos_inc * np.exp(-r / 80.0) + rng.normal(0, 0.03, r.shape)
+        pts = np.concatenate([d * r[:, None], np.clip(refl, 0, 1)[:, None]], 1)
+        return pts.astype(np.float32)
+
+    def meta(self) -> dict:
+        return {
+            "seed": self.seed,
+            "n_frames": self.n_frames,
+            "sensor": asdict(self.sensor),
+            "start_ns": self.start_ns,
+            "lane_y": self.lane_y,
+            "scene": "pipeline.shapes.street_scene",
+            "poses_T_world_velo": [self.pose(i)[:3].ravel().tolist() for i in range(self.n_frames)],
+        }
+
+
+def drive_from_meta(meta: dict) -> Drive:
+    """Rebuild the Drive (and so its scene) from a sim.json dict."""
+    sensor = Sensor(**{**meta["sensor"], "fov_deg": tuple(meta["sensor"]["fov_deg"])})
+    return Drive(n_frames=meta["n_frames"], seed=meta["seed"], sensor=sensor,
+                 start_ns=meta["start_ns"], lane_y=meta["lane_y"])
+
+
+# --- KITTI raw layout -----------------------------------------------------------------------
+
+# Identity-like calibration in KITTI's file format: enough for pykitti.raw to load.
+_CALIB_VELO_TO_CAM = (
+    "calib_time: 01-Jan-2011 00:00:00\n"
+    "R: 0 -1 0 0 0 -1 1 0 0\n"
+    "T: 0 -0.08 -0.27\n"
+)
+_CALIB_IMU_TO_VELO = "calib_time: 01-Jan-2011 00:00:00\nR: 1 0 0 0 1 0 0 0 1\nT: -0.81 0.32 -0.8\n"
+_P = "7.215e+02 0 6.095e+02 {tx} 0 7.215e+02 1.728e+02 0 0 0 1 0"
+
+
+def _calib_cam_to_cam() -> str:
+    lines = ["calib_time: 01-Jan-2011 00:00:00", "corner_dist: 9.950000e-02"]
+    for c, tx in zip(range(4), (0.0, -3.875e02, 4.485e01, -3.395e02)):
+        lines += [
+            f"S_0{c}: 1.392e+03 5.12e+02", "K_0{0}: 9.8e+02 0 6.9e+02 0 9.7e+02 2.4e+02 0 0 1".format(c),
+            f"D_0{c}: 0 0 0 0 0", f"R_0{c}: 1 0 0 0 1 0 0 0 1", f"T_0{c}: {tx / 721.5:.6f} 0 0",
+            f"S_rect_0{c}: 1.242e+03 3.75e+02", f"R_rect_0{c}: 1 0 0 0 1 0 0 0 1",
+            f"P_rect_0{c}: " + _P.format(tx=f"{tx:.4e}"),
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def _kitti_time(ns: int) -> str:
+    t = dt.datetime.fromtimestamp(ns // 1_000_000_000, dt.timezone.utc)
+    return t.strftime("%Y-%m-%d %H:%M:%S") + f".{ns % 1_000_000_000:09d}"
+
+
+def _oxts_line(T: np.ndarray) -> str:
+    # Inverse of pykitti's Mercator pose: lat/lon/alt near Karlsruhe that map to T's translation.
+    lat0, er = 49.0, 6378137.0
+    scale = np.cos(np.radians(lat0))
+    ty0 = scale * er * np.log(np.tan(np.radians(90.0 + lat0) / 2))
+    x, y, z = T[:3, 3]
+    lon = np.degrees(x / (scale * er))
+    lat = np.degrees(2 * np.arctan(np.exp((ty0 + y) / (scale * er)))) - 90.0
+    vals = [lat, lon, z, 0, 0, 0] + [0.0] * 17 + [0.05, 0.05, 4, 10, 5, 5, 5]
+    return " ".join(f"{v:.12g}" for v in vals)
+
+
+def drive_dir(root: str | os.PathLike, date: str, drive: str) -> Path:
+    return Path(root) / date / f"{date}_drive_{drive}_sync"
+
+
+def write_drive(drive: Drive, root: str | os.PathLike, date: str | None = None, drive_id: str = "0001") -> Path:
+    """Write every frame in KITTI raw layout under root; returns the drive folder.
+
+    <root>/<date>/calib_{velo_to_cam,imu_to_velo,cam_to_cam}.txt
+    <root>/<date>/<date>_drive_<id>_sync/velodyne_points/{data/%010d.bin, timestamps.txt}
+    <root>/<date>/<date>_drive_<id>_sync/oxts/{data/%010d.txt, timestamps.txt}   (pykitti needs it)
+    plus sim.json (seed, sensor, exact poses) and scene.ply (the ray-cast mesh) in the drive folder.
+    """
+    date = date or dt.datetime.fromtimestamp(drive.start_ns // 10**9, dt.timezone.utc).strftime("%Y_%m_%d")
+    ddir = drive_dir(root, date, drive_id)
+    if ddir.exists() and any(ddir.iterdir()):
+        raise InputError(f"{ddir} already holds a drive; choose another --write-drive folder")
+    velo, oxts = ddir / "velodyne_points" / "data", ddir / "oxts" / "data"
+    velo.mkdir(parents=True, exist_ok=True)
+    oxts.mkdir(parents=True, exist_ok=True)
+    calib = ddir.parent
+    (calib / "calib_velo_to_cam.txt").write_text(_CALIB_VELO_TO_CAM)
+    (calib / "calib_imu_to_velo.txt").write_text(_CALIB_IMU_TO_VELO)
+    (calib / "calib_cam_to_cam.txt").write_text(_calib_cam_to_cam())
+    stamps = []
+    for i in range(drive.n_frames):
+        drive.scan(i).tofile(velo / f"{i:010d}.bin")
+        (oxts / f"{i:010d}.txt").write_text(_oxts_line(drive.pose(i)) + "\n")
+        stamps.append(_kitti_time(drive.stamp_ns(i)))
+    text = "\n".join(stamps) + "\n"
+    (ddir / "velodyne_points" / "timestamps.txt").write_text(text)
+    (ddir / "oxts" / "timestamps.txt").write_text(text)
+    (ddir / "sim.json").write_text(json.dumps(drive.meta(), indent=1))
+    o3d.io.write_triangle_mesh(str(ddir / "scene.ply"), drive.caster.mesh)
+    return ddir
+
+
+def load_meta(drive_folder: str | os.PathLike) -> dict:
+    p = Path(drive_folder) / "sim.json"
+    if not p.is_file():
+        raise InputError(f"{drive_folder} is not a simulated drive (no sim.json)")
+    return json.loads(p.read_text())
+
+
+def surface_distance(drive_folder: str | os.PathLike, i: int, points: np.ndarray, caster: Raycaster | None = None) -> np.ndarray:
+    """(N,) metres from sensor-frame points (N, >=3) of frame i to the scene's true surface."""
+    meta = load_meta(drive_folder)
+    if caster is None:
+        ply = Path(drive_folder) / "scene.ply"
+        caster = Raycaster(o3d.io.read_triangle_mesh(str(ply))) if ply.is_file() else drive_from_meta(meta).caster
+    T = np.vstack([np.asarray(meta["poses_T_world_velo"][i]).reshape(3, 4), [0, 0, 0, 1]])
+    world = points[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    return caster.distance(world.astype(np.float32))

@@ -1,0 +1,75 @@
+"""Shared helpers of the streaming tests: ephemeral loopback ports, threads, subprocesses."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """An ephemeral TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp://127.0.0.1:{port}"
+
+
+def small_sensor():
+    """A small simulated sensor: 8 beams over the HDL-64E's elevations, 2 deg steps (~1.4k points
+    per scan), so a CPU upsamples a scan in seconds."""
+    import numpy as np
+
+    from replay.simulate import Sensor, _hdl64_elevations
+
+    el = _hdl64_elevations()
+    return Sensor(elevations_deg=list(np.linspace(el[0], el[-1], 8)), azimuth_step_deg=2.0)
+
+
+SMALL_SENSOR_ARGS = ["beams:=8", "azimuth_step:=2.0"]
+
+# The projector the node tests use: the shipped model, unless SAPCU_TEST_MODEL names another file
+# (a machine where the shipped model is not built yet). Tests skip when neither exists.
+TEST_MODEL = os.environ.get("SAPCU_TEST_MODEL", "")
+
+
+def require_model():
+    import pytest
+
+    from pipeline.projector import DEFAULT_MODEL
+
+    path = Path(TEST_MODEL) if TEST_MODEL else DEFAULT_MODEL
+    if not path.is_file():
+        pytest.skip(f"no projector model at {path} (shipped model not built; set SAPCU_TEST_MODEL)")
+    return TEST_MODEL
+
+
+def sapcu(*args: str, **kw) -> subprocess.Popen:
+    """Start `python -m pipeline.cli ARGS` from the repo root, output captured."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+class Background(threading.Thread):
+    """Run fn(*args) in a daemon thread, keeping its result or exception."""
+
+    def __init__(self, fn, *args, **kwargs):
+        super().__init__(daemon=True)
+        self.fn, self.args, self.kwargs = fn, args, kwargs
+        self.result, self.error = None, None
+        self.start()
+
+    def run(self):
+        try:
+            self.result = self.fn(*self.args, **self.kwargs)
+        except BaseException as exc:  # surfaced by the test via .error
+            self.error = exc

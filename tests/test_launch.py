@@ -1,0 +1,185 @@
+"""The launcher: the default launch runs to completion; failures and Ctrl-C stop everything."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+
+from stream_helpers import REPO, SMALL_SENSOR_ARGS, free_port, require_model, sapcu
+
+
+def _ports() -> list[str]:
+    return [f"input_port:={free_port()}", f"output_port:={free_port()}", f"credit_port:={free_port()}"]
+
+
+def test_default_launch_finishes_by_itself(tmp_path):
+    pytest.importorskip("pipeline.lidar")
+    model = require_model()
+    out = tmp_path / "view"
+    proc = sapcu("launch", "launch/default.toml", "frames:=2", *SMALL_SENSOR_ARGS, "threads:=1", f"model:={model}",
+                 f"out:={out}", *_ports())
+    try:
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log
+    for name in ("replay", "upsampler", "viewer"):
+        assert f"[{name}]" in log
+    assert "viewer (required) finished" in log and "Traceback" not in log
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 2 and len(summary["pngs"]) == 2
+    assert all((out / p).stat().st_size > 10_000 for p in summary["pngs"])
+    assert summary["mean_points_per_frame"] > 8 * 500  # 8x of a ~1.4k-point scan
+
+
+def _write(tmp_path, text: str):
+    f = tmp_path / "test.toml"
+    f.write_text(text)
+    return str(f)
+
+
+VIEW_FOREVER = """
+[arguments]
+port = 1
+[[process]]
+name = "viewer"
+command = "view"
+[process.params]
+connect = "tcp://127.0.0.1:${port}"
+out = "${launch_dir}/view"
+"""
+
+
+def test_a_failing_process_stops_the_others_and_fails_the_launch(tmp_path):
+    f = _write(tmp_path, VIEW_FOREVER + """
+[[process]]
+name = "broken"
+command = "replay"
+[process.params]
+source = "folder"
+path = "/nonexistent/folder"
+""")
+    t0 = time.monotonic()
+    proc = sapcu("launch", f, f"port:={free_port()}")
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1, log
+    assert "[broken] sapcu replay: error:" in log and "broken failed: stopping all" in log
+    assert "viewer exited with code" not in log or "while stopping" not in log  # the viewer stopped cleanly
+    assert time.monotonic() - t0 < 100
+
+
+@pytest.mark.parametrize("delay", [0.0, 3.0])  # 0: the Ctrl-C lands while the processes still import
+def test_ctrl_c_stops_all_cleanly(tmp_path, delay):
+    f = _write(tmp_path, """
+[arguments]
+port = 1
+credit = 1
+[[process]]
+name = "viewer"
+command = "view"
+[process.params]
+connect = "tcp://127.0.0.1:${port}"
+out = "${launch_dir}/view"
+[[process]]
+name = "replay"
+command = "replay"
+[process.params]
+source = "sim"
+frames = 2
+beams = 4
+azimuth_step = 5.0
+pull = true
+credit = "tcp://127.0.0.1:${credit}"
+bind = "tcp://127.0.0.1:${port}"
+""")
+    proc = sapcu("launch", f, f"port:={free_port()}", f"credit:={free_port()}")
+    try:
+        deadline = time.monotonic() + 60
+        seen = ""
+        while time.monotonic() < deadline and seen.count("[launch] started") < 2:
+            seen += proc.stdout.readline()
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        log, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, seen + log
+    assert "killing" not in log and "Traceback" not in log, seen + log
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[[process]]\nname = 'a'\n", "needs name and command"),
+        ("[arguments]\nx = 1\n", "no [[process]] entries"),
+        ("[[process]]\nname='a'\ncommand='view'\n[process.params]\nout='${nope}'\n", "unknown launch argument"),
+        ("this is not toml", "launch file"),
+    ],
+)
+def test_bad_launch_files_are_input_errors(tmp_path, text, message):
+    from node.launch import load_launch
+    from pipeline.errors import InputError
+
+    with pytest.raises(InputError, match=message.replace("[", r"\[")) as err:
+        load_launch(_write(tmp_path, text))
+    assert "\n" not in str(err.value)
+
+
+def test_bad_launch_argument_is_one_line_and_exit_2():
+    proc = sapcu("launch", "launch/default.toml", "no_such_argument:=1")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "no_such_argument" in out and len(out.strip().splitlines()) == 1, out
+
+
+def test_shipped_launch_files_parse():
+    from node.launch import load_launch
+
+    for f in sorted((REPO / "launch").glob("*.toml")):
+        specs = load_launch(str(f))
+        assert [s.command for s in specs] == ["replay", "node", "view"]
+        assert [s.required for s in specs] == [False, False, True]
+
+
+def test_viewer_writes_pngs_and_summary_headless(tmp_path):
+    """The viewer alone, fed by a test publisher: PNGs every Nth frame, input matched by seq."""
+    import threading
+
+    import numpy as np
+
+    from node import sockets, wire
+    from node.viewer import Viewer, ViewerParams
+    from stream_helpers import Background, endpoint
+
+    out_ep, in_ep = endpoint(free_port()), endpoint(free_port())
+    pub_out, pub_in = sockets.make_pub(out_ep), sockets.make_pub(in_ep)
+    stop = threading.Event()
+    viewer = Viewer(ViewerParams(connect=out_ep, input_connect=in_ep, out=str(tmp_path), every=2, max_frames=3,
+                                 color="reflectance", timeout_s=60))
+    run = Background(viewer.run, stop)
+    rng = np.random.default_rng(0)
+    try:
+        assert pub_out.wait_for_subscribers(wire.TOPIC_UPSAMPLED, 1, timeout_s=30)
+        assert pub_in.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=30)
+        pub_out.send([wire.TOPIC_UPSAMPLED.encode(), b"bad"])  # rejected, counted, not fatal
+        for seq in range(3):
+            scan = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
+            pub_in.send(wire.encode(wire.TOPIC_POINTS, scan, seq=seq, stamp_ns=seq))
+            time.sleep(0.1)
+            pub_out.send(wire.encode(wire.TOPIC_UPSAMPLED, np.repeat(scan, 8, 0), seq=seq, stamp_ns=seq))
+            pub_out.send(wire.encode_stats(wire.TOPIC_STATS, {"node": "t", "frames_out": seq + 1}))
+        run.join(60)
+    finally:
+        stop.set()
+        pub_out.close()
+        pub_in.close()
+    assert run.error is None and run.result == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["rejected"] == 1
+    assert summary["frames"] == 3 and summary["pngs"] == ["frame_000000.png", "frame_000002.png"]
+    assert summary["mean_points_per_frame"] == 4000 and summary["last_node_stats"]["node"] == "t"
+    assert (tmp_path / "frame_000002.png").stat().st_size > 10_000

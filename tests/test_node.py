@@ -1,0 +1,160 @@
+"""The upsampler node on real loopback sockets: replay -> node -> subscriber, rejection, shutdown."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from node import sockets, wire
+from node.node import NodeParams, UpsamplerNode
+from pipeline.config import ScanConfig
+from replay.datasets import SimDrive
+from replay.replay import ReplayOptions, replay
+from replay.simulate import Drive
+from stream_helpers import Background, endpoint, free_port, require_model, sapcu, small_sensor
+
+pytest.importorskip("pipeline.lidar")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return require_model()
+
+
+def _params(model, **kw) -> NodeParams:
+    a, b = endpoint(free_port()), endpoint(free_port())
+    return NodeParams(input=a, output=b, stats_period=0.3, scan=ScanConfig(rate=8.0), model=model, **kw)
+
+
+def _drain(sub, until, timeout_s=60.0):
+    """(clouds, stats) received on sub until until(clouds, stats) holds or the timeout passes."""
+    clouds, stats = [], []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not until(clouds, stats):
+        frames = sockets.recv_frames(sub, 100)
+        if frames is None:
+            continue
+        if wire.topic_of(frames) == wire.TOPIC_STATS:
+            stats.append(wire.decode_stats(frames)[1])
+        elif wire.topic_of(frames) == wire.TOPIC_UPSAMPLED:
+            c = wire.decode(frames)
+            clouds.append((c.seq, c.stamp_ns, c.frame_id, c.n_points, np.array(c.points)))
+    return clouds, stats
+
+
+def test_replay_node_subscriber_every_frame_in_order_8x(model):
+    n = 2
+    ds = SimDrive(Drive(n_frames=n, seed=7, sensor=small_sensor()))
+    credit = endpoint(free_port())
+    p = _params(model, credit=credit, wait_subscribers=1, max_frames=n)
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop, stop_rep = threading.Event(), threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)  # the shipped projector (upsample_scan's default)
+    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=credit,
+                                               wait_subscribers=1, wait_timeout_s=60, frame_id="velo_top"), stop_rep)
+    try:
+        clouds, stats = _drain(sub, lambda c, s: len(c) >= n and not node.is_alive(), timeout_s=120)
+    finally:
+        stop.set()
+        stop_rep.set()
+        node.join(20)
+        rep.join(10)
+        sub.close(0)
+    assert node.error is None and rep.error is None, (node.error, rep.error)
+    assert [c[0] for c in clouds] == list(range(n))  # every frame, in order
+    for (seq, stamp, frame_id, m, pts), i in zip(clouds, range(n)):
+        scan = ds.frame(i).points
+        assert stamp == ds.drive.stamp_ns(i) and frame_id == "velo_top"
+        assert m == 8 * len(scan)
+        assert pts.shape[1] == 4 and np.isfinite(pts).all()
+    assert node.result["frames_out"] == n and node.result["dropped"] == 0 and node.result["rejected"] == 0
+    final = stats[-1]
+    assert final["frames_out"] == n and final["points_in"] == sum(len(ds.frame(i).points) for i in range(n))
+    assert set(final) >= {"latency_ms", "points_per_s_out", "dropped", "rejected"}
+
+
+def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
+    p = _params(model)
+    pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    scan = Drive(n_frames=1, seed=8, sensor=small_sensor()).scan(0)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=60)
+        good = [bytes(f) for f in wire.encode(wire.TOPIC_POINTS, scan, seq=0, stamp_ns=5)]
+        bad = [
+            [good[0], b"{not json", b"\x00" * 16],                                     # malformed header
+            [good[0], good[1], good[2][:-4]],                                           # short buffer
+            [good[0], good[1]],                                                         # missing frame
+            wire.encode(wire.TOPIC_POINTS, scan, seq=9, stamp_ns=6, fields=("a", "b", "c", "d")),  # not x,y,z
+        ]
+        for msg in bad:
+            pub.send(msg)
+        _, stats = _drain(sub, lambda c, s: s and s[-1]["rejected"] == 4, timeout_s=30)
+        assert stats and stats[-1]["rejected"] == 4 and stats[-1]["frames_out"] == 0
+        # Then a burst of good scans far faster than the upsampler: stale ones are dropped.
+        for s in range(5):
+            pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=10 + s, stamp_ns=s))
+        clouds, stats = _drain(sub, lambda c, s: c and c[-1][0] == 14 and s and s[-1]["frames_out"] == len(c),
+                               timeout_s=120)
+    finally:
+        stop.set()
+        node.join(30)
+        pub.close()
+        sub.close(0)
+    assert node.error is None
+    r = node.result
+    assert r["rejected"] == 4  # three malformed messages and the scan without x, y, z
+    seqs = [c[0] for c in clouds]
+    assert seqs[-1] == 14 and seqs == sorted(seqs) and len(seqs) < 5  # newest always processed
+    assert all(c[3] == 8 * len(scan) for c in clouds)
+    assert r["frames_in"] == 6 and r["frames_out"] + r["dropped"] == 5 and r["dropped"] >= 1  # 6: with a,b,c,d
+    assert stats[-1]["rejected"] == 4 and stats[-1]["dropped"] == r["dropped"]
+
+
+def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
+    inp, out = endpoint(free_port()), endpoint(free_port())
+    params = tmp_path / "node.toml"
+    params.write_text(f'input = "{inp}"\noutput = "{out}"\nstats-period = 0.2\nthreads = 1\nmodel = "{model}"\n')
+    pub = sockets.make_pub(inp)
+    sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    proc = sapcu("node", "--params", str(params))
+    scan = Drive(n_frames=1, seed=10, sensor=small_sensor()).scan(0)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=90), "node never subscribed"
+        assert sub.poll(60_000), "node never published stats"
+        pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=3, stamp_ns=4))
+        _, stats = _drain(sub, lambda c, s: s and s[-1]["frames_in"] == 1, timeout_s=30)
+        proc.send_signal(signal.SIGTERM)  # while upsampling the scan
+        clouds, _ = _drain(sub, lambda c, s: c, timeout_s=120)
+        log, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        pub.close()
+        sub.close(0)
+    assert proc.returncode == 0, log
+    assert [c[0] for c in clouds] == [3]
+    assert "upsampler stopped" in log and "frames_out=1" in log and "Traceback" not in log
+
+
+def test_params_file_and_command_line_use_the_same_names(tmp_path):
+    from node.commands import node_params
+    from node.params import parse_with_params
+    from pipeline.cli import build_parser
+
+    f = tmp_path / "p.toml"
+    f.write_text('rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\n')
+    parser = build_parser()
+    args = parser.parse_args(["node", "--params", str(f), "--rate", "4"])
+    p = node_params(parse_with_params(args._parser, args, "node"))
+    assert p.scan.rate == 4.0 and p.scan.max_range == 30.0 and p.scan.upsample.batch_size == 1024
+    f.write_text("no_such_param = 1\n")
+    args = parser.parse_args(["node", "--params", str(f)])
+    with pytest.raises(wire.InputError, match="unknown parameter"):
+        parse_with_params(args._parser, args, "node")
