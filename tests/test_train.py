@@ -1,0 +1,69 @@
+"""Training: a short run lowers the losses, the model file round-trips, training resumes."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.projector import load_projector
+from pipeline.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    cfg = TrainConfig(out=str(out), steps=80, batch=256, lr=2e-3, shapes=4, clouds=48, seeds_per_cloud=32,
+                      log_every=10, ckpt_every=40, threads=1, device="cpu")
+    model = train(cfg, progress=False)
+    return cfg, out, model
+
+
+def _rows(path):
+    with open(path) as fh:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(fh)]
+
+
+def test_short_run_lowers_the_loss(run):
+    _, out, _ = run
+    rows = _rows(out / "loss.csv")
+    assert [r["step"] for r in rows] == list(range(10, 81, 10))
+    first, last = rows[0], rows[-1]
+    assert last["loss_n"] < 0.8 * first["loss_n"]
+    assert last["loss_d"] < 0.8 * first["loss_d"]
+    assert (out / "loss.png").stat().st_size > 1000
+
+
+def test_model_file_round_trips(run):
+    _, out, model = run
+    proj = load_projector(model, device="cpu")
+    state = torch.load(out / "train.pt", weights_only=False)
+    assert proj.meta["step"] == state["step"] == 80
+    for name, tensor in state["f_n"].items():
+        torch.testing.assert_close(proj.f_n.state_dict()[name], tensor)
+    x = torch.randn(64, 32, 3)
+    scale = torch.ones(64)
+    n1, d1, _, _ = proj.predict(x, scale)
+    n2, d2, _, _ = load_projector(model, device="cpu").predict(x, scale)
+    torch.testing.assert_close(n1, n2)
+    torch.testing.assert_close(d1, d2)
+    assert torch.allclose(n1.norm(dim=1), torch.ones(64), atol=1e-5)
+
+
+def test_resume_continues_from_the_checkpoint(run):
+    cfg, out, _ = run
+    more = TrainConfig(**{**cfg.__dict__, "steps": 100})
+    train(more, resume=True, progress=False)
+    rows = _rows(out / "loss.csv")
+    assert rows[-1]["step"] == 100 and rows[-3]["step"] == 80      # appended, not restarted
+    assert load_projector(out / "model.pt", device="cpu").meta["step"] == 100
+
+
+def test_pool_is_cached_and_deterministic(run):
+    cfg, out, _ = run
+    from pipeline.train import build_pool
+
+    a = build_pool(cfg, cache=None)
+    b = build_pool(cfg, cache=out / "cache")      # written by the run, same seed
+    np.testing.assert_array_equal(a.offsets, b.offsets)
+    np.testing.assert_array_equal(a.distance, b.distance)
