@@ -100,21 +100,32 @@ class Patches:
         return self.to_stack(p, ids)
 
 
-def ring_stretch(points: np.ndarray, axis: np.ndarray, k: int = 48, max_alpha: float = 16.0) -> np.ndarray:
-    """Per-point anisotropy (N,): nearest 'across' neighbour distance / nearest 'along' one.
+def ring_stretch(points: np.ndarray, axis: np.ndarray, owner: np.ndarray, count: int,
+                 k: int = 160, max_alpha: float = 128.0, queries: int = 64) -> np.ndarray:
+    """Per-patch anisotropy (count,): nearest 'across' neighbour distance / nearest 'along' one,
+    geometric mean over up to `queries` points of each patch.
 
-    'Along' = offset within ~25 deg of the ring direction `axis` (N, 3), 'across' = more than
-    60 deg from it. 1 where the sampling is isotropic (e.g. a random subset of a scan)."""
-    tree = build_tree(points)
-    dist, idx = knn(tree, points, k + 1)
-    off = points[idx[:, 1:]] - points[:, None, :3]
+    'Along' = offset within ~25 deg of the patch's ring direction `axis` (N, 3, per point),
+    'across' = more than 60 deg from it. On KITTI's ground the next ring can be 100 points
+    away along the ring, hence the large k, affordable on a subsample. 1 where the sampling is
+    isotropic (e.g. a random subset of a scan)."""
+    n = len(points)
+    rank = np.empty(n, np.int64)
+    order = np.argsort(owner, kind="stable")
+    sizes = np.bincount(owner, minlength=count)
+    rank[order] = np.arange(n) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    q = np.flatnonzero(rank < queries)                      # up to `queries` points per patch
+    dist, idx = knn(build_tree(points), points[q], min(k + 1, n))
+    off = points[idx[:, 1:]] - points[q, None, :3]
     d = dist[:, 1:]
-    cos = np.abs(np.einsum("nkj,nj->nk", off, axis)) / np.maximum(d, 1e-9)
+    cos = np.abs(np.einsum("nkj,nj->nk", off, axis[q])) / np.maximum(d, 1e-9)
     along = np.where(cos > 0.9, d, np.inf).min(1)
     across = np.where(cos < 0.5, d, np.inf).min(1)
     across = np.where(np.isfinite(across), across, d[:, -1])      # gap beyond k: a lower bound
     along = np.where(np.isfinite(along), along, d[:, 0])
-    return np.clip(across / np.maximum(along, 1e-9), 1.0, max_alpha)
+    ratio = np.log(np.clip(across / np.maximum(along, 1e-9), 1.0, max_alpha))
+    per_patch = np.bincount(owner[q], ratio, minlength=count) / np.maximum(np.bincount(owner[q], minlength=count), 1)
+    return np.exp(per_patch)
 
 
 def split_patches(points: np.ndarray, patch_points: int = 1024, overlap: float = 1.3) -> Patches:
@@ -142,10 +153,7 @@ def split_patches(points: np.ndarray, patch_points: int = 1024, overlap: float =
     origin /= sizes[:, None]
     axis = np.stack([-origin[:, 1], origin[:, 0], np.zeros(count)], 1)
     axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
-    point_alpha = ring_stretch(points[:, :3].astype(np.float64), axis[owner])
-    alpha = np.ones(count)
-    alpha_sum = np.bincount(owner, np.log(point_alpha), minlength=count)
-    alpha = np.exp(alpha_sum / np.maximum(np.bincount(owner, minlength=count), 1))   # geometric mean
+    alpha = ring_stretch(points[:, :3].astype(np.float64), axis[owner], owner, count)
 
     p = Patches(centres, index, patch, owner, origin, axis, alpha, np.ones(count), np.zeros((count, 3)))
     # Scale: max extent of the stretched patch, so it fits the unit cube like an object does.
