@@ -28,6 +28,9 @@ class UpsampleConfig:
     # Outlier removal (paper 2.3).
     outlier_k: int = 30                  # v
     outlier_lambda: float = 1.5          # lambda
+    # Also drop projections farther than max_gap input spacings (sqrt of the area per input
+    # point) from every input point; 0 = off (the paper has no such test).
+    max_gap: float = 0.5
     # The input points join the projected ones as candidates for thinning: they are exact
     # surface samples (the paper keeps only projections).
     with_input: bool = True
@@ -54,11 +57,10 @@ class ScanConfig:
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
     patch_points: int = 256              # points owned per patch
     patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
-    max_gap: float = 1.5                 # new points at most this many input spacings from the input
     # Scans: fewer seeds per output point (the filters after projection keep about half, and FPS
     # from ~1.5x candidates is even enough for LiDAR) and FPS, whose bucket variant scales to a
     # million candidates.
-    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=3.0, thinning="fps"))
+    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=3.0, thinning="fps", max_gap=1.5))
 
     def replace(self, **changes) -> "ScanConfig":
         return dataclasses.replace(self, **changes)

@@ -22,7 +22,7 @@ from pipeline.config import ScanConfig
 from pipeline.errors import InputError
 from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree, knn
-from pipeline.outliers import outlier_mask
+from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.patches import split_patches
 from pipeline.sampling import fps
 from pipeline.seeds import sample_seeds
@@ -140,8 +140,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             # Keep a point only in the patch that owns its location: overlaps give context to the
             # projection near patch borders, but must not double the density there (seams).
             # ... and only near the input: no extrapolation past the scanned part of a surface.
-            gap, _ = knn(tree, projected, 1)
-            near = gap[:, 0] <= cfg.max_gap * spacing[ids]
+            near = near_input_mask(projected, tree, spacing[ids], ucfg.max_gap)
             mine = patches.owned(projected) & near
             world, projected, ids = world[mine], projected[mine], ids[mine]
             keep = dedup(world, DEDUP_EPS, against=pts[:, :3])

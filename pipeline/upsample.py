@@ -18,7 +18,7 @@ from pipeline.config import UpsampleConfig
 from pipeline.errors import InputError
 from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree
-from pipeline.outliers import outlier_mask
+from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.projector import UnitCube
 from pipeline.sampling import estimate_area, fps, poisson_eliminate
 from pipeline.seeds import sample_seeds
@@ -92,6 +92,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         cloud = frame.to_unit(points)
         tree = build_tree(cloud)
         voxel, band = choose_grid(cloud, target, cfg)
+        spacing = math.sqrt(estimate_area(cloud) / len(cloud))      # unit-cube frame
 
     for attempt in range(1, MAX_TRIES + 1):
         with timer.stage("seeds"):
@@ -102,7 +103,9 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         )
         timer.merge(proj_times)
         with timer.stage("outliers"):
-            kept = projected[outlier_mask(projected, cfg.outlier_k, cfg.outlier_lambda)]
+            keep = outlier_mask(projected, cfg.outlier_k, cfg.outlier_lambda)
+            keep &= near_input_mask(projected, tree, spacing, cfg.max_gap)
+            kept = projected[keep]
         if len(kept) + (len(points) if cfg.with_input else 0) >= target:
             break
         voxel = refine_voxel(voxel, target, len(kept))
