@@ -24,7 +24,9 @@ class UpsampleConfig:
     # centres (0, the paper) alias on axis-aligned planes (CAD faces, LiDAR ground): their
     # projections form a regular grid that FPS cannot thin evenly.
     jitter: float = 1.0
-    # Surface projection (paper 2.2): the neighbourhood size k travels with the model file.
+    # Surface projection (paper 2.2): neighbourhood size k read by f_n / f_d; 0 = the k stored
+    # with the model (the shipped one was trained on k in [20, 40] and stores 32).
+    k: int = 0
     # Outlier removal (paper 2.3).
     outlier_k: int = 30                  # v
     outlier_lambda: float = 1.5          # lambda

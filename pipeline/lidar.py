@@ -130,7 +130,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
                                  region=lambda c: patches.owned(c, margin=1.15))
         proj_times: dict[str, float] = {}
         projected = projector.project(seeds, stack, tree, patches, batch_size=ucfg.batch_size,
-                                      timings=proj_times, progress=ucfg.progress)
+                                      timings=proj_times, progress=ucfg.progress, k=ucfg.k)
         timer.merge(proj_times)
         with timer.stage("merge"):
             projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]

@@ -76,8 +76,9 @@ class NeuralProjector:
         return n, d, t1 - t0, t2 - t1
 
     @torch.inference_mode()
-    def project(self, seeds, cloud, tree, frame=None, batch_size=32768, timings=None, progress=False):
+    def project(self, seeds, cloud, tree, frame=None, batch_size=32768, timings=None, progress=False, k=0):
         out = np.empty_like(seeds, dtype=np.float32)
+        k = k or self.k
         times = {"knn": 0.0, "f_n": 0.0, "f_d": 0.0}
         starts = range(0, len(seeds), batch_size)
         if progress:
@@ -87,7 +88,7 @@ class NeuralProjector:
         for s in starts:                                      # batches of seeds, not single seeds
             c = seeds[s : s + batch_size]
             t0 = time.perf_counter()
-            _, idx = knn(tree, c, self.k)
+            _, idx = knn(tree, c, k)
             x, scale = gather_neighbourhoods(cloud, c, idx)
             times["knn"] += time.perf_counter() - t0
             xt = torch.from_numpy(x).to(self.device, non_blocking=True)
@@ -137,7 +138,7 @@ class OracleProjector:
     def __init__(self, surface):
         self.surface = surface
 
-    def project(self, seeds, cloud, tree, frame=None, batch_size=None, timings=None, progress=False):
+    def project(self, seeds, cloud, tree, frame=None, batch_size=None, timings=None, progress=False, k=0):
         t0 = time.perf_counter()
         world = frame.from_unit(seeds) if frame is not None else seeds
         cp = self.surface.closest_point(world)

@@ -99,7 +99,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
             seeds = sample_seeds(cloud, tree, voxel, band, cfg.tri_neighbours, cfg.jitter, cfg.seed)
         proj_times: dict[str, float] = {}
         projected = projector.project(
-            seeds, cloud, tree, frame, batch_size=cfg.batch_size, timings=proj_times, progress=cfg.progress
+            seeds, cloud, tree, frame, batch_size=cfg.batch_size, timings=proj_times, progress=cfg.progress, k=cfg.k
         )
         timer.merge(proj_times)
         with timer.stage("outliers"):
