@@ -25,13 +25,15 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
                    help="seeds per output point (0 = the paper's fixed voxel l=0.004)")
 
 
-def _upsample_config(args) -> UpsampleConfig:
+def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig:
+    """The command line's options over `base` (objects: UpsampleConfig(); scans: ScanConfig's)."""
     if args.batch_size < 1:
         raise InputError("--batch-size must be >= 1")
     if args.seed_ratio < 0:
         raise InputError("--seed-ratio must be >= 0")
-    return UpsampleConfig(device=args.device, batch_size=args.batch_size, threads=args.threads,
-                          seed=args.seed, seed_ratio=args.seed_ratio, progress=sys.stderr.isatty())
+    return (base or UpsampleConfig()).replace(
+        device=args.device, batch_size=args.batch_size, threads=args.threads, seed=args.seed,
+        seed_ratio=args.seed_ratio, progress=sys.stderr.isatty())
 
 
 def _apply_threads(threads: int) -> None:
@@ -121,7 +123,7 @@ def cmd_upsample_scan(args) -> int:
     from pipeline.io import read_points, write_points
     from pipeline.lidar import upsample_scan
 
-    ucfg = _upsample_config(args)
+    ucfg = _upsample_config(args, ScanConfig().upsample)
     _apply_threads(args.threads)
     if args.min_range < 0 or args.max_range < 0:
         raise InputError("--min-range/--max-range must be >= 0")

@@ -59,10 +59,12 @@ class ScanConfig:
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
     patch_points: int = 256              # points owned per patch
     patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
-    # Scans: fewer seeds per output point (the filters after projection keep about half, and FPS
-    # from ~1.5x candidates is even enough for LiDAR) and FPS, whose bucket variant scales to a
-    # million candidates.
-    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=3.0, thinning="fps", max_gap=1.5))
+    # Stage parameters for scans: as for objects, except that a new point may lie up to one
+    # input spacing from the input (objects: 0.5), since the points that fill the gap between
+    # two rings lie half a gap from both. Scans always thin by FPS, whose bucket variant scales
+    # to a million candidates, so `thinning` is not read here. Entry points start from these
+    # defaults (ScanConfig().upsample.replace(...)).
+    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(max_gap=1.0))
 
     def replace(self, **changes) -> "ScanConfig":
         return dataclasses.replace(self, **changes)

@@ -137,10 +137,11 @@ def cmd_lidar(args) -> int:
     methods = {}
     for m in args.methods:
         if m == "sapcu":
-            from pipeline.config import ScanConfig, UpsampleConfig
+            from pipeline.config import ScanConfig
 
             upsample_scan, projector = _sapcu_parts("pipeline.lidar", "upsample_scan", args)
-            cfg = ScanConfig(rate=float(lidar.UP), upsample=UpsampleConfig(device=args.device))
+            cfg = ScanConfig(rate=float(lidar.UP))
+            cfg.upsample = cfg.upsample.replace(device=args.device)
 
             def run_sapcu(rows, cfg=cfg, projector=projector):
                 t0 = time.perf_counter()
