@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from node import sockets, wire
+from pipeline.viz import save_scan_views
 from pipeline.errors import InputError
 
 log = logging.getLogger("sapcu.view")
 
-MAX_DRAWN = 150_000  # points drawn per panel: beyond that matplotlib only gets slower, not clearer
 
 
 @dataclass
@@ -52,64 +52,11 @@ def stats_line(s: dict) -> str:
             f"end-to-end {fmt(e2e)} | {s.get('points_per_s_out', 0) / 1e6:.2f} Mpts/s out")
 
 
-def _subset(points: np.ndarray, n: int = MAX_DRAWN) -> np.ndarray:
-    if len(points) <= n:
-        return points
-    idx = np.random.default_rng(0).choice(len(points), n, replace=False)
-    return points[idx]
-
-
-def _perspective(points: np.ndarray, width: int = 800, height: int = 450):
-    """Pixel coords (u, v) and depth of points seen by a chase camera 12 m behind, 6 m up."""
-    eye, target = np.array([-12.0, 0.0, 6.0]), np.array([15.0, 0.0, -1.5])
-    fwd = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    rel = points[:, :3] - eye
-    z = rel @ fwd
-    ok = z > 0.5
-    f = 0.9 * width
-    u = width / 2 + f * (rel[ok] @ right) / z[ok]
-    v = height / 2 - f * (rel[ok] @ up) / z[ok]
-    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    order = np.argsort(-z[ok][inside])  # far first, near drawn on top
-    return u[inside][order], v[inside][order], np.flatnonzero(ok)[inside][order]
-
-
 def render_png(path: str, output: wire.Cloud, input_cloud: wire.Cloud | None, color: str = "height") -> None:
     """Write a PNG: bird's-eye (top) and perspective (bottom), input left of output when given."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     clouds = [("input", input_cloud), ("output", output)] if input_cloud is not None else [("output", output)]
-    fig, axes = plt.subplots(2, len(clouds), figsize=(7 * len(clouds), 9), squeeze=False)
-    for col, (name, cloud) in enumerate(clouds):
-        pts = _subset(np.asarray(cloud.points))
-        c_idx = 3 if color == "reflectance" and pts.shape[1] > 3 else 2
-        vmin, vmax = (0.0, 1.0) if c_idx == 3 else (-2.0, 3.0)
-        ax = axes[0, col]
-        size = float(np.clip(15_000 / max(len(pts), 1), 0.05, 1.5))  # sparse inputs stay visible
-        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, c_idx], s=size, cmap="viridis", vmin=vmin, vmax=vmax,
-                   linewidths=0, rasterized=True)
-        ax.set_xlim(-40, 40)
-        ax.set_ylim(-40, 40)
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}: {cloud.n_points} points, seq {cloud.seq} (bird's-eye, m)")
-        u, v, idx = _perspective(pts)
-        ax = axes[1, col]
-        ax.scatter(u, v, c=pts[idx, c_idx], s=2 * size, cmap="viridis", vmin=vmin, vmax=vmax, linewidths=0,
-                   rasterized=True)
-        ax.set_xlim(0, 800)
-        ax.set_ylim(450, 0)
-        ax.set_aspect("equal")
-        ax.set_axis_off()
-        ax.set_title(f"{name}: perspective, coloured by {color}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_scan_views(path, [(f"{name}: {c.n_points} points, seq {c.seq}", np.asarray(c.points)) for name, c in clouds],
+                    color)
 
 
 class Viewer:

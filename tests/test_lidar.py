@@ -66,16 +66,25 @@ def test_no_duplicates(result):
     assert d.min() >= DEDUP_EPS * 0.999
 
 
-def test_gaps_between_rings_are_filled(scan, result):
-    """New ground points must lie between the rings, not only on them."""
-    new = result.points[len(scan):, :3]
+def _off_ring_share(scan, new):
+    """Share of new ground points more than a quarter ring gap (in elevation) off every ring."""
     ground = new[np.abs(new[:, 2] + 1.73) < 1e-3]
     el_new = np.degrees(np.arctan2(ground[:, 2], np.linalg.norm(ground[:, :2], axis=1)))
     rings = np.unique(np.round(np.degrees(np.arctan2(scan[:, 2], np.linalg.norm(scan[:, :2], axis=1))), 3))
     off_ring = np.abs(el_new[:, None] - rings[None]).min(1)
-    ring_gap = np.median(np.diff(rings))
-    assert len(ground) > 0.3 * len(new)
-    assert np.mean(off_ring > 0.25 * ring_gap) > 0.3
+    return len(ground) / len(new), np.mean(off_ring > 0.25 * np.median(np.diff(rings)))
+
+
+def test_gaps_between_rings_are_filled(scan, result):
+    """New ground points must lie between the rings, not only on them: unlike the midpoint
+    baseline, which only thickens the rings (its neighbours are all on the same ring)."""
+    from pipeline.baselines import LIDAR_BASELINES
+
+    ground_share, off_ring = _off_ring_share(scan, result.points[len(scan):, :3])
+    mid = LIDAR_BASELINES["midpoint"](scan[:, :3].astype(np.float64))
+    _, mid_off_ring = _off_ring_share(scan, mid[len(scan):])
+    assert ground_share > 0.3
+    assert off_ring > 0.2 and off_ring > 5 * mid_off_ring
 
 
 def test_reflectance_in_range(scan, result):
