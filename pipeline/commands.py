@@ -21,19 +21,21 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output for a seed)")
-    p.add_argument("--seed-ratio", type=float, default=UpsampleConfig.seed_ratio,
-                   help="seeds per output point (0 = the paper's fixed voxel l=0.004)")
+    p.add_argument("--seed-ratio", type=float, default=None,
+                   help="seeds per output point (0 = the paper's fixed voxel l=0.004; "
+                        f"default {UpsampleConfig.seed_ratio:g} for objects, {ScanConfig().upsample.seed_ratio:g} for scans)")
 
 
 def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig:
     """The command line's options over `base` (objects: UpsampleConfig(); scans: ScanConfig's)."""
     if args.batch_size < 1:
         raise InputError("--batch-size must be >= 1")
-    if args.seed_ratio < 0:
+    base = base or UpsampleConfig()
+    if args.seed_ratio is not None and args.seed_ratio < 0:
         raise InputError("--seed-ratio must be >= 0")
-    return (base or UpsampleConfig()).replace(
+    return base.replace(
         device=args.device, batch_size=args.batch_size, threads=args.threads, seed=args.seed,
-        seed_ratio=args.seed_ratio, progress=sys.stderr.isatty())
+        seed_ratio=base.seed_ratio if args.seed_ratio is None else args.seed_ratio, progress=sys.stderr.isatty())
 
 
 def _apply_threads(threads: int) -> None:

@@ -59,12 +59,15 @@ class ScanConfig:
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
     patch_points: int = 256              # points owned per patch
     patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
-    # Stage parameters for scans: the object ones. max_gap 1.0 instead of 0.5 fills more of the
+    # Stage parameters for scans: the object ones, with more seeds per output point: after the
+    # ownership, outlier and max_gap tests only ~30 % of a scan's seeds remain, and at
+    # seed_ratio 4 a full scan needed a second, finer try (330k + 504k seeds projected instead
+    # of one pass). max_gap 1.0 instead of 0.5 fills more of the
     # gaps between rings but costs accuracy (dev, 4 scans: beams F@0.1 0.550 vs 0.510, new-point
     # accuracy 9.3 vs 6.1 cm; random F@0.1 0.795 vs 0.804, 6.2 vs 3.4 cm). Scans always thin by
     # FPS, whose bucket variant scales to a million candidates, so `thinning` is not read here.
     # Entry points start from these defaults (ScanConfig().upsample.replace(...)).
-    upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+    upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=6.0))
 
     def replace(self, **changes) -> "ScanConfig":
         return dataclasses.replace(self, **changes)
