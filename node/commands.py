@@ -14,14 +14,44 @@ def add_socket_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sndhwm", type=int, default=d.sndhwm, help="send high-water mark, messages")
     p.add_argument("--rcvhwm", type=int, default=d.rcvhwm, help="receive high-water mark, messages")
     p.add_argument("--linger-ms", type=int, default=d.linger_ms, help="ms queued output may take on close")
-    p.add_argument("--maxmsgsize", type=int, default=d.maxmsgsize, help="largest accepted message, bytes (-1: any)")
+    p.add_argument("--maxmsgsize", type=int, default=d.maxmsgsize,
+                   help="largest accepted message, bytes (-1: any); a peer sending more is disconnected")
+    p.add_argument("--reconnect-ivl-max-ms", type=int, default=d.reconnect_ivl_max_ms,
+                   help="longest wait between reconnection attempts, ms (ZeroMQ retries for ever)")
+    p.add_argument("--heartbeat-timeout-ms", type=int, default=d.heartbeat_timeout_ms,
+                   help="drop a connection whose peer answers no heartbeat for this long, ms")
+    p.add_argument("--curve-secret", default="", help="CURVE: this process's key file (NAME.key_secret from `sapcu keys`)")
+    p.add_argument("--curve-server", default="", help="CURVE: public key file of the servers this process connects to")
+    p.add_argument("--curve-allow", default="", help="CURVE: folder of client public keys the bound sockets admit")
 
 
 def socket_options(args) -> sockets.SocketOptions:
-    for name in ("sndhwm", "rcvhwm"):
+    for name in ("sndhwm", "rcvhwm", "reconnect_ivl_max_ms", "heartbeat_timeout_ms"):
         if getattr(args, name) < 1:
-            raise InputError(f"--{name} must be >= 1, got {getattr(args, name)}")
-    return sockets.SocketOptions(args.sndhwm, args.rcvhwm, args.linger_ms, args.maxmsgsize)
+            raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.maxmsgsize == 0 or args.maxmsgsize < -1:
+        raise InputError(f"--maxmsgsize must be > 0 bytes or -1 (no limit), got {args.maxmsgsize}")
+    return sockets.SocketOptions(
+        args.sndhwm, args.rcvhwm, args.linger_ms, args.maxmsgsize,
+        reconnect_ivl_max_ms=args.reconnect_ivl_max_ms, heartbeat_timeout_ms=args.heartbeat_timeout_ms,
+        heartbeat_ivl_ms=max(1, min(1000, args.heartbeat_timeout_ms // 3)),
+        curve_secret=args.curve_secret, curve_server=args.curve_server, curve_allow=args.curve_allow,
+    )
+
+
+def add_upsample_args(p: argparse.ArgumentParser) -> None:
+    """The processing options, shared by `sapcu node` and `sapcu worker`."""
+    p.add_argument("--rate", type=float, default=8.0, help="upsampling rate (output = rate x points in range)")
+    p.add_argument("--min-range", type=float, default=0.0, help="metres; 0 = no limit")
+    p.add_argument("--max-range", type=float, default=0.0, help="metres; 0 = no limit")
+    p.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees (atan2(y, x))")
+    p.add_argument("--model", default="", help="projector file (default: the shipped model)")
+    p.add_argument("--method", choices=["sapcu", "midpoint"], default="sapcu",
+                   help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)")
+    p.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1")
+    p.add_argument("--batch-size", type=int, default=32768, help="seeds per network batch")
+    p.add_argument("--threads", type=int, default=0, help="torch / kNN threads (0 = all cores)")
 
 
 def register(subparsers) -> None:
@@ -33,18 +63,13 @@ def register(subparsers) -> None:
     p.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
     p.add_argument("--stats-topic", default=wire.TOPIC_STATS)
     p.add_argument("--credit", default="", help="replay's flow-control endpoint: pull scans as fast as the node takes them")
+    p.add_argument("--credit-timeout", type=float, default=2.0,
+                   help="seconds without a scan after a credit before the node sends another (a lost credit)")
     p.add_argument("--wait-subscribers", type=int, default=0, help="output subscribers to wait for before pulling scans")
     p.add_argument("--stats-period", type=float, default=1.0, help="seconds between stats messages")
     p.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = run until stopped)")
     p.add_argument("--name", default="upsampler")
-    p.add_argument("--rate", type=float, default=8.0, help="upsampling rate (output = rate x points in range)")
-    p.add_argument("--min-range", type=float, default=0.0, help="metres; 0 = no limit")
-    p.add_argument("--max-range", type=float, default=0.0, help="metres; 0 = no limit")
-    p.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees (atan2(y, x))")
-    p.add_argument("--model", default="", help="projector file (default: the shipped model)")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1")
-    p.add_argument("--batch-size", type=int, default=32768, help="seeds per network batch")
-    p.add_argument("--threads", type=int, default=0, help="torch / kNN threads (0 = all cores)")
+    add_upsample_args(p)
     add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
 
@@ -64,6 +89,49 @@ def register(subparsers) -> None:
     add_socket_args(v)
     v.set_defaults(func=run_view, _parser=v)
 
+    k = subparsers.add_parser("keys", help="write a CURVE keypair (NAME.key public, NAME.key_secret) for encrypted links")
+    k.add_argument("folder", help="folder for the key files (created)")
+    k.add_argument("--name", default="sapcu", help="file name stem, e.g. the machine or process name")
+    k.set_defaults(func=run_keys)
+
+    d = subparsers.add_parser("distributor", help="scale-out: hand scans to N workers (ROUTER), newest wins")
+    d.add_argument("--params", help="TOML file of these parameters (same names)")
+    d.add_argument("--input", default="tcp://127.0.0.1:5555", help="endpoint to subscribe to (the replay)")
+    d.add_argument("--input-topic", default=wire.TOPIC_POINTS)
+    d.add_argument("--work", default="tcp://127.0.0.1:5560", help="endpoint to bind for the workers")
+    d.add_argument("--results", default="tcp://127.0.0.1:5561", help="the merger's results endpoint")
+    d.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
+    d.add_argument("--stats-period", type=float, default=1.0)
+    add_socket_args(d)
+    d.set_defaults(func=run_distributor, _parser=d)
+
+    w = subparsers.add_parser("worker", help="scale-out: an upsampler worker (jobs from a distributor, results to a merger)")
+    w.add_argument("--params", help="TOML file of these parameters (same names)")
+    w.add_argument("--work", default="tcp://127.0.0.1:5560", help="the distributor's endpoint")
+    w.add_argument("--results", default="tcp://127.0.0.1:5561", help="the merger's results endpoint")
+    w.add_argument("--input-topic", default=wire.TOPIC_POINTS)
+    w.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
+    w.add_argument("--max-jobs", type=int, default=0, help="exit after this many jobs (0 = until stopped)")
+    w.add_argument("--name", default="worker")
+    add_upsample_args(w)
+    add_socket_args(w)
+    w.set_defaults(func=run_worker, _parser=w)
+
+    m = subparsers.add_parser("merger", help="scale-out: publish the workers' results in seq order")
+    m.add_argument("--params", help="TOML file of these parameters (same names)")
+    m.add_argument("--results", default="tcp://127.0.0.1:5561", help="endpoint to bind for results")
+    m.add_argument("--output", default="tcp://127.0.0.1:5556", help="endpoint to publish on (bound)")
+    m.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
+    m.add_argument("--stats-topic", default=wire.TOPIC_STATS)
+    m.add_argument("--window", type=int, default=8, help="later results held before a missing one is given up")
+    m.add_argument("--timeout", type=float, default=5.0, help="seconds a missing result is waited for")
+    m.add_argument("--stats-period", type=float, default=1.0)
+    m.add_argument("--wait-subscribers", type=int, default=0, help="output subscribers to wait for first")
+    m.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = until stopped)")
+    m.add_argument("--name", default="merger")
+    add_socket_args(m)
+    m.set_defaults(func=run_merger, _parser=m)
+
     la = subparsers.add_parser("launch", help="start the processes of a launch file (launch/*.toml)")
     la.add_argument("file", help="launch file, e.g. launch/default.toml")
     la.add_argument("overrides", nargs="*", metavar="NAME:=VALUE", help="launch arguments, ROS 2 style")
@@ -74,7 +142,7 @@ def register(subparsers) -> None:
 
 def node_params(args):
     from node.node import NodeParams
-    from pipeline.config import ScanConfig, UpsampleConfig
+    from pipeline.config import ScanConfig
 
     if args.rate <= 0:
         raise InputError(f"--rate must be > 0, got {args.rate}")
@@ -82,14 +150,19 @@ def node_params(args):
         raise InputError(f"range limits must satisfy 0 <= min < max (0 = none), got {args.min_range}, {args.max_range}")
     if args.batch_size < 1 or args.threads < 0 or args.stats_period <= 0 or args.max_frames < 0:
         raise InputError("--batch-size >= 1, --threads >= 0, --stats-period > 0 and --max-frames >= 0 are required")
-    up = UpsampleConfig(device=args.device, batch_size=args.batch_size, threads=args.threads)
+    if args.max_points < 0 or not args.credit_timeout > 0:
+        raise InputError("--max-points >= 0 and --credit-timeout > 0 are required")
+    if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
+        raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
+    up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size, threads=args.threads)
     scan = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
                       fov_deg=tuple(args.fov) if args.fov else None, upsample=up)
     return NodeParams(
         input=args.input, output=args.output, input_topic=args.input_topic, output_topic=args.output_topic,
         stats_topic=args.stats_topic, credit=args.credit, wait_subscribers=args.wait_subscribers,
         stats_period=args.stats_period, max_frames=args.max_frames, name=args.name, scan=scan,
-        model=args.model, socket=socket_options(args),
+        model=args.model, method=args.method, max_points=args.max_points, credit_timeout=args.credit_timeout,
+        socket=socket_options(args),
     )
 
 
@@ -124,6 +197,72 @@ def run_view(args) -> int:
         max_frames=args.max_frames, timeout_s=args.timeout, window=args.window, socket=socket_options(args),
     )
     return Viewer(params).run(stop)
+
+
+def _positive(**vals) -> None:
+    bad = [k for k, v in vals.items() if not v > 0]
+    if bad:
+        raise InputError(f"{', '.join('--' + k.replace('_', '-') for k in bad)} must be > 0")
+
+
+def run_distributor(args) -> int:
+    from node.lifecycle import stop_on_signals
+
+    stop = stop_on_signals()
+    from node.scaleout import DistributorParams, run_distributor as run
+
+    args = parse_with_params(args._parser, args, "distributor")
+    _positive(stats_period=args.stats_period)
+    if args.max_points < 0:
+        raise InputError("--max-points must be >= 0")
+    run(DistributorParams(input=args.input, input_topic=args.input_topic, work=args.work, results=args.results,
+                          max_points=args.max_points, stats_period=args.stats_period, socket=socket_options(args)), stop)
+    return 0
+
+
+def run_worker(args) -> int:
+    from node.lifecycle import stop_on_signals
+
+    stop = stop_on_signals()
+    from node.scaleout import WorkerParams, run_worker as run
+
+    args = parse_with_params(args._parser, args, "worker")
+    # node_params needs the node-only options; a worker has no input/output sockets of its own.
+    for k, v in dict(input="", output="", stats_topic=wire.TOPIC_STATS, credit="", wait_subscribers=0,
+                     stats_period=1.0, max_frames=0, credit_timeout=1.0).items():
+        setattr(args, k, v)
+    if args.max_jobs < 0:
+        raise InputError("--max-jobs must be >= 0")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    run(WorkerParams(work=args.work, results=args.results, node=node_params(args), max_jobs=args.max_jobs), stop)
+    return 0
+
+
+def run_merger(args) -> int:
+    from node.lifecycle import stop_on_signals
+
+    stop = stop_on_signals()
+    from node.scaleout import MergerParams, run_merger as run
+
+    args = parse_with_params(args._parser, args, "merger")
+    _positive(window=args.window, timeout=args.timeout, stats_period=args.stats_period)
+    if args.max_frames < 0 or args.wait_subscribers < 0:
+        raise InputError("--max-frames and --wait-subscribers must be >= 0")
+    run(MergerParams(results=args.results, output=args.output, output_topic=args.output_topic,
+                     stats_topic=args.stats_topic, window=args.window, timeout_s=args.timeout,
+                     stats_period=args.stats_period, wait_subscribers=args.wait_subscribers,
+                     max_frames=args.max_frames, name=args.name, socket=socket_options(args)), stop)
+    return 0
+
+
+def run_keys(args) -> int:
+    pub, sec = sockets.write_keypair(args.folder, args.name)
+    print(f"public key {pub} (copy it to the peers' --curve-allow folder or give it as their --curve-server)")
+    print(f"secret key {sec} (this process's --curve-secret; keep it private)")
+    return 0
 
 
 def run_launch(args) -> int:

@@ -1,4 +1,4 @@
-"""The upsampler node: SUB input scans -> pipeline.lidar.upsample_scan -> PUB upsampled clouds.
+"""The upsampler node: SUB input scans -> upsampler (node.methods: sapcu or midpoint) -> PUB upsampled clouds.
 
 Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
   receiver  - SUB: receives, validates (node.wire.decode) and puts the scan into a 1-slot queue;
@@ -43,6 +43,9 @@ class NodeParams:
     name: str = "upsampler"
     scan: ScanConfig = field(default_factory=ScanConfig)
     model: str = ""                               # projector file ("" = the shipped model)
+    method: str = "sapcu"                         # node.methods.METHODS: sapcu | midpoint (baseline, no model)
+    max_points: int = 2_000_000                   # larger clouds are rejected (0 = no limit)
+    credit_timeout: float = 2.0                   # s without a scan after a credit: send another (lost credit)
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -82,7 +85,9 @@ class Counters:
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.total = dict(frames_in=0, frames_out=0, dropped=0, rejected=0, failed=0, points_in=0, points_out=0)
+        self.total = dict(frames_in=0, frames_out=0, dropped=0, rejected=0, failed=0, points_in=0, points_out=0,
+                          send_dropped=0, seq_gaps=0, connections_dropped=0)
+        self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
         self.last: dict[str, float] = {}
@@ -95,6 +100,11 @@ class Counters:
                 self.total[k] += v
                 if k in self.period:
                     self.period[k] += v
+
+    def reject(self, reason: str) -> None:
+        with self.lock:
+            self.total["rejected"] += 1
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
     def sample(self, latencies_ms: dict[str, float]) -> None:
         with self.lock:
@@ -110,6 +120,7 @@ class Counters:
             period, self.period = self.period, dict(points_in=0, points_out=0, frames_out=0)
             self.t_period = now
             totals = dict(self.total)
+            reasons = dict(self.reasons)
         keys = list(dict.fromkeys(k for s in samples for k in s))
         mean = {k: float(np.mean([s[k] for s in samples if k in s])) for k in keys}
         peak = {k: float(np.max([s[k] for s in samples if k in s])) for k in keys}
@@ -119,6 +130,7 @@ class Counters:
             "uptime_s": round(now - self.t_start, 3),
             "period_s": round(dt, 3),
             **totals,
+            "rejected_by_reason": reasons,
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
             "points_per_s_out": period["points_out"] / dt,
@@ -131,10 +143,49 @@ class Counters:
 def scan_array(cloud: wire.Cloud) -> np.ndarray:
     """(N, 4) float32 x, y, z, reflectance from a decoded cloud; InputError for other layouts."""
     if cloud.fields[:3] != ("x", "y", "z") or len(cloud.fields) not in (3, 4):
-        raise InputError(f"fields {list(cloud.fields)} are not x, y, z[, intensity]")
+        raise wire.WireError(f"fields {list(cloud.fields)} are not x, y, z[, intensity]", "fields")
     if len(cloud.fields) == 3:  # no reflectance channel: carry zeros
         return np.concatenate([cloud.points, np.zeros((cloud.n_points, 1), np.float32)], 1)
     return cloud.points
+
+
+def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
+    """Decode and vet one input message; WireError(reason) for anything a node will not take:
+    the wire format's checks, then the topic (exact), emptiness, max_points (0 = no limit) and
+    the x, y, z[, intensity] layout."""
+    got = wire.topic_of(frames)
+    if got != topic:  # e.g. a longer topic sharing the subscription prefix
+        raise wire.WireError(f"unexpected topic {got[:80]!r}", "topic")
+    cloud = wire.decode(frames)
+    if cloud.n_points == 0:
+        raise wire.WireError("empty cloud", "empty")
+    if max_points and cloud.n_points > max_points:
+        raise wire.WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
+    scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity]
+    return cloud
+
+
+class RateLimitedLog:
+    """One warning line per rejected message, but at most `per_s` a second: a flood of garbage
+    must not turn into a flood of log (the counters still count every one)."""
+
+    def __init__(self, logger: logging.Logger, per_s: int = 20):
+        self.logger, self.per_s = logger, per_s
+        self.window, self.lines, self.suppressed = 0, 0, 0
+        self.lock = threading.Lock()
+
+    def log(self, fmt: str, *args) -> None:
+        with self.lock:
+            now = int(time.monotonic())
+            if now != self.window:
+                if self.suppressed:
+                    self.logger.warning("... %d more rejection(s) not logged (see rejected_by_reason in stats)", self.suppressed)
+                self.window, self.lines, self.suppressed = now, 0, 0
+            if self.lines >= self.per_s:
+                self.suppressed += 1
+                return
+            self.lines += 1
+        self.logger.warning(fmt, *args)
 
 
 class UpsamplerNode:
@@ -147,28 +198,41 @@ class UpsamplerNode:
         self.out: queue.Queue = queue.Queue()
         self.subscribed = threading.Event()
         self.error: BaseException | None = None
+        self.rejects = RateLimitedLog(log)
 
     # -- threads -----------------------------------------------------------------------------
 
     def _receive(self, stop: threading.Event, sub) -> None:
-        while not stop.is_set():
-            frames = sockets.recv_frames(sub, 100)
-            if frames is None:
-                continue
-            t_recv = time.perf_counter()
-            if wire.topic_of(frames) != self.p.input_topic:
-                continue  # a longer topic sharing the subscription prefix: not ours
-            try:
-                cloud = wire.decode(frames)
-            except wire.WireError as exc:
-                self.counters.add(rejected=1)
-                log.warning("rejected message on %s: %s", self.p.input_topic, exc)
+        guard = sockets.ConnectionGuard(sub, self.p.input)  # reconnects after a message over --maxmsgsize
+        last_seq = None
+        try:
+            while not stop.is_set():
+                frames = sockets.recv_frames(sub, 100)
+                if dropped := guard.check():
+                    self.counters.add(connections_dropped=dropped)
+                if frames is not None:
+                    last_seq = self._take(frames, last_seq)
+        finally:
+            guard.close()
+
+    def _take(self, frames, last_seq: int | None) -> int | None:
+        """Vet one received message into the slot (or reject it); returns the latest input seq."""
+        t_recv = time.perf_counter()
+        try:
+            cloud = check_input(frames, self.p.input_topic, self.p.max_points)
+        except wire.WireError as exc:
+            self.counters.reject(exc.reason)
+            self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
+            if exc.reason != "topic":  # our producer spent a credit on it (another topic's did not)
                 self.slot.refund()
-                continue
-            self.counters.add(frames_in=1, points_in=cloud.n_points)
-            decode_ms = (time.perf_counter() - t_recv) * 1e3
-            if self.slot.put((cloud, frames, t_recv, decode_ms)):
-                self.counters.add(dropped=1)
+            return last_seq
+        if last_seq is not None and cloud.seq > last_seq + 1:  # lost before us (upstream HWM, restarts)
+            self.counters.add(seq_gaps=cloud.seq - last_seq - 1)
+        self.counters.add(frames_in=1, points_in=cloud.n_points)
+        decode_ms = (time.perf_counter() - t_recv) * 1e3
+        if self.slot.put((cloud, frames, t_recv, decode_ms)):
+            self.counters.add(dropped=1)
+        return cloud.seq
 
     def _publish(self, done: threading.Event, pub) -> None:
         next_stats = time.monotonic() + self.p.stats_period
@@ -183,7 +247,8 @@ class UpsamplerNode:
                 item = None
             if item is not None:
                 msg, t_recv, lat = item
-                pub.send(msg)
+                if not pub.send(msg):
+                    self.counters.add(send_dropped=1)
                 lat["end_to_end"] = (time.perf_counter() - t_recv) * 1e3
                 self.counters.sample(lat)
                 self.counters.add(frames_out=1)
@@ -196,43 +261,40 @@ class UpsamplerNode:
 
     # -- worker ------------------------------------------------------------------------------
 
-    def _process(self, cloud: wire.Cloud, t_recv: float, decode_ms: float, upsample_scan):
+    def _process(self, cloud: wire.Cloud, t_recv: float, decode_ms: float, upsample):
         t0 = time.perf_counter()
         lat = {"decode": decode_ms, "queue": (t0 - t_recv) * 1e3 - decode_ms}
         try:
-            result = upsample_scan(scan_array(cloud), self.p.scan, self.projector)
+            points, timings = upsample(scan_array(cloud))
         except InputError as exc:
-            self.counters.add(rejected=1)
-            log.warning("rejected scan seq %d: %s", cloud.seq, exc)
+            self.counters.reject("upsampler")
+            self.rejects.log("rejected scan seq %d (upsampler): %s", cloud.seq, exc)
             return None
         except Exception as exc:  # a bug must not stop the stream: log one line, count, go on
             self.counters.add(failed=1)
             log.error("upsampling seq %d failed: %s: %s", cloud.seq, type(exc).__name__, exc)
             return None
         t1 = time.perf_counter()
-        lat.update({k: v * 1e3 for k, v in result.timings.items() if k != "total"})
+        lat.update({k: v * 1e3 for k, v in timings.items()})
         lat["upsample"] = (t1 - t0) * 1e3
         fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
         try:
-            msg = wire.encode(self.p.output_topic, result.points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
+            msg = wire.encode(self.p.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
                               frame_id=cloud.frame_id, fields=fields)
         except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
             self.counters.add(failed=1)
             log.error("output of seq %d not publishable: %s", cloud.seq, exc)
             return None
         lat["encode"] = (time.perf_counter() - t1) * 1e3
-        self.counters.add(points_out=int(result.points.shape[0]))
+        self.counters.add(points_out=int(points.shape[0]))
         return msg, lat
 
     def run(self, stop: threading.Event) -> dict:
         """Run until stop is set (or max_frames outputs); returns the final counters."""
-        from pipeline.lidar import upsample_scan
+        from node.methods import make_upsampler
 
         p = self.p
-        if self.projector is None:  # load once, not per scan (upsample_scan's default is the same model)
-            from pipeline.projector import load_projector
-
-            self.projector = load_projector(p.model or None, device=p.scan.upsample.device)
+        upsample = make_upsampler(p.method, p.scan, self.projector, p.model)
         sub = sockets.make_sub(p.input, [p.input_topic], opts=p.socket)
         try:
             pub = sockets.make_pub(p.output, opts=p.socket)
@@ -251,17 +313,24 @@ class UpsamplerNode:
                 pass
             if credit is not None and not stop.is_set():
                 sockets.send_credit(credit)
-            log.info("%s: %s -> %s (%s), rate %.3g", p.name, p.input, p.output, p.output_topic, p.scan.rate)
+            t_credit = time.monotonic()
+            log.info("%s: %s -> %s (%s), %s rate %.3g", p.name, p.input, p.output, p.output_topic, p.method, p.scan.rate)
             while not stop.is_set():
                 item, refunds = self.slot.take(0.1)
                 for _ in range(refunds if credit is not None else 0):
                     sockets.send_credit(credit)
                 if item is None:
+                    # A credit can be lost (the replay restarted, its connection dropped): without
+                    # this both sides would wait for each other for ever.
+                    if credit is not None and time.monotonic() - t_credit > p.credit_timeout:
+                        sockets.send_credit(credit)
+                        t_credit = time.monotonic()
                     continue
                 if credit is not None:  # ask for the next scan now so it arrives while we work
                     sockets.send_credit(credit)
+                    t_credit = time.monotonic()
                 cloud, frames, t_recv, decode_ms = item
-                out = self._process(cloud, t_recv, decode_ms, upsample_scan)
+                out = self._process(cloud, t_recv, decode_ms, upsample)
                 del frames, cloud  # release the zero-copy receive buffers
                 if out is not None:
                     self.out.put((out[0], t_recv, out[1]))

@@ -8,27 +8,51 @@ socket, each consumer PUSHes one credit message per frame it is ready for (docs/
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlparse
 
 import zmq
 
 from pipeline.errors import InputError
 
 CREDIT = b"credit"
+log = logging.getLogger("sapcu.sockets")
 
 
 @dataclass
 class SocketOptions:
-    """Options shared by all sockets. HWMs count messages; maxmsgsize is bytes (-1 = no limit)."""
+    """Options shared by all sockets. HWMs count messages; maxmsgsize is bytes (-1 = no limit).
+
+    Reconnection is ZeroMQ's own: a connecting socket retries every reconnect_ivl_ms, backing off
+    to reconnect_ivl_max_ms, for ever, so a restarted peer is found again without our help.
+    Heartbeats (ZMTP PING) notice a peer that vanished without closing its TCP connection (a
+    crashed machine, a pulled cable) within heartbeat_timeout_ms.
+
+    CURVE (docs/scale_out.md): curve_secret is this process's key file from `sapcu keys`;
+    binding sockets then are CURVE servers that admit only the public keys in the folder
+    curve_allow; connecting sockets are clients that need the server's public key file
+    curve_server. Empty strings: plain TCP.
+    """
 
     sndhwm: int = 4            # a few full scans; beyond that newest-wins happens at the receiver
     rcvhwm: int = 4
     linger_ms: int = 200       # let queued output leave on close, but never hang shutdown
     maxmsgsize: int = 256 << 20  # 256 MiB: a 2M-point x 8-float cloud fits, a garbage length does not
+    reconnect_ivl_ms: int = 100
+    reconnect_ivl_max_ms: int = 2000
+    heartbeat_ivl_ms: int = 1000
+    heartbeat_timeout_ms: int = 5000
+    curve_secret: str = ""     # own key file (NAME.key_secret)
+    curve_server: str = ""     # connecting sockets: the server's public key file (NAME.key)
+    curve_allow: str = ""      # binding sockets: folder of allowed clients' public key files
 
 
 _context: zmq.Context | None = None
+_auth = None  # the process's ZAP authenticator (zmq.auth.thread), started for the first CURVE server
+LOOPBACK = ("127.0.0.1", "localhost", "::1", "[::1]")
 
 
 def context() -> zmq.Context:
@@ -44,14 +68,71 @@ def _apply(sock: zmq.Socket, opts: SocketOptions) -> None:
     sock.setsockopt(zmq.RCVHWM, opts.rcvhwm)
     sock.setsockopt(zmq.LINGER, opts.linger_ms)
     sock.setsockopt(zmq.MAXMSGSIZE, opts.maxmsgsize)
+    sock.setsockopt(zmq.RECONNECT_IVL, opts.reconnect_ivl_ms)
+    sock.setsockopt(zmq.RECONNECT_IVL_MAX, opts.reconnect_ivl_max_ms)
+    sock.setsockopt(zmq.HEARTBEAT_IVL, opts.heartbeat_ivl_ms)
+    sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, opts.heartbeat_timeout_ms)
 
 
-def _attach(sock: zmq.Socket, endpoint: str, bind: bool) -> None:
+def _load_key(path: str, secret: bool) -> tuple[bytes, bytes | None]:
+    import zmq.auth
+
     try:
+        public, sec = zmq.auth.load_certificate(path)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read CURVE key file {path}: {exc}") from None
+    if secret and sec is None:
+        raise InputError(f"{path} holds no secret key; give the NAME.key_secret file `sapcu keys` wrote")
+    return public, sec
+
+
+def _curve(sock: zmq.Socket, opts: SocketOptions, bind: bool) -> None:
+    """Make sock a CURVE server (bind) or client (connect) when opts ask for it."""
+    global _auth
+    if not (opts.curve_secret or opts.curve_server or opts.curve_allow):
+        return
+    if not opts.curve_secret:
+        raise InputError("CURVE needs --curve-secret (this process's key file from `sapcu keys`)")
+    public, secret = _load_key(opts.curve_secret, True)
+    sock.curve_publickey, sock.curve_secretkey = public, secret
+    if bind:
+        if not opts.curve_allow:
+            raise InputError("a CURVE server needs --curve-allow (folder of allowed clients' public keys)")
+        folder = Path(opts.curve_allow)
+        if not folder.is_dir():
+            raise InputError(f"--curve-allow {folder} is not a folder")
+        if _auth is None:
+            from zmq.auth.thread import ThreadAuthenticator
+
+            _auth = ThreadAuthenticator(context(), log=logging.getLogger("sapcu.auth"))
+            _auth.start()
+        # One ZAP domain per allowed-keys folder, so sockets with different folders coexist.
+        domain = str(folder.resolve())
+        _auth.configure_curve(domain=domain, location=domain)
+        sock.zap_domain = domain.encode("utf-8")
+        sock.curve_server = True
+    else:
+        if not opts.curve_server:
+            raise InputError("a CURVE client needs --curve-server (the public key file of the peer it connects to)")
+        sock.curve_serverkey = _load_key(opts.curve_server, False)[0]
+
+
+def _attach(sock: zmq.Socket, endpoint: str, bind: bool, opts: SocketOptions | None = None) -> None:
+    try:
+        if opts is not None:
+            _curve(sock, opts, bind)
+        if bind:
+            host = urlparse(endpoint).hostname if endpoint.startswith("tcp://") else "127.0.0.1"
+            if host not in LOOPBACK:  # the user asked for it explicitly: allowed, but said aloud
+                log.warning("binding %s: reachable from other machines%s", endpoint,
+                            "" if opts is not None and opts.curve_secret else " WITHOUT encryption (see --curve-secret)")
         sock.bind(endpoint) if bind else sock.connect(endpoint)
     except zmq.ZMQError as exc:
         sock.close(0)
         raise InputError(f"cannot {'bind' if bind else 'connect'} {endpoint}: {exc}") from None
+    except InputError:
+        sock.close(0)
+        raise
 
 
 class Publisher:
@@ -87,8 +168,17 @@ class Publisher:
             self.poll_subscriptions(50)
         return True
 
-    def send(self, frames) -> None:
-        self.sock.send_multipart(frames, copy=False)
+    def send(self, frames) -> bool:
+        """Send without ever blocking; False (the caller counts it) when ZeroMQ would block.
+
+        A PUB socket drops a message for each subscriber whose queue is full (SNDHWM) on its own,
+        so one slow or vanished subscriber costs the others nothing; they see it as a seq gap.
+        """
+        try:
+            self.sock.send_multipart(frames, copy=False, flags=zmq.NOBLOCK)
+            return True
+        except zmq.Again:
+            return False
 
     def close(self) -> None:
         self.sock.close()
@@ -100,7 +190,7 @@ def make_pub(endpoint: str, *, bind: bool = True, opts: SocketOptions | None = N
     sock = context().socket(zmq.XPUB)
     _apply(sock, opts)
     sock.setsockopt(zmq.XPUB_VERBOSER, 1)  # report every (un)subscription, not just the first
-    _attach(sock, endpoint, bind)
+    _attach(sock, endpoint, bind, opts)
     if bind:  # a wildcard port (tcp://127.0.0.1:*) resolves to the real one here
         endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
     return Publisher(sock, endpoint)
@@ -123,7 +213,7 @@ def make_sub(
     for t in topics:
         sock.setsockopt(zmq.SUBSCRIBE, t.encode("utf-8"))
     for ep in [endpoints] if isinstance(endpoints, str) else endpoints:
-        _attach(sock, ep, bind)
+        _attach(sock, ep, bind, opts)
     return sock
 
 
@@ -133,7 +223,8 @@ def make_credit_source(endpoint: str, *, opts: SocketOptions | None = None) -> z
     sock = context().socket(zmq.PUSH)
     _apply(sock, opts)
     sock.setsockopt(zmq.SNDHWM, 1000)  # credits are tiny; never block the worker on them
-    _attach(sock, endpoint, False)
+    sock.setsockopt(zmq.IMMEDIATE, 1)  # queue only on live connections: no stale burst for a restarted replay
+    _attach(sock, endpoint, False, opts)
     return sock
 
 
@@ -144,7 +235,7 @@ def make_credit_sink(endpoint: str, *, opts: SocketOptions | None = None) -> zmq
     _apply(sock, opts)
     sock.setsockopt(zmq.RCVHWM, 1000)
     sock.setsockopt(zmq.MAXMSGSIZE, 1024)
-    _attach(sock, endpoint, True)
+    _attach(sock, endpoint, True, opts)
     return sock
 
 
@@ -164,3 +255,78 @@ def recv_frames(sock: zmq.Socket, timeout_ms: int):
 
 def tcp(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp://{host}:{port}"
+
+
+def make_socket(kind: int, endpoint: str, *, bind: bool, opts: SocketOptions | None = None) -> zmq.Socket:
+    """Any other socket type (scale-out: ROUTER/DEALER/PUSH/PULL) with the shared options applied."""
+    opts = opts or SocketOptions()
+    sock = context().socket(kind)
+    _apply(sock, opts)
+    _attach(sock, endpoint, bind, opts)
+    return sock
+
+
+def write_keypair(folder: str, name: str) -> tuple[Path, Path]:
+    """A new CURVE keypair: (FOLDER/NAME.key public, FOLDER/NAME.key_secret); never overwrites."""
+    import zmq.auth
+
+    d = Path(folder)
+    pub, sec = d / f"{name}.key", d / f"{name}.key_secret"
+    if pub.exists() or sec.exists():
+        raise InputError(f"{pub} or {sec} exists already; keys are never overwritten")
+    d.mkdir(parents=True, exist_ok=True)
+    pub_file, sec_file = zmq.auth.create_certificates(str(d), name)
+    Path(sec_file).chmod(0o600)  # the secret key: owner only
+    return Path(pub_file), Path(sec_file)
+
+
+class ConnectionGuard:
+    """Re-connects what ZeroMQ gives up on. A connection dropped for a protocol error (a message
+    over ZMQ_MAXMSGSIZE, a broken or hostile peer) is not retried by ZeroMQ, unlike one dropped
+    because the peer went away (then ZeroMQ reports CONNECT_RETRIED and reconnects by itself,
+    and nothing must be touched: a disconnect() would discard messages still queued). The guard
+    watches the socket's events and connects an endpoint again when a DISCONNECTED is not
+    followed by a retry within grace_s. Use it from the socket's thread.
+    """
+
+    def __init__(self, sock: zmq.Socket, endpoints: str | list[str], grace_s: float = 1.0):
+        self.sock, self.grace = sock, grace_s
+        self.endpoints = [endpoints] if isinstance(endpoints, str) else list(endpoints)
+        self.mon = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED | zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_CONNECTED)
+        self.pending: dict[str, float] = {}  # endpoint -> when it was dropped without a retry (yet)
+        self.drops = 0
+
+    def check(self) -> int:
+        """Handle pending events; returns the connections made again since the last call."""
+        from zmq.utils.monitor import recv_monitor_message
+
+        now = time.monotonic()
+        while self.mon.poll(0):
+            ev = recv_monitor_message(self.mon)
+            ep = ev["endpoint"].decode("utf-8", "replace")
+            if ev["event"] == zmq.EVENT_DISCONNECTED:
+                self.pending[ep] = now
+            else:  # ZeroMQ is on it (retrying) or connected again
+                self.pending.pop(ep, None)
+        redone = 0
+        for ep, t in list(self.pending.items()):
+            if now - t < self.grace:
+                continue
+            del self.pending[ep]
+            for target in [ep] if ep in self.endpoints else self.endpoints:
+                try:
+                    self.sock.disconnect(target)
+                except zmq.ZMQError:
+                    pass  # not connected any more
+                self.sock.connect(target)
+            redone += 1
+            log.warning("connection to %s cut (a message over --maxmsgsize, or a broken peer): connecting again", ep)
+        self.drops += redone
+        return redone
+
+    def close(self) -> None:
+        try:
+            self.sock.disable_monitor()
+        except zmq.ZMQError:
+            pass
+        self.mon.close(0)

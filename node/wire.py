@@ -45,8 +45,18 @@ _FIELD_KEYS = ("name", "offset", "datatype", "count")
 MAX_HEADER_BYTES = 65536
 
 
+# Rejection reasons: the keys of the node's per-reason counters (stats "rejected_by_reason").
+REASONS = ("frames", "topic", "header", "schema", "version", "layout", "size", "non_finite",
+           "empty", "too_many_points", "fields", "upsampler")
+
+
 class WireError(InputError):
-    """A message that does not follow docs/wire_format.md; the text is a one-line reason."""
+    """A message that does not follow docs/wire_format.md; the text is a one-line reason and
+    `reason` one of REASONS (what a receiver counts it under)."""
+
+    def __init__(self, message: str, reason: str = "header"):
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -131,24 +141,24 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
     Raises WireError with a one-line reason for anything that does not follow the spec.
     """
     if len(frames) != 3:
-        raise WireError(f"expected 3 frames (topic, header, data), got {len(frames)}")
+        raise WireError(f"expected 3 frames (topic, header, data), got {len(frames)}", "frames")
     topic_b, head_b, data = (_frame_bytes(f) for f in frames)
     try:
         topic = bytes(topic_b).decode("utf-8")
     except UnicodeDecodeError:
-        raise WireError("topic frame is not utf-8") from None
+        raise WireError("topic frame is not utf-8", "topic") from None
     if len(head_b) > MAX_HEADER_BYTES:
         raise WireError(f"header frame is {len(head_b)} bytes, limit {MAX_HEADER_BYTES}")
     try:
         head = json.loads(bytes(head_b).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # RecursionError: "[[[[..."
         raise WireError(f"header frame is not utf-8 JSON ({exc.__class__.__name__})") from None
     if not isinstance(head, dict):
         raise WireError("header is not a JSON object")
     if head.get("schema") != SCHEMA:
-        raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}")
-    if head.get("version") != VERSION:
-        raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})")
+        raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}", "schema")
+    if not _is_uint(head.get("version")) or head["version"] != VERSION:  # true == 1 in Python
+        raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})", "version")
     missing = [k for k in _HEADER_KEYS if k not in head]
     if missing:
         raise WireError(f"header lacks {', '.join(missing)}")
@@ -160,18 +170,18 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
     if not isinstance(head["is_bigendian"], bool) or not isinstance(head["is_dense"], bool):
         raise WireError("header is_bigendian and is_dense must be booleans")
     if head["is_bigendian"]:
-        raise WireError("big-endian point data is not supported")
+        raise WireError("big-endian point data is not supported", "layout")
     names = _check_fields(head["fields"], head["point_step"])
     width, height, step = head["width"], head["height"], head["point_step"]
     if head["row_step"] != width * step:
-        raise WireError(f"row_step {head['row_step']} != width {width} * point_step {step}")
+        raise WireError(f"row_step {head['row_step']} != width {width} * point_step {step}", "layout")
     expected = width * height * step
     if len(data) != expected:
-        raise WireError(f"data frame is {len(data)} bytes, header says {width}x{height}x{step} = {expected}")
+        raise WireError(f"data frame is {len(data)} bytes, header says {width}x{height}x{step} = {expected}", "size")
     points = np.frombuffer(data, dtype="<f4").reshape(width * height, len(names))
     points.flags.writeable = False  # the receive buffer may be shared: never mutate it in place
     if require_finite and not np.isfinite(points).all():
-        raise WireError("point data holds NaN or infinite values")
+        raise WireError("point data holds NaN or infinite values", "non_finite")
     return Cloud(topic, head["seq"], head["stamp_ns"], head["frame_id"], names, points, height)
 
 
@@ -182,25 +192,25 @@ def _is_uint(v) -> bool:
 def _check_fields(fields, point_step) -> tuple[str, ...]:
     """Accept exactly the layout encode() writes: count-1 FLOAT32 fields packed at 4*i."""
     if not isinstance(fields, list) or not fields:
-        raise WireError("header fields must be a non-empty list")
+        raise WireError("header fields must be a non-empty list", "layout")
     names = []
     for i, f in enumerate(fields):
         if not isinstance(f, dict) or any(k not in f for k in _FIELD_KEYS):
-            raise WireError(f"field {i} must have {', '.join(_FIELD_KEYS)}")
+            raise WireError(f"field {i} must have {', '.join(_FIELD_KEYS)}", "layout")
         if not isinstance(f["name"], str) or not f["name"]:
-            raise WireError(f"field {i} name must be a non-empty string")
-        if f["datatype"] != FLOAT32:
-            got = DATATYPES.get(f["datatype"], repr(f["datatype"]))
-            raise WireError(f"field {f['name']!r} has datatype {got}; only FLOAT32 (7) is supported")
-        if f["count"] != 1:
-            raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported")
-        if f["offset"] != 4 * i:
-            raise WireError(f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index")
+            raise WireError(f"field {i} name must be a non-empty string", "layout")
+        if not _is_uint(f["datatype"]) or f["datatype"] != FLOAT32:
+            got = DATATYPES.get(f["datatype"], repr(f["datatype"])) if _is_uint(f["datatype"]) else repr(f["datatype"])
+            raise WireError(f"field {f['name']!r} has datatype {got}; only FLOAT32 (7) is supported", "layout")
+        if not _is_uint(f["count"]) or f["count"] != 1:
+            raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported", "layout")
+        if not _is_uint(f["offset"]) or f["offset"] != 4 * i:
+            raise WireError(f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index", "layout")
         names.append(f["name"])
     if len(set(names)) != len(names):
-        raise WireError(f"duplicate field names {names}")
+        raise WireError(f"duplicate field names {names}", "layout")
     if point_step != 4 * len(names):
-        raise WireError(f"point_step {point_step} != 4 * {len(names)} fields")
+        raise WireError(f"point_step {point_step} != 4 * {len(names)} fields", "layout")
     return tuple(names)
 
 

@@ -57,10 +57,22 @@ def _unruns(text: str) -> list[int]:
     return seqs
 
 
-class BagRecorder:
-    """Writes wire messages into a new rosbag2 bag (MCAP). Use as a context manager."""
+JOURNAL = "sapcu_seq.journal"  # "topic<TAB>seq" per recorded cloud while recording; gone after close
+_MAGIC = b"\x89MCAP0\r\n"
 
-    def __init__(self, path: str | Path):
+
+class BagRecorder:
+    """Writes wire messages into a new rosbag2 bag (MCAP). Use as a context manager.
+
+    Crash safety (crash_safe=True, the default): rosbags keeps up to 1 MiB of messages in memory
+    and writes the MCAP summary and metadata.yaml only on close, so a killed recorder would leave
+    an unreadable bag missing its last messages. Here every message is written as its own
+    chunk and flushed to the OS at once (it survives SIGKILL; not a power cut, which would need
+    fsync), and its seq goes to a journal file. A bag without metadata.yaml is repaired on its
+    first read (recover()), like `ros2 bag reindex`.
+    """
+
+    def __init__(self, path: str | Path, crash_safe: bool = True):
         from rosbags.rosbag2 import Writer
         from rosbags.rosbag2.enums import StoragePlugin
 
@@ -72,10 +84,22 @@ class BagRecorder:
         self.connections: dict[tuple[str, str], object] = {}
         self.seqs: dict[str, list[int]] = {}
         self.count = 0
+        self.path = Path(path)
+        self.crash_safe = crash_safe
+        self.journal = None
 
     def __enter__(self):
         self.writer.open()
+        if self.crash_safe:
+            self.journal = (self.path / JOURNAL).open("a", encoding="utf-8")
         return self
+
+    def _flush(self) -> None:
+        """Put the message just written on disk as a complete chunk (see the class docstring)."""
+        if self.crash_safe:
+            storage = self.writer.storage  # rosbags' McapWriter: no public flush
+            storage.close_chunk()
+            storage.bio.flush()
 
     def __exit__(self, *exc):
         self.close()
@@ -93,10 +117,15 @@ class BagRecorder:
             topic, body = wire.decode_stats(frames)
             msg = self.T[STRING_TYPE](data=bytes(wire._frame_bytes(frames[1])).decode("utf-8"))
             self.writer.write(self._connection(topic, STRING_TYPE), log_time_ns, self.ts.serialize_cdr(msg, STRING_TYPE))
+            self._flush()
             self.count += 1
             return
         cloud = wire.decode(frames)
         self.writer.write(self._connection(cloud.topic, PC2_TYPE), log_time_ns, self._pc2_cdr(cloud))
+        self._flush()
+        if self.journal is not None:  # after the chunk: the journal never names a message the bag lacks
+            self.journal.write(f"{cloud.topic}\t{cloud.seq}\n")
+            self.journal.flush()
         self.seqs.setdefault(cloud.topic, []).append(cloud.seq)
         self.count += 1
 
@@ -121,6 +150,90 @@ class BagRecorder:
             self.writer.set_custom_data(SEQ_KEY + topic, _runs(seqs))
         self.writer.close()
         self.writer = None
+        if self.journal is not None:
+            self.journal.close()
+            (self.path / JOURNAL).unlink(missing_ok=True)
+
+
+def recover(path: str | Path) -> int:
+    """Make a bag whose recorder died (no metadata.yaml) readable again, in place; returns the
+    number of messages kept: every message up to the last complete one.
+
+    The MCAP file is cut after its last complete record and closed with a footer without summary
+    (readers then scan it); metadata.yaml is rebuilt from that scan and the seq journal.
+    """
+    from rosbags.rosbag2.metadata import dump_qos_v9
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    p = Path(path)
+    mcaps = sorted(p.glob("*.mcap"))
+    if len(mcaps) != 1:
+        raise InputError(f"bag {p} has no metadata.yaml and {len(mcaps)} .mcap files; cannot recover it")
+    f = mcaps[0]
+    with f.open("r+b") as bio:
+        size = bio.seek(0, 2)
+        bio.seek(0)
+        if bio.read(8) != _MAGIC:
+            raise InputError(f"{f} is not an MCAP file")
+        end = 8
+        while end + 9 <= size:  # record: opcode (1 byte), length (u64 little-endian), body
+            bio.seek(end)
+            op, length = bio.read(1)[0], int.from_bytes(bio.read(8), "little")
+            if op == 0x02 or end + 9 + length > size:  # a footer (already closed) or a torn record
+                break
+            end += 9 + length
+        bio.truncate(end)
+        bio.seek(end)
+        # Footer: summary start 0, summary offset start 0, summary crc 0 -> "scan the data section".
+        bio.write(b"\x02" + (20).to_bytes(8, "little") + bytes(20) + _MAGIC)
+    reader = McapReader(f)
+    try:
+        reader.open()
+    except Exception as exc:
+        raise InputError(f"cannot recover bag {p}: {exc}") from None
+    try:
+        conns, meta = list(reader.connections), reader.metadata  # close() clears them
+    finally:
+        reader.close()
+    seqs: dict[str, list[int]] = {}
+    journal = p / JOURNAL
+    if journal.exists():
+        for line in journal.read_text(encoding="utf-8", errors="replace").splitlines():
+            topic, _, seq = line.partition("\t")
+            if seq.isdigit():  # a torn last line is skipped
+                seqs.setdefault(topic, []).append(int(seq))
+    counts = {c.topic: c.msgcount for c in conns}
+    custom = {SEQ_KEY + t: _runs(v[: counts.get(t, 0)]) for t, v in seqs.items() if counts.get(t)}
+    count = sum(counts.values())
+    start = meta.start_time if count else 0
+    duration = max(0, meta.duration - 1) if count else 0
+    info = {
+        "version": 9, "storage_identifier": "mcap", "relative_file_paths": [f.name],
+        "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": count,
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": c.topic, "type": c.msgtype, "serialization_format": c.ext.serialization_format,
+                                "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                                "type_description_hash": c.digest},
+             "message_count": c.msgcount}
+            for c in conns
+        ],
+        "compression_format": "", "compression_mode": "",
+        "files": [{"path": f.name, "starting_time": {"nanoseconds_since_epoch": start},
+                   "duration": {"nanoseconds": duration}, "message_count": count}],
+        "custom_data": custom or None, "ros_distro": "rosbags",
+    }
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    tmp = p / "metadata.yaml.tmp"
+    with tmp.open("w", encoding="utf-8") as out:
+        yaml.dump({"rosbag2_bagfile_information": info}, out)
+    tmp.replace(p / "metadata.yaml")
+    journal.unlink(missing_ok=True)
+    log.warning("recovered bag %s (its recorder did not close it): %d message(s)", p, count)
+    return count
 
 
 def _custom_data(reader) -> dict:
@@ -178,6 +291,8 @@ class _open:
 
         if not Path(self.path).exists():
             raise InputError(f"bag {self.path} does not exist")
+        if Path(self.path).is_dir() and not (Path(self.path) / "metadata.yaml").exists():
+            recover(self.path)  # a recorder killed while recording
         try:
             self.reader = Reader(self.path)
             self.reader.open()
@@ -243,6 +358,7 @@ def record(
     sub = sockets.make_sub(endpoints, topics, opts=opts)
     counts = {"recorded": 0, "rejected": 0}
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
+    guard = sockets.ConnectionGuard(sub, endpoints)  # reconnects after a message over --maxmsgsize
     try:
         with BagRecorder(bag_path) as rec:
             if ready is not None:
@@ -251,6 +367,7 @@ def record(
                 if deadline is not None and time.monotonic() > deadline:
                     break
                 frames = sockets.recv_frames(sub, 100)
+                guard.check()
                 if frames is None or wire.topic_of(frames) not in wanted:
                     continue
                 try:
@@ -262,5 +379,6 @@ def record(
                 if max_messages and counts["recorded"] >= max_messages:
                     break
     finally:
+        guard.close()
         sub.close(0)
     return counts

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,3 +74,48 @@ class Background(threading.Thread):
             self.result = self.fn(*self.args, **self.kwargs)
         except BaseException as exc:  # surfaced by the test via .error
             self.error = exc
+
+
+class MemoryDrive:
+    """A few simulated scans generated once and replayed from memory (replay.datasets.Dataset
+    protocol), so a fast replay measures the node, not the simulator."""
+
+    def __new__(cls, n: int = 4, seed: int = 0, sensor=None):
+        from replay.datasets import Dataset, Frame
+        from replay.simulate import Drive
+
+        drive = Drive(n_frames=n, seed=seed, sensor=sensor or small_sensor())
+        frames = [Frame(drive.scan(i), drive.stamp_ns(i), i) for i in range(n)]
+
+        class _Mem(Dataset):
+            def frame(self, i):
+                return frames[i]
+
+        ds = _Mem()
+        ds.n = n
+        return ds
+
+
+def node_cmd(inp: str, out: str, *extra: str) -> list[str]:
+    """`sapcu node` arguments for a fast real node (midpoint method, 4x, fast stats)."""
+    return ["node", "--input", inp, "--output", out, "--method", "midpoint", "--rate", "4",
+            "--stats-period", "0.2", "--threads", "1", *extra]
+
+
+def recv_until(sub, until, timeout_s: float):
+    """Receive (clouds [(seq, n_points)], stats [dict]) on sub until until(clouds, stats) or timeout."""
+    from node import sockets, wire
+
+    clouds, stats = [], []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not until(clouds, stats):
+        frames = sockets.recv_frames(sub, 50)
+        if frames is None:
+            continue
+        topic = wire.topic_of(frames)
+        if topic == wire.TOPIC_STATS:
+            stats.append(wire.decode_stats(frames)[1])
+        elif topic == wire.TOPIC_UPSAMPLED:
+            c = wire.decode(frames)
+            clouds.append((c.seq, c.n_points))
+    return clouds, stats

@@ -141,8 +141,11 @@ def test_shipped_launch_files_parse():
 
     for f in sorted((REPO / "launch").glob("*.toml")):
         specs = load_launch(str(f))
-        assert [s.command for s in specs] == ["replay", "node", "view"]
-        assert [s.required for s in specs] == [False, False, True]
+        if f.name == "scaleout.toml":  # the scale-out pipeline (tests/test_scaleout.py)
+            assert [s.command for s in specs] == ["replay", "distributor", "worker", "worker", "merger", "view"]
+        else:
+            assert [s.command for s in specs] == ["replay", "node", "view"]
+        assert [s.required for s in specs] == [False] * (len(specs) - 1) + [True]
 
 
 def test_viewer_writes_pngs_and_summary_headless(tmp_path):

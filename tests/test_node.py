@@ -113,7 +113,9 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
     seqs = [c[0] for c in clouds]
     assert seqs[-1] == 14 and seqs == sorted(seqs) and len(seqs) < 5  # newest always processed
     assert all(c[3] == 8 * len(scan) for c in clouds)
-    assert r["frames_in"] == 6 and r["frames_out"] + r["dropped"] == 5 and r["dropped"] >= 1  # 6: with a,b,c,d
+    # The a,b,c,d scan is rejected on receipt (it never displaces a good scan in the queue).
+    assert r["frames_in"] == 5 and r["frames_out"] + r["dropped"] == 5 and r["dropped"] >= 1
+    assert stats[-1]["rejected_by_reason"] == {"header": 1, "size": 1, "frames": 1, "fields": 1}
     assert stats[-1]["rejected"] == 4 and stats[-1]["dropped"] == r["dropped"]
 
 
@@ -158,3 +160,25 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
     args = parser.parse_args(["node", "--params", str(f)])
     with pytest.raises(wire.InputError, match="unknown parameter"):
         parse_with_params(args._parser, args, "node")
+
+
+def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
+    from node.commands import node_params
+    from pipeline.cli import build_parser
+
+    parser = build_parser()
+    assert node_params(parser.parse_args(["node"])).method == "sapcu"
+    p = node_params(parser.parse_args(["node", "--method", "midpoint", "--rate", "4"]))
+    assert p.method == "midpoint"
+    with pytest.raises(wire.InputError, match="integer"):
+        node_params(parser.parse_args(["node", "--method", "midpoint", "--rate", "2.5"]))
+    from node.methods import make_upsampler
+
+    scan = Drive(n_frames=1, seed=11, sensor=small_sensor()).scan(0)
+    pts, timings = make_upsampler("midpoint", p.scan)(scan)
+    assert pts.shape == (4 * len(scan), 4) and pts.dtype == np.float32 and np.isfinite(pts).all()
+    # New points lie between input points: inside the input's bounding box, reflectance in range.
+    assert (pts[:, :3].min(0) >= scan[:, :3].min(0) - 1e-4).all() and (pts[:, :3].max(0) <= scan[:, :3].max(0) + 1e-4).all()
+    assert pts[:, 3].min() >= scan[:, 3].min() - 1e-6 and pts[:, 3].max() <= scan[:, 3].max() + 1e-6
+    with pytest.raises(wire.InputError, match="midpoint needs"):
+        make_upsampler("midpoint", p.scan)(scan[:5])

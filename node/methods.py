@@ -1,0 +1,67 @@
+"""The node's processing methods: name -> a function scan (N, 4) float32 -> (points (M, 4), timings).
+
+`sapcu` is the product (pipeline.lidar.upsample_scan with the neural projector). `midpoint` is the
+training-free LiDAR baseline of pipeline.baselines (midpoints of k-NN pairs thinned by FPS): a real
+upsampler that needs no model and runs in milliseconds, so reliability, load and scale-out runs
+have a known, fast processing step without mocks.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+
+METHODS = ("sapcu", "midpoint")
+
+
+def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""):
+    """A callable scan (N, 4) float32 (x, y, z metres, reflectance) -> ((M, 4) float32, {stage: s}).
+
+    Raises InputError (the node counts it as rejected) for a scan the method cannot take.
+    """
+    if method == "sapcu":
+        from pipeline.lidar import upsample_scan
+
+        if projector is None:  # load once, not per scan
+            from pipeline.projector import load_projector
+
+            projector = load_projector(model or None, device=cfg.upsample.device)
+
+        def sapcu(scan):
+            res = upsample_scan(scan, cfg, projector)
+            return res.points, {k: v for k, v in res.timings.items() if k != "total"}
+
+        return sapcu
+    if method == "midpoint":
+        if cfg.rate != int(cfg.rate) or cfg.rate < 2:
+            raise InputError(f"--method midpoint needs an integer rate >= 2, got {cfg.rate}")
+        import pipeline.baselines  # noqa: F401  (import now: not inside the first scan's latency)
+        import pipeline.lidar  # noqa: F401
+
+        return lambda scan: midpoint_scan(scan, cfg)
+    raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+
+
+def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[str, float]]:
+    """rate x the points of the region of interest (cfg ranges / fov) by the midpoint baseline;
+    reflectance of new points interpolated from their input neighbours. (M, 4) float32."""
+    from pipeline.baselines import LIDAR_K, lidar_midpoint
+    from pipeline.lidar import interpolate_reflectance, region_mask
+
+    t0 = time.perf_counter()
+    pts = scan[region_mask(scan, cfg)]
+    if len(pts) < LIDAR_K + 1:
+        raise InputError(f"scan: {len(pts)} points in the region of interest, midpoint needs at least {LIDAR_K + 1}")
+    t1 = time.perf_counter()
+    try:
+        xyz = lidar_midpoint(pts[:, :3], up=int(cfg.rate)).astype(np.float32)
+    except ValueError as exc:  # too few distinct midpoints for the rate (e.g. duplicate points)
+        raise InputError(f"scan: {exc}") from None
+    t2 = time.perf_counter()
+    refl = interpolate_reflectance(pts[:, :3], pts[:, 3], xyz)
+    out = np.hstack([xyz, refl[:, None]]).astype(np.float32)
+    return out, {"region": t1 - t0, "midpoint": t2 - t1, "reflectance": time.perf_counter() - t2}

@@ -1,0 +1,387 @@
+"""Scale-out: one distributor, N upsampler workers (processes or machines), one merger.
+
+    replay --PUB/SUB--> distributor --ROUTER/DEALER--> worker x N --PUSH/PULL--> merger --PUB--> subscribers
+
+distributor  SUB on the scans; validates them (node.node.check_input: bad ones are rejected and
+             counted, never sent on) and numbers the good ones with a job id (contiguous, so the
+             merger knows what to wait for). It binds a ROUTER: each worker asks for work with a
+             "ready" message and gets exactly one job (ZeroMQ's load-balancing broker pattern), so
+             a slow worker is never given a queue. With no worker free, the newest scan waits in a
+             1-slot queue (newest wins: the replaced one is dropped, counted, and reported to the
+             merger so it does not wait for it).
+worker       DEALER to the distributor, PUSH to the merger; the node's processing (node.methods).
+merger       binds a PULL for results and an XPUB for output; publishes in job order (= seq order)
+             within a reorder window: a job missing while `window` later results wait, or for longer
+             than `timeout_s` (a worker died with it), is given up and counted. Its stats message
+             (the node's stats topic) carries the distributor's counts too, so one subscriber sees
+
+                 frames published by the replay = frames_out + dropped + rejected + failed + gave_up.
+
+Every socket comes from node.sockets (CURVE, reconnect, heartbeat, HWM, max message size), so
+the three roles can run on different machines (docs/scale_out.md).
+
+Messages (multipart; job = 8-byte little-endian id, epoch = 8 bytes, new per distributor run):
+  worker -> distributor   [b"ready"]
+  distributor -> worker   [epoch, job, topic, header, data]          (the input message verbatim)
+  worker -> merger        [b"done", epoch, job, topic, header, data]  (the output message)
+                          [b"skip", epoch, job, reason]               (rejected / failed)
+  distributor -> merger   [b"sent", epoch, job]                      (job handed to a worker)
+                          [b"skip", epoch, job, b"dropped"]           (replaced in the 1-slot queue)
+                          [b"dstats", epoch, JSON counts]             (every stats period)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zmq
+
+from node import sockets, wire
+from node.node import NodeParams, RateLimitedLog, check_input, scan_array
+
+log = logging.getLogger("sapcu.scaleout")
+
+READY, DONE, SKIP, SENT, DSTATS = b"ready", b"done", b"skip", b"sent", b"dstats"
+WORK = "tcp://127.0.0.1:5560"      # distributor's ROUTER (bound)
+RESULTS = "tcp://127.0.0.1:5561"   # merger's PULL (bound)
+
+
+def _job(n: int) -> bytes:
+    return n.to_bytes(8, "little")
+
+
+def _num(b) -> int:
+    return int.from_bytes(bytes(b), "little")
+
+
+def _bad(msg) -> bool:
+    """True for a control message of the wrong shape (a foreign or broken peer)."""
+    return len(msg) < 3 or len(bytes(msg[1])) != 8 or len(bytes(msg[2])) != 8
+
+
+@dataclass
+class DistributorParams:
+    input: str = "tcp://127.0.0.1:5555"
+    input_topic: str = wire.TOPIC_POINTS
+    work: str = WORK                   # bound ROUTER the workers connect to
+    results: str = RESULTS             # the merger's PULL (connected)
+    max_points: int = 2_000_000
+    stats_period: float = 1.0
+    socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
+
+
+def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
+    """Hand out scans to ready workers until stop is set; returns the final counts."""
+    epoch = os.urandom(8)
+    counts = dict(frames_in=0, dispatched=0, dropped=0, rejected=0, workers=0, connections_dropped=0)
+    reasons: dict[str, int] = {}
+    rejects, unreachable = RateLimitedLog(log), RateLimitedLog(log, per_s=1)
+    sub = sockets.make_sub(p.input, [p.input_topic], opts=p.socket)
+    router = sockets.make_socket(zmq.ROUTER, p.work, bind=True, opts=p.socket)
+    router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a job for a worker that left fails loudly: try the next
+    to_merger = sockets.make_socket(zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(
+        **{**p.socket.__dict__, "sndhwm": 10000}))  # small control messages: never drop a skip
+    ready: list[bytes] = []       # workers waiting for a job, oldest first
+    seen: set[bytes] = set()      # the same, as a set (a worker repeats "ready" when idle)
+    known: set[bytes] = set()     # every worker identity ever seen (the "workers" count)
+    pending = None                # (job id, frames): the 1-slot newest-wins queue
+    next_job = 0
+    poller = zmq.Poller()
+    poller.register(sub, zmq.POLLIN)
+    poller.register(router, zmq.POLLIN)
+    next_stats = time.monotonic() + p.stats_period
+
+    def control(*frames):
+        try:
+            to_merger.send_multipart([*frames], flags=zmq.NOBLOCK)
+        except zmq.Again:  # 10000 queued: the merger is gone; its reorder timeout covers the gap
+            unreachable.log("merger unreachable: control message dropped")
+
+    def dispatch() -> None:
+        nonlocal pending
+        while pending is not None and ready:
+            ident = ready.pop(0)
+            seen.discard(ident)
+            try:
+                router.send_multipart([ident, epoch, _job(pending[0]), *pending[1]], copy=False)
+                counts["dispatched"] += 1
+                # Every job id reaches the merger in order on this one pipe (sent or skip): it
+                # knows exactly which results to wait for.
+                control(SENT, epoch, _job(pending[0]))
+                pending = None
+            except zmq.ZMQError as exc:  # EHOSTUNREACH: that worker is gone
+                log.info("worker %s gone (%s): job %d goes to the next", ident.hex(), exc.strerror, pending[0])
+
+    guard = sockets.ConnectionGuard(sub, p.input)  # reconnects after a message over --maxmsgsize
+    log.info("distributor: %s -> workers on %s, results to %s", p.input, p.work, p.results)
+    try:
+        while not stop.is_set():
+            counts["connections_dropped"] += guard.check()
+            for sock, _ in poller.poll(100):
+                if sock is router:
+                    msg = router.recv_multipart()
+                    if len(msg) == 2 and msg[1] == READY and msg[0] not in seen:
+                        if msg[0] not in known:
+                            known.add(msg[0])
+                            counts["workers"] = len(known)
+                        ready.append(msg[0])
+                        seen.add(msg[0])
+                    continue
+                frames = sub.recv_multipart(copy=False)
+                try:
+                    check_input(frames, p.input_topic, p.max_points)
+                except wire.WireError as exc:
+                    counts["rejected"] += 1
+                    reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
+                    rejects.log("rejected message on %s (%s): %s", p.input_topic, exc.reason, exc)
+                    continue
+                counts["frames_in"] += 1
+                if pending is not None:  # newest wins: tell the merger not to wait for it
+                    counts["dropped"] += 1
+                    control(SKIP, epoch, _job(pending[0]), b"dropped")
+                pending = (next_job, frames)
+                next_job += 1
+            dispatch()
+            if time.monotonic() >= next_stats:
+                control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
+                next_stats += p.stats_period
+    finally:
+        if pending is not None:
+            counts["dropped"] += 1
+            control(SKIP, epoch, _job(pending[0]), b"dropped")
+        control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
+        guard.close()
+        for s in (sub, router, to_merger):
+            s.close()
+    log.info("distributor stopped: %s", " ".join(f"{k}={v}" for k, v in counts.items()))
+    return counts
+
+
+@dataclass
+class WorkerParams:
+    work: str = WORK
+    results: str = RESULTS
+    node: NodeParams = field(default_factory=NodeParams)  # output_topic, scan, method, model, name, socket
+    ready_timeout: float = 2.0        # s idle before saying "ready" again (the distributor restarted)
+    max_jobs: int = 0                 # stop after this many (0 = until stopped)
+
+
+def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
+    """Take jobs from the distributor, upsample, send results to the merger; returns counts."""
+    from node.methods import make_upsampler
+
+    n = p.node
+    upsample = make_upsampler(n.method, n.scan, projector, n.model)
+    counts = dict(jobs=0, done=0, rejected=0, failed=0)
+    dealer = sockets.make_socket(zmq.DEALER, p.work, bind=False, opts=n.socket)
+    push = sockets.make_socket(zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(
+        **{**n.socket.__dict__, "sndhwm": 1000}))
+    rejects = RateLimitedLog(log)
+    log.info("%s: jobs from %s, results to %s, %s rate %.3g", n.name, p.work, p.results, n.method, n.scan.rate)
+    try:
+        dealer.send(READY)
+        t_ready = time.monotonic()
+        while not stop.is_set():
+            if not dealer.poll(100):
+                if time.monotonic() - t_ready > p.ready_timeout:  # our "ready" may have been lost
+                    dealer.send(READY)
+                    t_ready = time.monotonic()
+                continue
+            msg = dealer.recv_multipart(copy=False)
+            if len(msg) != 5 or len(msg[0].bytes) != 8 or len(msg[1].bytes) != 8:
+                log.warning("ignored a job message of %d frames", len(msg))
+                continue
+            counts["jobs"] += 1
+            epoch, job = msg[0].bytes, msg[1].bytes
+            result = _work(msg[2:], n, upsample, rejects)
+            if isinstance(result, bytes):
+                counts["rejected" if result == b"rejected" else "failed"] += 1
+                push.send_multipart([SKIP, epoch, job, result])
+            else:
+                counts["done"] += 1
+                push.send_multipart([DONE, epoch, job, *result], copy=False)
+            dealer.send(READY)
+            t_ready = time.monotonic()
+            if p.max_jobs and counts["jobs"] >= p.max_jobs:
+                break
+    finally:
+        dealer.close(0)
+        push.close()
+    log.info("%s stopped: %s", n.name, " ".join(f"{k}={v}" for k, v in counts.items()))
+    return counts
+
+
+def _work(frames, n: NodeParams, upsample, rejects):
+    """Output frames for one job, or b"rejected" / b"failed"."""
+    from pipeline.errors import InputError
+
+    try:
+        cloud = check_input(frames, n.input_topic, n.max_points)
+        points, _ = upsample(scan_array(cloud))
+    except InputError as exc:  # WireError included
+        rejects.log("rejected job (%s): %s", getattr(exc, "reason", "upsampler"), exc)
+        return b"rejected"
+    except Exception as exc:  # a bug must not stop the worker
+        log.error("job failed: %s: %s", type(exc).__name__, exc)
+        return b"failed"
+    fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
+    try:
+        return wire.encode(n.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
+                           frame_id=cloud.frame_id, fields=fields)
+    except wire.WireError as exc:
+        log.error("output of seq %d not publishable: %s", cloud.seq, exc)
+        return b"failed"
+
+
+@dataclass
+class MergerParams:
+    results: str = RESULTS             # bound PULL
+    output: str = "tcp://127.0.0.1:5556"
+    stats_topic: str = wire.TOPIC_STATS
+    window: int = 8                    # later jobs waiting before a missing one is given up
+    timeout_s: float = 5.0             # or the oldest waiting job waited this long
+    stats_period: float = 1.0
+    wait_subscribers: int = 0          # output subscribers to wait for before taking results
+    output_topic: str = wire.TOPIC_UPSAMPLED
+    max_frames: int = 0
+    name: str = "merger"
+    socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
+
+
+class Reorder:
+    """Release items in job order: a gap is waited for until `window` later results are held or
+    the oldest held item has waited `timeout_s`; then it is given up (counted). Skips fill gaps
+    without output."""
+
+    def __init__(self, window: int, timeout_s: float):
+        self.window, self.timeout = window, timeout_s
+        self.next: int | None = None
+        self.held: dict[int, tuple[float, object]] = {}   # job -> (arrival, frames or None for a skip)
+        self.gave_up = self.late = 0
+
+    def reset(self) -> list:
+        """All held items in order (a new distributor run): nothing is waited for any more."""
+        if self.held and self.next is not None:  # jobs never seen between those held are lost: count them
+            self.gave_up += max(self.held) - self.next + 1 - len(self.held)
+        out = [self.held[j][1] for j in sorted(self.held)]
+        self.held.clear()
+        self.next = None
+        return [x for x in out if x is not None]
+
+    def expect(self, job: int) -> None:
+        """The distributor's ordered stream names job: numbering starts there (a merger started
+        mid-stream does not wait for jobs from before its time)."""
+        if self.next is None:
+            self.next = job
+
+    def add(self, job: int, item, now: float, ordered: bool = False) -> bool:
+        """Hold item (None: a skip) for release; False when its slot was given up already.
+        ordered: it came on the distributor's ordered stream (it may start the numbering)."""
+        if ordered:
+            self.expect(job)
+        if self.next is not None and (job < self.next or job in self.held):
+            if item is not None:
+                self.late += 1  # counted in gave_up already: too late to publish in order
+            return False
+        self.held[job] = (now, item)
+        return True
+
+    def release(self, now: float) -> list:
+        out = []
+        while self.held and self.next is not None:
+            if self.next in self.held:
+                item = self.held.pop(self.next)[1]
+                self.next += 1
+                if item is not None:
+                    out.append(item)
+                continue
+            # Only results count toward the window: skips (dropped upstream) arrive at once, in
+            # bursts under overload, and must not make the merger give up on a job still in work.
+            oldest = min(t for t, _ in self.held.values())
+            if sum(x is not None for _, x in self.held.values()) <= self.window and now - oldest < self.timeout:
+                break
+            first = min(self.held)  # give up the gap before the first held job
+            self.gave_up += first - self.next
+            self.next = first
+        return out
+
+
+def run_merger(p: MergerParams, stop: threading.Event) -> dict:
+    """Publish results in seq order until stop (or max_frames); returns the final counts."""
+    pull = sockets.make_socket(zmq.PULL, p.results, bind=True, opts=sockets.SocketOptions(
+        **{**p.socket.__dict__, "rcvhwm": 1000}))
+    try:
+        pub = sockets.make_pub(p.output, opts=p.socket)
+    except Exception:
+        pull.close(0)
+        raise
+    counts = dict(frames_out=0, dropped=0, rejected=0, failed=0, send_dropped=0, points_out=0)
+    dist: dict = {}
+    reorder = Reorder(p.window, p.timeout_s)
+    epoch = None
+    t_start = time.monotonic()
+    next_stats = t_start + p.stats_period
+
+    def stats() -> list[bytes]:
+        d_rej = dist.get("rejected", 0)
+        body = {"node": p.name, "time_ns": time.time_ns(), "uptime_s": round(time.monotonic() - t_start, 3),
+                **counts, "rejected": counts["rejected"] + d_rej, "rejected_by_workers": counts["rejected"],
+                "dropped": dist.get("dropped", 0), "gave_up": reorder.gave_up, "late": reorder.late,
+                "frames_in": dist.get("frames_in", 0), "workers": dist.get("workers", 0), "distributor": dist}
+        return wire.encode_stats(p.stats_topic, body)
+
+    log.info("merger: results on %s -> %s, window %d, timeout %.3g s", p.results, p.output, p.window, p.timeout_s)
+    try:
+        if p.wait_subscribers:
+            pub.wait_for_subscribers(p.output_topic, p.wait_subscribers, stop=stop.is_set)
+        while not stop.is_set():
+            now = time.monotonic()
+            out = []
+            if pull.poll(50):
+                msg = pull.recv_multipart(copy=False)
+                kind = msg[0].bytes
+                if kind == DSTATS and len(msg) == 3:
+                    try:
+                        dist = json.loads(msg[2].bytes)
+                    except ValueError:
+                        pass
+                elif kind in (DONE, SKIP, SENT) and not _bad([m.bytes for m in msg[:3]]):
+                    if msg[1].bytes != epoch:  # a new distributor run: flush, restart the numbering
+                        out += reorder.reset()
+                        epoch = msg[1].bytes
+                    if kind == DONE and len(msg) == 6:
+                        reorder.add(_num(msg[2].bytes), msg[3:], now)
+                    elif kind == SENT:
+                        reorder.expect(_num(msg[2].bytes))
+                    elif kind == SKIP:
+                        reason = msg[3].bytes if len(msg) > 3 else b""
+                        if reorder.add(_num(msg[2].bytes), None, now, ordered=reason == b"dropped") \
+                                and reason in (b"rejected", b"failed"):
+                            counts[reason.decode()] += 1
+            out += reorder.release(now)
+            for frames in out:
+                if pub.send(frames):
+                    counts["frames_out"] += 1
+                    counts["points_out"] += len(frames[2]) // 16  # x, y, z, intensity float32
+                else:
+                    counts["send_dropped"] += 1
+            pub.poll_subscriptions(0)
+            if time.monotonic() >= next_stats:
+                pub.send(stats())
+                next_stats += p.stats_period
+            if p.max_frames and counts["frames_out"] >= p.max_frames:
+                break
+    finally:
+        for frames in reorder.reset():  # stopping: what is held goes out in order, nothing waits
+            counts["frames_out" if pub.send(frames) else "send_dropped"] += 1
+        pub.send(stats())
+        pull.close(0)
+        pub.close()
+    final = json.loads(stats()[1])
+    log.info("%s stopped: frames_out=%d gave_up=%d late=%d", p.name, counts["frames_out"], reorder.gave_up, reorder.late)
+    return final

@@ -1,0 +1,271 @@
+"""Reliability of the streaming system on real loopback sockets and processes: every kind of bad
+input rejected and counted by reason; publisher / node / subscriber restarts reconnect by
+themselves; a subscriber that never reads does not slow the node; a recorder killed with SIGKILL
+leaves a readable bag; under 2x and 5x overload the counts balance and the lag stays bounded."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from node import sockets, wire
+from node.node import NodeParams, UpsamplerNode
+from pipeline.config import ScanConfig
+from replay.replay import ReplayOptions, replay
+from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, recv_until, sapcu
+
+
+def _node(**kw) -> NodeParams:
+    return NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
+                      scan=ScanConfig(rate=4.0), method="midpoint", **kw)
+
+
+def _good(seq=0, n=100, fields=wire.DEFAULT_FIELDS, topic=wire.TOPIC_POINTS):
+    pts = np.random.default_rng(seq).normal(size=(n, len(fields))).astype(np.float32)
+    return [bytes(f) for f in wire.encode(topic, pts, seq=seq, stamp_ns=seq, fields=fields)]
+
+
+def test_every_kind_of_bad_input_is_logged_once_and_counted_by_reason(caplog):
+    p = _node(max_points=500)
+    pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    good = _good()
+    head = json.loads(good[1])
+
+    def with_head(**changes):
+        return [good[0], json.dumps({**head, **changes}).encode(), good[2]]
+
+    nan = np.frombuffer(good[2], "<f4").copy()
+    nan[5] = np.nan
+    bad = {
+        "frames": [good[0], good[1]],
+        "header": [good[0], b"{not json", good[2]],
+        "schema": with_head(schema="ros.pointcloud"),
+        "version": with_head(version=2),
+        "size": [good[0], good[1], good[2][:-16]],
+        "layout": with_head(fields=[{**f, "datatype": 8} for f in head["fields"]]),
+        "non_finite": [good[0], good[1], nan.tobytes()],
+        "empty": with_head(width=0, row_step=0)[:2] + [b""],
+        "too_many_points": _good(n=501),
+        "topic": _good(topic=wire.TOPIC_POINTS + "_other"),
+        "fields": _good(fields=("a", "b", "c", "d")),
+    }
+    caplog.set_level(logging.WARNING, logger="sapcu.node")
+    node = Background(UpsamplerNode(p).run, stop)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        for msg in bad.values():
+            pub.send(msg)
+        _, stats = recv_until(sub, lambda c, s: s and s[-1]["rejected"] >= len(bad), 10)
+        pub.send(_good(seq=42))
+        clouds, _ = recv_until(sub, lambda c, s: c, 15)
+    finally:
+        stop.set()
+        node.join(10)
+        pub.close()
+        sub.close(0)
+    assert node.error is None
+    assert stats[-1]["rejected_by_reason"] == {reason: 1 for reason in bad}
+    assert clouds == [(42, 400)]  # nothing published for the bad ones; the node still works
+    lines = [r.getMessage() for r in caplog.records if "rejected message" in r.getMessage()]
+    assert len(lines) == len(bad) and all("\n" not in m for m in lines)
+    for reason in bad:
+        assert sum(f"({reason})" in m for m in lines) == 1, reason
+
+
+def _replay_thread(ds, inp, credit, stop):
+    return Background(replay, ds, ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit, loop=True,
+                                                wait_subscribers=1, wait_timeout_s=60), stop)
+
+
+def test_replay_node_and_subscriber_restarts_reconnect_by_themselves():
+    """Kill and restart each process of replay -> node -> subscriber; frames flow again each time
+    without restarting anything else (ZeroMQ reconnects; the node re-sends a lost credit)."""
+    inp, out, credit = (endpoint(free_port()) for _ in range(3))
+    ds = MemoryDrive(3, seed=1)
+    cmd = node_cmd(inp, out, "--credit", credit, "--credit-timeout", "0.5", "--reconnect-ivl-max-ms", "200")
+    node = sapcu(*cmd)
+    sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED])
+    stop = threading.Event()
+    rep = _replay_thread(ds, inp, credit, stop)
+    survived = []
+    try:
+        def flowing(what, s=None):
+            clouds, _ = recv_until(s or sub, lambda c, _: len(c) >= 3, 60)  # a node start can take long on a busy CPU
+            assert len(clouds) >= 3, f"no frames after {what}"
+            survived.append(what)
+
+        flowing("start")
+        stop.set()  # the replay (publisher and credit sink) goes away ...
+        rep.join(10)
+        assert not rep.is_alive() and rep.error is None
+        stop = threading.Event()  # ... and comes back on the same endpoints
+        rep = _replay_thread(ds, inp, credit, stop)
+        flowing("replay restart")
+        node.kill()  # SIGKILL: no goodbye to anyone
+        node.wait(10)
+        node = sapcu(*cmd)
+        flowing("node SIGKILL + restart")
+        sub.close(0)
+        sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED])
+        flowing("subscriber restart")
+    finally:
+        stop.set()
+        rep.join(10)
+        node.send_signal(signal.SIGINT)
+        try:
+            log, _ = node.communicate(timeout=20)
+        except Exception:
+            node.kill()
+            log = ""
+        sub.close(0)
+    assert survived == ["start", "replay restart", "node SIGKILL + restart", "subscriber restart"]
+    assert "Traceback" not in log
+
+
+def test_a_subscriber_that_never_reads_does_not_slow_the_node():
+    p = _node(credit=endpoint(free_port()), max_frames=40)
+    ds = MemoryDrive(3, seed=2)
+    stuck = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED], opts=sockets.SocketOptions(rcvhwm=1))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    p.wait_subscribers = 2  # one subscription each covers the output topic
+    stop, stop_rep = threading.Event(), threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit, loop=True,
+                                               wait_subscribers=1, wait_timeout_s=30), stop_rep)
+    try:
+        clouds, _ = recv_until(sub, lambda c, s: len(c) >= 40, 45)
+        node.join(20)
+    finally:
+        stop.set()
+        stop_rep.set()
+        node.join(10)
+        rep.join(10)
+        n_stuck = 0
+        while sockets.recv_frames(stuck, 0) is not None:
+            n_stuck += 1
+        stuck.close(0)
+        sub.close(0)
+    assert node.error is None and not node.is_alive()
+    seqs = [c[0] for c in clouds]
+    assert seqs == list(range(40))  # the reading subscriber got every frame, in order
+    assert node.result["frames_out"] == 40 and node.result["send_dropped"] == 0
+    assert n_stuck < 40  # the stuck one only holds what its queues took: the rest were dropped for it
+
+
+def test_recorder_killed_with_sigkill_leaves_a_readable_bag(tmp_path):
+    from replay import bag
+    from replay.datasets import Bag
+
+    ep, path = endpoint(free_port()), tmp_path / "crash_bag"
+    pub = sockets.make_pub(ep, opts=sockets.SocketOptions(sndhwm=1000))
+    rec = sapcu("record", str(path), "--connect", ep, "--topics", wire.TOPIC_POINTS)
+    sent = []
+    journal = path / bag.JOURNAL
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=30), "recorder never subscribed"
+        seq = 0
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            msg = _good(seq=seq, n=300)
+            pub.send(msg)
+            sent.append(msg)
+            seq += 1
+            time.sleep(0.02)
+            if journal.exists() and journal.read_text().count("\n") >= 15:
+                break
+        rec.send_signal(signal.SIGKILL)  # mid-stream, while messages keep arriving
+        rec.wait(10)
+        on_disk = journal.read_text().count("\n")  # messages the recorder had fully written
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+        pub.close()
+    assert rec.returncode == -signal.SIGKILL
+    assert not (path / "metadata.yaml").exists()  # it really died without closing the bag
+    frames = list(Bag(str(path)))  # the first read repairs it
+    assert (path / "metadata.yaml").exists()
+    n = len(frames)
+    assert n >= on_disk >= 15
+    assert [f.seq for f in frames] == list(range(n))  # nothing before the last message lost
+    for f in frames:
+        again = wire.encode(f.topic, f.points, seq=f.seq, stamp_ns=f.stamp_ns, frame_id=f.frame_id, fields=f.fields)
+        assert [bytes(x) for x in again] == sent[f.seq]
+    assert list(Bag(str(path)))[-1].seq == n - 1  # and it stays readable
+
+
+def _capacity_s(ds) -> float:
+    """Mean seconds the node's processing takes per scan (the midpoint method, measured here)."""
+    from node.methods import make_upsampler
+
+    up = make_upsampler("midpoint", ScanConfig(rate=4.0))
+    up(ds.frame(0).points)  # warm-up (imports)
+    t = time.perf_counter()
+    for i in range(len(ds)):
+        up(ds.frame(i).points)
+    return (time.perf_counter() - t) / len(ds)
+
+
+@pytest.mark.parametrize("load", [2, 5])
+def test_overload_counts_balance_and_lag_stays_bounded(load):
+    """Replay at load x what the node can process: published = processed + dropped + rejected
+    exactly, and the output never falls further behind (newest wins: no queue builds up)."""
+    ds = MemoryDrive(3, seed=3)
+    per_scan = _capacity_s(ds)
+    n = 60
+    p = _node(socket=sockets.SocketOptions(rcvhwm=64))  # room for bursts while the receiver waits for the GIL
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop, stop_rep = threading.Event(), threading.Event()
+    p.wait_subscribers = 1
+    node = Background(UpsamplerNode(p).run, stop)
+    sent_at: dict[int, float] = {}
+    opts = ReplayOptions(endpoint=p.input, pace="fixed", rate_hz=load / per_scan, loop=True, stop=None,
+                         wait_subscribers=1, wait_timeout_s=30,
+                         socket=sockets.SocketOptions(sndhwm=100, linger_ms=3000))  # every message leaves on close
+    def on_sent(seq, msg):
+        sent_at[seq] = time.monotonic()
+        if len(sent_at) >= n:
+            stop_rep.set()
+
+    rep = Background(replay, ds, opts, stop_rep, on_sent=on_sent)
+    lag = []
+    try:
+        deadline = time.monotonic() + 40
+        done = False
+        while time.monotonic() < deadline and not done:
+            frames = sockets.recv_frames(sub, 50)
+            if frames is None:
+                continue
+            if wire.topic_of(frames) == wire.TOPIC_UPSAMPLED:
+                c = wire.decode(frames)
+                lag.append((max(sent_at) - c.seq, time.monotonic() - sent_at[c.seq]))
+            elif wire.topic_of(frames) == wire.TOPIC_STATS:
+                s = wire.decode_stats(frames)[1]
+                done = not rep.is_alive() and s["frames_in"] + s["seq_gaps"] == n and \
+                    s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == n
+    finally:
+        stop.set()
+        stop_rep.set()
+        node.join(10)
+        rep.join(10)
+        sub.close(0)
+    assert node.error is None and rep.error is None and rep.result.sent == n
+    r = node.result
+    # Every scan published is accounted for, exactly: processed, dropped (newest wins), rejected,
+    # failed, or lost in transport before the node (seq gaps: 0 unless the CPU starves the receiver).
+    assert r["frames_out"] + r["dropped"] + r["rejected"] + r["failed"] + r["seq_gaps"] == n, r
+    assert r["frames_in"] + r["seq_gaps"] == n and r["seq_gaps"] <= n // 10, r
+    assert r["dropped"] > 0 and r["frames_out"] > 0 and r["rejected"] == r["failed"] == 0
+    seq_lag = [a for a, _ in lag]
+    # Newest wins: the output is at most the frames sent during ~two processing times behind,
+    # at the start as at the end (a FIFO would fall further behind with every frame).
+    assert max(seq_lag) <= 3 * load + 4, seq_lag
+    half = len(seq_lag) // 2
+    assert max(seq_lag[half:]) <= max(seq_lag[:half]) + load + 2, seq_lag

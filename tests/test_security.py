@@ -1,0 +1,177 @@
+"""Security: loopback-only defaults, CURVE encryption + authentication (a peer without an allowed
+key receives nothing), and ZMQ_MAXMSGSIZE (an oversized message is dropped, the node goes on)."""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from node import sockets, wire
+from node.node import NodeParams, UpsamplerNode
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+from stream_helpers import Background, endpoint, free_port, recv_until
+
+
+def _scan(seq, n=200):
+    pts = np.random.default_rng(seq).normal(size=(n, 4)).astype(np.float32)
+    return wire.encode(wire.TOPIC_POINTS, pts, seq=seq, stamp_ns=seq)
+
+
+def test_every_default_endpoint_is_loopback():
+    from pipeline.cli import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction").choices
+    found = []
+    for name, sub in subs.items():
+        for action in sub._actions:
+            values = action.default if isinstance(action.default, list) else [action.default]
+            for v in values:
+                if isinstance(v, str) and "://" in v:
+                    found.append((name, action.dest, v))
+    assert len(found) >= 10  # replay, node, view, record, distributor, worker, merger all have some
+    assert all(v.startswith("tcp://127.0.0.1:") for _, _, v in found), found
+    from node.scaleout import DistributorParams, MergerParams, WorkerParams
+
+    for obj in (NodeParams(), DistributorParams(), MergerParams(), WorkerParams()):
+        eps = [v for v in vars(obj).values() if isinstance(v, str) and "://" in v]
+        assert eps and all(e.startswith("tcp://127.0.0.1:") for e in eps), obj
+
+
+def _outside_address() -> str | None:
+    """A non-loopback IPv4 address of this machine, if it has one."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("192.0.2.1", 9))  # TEST-NET: no packet is sent for a UDP connect
+            ip = s.getsockname()[0]
+    except OSError:
+        return None
+    return None if ip.startswith("127.") else ip
+
+
+def test_a_default_bind_is_not_reachable_from_another_interface_and_an_explicit_one_is_announced(caplog):
+    port = free_port()
+    pub = sockets.make_pub(endpoint(port))
+    try:
+        ip = _outside_address()
+        if ip is None:
+            pytest.skip("this machine has no non-loopback address to test from")
+        with pytest.raises(OSError):
+            socket.create_connection((ip, port), timeout=2).close()
+        socket.create_connection(("127.0.0.1", port), timeout=2).close()
+    finally:
+        pub.close()
+    caplog.set_level(logging.WARNING, logger="sapcu.sockets")
+    wide = sockets.make_pub(f"tcp://0.0.0.0:{free_port()}")  # the user asked: allowed, and said aloud
+    wide.close()
+    assert any("reachable from other machines" in r.getMessage() and "WITHOUT encryption" in r.getMessage()
+               for r in caplog.records)
+
+
+@pytest.fixture
+def keys(tmp_path):
+    """Keypairs written by `sapcu keys`; allowed/ admits the node and the viewer, not the intruder."""
+    import shutil
+
+    from pipeline.cli import main
+
+    k = tmp_path / "keys"
+    for name in ("replay", "node", "viewer", "intruder"):
+        assert main(["keys", str(k), "--name", name]) == 0
+    assert (k / "node.key_secret").stat().st_mode & 0o077 == 0  # secret: owner only
+    allowed = tmp_path / "allowed"
+    allowed.mkdir()
+    for name in ("node", "viewer"):
+        shutil.copy(k / f"{name}.key", allowed)
+    with pytest.raises(InputError, match="exists already"):
+        sockets.write_keypair(str(k), "node")
+    return k, allowed
+
+
+def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
+    k, allowed = keys
+    secure = dict(curve_allow=str(allowed))
+    replay_opts = sockets.SocketOptions(curve_secret=str(k / "replay.key_secret"), **secure)
+    p = NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
+                   scan=ScanConfig(rate=4.0), method="midpoint",
+                   socket=sockets.SocketOptions(curve_secret=str(k / "node.key_secret"),
+                                                curve_server=str(k / "replay.key"), **secure))
+
+    def client(name, **kw):
+        opts = sockets.SocketOptions(curve_secret=str(k / f"{name}.key_secret"), curve_server=str(k / "node.key"), **kw)
+        return sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS], opts=opts)
+
+    pub = sockets.make_pub(p.input, opts=replay_opts)
+    viewer, intruder = client("viewer"), client("intruder")
+    plain = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])  # no CURVE at all
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20), "the allowed node never got in"
+        _, stats = recv_until(viewer, lambda c, s: s, 15)  # the viewer is in (its handshake is done)
+        pub.send(_scan(5))
+        clouds, _ = recv_until(viewer, lambda c, s: c, 15)
+        time.sleep(0.5)  # several stats periods: all of them would have reached an admitted peer
+        leaked = [sockets.recv_frames(s, 500) for s in (intruder, plain)]
+    finally:
+        stop.set()
+        node.join(10)
+        for s in (viewer, intruder, plain):
+            s.close(0)
+        pub.close()
+    assert node.error is None
+    assert clouds == [(5, 800)] and stats  # the allowed viewer gets clouds and stats
+    assert leaked == [None, None]  # the wrong key and no key: nothing at all
+
+
+def test_curve_misconfiguration_is_one_clear_input_error(keys, tmp_path):
+    k, allowed = keys
+    ep = endpoint(free_port())
+    with pytest.raises(InputError, match="no secret key"):
+        sockets.make_pub(ep, opts=sockets.SocketOptions(curve_secret=str(k / "node.key"), curve_allow=str(allowed)))
+    with pytest.raises(InputError, match="curve-allow"):
+        sockets.make_pub(ep, opts=sockets.SocketOptions(curve_secret=str(k / "node.key_secret")))
+    with pytest.raises(InputError, match="curve-server"):
+        sockets.make_sub(ep, ["/x"], opts=sockets.SocketOptions(curve_secret=str(k / "node.key_secret")))
+    with pytest.raises(InputError, match="cannot read"):
+        sockets.make_sub(ep, ["/x"], opts=sockets.SocketOptions(curve_secret=str(tmp_path / "missing")))
+
+
+def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
+    limit = 64 << 10
+    p = NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
+                   scan=ScanConfig(rate=4.0), method="midpoint",
+                   socket=sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50, reconnect_ivl_max_ms=100))
+    pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        big = _scan(1, n=limit // 16 * 4)  # 4x the limit: ZeroMQ drops the connection on the frame header
+        assert len(big[2]) > limit
+        pub.send(big)
+        # The node's SUB reconnects by itself; keep offering a small scan until one comes through.
+        clouds, stats = [], []
+        deadline = time.monotonic() + 20
+        while not clouds and time.monotonic() < deadline:
+            pub.send(_scan(2))
+            c, s = recv_until(sub, lambda c, s: c, 0.3)
+            clouds += c
+            stats += s
+        _, stats = recv_until(sub, lambda c, s: s and s[-1]["frames_out"] >= 1, 5)
+    finally:
+        stop.set()
+        node.join(10)
+        pub.close()
+        sub.close(0)
+    assert node.error is None
+    assert clouds and {c[0] for c in clouds} == {2}  # the oversized scan never reached the upsampler
+    assert stats[-1]["points_in"] % 200 == 0 and stats[-1]["rejected"] == 0
+    assert stats[-1]["connections_dropped"] >= 1  # ZeroMQ cut the sender off; the node connected again
