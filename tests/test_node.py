@@ -57,7 +57,8 @@ def test_replay_node_subscriber_every_frame_in_order_8x(model):
     rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=credit,
                                                wait_subscribers=1, wait_timeout_s=60, frame_id="velo_top"), stop_rep)
     try:
-        clouds, stats = _drain(sub, lambda c, s: len(c) >= n and not node.is_alive(), timeout_s=120)
+        # until every cloud and the node's final stats (sent as it exits) have arrived
+        clouds, stats = _drain(sub, lambda c, s: len(c) >= n and s and s[-1]["frames_out"] >= n, timeout_s=120)
     finally:
         stop.set()
         stop_rep.set()
