@@ -27,7 +27,7 @@ from pipeline.patches import split_patches
 from pipeline.sampling import fps
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
-from pipeline.upsample import MAX_TRIES, _band_for, choose_grid, refine_voxel, target_count
+from pipeline.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
 
 DEDUP_EPS = 1e-3     # metres: closer new points are duplicates
 
@@ -141,14 +141,14 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             # projection near patch borders, but must not double the density there (seams).
             # ... and only near the input: no extrapolation past the scanned part of a surface.
             near = near_input_mask(projected, tree, spacing[ids], ucfg.max_gap)
-            mine = patches.owned(projected) & near
+            mine = patches.owned(projected, world=world) & near
             world, projected, ids = world[mine], projected[mine], ids[mine]
             keep = dedup(world, DEDUP_EPS, against=pts[:, :3])
             world, projected, ids = world[keep], projected[keep], ids[keep]
         if len(world) >= target_new:
             break
         voxel = refine_voxel(voxel, target_new, len(world))
-        band = _band_for(voxel, ucfg.band)
+        band = band_for(voxel, ucfg.band)
     else:
         raise InputError(f"scan: only {len(world)} new points after {MAX_TRIES} refinements, {target_new} needed")
 

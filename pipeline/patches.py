@@ -72,11 +72,12 @@ class Patches:
         local = (stacked.astype(np.float64) - self.cell[ids]) * self.scale[ids, None]
         return self.stretch(local, ids, inverse=True) + self.origin[ids]
 
-    def owned(self, stacked: np.ndarray, margin: float = 1.0) -> np.ndarray:
+    def owned(self, stacked: np.ndarray, margin: float = 1.0, world: np.ndarray | None = None) -> np.ndarray:
         """(M,) bool: stack points whose world position belongs to their own patch, i.e. their
-        own centre is at most `margin` times as far (in the view embedding) as the nearest."""
+        own centre is at most `margin` times as far (in the view embedding) as the nearest.
+        `world`: the points in metres when the caller has them already."""
         ids = np.clip(self.patch_of(stacked), 0, len(self.centres) - 1)
-        emb = view_embedding(self.from_stack(stacked))
+        emb = view_embedding(self.from_stack(stacked) if world is None else world)
         nearest, _ = knn(self.centre_tree, emb, 1)
         own = np.linalg.norm(emb - self.centres[ids], axis=1)
         return own <= margin * nearest[:, 0] * (1 + 1e-5) + 1e-9      # knn distances are float32

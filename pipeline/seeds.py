@@ -15,8 +15,6 @@ from scipy.spatial import cKDTree
 from pipeline.geometry import point_triangle_distance
 from pipeline.neighbours import knn
 
-# Face neighbours suffice: the shell {dist <= D_u} is several voxels thick, so it is
-# 6-connected, and 6 instead of 26 candidates per voxel makes the fill 4x cheaper.
 _BITS = 21  # per-axis bits of a packed voxel key
 _BIAS = 1 << (_BITS - 1)
 
@@ -71,7 +69,9 @@ def voxel_points(keys: np.ndarray, voxel: float, jitter: float, salt: int) -> np
     return pos * voxel
 
 
-# Packed-key offsets of the 6 face neighbours.
+# Packed-key offsets of the 6 face neighbours. Face neighbours suffice: the shell
+# {dist <= D_u} is several voxels thick, so it is 6-connected, and 6 instead of 26 candidates
+# per voxel makes the fill 4x cheaper.
 _STEPS = np.array([1 << (2 * _BITS), -(1 << (2 * _BITS)), 1 << _BITS, -(1 << _BITS), 1, -1], np.int64)
 
 

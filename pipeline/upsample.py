@@ -48,7 +48,7 @@ def choose_grid(cloud: np.ndarray, target: int, cfg: UpsampleConfig) -> tuple[fl
     of the surface). A is estimated from the input's kNN density. The band keeps the paper's
     centre and is widened to at least one voxel, so a coarser grid still covers the shell.
     """
-    base = (cfg.voxel, _band_for(cfg.voxel, cfg.band))
+    base = (cfg.voxel, band_for(cfg.voxel, cfg.band))
     if cfg.seed_ratio <= 0:
         return base
     area = estimate_area(cloud)
@@ -58,7 +58,7 @@ def choose_grid(cloud: np.ndarray, target: int, cfg: UpsampleConfig) -> tuple[fl
     if voxel > t0:
         voxel = math.sqrt(2 * area / want)
     voxel = float(np.clip(voxel, cfg.voxel, cfg.band[0]))
-    return voxel, _band_for(voxel, cfg.band)
+    return voxel, band_for(voxel, cfg.band)
 
 
 def refine_voxel(voxel: float, needed: int, got: int) -> float:
@@ -67,7 +67,7 @@ def refine_voxel(voxel: float, needed: int, got: int) -> float:
     return voxel / math.sqrt(1.3 * needed / max(got, 1))
 
 
-def _band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
+def band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
     lo, hi = band
     half = max(hi - lo, voxel) / 2
     mid = (lo + hi) / 2
@@ -109,7 +109,7 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         if len(kept) + (len(points) if cfg.with_input else 0) >= target:
             break
         voxel = refine_voxel(voxel, target, len(kept))
-        band = _band_for(voxel, cfg.band)
+        band = band_for(voxel, cfg.band)
     else:
         raise InputError(
             f"only {len(kept)} surface points after {MAX_TRIES} refinements, {target} requested: "
