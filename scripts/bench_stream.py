@@ -83,11 +83,15 @@ def run(ds, name: str, args) -> dict:
                 stats = wire.decode_stats(frames)[1]
     finally:
         stop.set()
-        node.terminate()
-        log = node.communicate(timeout=60)[0]
+        node.terminate()           # SIGTERM: the node finishes the frame in progress, which can take long
+        try:
+            log = node.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            node.kill()
+            log = node.communicate()[0] + "\n(node killed: still busy 60 s after SIGTERM)"
         sub.close(0)
     if not recv:
-        raise SystemExit(f"{name}: no output received; node log:\n{log}")
+        raise SystemExit(f"{name}: no output within --timeout {args.timeout:g} s; node log tail:\n{log[-2000:]}")
     seqs = sorted(recv)
     lat = np.array([(recv[s] - sent[s]) / 1e6 for s in seqs])
     wall = (max(recv.values()) - min(sent.values())) / 1e9
