@@ -51,6 +51,7 @@ def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[s
     reflectance of new points interpolated from their input neighbours. (M, 4) float32."""
     from pipeline.baselines import LIDAR_K, lidar_midpoint
     from pipeline.lidar import interpolate_reflectance, region_mask
+    from pipeline.neighbours import build_tree
 
     t0 = time.perf_counter()
     pts = scan[region_mask(scan, cfg)]
@@ -62,6 +63,6 @@ def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[s
     except ValueError as exc:  # too few distinct midpoints for the rate (e.g. duplicate points)
         raise InputError(f"scan: {exc}") from None
     t2 = time.perf_counter()
-    refl = interpolate_reflectance(pts[:, :3], pts[:, 3], xyz)
+    refl = interpolate_reflectance(build_tree(pts[:, :3]), pts[:, 3], xyz)
     out = np.hstack([xyz, refl[:, None]]).astype(np.float32)
     return out, {"region": t1 - t0, "midpoint": t2 - t1, "reflectance": time.perf_counter() - t2}

@@ -24,7 +24,7 @@ from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree, knn
 from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.patches import split_patches
-from pipeline.sampling import fps
+from pipeline.sampling import fps, point_areas
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
 from pipeline.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
@@ -66,21 +66,22 @@ def patch_median(values: np.ndarray, patch: np.ndarray, count: int) -> np.ndarra
     return out
 
 
-def dedup(points: np.ndarray, eps: float, against: np.ndarray | None = None) -> np.ndarray:
+def dedup(points: np.ndarray, eps: float, against=None) -> np.ndarray:
     """Indices of points (M, 3) to keep so that no two kept points, and no kept point and a
-    point of `against` (K, 3), are closer than eps: of each close pair the later one goes."""
+    point of `against` (a KD-tree), are closer than eps: of each close pair the later one goes."""
     drop = np.zeros(len(points), bool)
     pairs = build_tree(points).query_pairs(eps, output_type="ndarray")
     drop[pairs.max(axis=1) if len(pairs) else []] = True
-    if against is not None and len(against):
-        dist, _ = knn(build_tree(against), points, 1)
+    if against is not None and against.n:
+        dist, _ = knn(against, points, 1)
         drop |= dist[:, 0] < eps
     return np.flatnonzero(~drop)
 
 
-def interpolate_reflectance(src: np.ndarray, values: np.ndarray, dst: np.ndarray, k: int = 3) -> np.ndarray:
-    """Inverse-distance reflectance (M,) at dst (M, 3) from the k nearest src (n, 3) points."""
-    dist, idx = knn(build_tree(src), dst, k)
+def interpolate_reflectance(src_tree, values: np.ndarray, dst: np.ndarray, k: int = 3) -> np.ndarray:
+    """Inverse-distance reflectance (M,) at dst (M, 3) from the k nearest source points
+    (`src_tree`, a KD-tree over them; values (n,) their reflectance)."""
+    dist, idx = knn(src_tree, dst, k)
     w = 1.0 / np.maximum(dist, 1e-6)
     return ((values[idx] * w).sum(1) / w.sum(1)).astype(np.float32)
 
@@ -118,10 +119,11 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         # density, and of the gap test; unlike the nearest-neighbour distance it is not fooled
         # by rings (dense along, sparse across).
         nn, _ = knn(tree, stack, 11)
-        spacing = np.sqrt(patch_median(np.pi * nn[:, -1].astype(np.float64) ** 2 / 10, patches.patch, len(patches.centres)))
-        spacing = np.maximum(spacing, 1e-9)
+        areas = point_areas(nn[:, -1], 10)
+        spacing = np.maximum(np.sqrt(patch_median(areas, patches.patch, len(patches.centres))), 1e-9)
         # Seeds are only made in each patch's own part, ~n / members of the stack's surface.
-        voxel, band = choose_grid(stack, max(int(target_new * len(patches.index) / n), 1), ucfg)
+        voxel, band = choose_grid(float(areas.sum()), max(int(target_new * len(patches.index) / n), 1), ucfg)
+        input_tree = build_tree(pts[:, :3])                 # for de-duplication and reflectance
 
     for attempt in range(1, MAX_TRIES + 1):
         with timer.stage("seeds"):
@@ -143,7 +145,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             near = near_input_mask(projected, tree, spacing[ids], ucfg.max_gap)
             mine = patches.owned(projected, world=world) & near
             world, projected, ids = world[mine], projected[mine], ids[mine]
-            keep = dedup(world, DEDUP_EPS, against=pts[:, :3])
+            keep = dedup(world, DEDUP_EPS, against=input_tree)
             world, projected, ids = world[keep], projected[keep], ids[keep]
         if len(world) >= target_new:
             break
@@ -160,7 +162,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         start = int(np.random.default_rng(ucfg.seed).integers(max(len(projected), 1)))
         chosen = fps(thin_space, target_new, start=start)
         new_xyz = world[chosen].astype(np.float32)
-        refl = interpolate_reflectance(pts[:, :3], pts[:, 3], new_xyz)
+        refl = interpolate_reflectance(input_tree, pts[:, 3], new_xyz)
         out = np.vstack([pts, np.hstack([new_xyz, refl[:, None]])]).astype(np.float32)
     timer.seconds["total"] = time.perf_counter() - t_start
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds), patches=len(patches.centres))

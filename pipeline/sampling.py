@@ -29,13 +29,20 @@ def fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     return np.asarray(idx, dtype=np.int64)
 
 
-def estimate_area(points: np.ndarray, k: int = 10) -> float:
-    """Surface area (units^2) sampled by (n, 3) points: sum of pi r_k^2 / k (kNN density).
-    Within ~5 % on Poisson-disk and uniform samples of spheres, tori and boxes."""
+def point_areas(kth_dist: np.ndarray, k: int = 10) -> np.ndarray:
+    """Surface area per point (N,) float64, pi r_k^2 / k, from the distance to each point's
+    k-th neighbour (itself not counted): the kNN density estimate."""
+    return np.pi * np.asarray(kth_dist, np.float64) ** 2 / k
+
+
+def estimate_area(points: np.ndarray, k: int = 10, tree=None) -> float:
+    """Surface area (units^2) sampled by (n, 3) points: the sum of `point_areas`.
+    Within ~5 % on Poisson-disk and uniform samples of spheres, tori and boxes.
+    `tree`: a KD-tree over points, when the caller has one."""
     from pipeline.neighbours import build_tree, knn
 
-    dist, _ = knn(build_tree(points), points, k + 1)
-    return float((np.pi * dist[:, -1].astype(np.float64) ** 2 / k).sum())
+    dist, _ = knn(tree if tree is not None else build_tree(points), points, k + 1)
+    return float(point_areas(dist[:, -1], k).sum())
 
 
 def poisson_eliminate(points: np.ndarray, n: int, area: float) -> np.ndarray:

@@ -41,17 +41,16 @@ def target_count(n: int, rate: float) -> int:
     return int(math.floor(rate * n + 1e-9))
 
 
-def choose_grid(cloud: np.ndarray, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
+def choose_grid(area: float, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
     """Voxel side and seed band so that about cfg.seed_ratio * target seeds are produced.
 
     Seeds ~ 2 A t / l^3 for a surface of area A, band width t and voxel l (a shell on both sides
-    of the surface). A is estimated from the input's kNN density. The band keeps the paper's
+    of the surface); `area` is A, estimated from the input's kNN density. The band keeps the paper's
     centre and is widened to at least one voxel, so a coarser grid still covers the shell.
     """
     base = (cfg.voxel, band_for(cfg.voxel, cfg.band))
     if cfg.seed_ratio <= 0:
         return base
-    area = estimate_area(cloud)
     want = cfg.seed_ratio * target
     t0 = cfg.band[1] - cfg.band[0]
     voxel = (2 * area * t0 / want) ** (1 / 3)
@@ -91,8 +90,9 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         frame = UnitCube.fit(points)
         cloud = frame.to_unit(points)
         tree = build_tree(cloud)
-        voxel, band = choose_grid(cloud, target, cfg)
-        spacing = math.sqrt(estimate_area(cloud) / len(cloud))      # unit-cube frame
+        area = estimate_area(cloud, tree=tree)                         # unit-cube frame
+        voxel, band = choose_grid(area, target, cfg)
+        spacing = math.sqrt(area / len(cloud))
 
     for attempt in range(1, MAX_TRIES + 1):
         with timer.stage("seeds"):

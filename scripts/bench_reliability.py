@@ -38,6 +38,21 @@ from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor, _hdl64_elevations  # noqa: E402
 
 
+
+def _send_clock(sent: dict, stop, seconds: float):
+    """The replay's on_sent callback: record each seq's send time in `sent` and set `stop`
+    `seconds` after the first send."""
+    t_stop = [None]
+
+    def on_sent(s, m):
+        sent[s] = time.monotonic()
+        if t_stop[0] is None:
+            t_stop[0] = time.monotonic() + seconds
+        elif time.monotonic() > t_stop[0]:
+            stop.set()
+
+    return on_sent
+
 def _port() -> str:
     import socket
 
@@ -141,14 +156,7 @@ def bench_load(args) -> dict:
         node = _spawn(*_node_argv(args, inp, out))
         sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
         stop, sent = threading.Event(), {}
-        t_stop = [None]
-
-        def on_sent(s, m):
-            sent[s] = time.monotonic()
-            if t_stop[0] is None:
-                t_stop[0] = time.monotonic() + args.seconds
-            elif time.monotonic() > t_stop[0]:
-                stop.set()
+        on_sent = _send_clock(sent, stop, args.seconds)
 
         rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="fixed", rate_hz=load * fps,
                                                                      loop=True, wait_subscribers=1, wait_timeout_s=120,
@@ -190,14 +198,7 @@ def bench_scaleout(args) -> dict:
         sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
         stop, sent = threading.Event(), {}
         time.sleep(args.warmup)  # the workers' imports (their "ready" comes after)
-        t_stop = [None]
-
-        def on_sent(s, m):
-            sent[s] = time.monotonic()
-            if t_stop[0] is None:
-                t_stop[0] = time.monotonic() + args.seconds
-            elif time.monotonic() > t_stop[0]:
-                stop.set()
+        on_sent = _send_clock(sent, stop, args.seconds)
 
         rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="fixed",
                                                                      rate_hz=args.overdrive * fps1, loop=True,

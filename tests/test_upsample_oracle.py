@@ -11,6 +11,7 @@ from pipeline.neighbours import build_tree
 from pipeline.projector import OracleProjector, UnitCube
 from pipeline.seeds import approximate_distance, sample_seeds
 from pipeline.surfaces import Box, Sphere, Torus
+from pipeline.sampling import estimate_area
 from pipeline.upsample import choose_grid, target_count, upsample
 
 SURFACES = {"sphere": Sphere(), "torus": Torus(), "box": Box()}
@@ -32,7 +33,7 @@ def test_seeds_lie_in_the_band(inputs, name):
     frame = UnitCube.fit(inputs[name])
     cloud = frame.to_unit(inputs[name])
     tree = build_tree(cloud)
-    voxel, band = choose_grid(cloud, 4 * len(cloud), cfg)
+    voxel, band = choose_grid(estimate_area(cloud), 4 * len(cloud), cfg)
     seeds = sample_seeds(cloud, tree, voxel, band, cfg.tri_neighbours, cfg.jitter, 0)
     assert len(seeds) > 4 * len(cloud)
     approx = approximate_distance(seeds, cloud, tree, cfg.tri_neighbours)
