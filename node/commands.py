@@ -49,6 +49,9 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["sapcu", "midpoint"], default="sapcu",
                    help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)")
     p.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
+    from pipeline.commands import add_seeding_option
+
+    add_seeding_option(p)
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1")
     p.add_argument("--batch-size", type=int, default=32768, help="seeds per network batch")
     p.add_argument("--threads", type=int, default=0, help="torch / kNN threads (0 = all cores)")
@@ -156,7 +159,7 @@ def node_params(args):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
     up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size, threads=args.threads)
     scan = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
-                      fov_deg=tuple(args.fov) if args.fov else None, upsample=up)
+                      fov_deg=tuple(args.fov) if args.fov else None, upsample=up, seeding=args.seeding)
     return NodeParams(
         input=args.input, output=args.output, input_topic=args.input_topic, output_topic=args.output_topic,
         stats_topic=args.stats_topic, credit=args.credit, wait_subscribers=args.wait_subscribers,

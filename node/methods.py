@@ -24,12 +24,10 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
     Raises InputError (the node counts it as rejected) for a scan the method cannot take.
     """
     if method == "sapcu":
-        from pipeline.lidar import upsample_scan
+        from pipeline.lidar import load_scan_projector, upsample_scan
 
         if projector is None:  # load once, not per scan
-            from pipeline.projector import load_projector
-
-            projector = load_projector(model or None, device=cfg.upsample.device)
+            projector = load_scan_projector(cfg, model or None)
 
         def sapcu(scan):
             res = upsample_scan(scan, cfg, projector)

@@ -98,3 +98,15 @@ def lidar_mls(sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP, m: int = 16,
 
 OBJECT_BASELINES = {"midpoint": object_midpoint, "midpoint_4x4x": object_midpoint_4x4x}
 LIDAR_BASELINES = {"sparse": lidar_sparse, "midpoint": lidar_midpoint, "mls": lidar_mls}
+
+
+class RangeInterpolation:
+    """A projector that leaves every seed where it is: the product's range-image seeding with
+    linear interpolation on the input's surface triangles instead of f_n / f_d. Not the product:
+    the baseline that shows what the learned projection buys (`sapcu bench lidar --methods interp`)."""
+
+    def encode(self, img):
+        return None
+
+    def project(self, img, feats, tri, seed_xyz, bary, batch_size=0):
+        return np.asarray(seed_xyz, np.float32).copy(), np.zeros(len(seed_xyz), np.float32)

@@ -16,7 +16,8 @@ log = logging.getLogger("sapcu")
 
 
 def _add_exec_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="model file (default: the shipped pipeline/models/sapcu_default.pt)")
+    p.add_argument("--model", help="model file (default: the shipped one, pipeline/models/sapcu_default.pt for "
+                                   "objects and --seeding voxel, sapcu_scan.pt for scans)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
@@ -61,6 +62,7 @@ def register(sub) -> None:
     p.add_argument("--min-range", type=float, default=0.0, help="metres; drop closer points (0 = no limit)")
     p.add_argument("--max-range", type=float, default=0.0, help="metres; drop farther points (0 = no limit)")
     p.add_argument("--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees")
+    add_seeding_option(p)
     _add_exec_options(p)
     p.set_defaults(func=cmd_upsample_scan)
 
@@ -84,11 +86,37 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser("train-scan", help="train the scan networks (encode-once f_n, f_d) on simulated scans of procedural streets")
+    from pipeline.scan_train import ScanTrainConfig
+
+    d = ScanTrainConfig()
+    p.add_argument("--out", default=d.out, help="run folder: model.pt, loss.csv, config.json")
+    p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets")
+    p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
+    p.add_argument("--scans", nargs="*", default=[], metavar="BIN",
+                   help="full-resolution KITTI .bin scans that label their own decimations (no mesh needed)")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (cosine decay)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.set_defaults(func=cmd_train_scan)
+
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("-r", "--rate", type=float, default=4.0)
     _add_exec_options(p)
     p.set_defaults(func=cmd_demo)
+
+
+def add_seeding_option(p: argparse.ArgumentParser) -> None:
+    """--seeding for every scan entry point (upsample-scan, node, bench lidar / speed)."""
+    from pipeline.lidar import SEEDINGS
+
+    p.add_argument("--seeding", choices=SEEDINGS, default=ScanConfig.seeding,
+                   help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
+                        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
+                        "(models/sapcu_default.pt)")
 
 
 def _projector(args):
@@ -123,16 +151,16 @@ def cmd_upsample(args) -> int:
 
 def cmd_upsample_scan(args) -> int:
     from pipeline.io import read_points, write_points
-    from pipeline.lidar import upsample_scan
+    from pipeline.lidar import load_scan_projector, upsample_scan
 
     ucfg = _upsample_config(args, ScanConfig().upsample)
     _apply_threads(args.threads)
     if args.min_range < 0 or args.max_range < 0:
         raise InputError("--min-range/--max-range must be >= 0")
     cfg = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
-                     fov_deg=tuple(args.fov) if args.fov else None, upsample=ucfg)
+                     fov_deg=tuple(args.fov) if args.fov else None, upsample=ucfg, seeding=args.seeding)
     scan = read_points(args.input, channels=4)
-    res = upsample_scan(scan, cfg, _projector(args))
+    res = upsample_scan(scan, cfg, load_scan_projector(cfg, args.model))
     write_points(args.output, res.points)
     print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
     print(format_timings(res.timings))
@@ -153,6 +181,22 @@ def cmd_train(args) -> int:
     t0 = time.perf_counter()
     model = train(cfg, resume=args.resume, progress=sys.stderr.isatty())
     print(f"trained in {time.perf_counter() - t0:.0f} s -> {model} (losses: {Path(cfg.out) / 'loss.csv'}, plot: {Path(cfg.out) / 'loss.png'})")
+    return 0
+
+
+def cmd_train_scan(args) -> int:
+    from pipeline.scan_train import ScanTrainConfig, train_scan
+
+    if args.steps < 1 or args.batch < 1 or args.lr <= 0 or args.scenes < 0 or args.frames < 1:
+        raise InputError("--steps, --batch and --frames must be >= 1, --scenes >= 0 and --lr > 0")
+    for f in args.scans:
+        if not Path(f).is_file():
+            raise InputError(f"{f}: no such scan file")
+    if args.scenes == 0 and not args.scans:
+        raise InputError("nothing to train on: give --scenes >= 1 and/or --scans")
+    cfg = ScanTrainConfig(out=args.out, scenes=args.scenes, frames=args.frames, steps=args.steps, batch=args.batch,
+                          lr=args.lr, seed=args.seed, threads=args.threads, scans=tuple(args.scans))
+    train_scan(cfg)
     return 0
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from pipeline.scan_seeds import TriangleTests
+
 
 @dataclass
 class UpsampleConfig:
@@ -51,12 +53,26 @@ class UpsampleConfig:
 
 @dataclass
 class ScanConfig:
-    """LiDAR scan path (issue 4): patches in metres, each normalised to the object frame."""
+    """LiDAR scan path: region of interest in metres, seeding, and the stages' parameters."""
 
     rate: float = 8.0                    # output = floor(rate * input points in range)
+    # Seeding (issue 9): "rangeimage" (default) = seeds on the surface triangles of the scan's
+    # own range image, projected by the encode-once networks of pipeline.scan_net
+    # (pipeline/models/sapcu_scan.pt); "voxel" = the paper's voxel-band seeds over patches,
+    # projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
+    seeding: str = "rangeimage"
+    tests: TriangleTests = field(default_factory=TriangleTests)   # which triangles are surface
+    # Outliers: drop seeds whose projection f_d expects to be > max_error seed spacings off the
+    # surface; oversample seeds per new point make up for them. Chosen by 2-fold cross-validation
+    # on the dev scans (models trained on one half, scored on the other): at 0.15 the learned
+    # projection ties plain interpolation on beams F@0.1 (0.709 vs 0.710) and beats it on random
+    # (0.840 vs 0.839), with new points 5.6 vs 6.2 cm (beams) and 2.3 vs 2.4 cm (random) off.
+    oversample: float = 1.3
+    max_error: float = 0.15
     min_range: float = 0.0               # metres; 0 = no limit
     max_range: float = 0.0               # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
+    # The voxel path's patches (view embedding, ring stretch, unit cubes).
     patch_points: int = 256              # points owned per patch
     patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
     # Stage parameters for scans: the object ones, with more seeds per output point: after the

@@ -1,13 +1,26 @@
 """The scan pipeline: a LiDAR scan in, r times its points out, on the scanned surfaces.
 
+Default (`seeding="rangeimage"`, issue 9), one stage per module:
+
+    region of interest -> range image (rings from firing order; pipeline.rangeimage)
+      -> surface triangles + seeds in proportion to angular area (pipeline.scan_seeds)
+      -> encode once, f_n / f_d per seed in batches (pipeline.scan_net)
+      -> outliers (seeds whose projection f_d itself expects to be off the surface)
+      -> exact count by stratified keys (linear time) -> reflectance from the triangle corners
+
+The triangles partition the scanned surface, so there are no overlaps to de-duplicate and no
+seams; a batch of consecutive seeds is a tile of the range image (the patches of the design).
+
+Reference (`seeding="voxel"`, the paper's seeding over patches, issue 4):
+
     region of interest -> patches (view embedding, ring stretch, unit cubes, stacked)
       -> seeds (one flood fill over the stack) -> projection (all patches in one batched pass)
       -> outliers -> back to metres, keep points in their owning patch (removes overlap seams)
       -> de-duplicate -> thin new points by FPS in the stack -> reflectance from input neighbours
 
-The input points are kept (they are measurements); FPS picks exactly floor(r * n) - n new
-points. FPS runs in the stack, where every patch has the same scale, so the output density
-follows the input's (near ground stays denser than far walls), as the sensor's would.
+The input points are kept (they are measurements); both paths add exactly floor(r * n) - n new
+points, whose density follows the input's (near ground stays denser than far walls), as the
+sensor's would.
 """
 
 from __future__ import annotations
@@ -24,6 +37,8 @@ from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree, knn
 from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.patches import split_patches
+from pipeline.rangeimage import RangeImage, rings_look_valid
+from pipeline.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.sampling import fps, point_areas
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
@@ -38,7 +53,7 @@ class ScanResult:
     timings: dict[str, float] = field(default_factory=dict)
     kept_input: int = 0                                # input points in the region of interest
     seeds: int = 0
-    patches: int = 0
+    patches: int = 0                                   # patches (voxel path) or surface triangles (range image)
 
 
 def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
@@ -86,30 +101,98 @@ def interpolate_reflectance(src_tree, values: np.ndarray, dst: np.ndarray, k: in
     return ((values[idx] * w).sum(1) / w.sum(1)).astype(np.float32)
 
 
+SEEDINGS = ("rangeimage", "voxel")
+
+
+def load_scan_projector(cfg: ScanConfig, model: str | None = None):
+    """The projector the configured seeding reads: the encode-once scan networks for
+    "rangeimage", the paper's per-seed networks for "voxel" (`model` overrides the shipped file)."""
+    if cfg.seeding == "voxel":
+        from pipeline.projector import load_projector
+
+        return load_projector(model or None, device=cfg.upsample.device)
+    from pipeline.scan_net import load_scan_projector as load
+
+    return load(model or None, device=cfg.upsample.device)
+
+
 def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None) -> ScanResult:
     """Upsample a scan (N, 4) float32 (x, y, z metres, reflectance) to (floor(r * n), 4), n the
-    points in the region of interest. `projector` defaults to the shipped model."""
+    points in the region of interest. `projector` defaults to the shipped model of cfg.seeding."""
     cfg = cfg or ScanConfig()
-    ucfg = cfg.upsample
+    if cfg.seeding not in SEEDINGS:
+        raise InputError(f"seeding must be one of {', '.join(SEEDINGS)}, got {cfg.seeding!r}")
     if not (math.isfinite(cfg.rate) and cfg.rate >= 1):
         raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
     scan = validate_cloud(scan, min_points=1, what="scan")
     if scan.shape[1] < 4:
         scan = np.hstack([scan[:, :3], np.zeros((len(scan), 1), np.float32)])
     if projector is None:
-        from pipeline.projector import load_projector
-
-        projector = load_projector(device=ucfg.device)
+        projector = load_scan_projector(cfg)
     timer = StageTimer()
     t_start = time.perf_counter()
-
     with timer.stage("region"):
         pts = scan[region_mask(scan, cfg)]
         n = len(pts)
-        if n < ucfg.tri_neighbours + 2:
-            raise InputError(f"scan: {n} points in the region of interest, need at least {ucfg.tri_neighbours + 2}")
+        if n < cfg.upsample.tri_neighbours + 2:
+            raise InputError(f"scan: {n} points in the region of interest, need at least {cfg.upsample.tri_neighbours + 2}")
         target_new = target_count(n, cfg.rate) - n
+    path = upsample_rangeimage if cfg.seeding == "rangeimage" else upsample_voxel
+    res = path(pts, target_new, cfg, projector, timer)
+    res.timings["total"] = time.perf_counter() - t_start
+    return res
 
+
+def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:
+    """The default path on the points of the region of interest pts (n, 4), in firing order."""
+    n = len(pts)
+    with timer.stage("rings"):
+        img = RangeImage.from_points(pts[:, :3])
+        if not rings_look_valid(img.ring, n):
+            raise InputError(f"scan: {int(img.ring.max()) + 1} rings found in {n} points: not a spinning "
+                             "LiDAR scan in firing order; use --seeding voxel for unordered clouds")
+    with timer.stage("triangles"):
+        T = surface_triangles(img, cfg.tests)
+        if len(T) == 0 and target_new > 0:
+            raise InputError("scan: no surface triangles between its rings (too sparse or all occlusion edges)")
+    with timer.stage("encode"):
+        feats = projector.encode(img)                        # once per scan, whatever the tries
+    seeds = projected = error = None
+    count = cfg.oversample * target_new
+    for attempt in range(1, MAX_TRIES + 1):                  # one retry loop: more seeds if too few survive
+        with timer.stage("seeds"):
+            # A retry continues every triangle's sequence: only the extra seeds are projected.
+            more = triangle_seeds(img, T, count, unit=target_new, seed=cfg.upsample.seed,
+                                  after=None if seeds is None else seeds.per)
+        with timer.stage("f_n+f_d"):
+            p, e = projector.project(img, feats, more.corners, more.xyz, more.bary, batch_size=cfg.upsample.batch_size)
+        if seeds is None:
+            seeds, projected, error = more, p, e
+        else:
+            seeds, projected, error = seeds.concat(more), np.concatenate([projected, p]), np.concatenate([error, e])
+        with timer.stage("outliers"):
+            keep = np.flatnonzero(error <= cfg.max_error)
+        if len(keep) >= target_new:
+            break
+        count *= 1.1 * target_new / max(len(keep), 1)
+    else:
+        raise InputError(f"scan: only {len(keep)} new points after {MAX_TRIES} tries, {target_new} needed")
+    with timer.stage("thin"):
+        # Same fraction of every triangle; sorted, so the gathers below run in memory order.
+        chosen = np.sort(keep[select(seeds.key[keep], target_new)])
+        out = np.empty((n + target_new, 4), np.float32)
+        out[:n] = pts
+        out[n:, :3] = projected[chosen]
+        refl = np.ascontiguousarray(pts[:, 3])[seeds.corners[chosen]]   # corners' reflectance (M, 3)
+        b = seeds.bary[chosen]
+        out[n:, 3] = b[:, 0] * refl[:, 0] + b[:, 1] * refl[:, 1] + b[:, 2] * refl[:, 2]
+    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
+
+
+def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:
+    """The paper's seeding over patches (the reference) on the region's points pts (n, 4)."""
+    ucfg = cfg.upsample
+    n = len(pts)
     with timer.stage("patches"):
         patches = split_patches(pts[:, :3], cfg.patch_points, cfg.patch_overlap)
         stack = patches.to_stack(pts[patches.index], patches.patch)
@@ -164,5 +247,4 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         new_xyz = world[chosen].astype(np.float32)
         refl = interpolate_reflectance(input_tree, pts[:, 3], new_xyz)
         out = np.vstack([pts, np.hstack([new_xyz, refl[:, None]])]).astype(np.float32)
-    timer.seconds["total"] = time.perf_counter() - t_start
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds), patches=len(patches.centres))

@@ -218,21 +218,25 @@ def _checkpoint(out: Path, f_n, f_d, opt, step: int, cfg: TrainConfig) -> None:
     (out / "model.tmp").replace(out / "model.pt")
 
 
-def plot_losses(csv_path: Path, png: Path) -> None:
+def plot_losses(csv_path: Path, png: Path, columns: dict[str, str] | None = None, log_scale=("loss",)) -> None:
+    """A PNG of loss.csv: one panel per column (name -> title) against `step`; columns whose name
+    contains one of `log_scale` on a log axis. Default: the object networks' columns."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    columns = columns or {"loss_n": "f_n loss (MSE)", "loss_d": "f_d loss (MSE of d/s)", "angle_deg": "direction error (deg)"}
     data = np.genfromtxt(csv_path, delimiter=",", names=True)
     if data.size < 2:
         return
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.5))
-    ax[0].semilogy(data["step"], data["loss_n"]); ax[0].set_title("f_n loss (MSE)")
-    ax[1].semilogy(data["step"], data["loss_d"]); ax[1].set_title("f_d loss (MSE of d/s)")
-    ax[2].plot(data["step"], data["angle_deg"]); ax[2].set_title("direction error (deg)")
-    for a in ax:
-        a.set_xlabel("step"); a.grid(alpha=0.3)
+    fig, ax = plt.subplots(1, len(columns), figsize=(4.4 * len(columns), 3.5), squeeze=False)
+    for a, (col, title) in zip(ax[0], columns.items()):
+        plot = a.semilogy if any(k in col for k in log_scale) else a.plot
+        plot(data["step"], data[col])
+        a.set_title(title)
+        a.set_xlabel("step")
+        a.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png, dpi=90)
     plt.close(fig)

@@ -47,8 +47,14 @@ class Sensor:
     def directions(self) -> np.ndarray:
         """(B*A, 3) float32 unit ray directions, laser by laser (top laser first), like KITTI."""
         el = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))[:, None]
+        # Each laser sweeps azimuth counter-clockwise from straight ahead (atan2 angle 0 -> 180,
+        # -180 -> 0), as KITTI's HDL-64E scans are ordered: rings then show as the backward
+        # azimuth jumps that `pipeline.rangeimage.estimate_rings` looks for.
         lo, hi = self.fov_deg
-        az = np.radians(np.arange(hi, lo, -self.azimuth_step_deg))[None, :]
+        sweep = np.arange(0.0, 360.0, self.azimuth_step_deg)
+        signed = (sweep + 180.0) % 360.0 - 180.0
+        inside = (signed >= lo) & (signed <= hi) if lo <= hi else (signed >= lo) | (signed <= hi)
+        az = np.radians(sweep[inside])[None, :]
         d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) + 0 * az), -1)
         return d.reshape(-1, 3).astype(np.float32)
 

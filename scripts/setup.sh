@@ -12,7 +12,7 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-if ! .venv/bin/python -c "import pipeline, torch, open3d, zmq, pykitti, fpsample, rosbags, pytest" 2>/dev/null; then
+if ! .venv/bin/python -c "import pipeline, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest" 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
   # torch first and pinned, so nothing later pulls a CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0"

@@ -268,3 +268,31 @@ def test_run_lidar_reports_stage_timings_and_peak_memory(fake_kitti):
     assert s["stage_seconds"]["midpoints+fps"] > 0 and s["peak_rss_mib"] > 0 and s["peak_rss_growth_mib"] >= 0
     assert res["per_scan"][0]["n_rings"] == 64
     assert "random / staged: midpoints+fps" in lidar.format_table(res)
+
+
+def test_bench_speed_times_stages_against_midpoint(fake_kitti, tmp_path, capsys):
+    """`sapcu bench speed` at a scan's full resolution: every stage timed, the midpoint baseline
+    in the same run, and the new points' distance to the scan's own surface (flat ground: ~0)."""
+    js = tmp_path / "speed.json"
+    code = cli.main(["bench", "speed", "--data", str(fake_kitti), "--repeat", "1", "--json", str(js)])
+    assert code == 0
+    row = json.loads(js.read_text())["rows"][0]
+    n = row["n_in"]
+    assert row["scan"] == "full/000000" and row["n_out"] == 8 * n
+    for stage in ("rings", "triangles", "seeds", "encode", "f_n+f_d", "outliers", "thin"):
+        assert row["stages"][stage] > 0, stage
+    assert row["midpoint_seconds"] > 0 and row["ratio"] == pytest.approx(row["seconds"] / row["midpoint_seconds"])
+    assert row["surface_mean"] < 0.02 and row["peak_rss_mib"] > 0
+    assert "sapcu / midpoint" in capsys.readouterr().out
+
+
+def test_bench_lidar_interp_is_the_range_image_baseline(fake_kitti, tmp_path):
+    """`interp`: the product's seeds left on the input's triangles. On flat ground the chords are
+    the surface, so its new points are exact and, unlike midpoint's, fill between the rings."""
+    js = tmp_path / "res.json"
+    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "interp", "midpoint",
+                     "--protocols", "beams", "--json", str(js)])
+    assert code == 0
+    summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
+    assert summ["interp"]["ratio"] == 8.0 and summ["interp"]["new_acc_mean"] < 1e-3
+    assert summ["interp"]["comp_rec@0.1"] > summ["midpoint"]["comp_rec@0.1"]

@@ -1,6 +1,7 @@
-"""The scan pipeline on synthetic scans of analytic surfaces, projected by the oracle: patches
-cover every point, output lands on the surfaces with the exact count, no duplicates, gaps
-between rings filled, reflectance kept in range."""
+"""The scan pipeline on synthetic scans of analytic surfaces, projected by the oracle, for both
+seedings (range image, the default, and the paper's voxels): patches cover every point, output
+lands on the surfaces with the exact count, no duplicates, gaps between rings filled,
+reflectance kept in range."""
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from pipeline.errors import InputError
 from pipeline.lidar import DEDUP_EPS, region_mask, upsample_scan
 from pipeline.patches import split_patches
 from pipeline.projector import OracleProjector
+from pipeline.scan_net import OracleScanProjector
 from pipeline.surfaces import Box, Cylinder, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -38,9 +40,18 @@ def scan():
     return synthetic_scan()
 
 
+def oracle(seeding: str):
+    return OracleScanProjector(SCENE) if seeding == "rangeimage" else OracleProjector(SCENE)
+
+
+@pytest.fixture(scope="module", params=["rangeimage", "voxel"])
+def seeding(request):
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def result(scan):
-    return upsample_scan(scan, ScanConfig(rate=8), OracleProjector(SCENE))
+def result(scan, seeding):
+    return upsample_scan(scan, ScanConfig(rate=8, seeding=seeding), oracle(seeding))
 
 
 def test_patches_cover_every_point(scan):
@@ -61,9 +72,12 @@ def test_output_on_surfaces_exact_count(scan, result):
     np.testing.assert_array_equal(result.points[: len(scan)], scan)   # the input is kept
 
 
-def test_no_duplicates(result):
+def test_no_duplicates(result, seeding):
     d = cKDTree(result.points[:, :3]).query(result.points[:, :3], 2)[0][:, 1]
-    assert d.min() >= DEDUP_EPS * 0.999
+    if seeding == "voxel":     # overlapping patches: de-duplicated at DEDUP_EPS
+        assert d.min() >= DEDUP_EPS * 0.999
+    else:                      # triangles partition the surface: no copies, few chance near-pairs
+        assert d.min() > 1e-6 and np.mean(d < DEDUP_EPS) < 1e-3
 
 
 def _off_ring_share(scan, new):
@@ -97,15 +111,15 @@ def test_reflectance_in_range(scan, result):
 
 
 @pytest.mark.parametrize("rate", [1.0, 2.5])
-def test_exact_count_for_other_rates(scan, rate):
-    res = upsample_scan(scan, ScanConfig(rate=rate), OracleProjector(SCENE))
+def test_exact_count_for_other_rates(scan, rate, seeding):
+    res = upsample_scan(scan, ScanConfig(rate=rate, seeding=seeding), oracle(seeding))
     assert len(res.points) == int(np.floor(rate * len(scan)))
 
 
-def test_region_of_interest(scan):
-    cfg = ScanConfig(rate=2, min_range=3.0, max_range=20.0, fov_deg=(-45.0, 45.0))
+def test_region_of_interest(scan, seeding):
+    cfg = ScanConfig(rate=2, min_range=3.0, max_range=20.0, fov_deg=(-45.0, 45.0), seeding=seeding)
     mask = region_mask(scan, cfg)
-    res = upsample_scan(scan, cfg, OracleProjector(SCENE))
+    res = upsample_scan(scan, cfg, oracle(seeding))
     assert len(res.points) == 2 * mask.sum()
     rng = np.linalg.norm(res.points[: mask.sum(), :3], axis=1)
     assert rng.min() >= 3.0 and rng.max() <= 20.0
@@ -113,6 +127,13 @@ def test_region_of_interest(scan):
 
 @pytest.mark.parametrize("bad", [np.zeros((0, 4), np.float32), np.full((100, 4), np.nan, np.float32),
                                  np.ones((100, 2), np.float32)])
-def test_bad_scans_are_rejected(bad):
+def test_bad_scans_are_rejected(bad, seeding):
     with pytest.raises(InputError):
-        upsample_scan(bad, ScanConfig(), OracleProjector(SCENE))
+        upsample_scan(bad, ScanConfig(seeding=seeding), oracle(seeding))
+
+
+def test_unordered_cloud_is_rejected_by_the_range_image_path(scan):
+    """A shuffled scan has no rings: one clear error that names the way out, not a bad output."""
+    shuffled = scan[np.random.default_rng(0).permutation(len(scan))]
+    with pytest.raises(InputError, match="firing order"):
+        upsample_scan(shuffled, ScanConfig(), OracleScanProjector(SCENE))

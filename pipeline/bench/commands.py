@@ -19,7 +19,7 @@ from pipeline.errors import InputError
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "midpoint", "midpoint_4x4x")
-LIDAR_METHODS = ("sapcu", "sparse", "midpoint", "mls")
+LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
 
 
 def register(subparsers) -> None:
@@ -47,7 +47,25 @@ def register(subparsers) -> None:
                     help="write the sparse inputs DIR/<scan>_<protocol>.bin + manifest.json, then exit")
     li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
     _common(li)
+    _add_seeding(li)
     li.set_defaults(func=cmd_lidar)
+
+    sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
+    sp.add_argument("--scans", nargs="+", default=None,
+                    help="KITTI .bin files (default: the dev scans of --data, or a simulated HDL-64E scan without them)")
+    sp.add_argument("--rate", type=float, default=8.0)
+    sp.add_argument("--repeat", type=int, default=3, help="timed runs per scan after one warm-up (mean reported)")
+    sp.add_argument("--no-midpoint", action="store_true", help="skip the baseline")
+    sp.add_argument("--threads", type=int, default=0, help="torch threads (0 = all cores)")
+    _common(sp)
+    _add_seeding(sp)
+    sp.set_defaults(func=cmd_speed)
+
+
+def _add_seeding(p: argparse.ArgumentParser) -> None:
+    from pipeline.commands import add_seeding_option
+
+    add_seeding_option(p)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -136,12 +154,13 @@ def cmd_lidar(args) -> int:
         raise InputError("nothing to score: give --methods and/or --pred-dir")
     methods = {}
     for m in args.methods:
-        if m == "sapcu":
+        if m in ("sapcu", "interp"):
             from pipeline.config import ScanConfig
+            from pipeline.lidar import load_scan_projector, upsample_scan
 
-            upsample_scan, projector = _sapcu_parts("pipeline.lidar", "upsample_scan", args)
-            cfg = ScanConfig(rate=float(lidar.UP))
+            cfg = ScanConfig(rate=float(lidar.UP), seeding="rangeimage" if m == "interp" else args.seeding)
             cfg.upsample = cfg.upsample.replace(device=args.device)
+            projector = baselines.RangeInterpolation() if m == "interp" else load_scan_projector(cfg, args.model)
 
             def run_sapcu(rows, cfg=cfg, projector=projector):
                 t0 = time.perf_counter()
@@ -156,6 +175,24 @@ def cmd_lidar(args) -> int:
     res = lidar.run_lidar(args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out)
     print()
     print(lidar.format_table(res))
+    if args.json:
+        _write_json(args.json, res)
+    return 0
+
+
+def cmd_speed(args) -> int:
+    from pipeline.bench import speed
+
+    if args.repeat < 1 or not args.rate >= 1:
+        raise InputError("--repeat must be >= 1 and --rate >= 1")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    res = speed.run_speed(args.scans, args.data, args.rate, args.repeat, args.seeding, args.model, args.device,
+                          midpoint=not args.no_midpoint)
+    print()
+    print(speed.format_table(res))
     if args.json:
         _write_json(args.json, res)
     return 0

@@ -21,6 +21,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.metrics import NEW_EPS, SURF_TAUS, MeshDistance, lidar_scores
+from pipeline.rangeimage import candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
 
 R_MIN, R_MAX = 2.0, 50.0        # m, 3-D distance from the sensor
 PROTOCOLS = ("beams", "random")
@@ -44,33 +45,6 @@ def load_scan(path: str | os.PathLike) -> np.ndarray:
     return raw.reshape(-1, 4)
 
 
-def estimate_rings(xyz: np.ndarray, T: float = 20.0, J: float = 5.0) -> np.ndarray:
-    """(N,) int64 ring id per point (0 = top ring present), from the scan order.
-
-    phi = atan2(y, x) mod 360 deg; a ring starts where phi jumps backwards by more than T deg,
-    but such a jump only counts once the current ring holds a point with J <= phi <= 360 - J
-    (first-point jitter around phi = 0 is ignored). Uses order and azimuth only, not elevation.
-    """
-    phi = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) % 360.0
-    away = np.nonzero((phi >= J) & (phi <= 360.0 - J))[0]
-    cand = np.nonzero(phi[1:] < phi[:-1] - T)[0] + 1
-    # From a ring start s, the next start is the first backwards jump after the ring's first
-    # 'away' point: one step per ring (same result as testing every jump in turn).
-    starts, s = [], 0
-    while True:
-        ai = np.searchsorted(away, s, "left")
-        if ai == len(away):
-            break
-        ci = np.searchsorted(cand, away[ai], "right")
-        if ci == len(cand):
-            break
-        s = int(cand[ci])
-        starts.append(s)
-    ring = np.zeros(len(phi), np.int64)
-    ring[np.asarray(starts, np.int64)] = 1
-    return np.cumsum(ring)
-
-
 def in_range(xyz: np.ndarray) -> np.ndarray:
     d = np.linalg.norm(xyz, axis=1)
     return (d >= R_MIN) & (d <= R_MAX)
@@ -86,35 +60,6 @@ def sparse_rows(xyz: np.ndarray, protocol: str, ring: np.ndarray | None = None, 
         rng = np.random.default_rng(seed)
         return rows[np.sort(rng.choice(len(rows), int(round(len(rows) / UP)), replace=False))]
     raise InputError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
-
-
-def _zipper(ia, pa, ib, pb):
-    """Triangles of the strip between two rings, both closed circles sorted by azimuth (deg).
-    Walks both rings in azimuth order; each step advances the ring whose next point comes
-    first and emits (current a, current b, newly reached point)."""
-    ia2, pa2 = np.r_[ia, ia[:1]], np.r_[pa, pa[:1] + 360.0]
-    ib2, pb2 = np.r_[ib, ib[:1]], np.r_[pb, pb[:1] + 360.0]
-    ev = np.r_[pa2[1:], pb2[1:]]
-    isa = np.r_[np.ones(len(pa2) - 1, bool), np.zeros(len(pb2) - 1, bool)]
-    isa = isa[np.argsort(ev, kind="stable")]
-    i = np.cumsum(isa) - isa              # a-advances before this step = current a position
-    j = np.cumsum(~isa) - ~isa
-    ta = np.stack([ia2[i], ia2[i + isa], ib2[j]], 1)
-    tb = np.stack([ia2[i], ib2[j + ~isa], ib2[j]], 1)
-    return np.where(isa[:, None], ta, tb)
-
-
-def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3)."""
-    phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
-    rings = []
-    for k in range(int(ring.max()) + 1):  # one pass per ring (64), not per point
-        idx = np.nonzero(ring == k)[0]
-        o = np.argsort(phi[idx], kind="stable")
-        rings.append((idx[o], phi[idx][o]))
-    tris = [_zipper(*rings[k], *rings[k + 1]) for k in range(len(rings) - 1)
-            if len(rings[k][0]) and len(rings[k + 1][0])]
-    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
 
 
 def triangle_tests(P: np.ndarray, T: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, dict]:

@@ -1,0 +1,87 @@
+"""`sapcu bench speed`: compute seconds per stage and peak RSS at the sensor's full resolution.
+
+Each scan is upsampled at its full resolution (2-50 m, the LiDAR protocol's range) after one
+warm-up run (model load and first-call costs excluded, as a running node pays them once); the
+midpoint baseline (BENCHMARK.md's, FPS-thinned) runs on the same points in the same process, and
+the table gives sapcu's time as a ratio of it, and how far sapcu's new points are from the
+scan's own surface (the zipper mesh of its full-resolution rings). Without ../shared a simulated full HDL-64E scan
+(64 beams, 0.1728 deg) stands in, so the benchmark runs on a fresh machine too.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan
+from pipeline.metrics import MeshDistance
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def default_scans(data: str) -> list[tuple[str, np.ndarray]]:
+    root = Path(data) / "kitti"
+    files = sorted(root.glob("full/*.bin")) + sorted(root.glob("fov/*.bin")) if root.is_dir() else []
+    if files:
+        return [(f"{f.parent.name}/{f.stem}", load_scan(f)) for f in files]
+    from replay.simulate import Drive
+
+    return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0))]
+
+
+def run_speed(scans, data: str, rate: float, repeat: int, seeding: str, model: str | None, device: str,
+              midpoint: bool = True, log=print) -> dict:
+    from pipeline.baselines import lidar_midpoint
+    from pipeline.config import ScanConfig
+    from pipeline.lidar import load_scan_projector, upsample_scan
+
+    items = [(str(p), load_scan(p)) for p in scans] if scans else default_scans(data)
+    cfg = ScanConfig(rate=rate, min_range=R_MIN, max_range=R_MAX, seeding=seeding)
+    cfg.upsample = cfg.upsample.replace(device=device)
+    projector = load_scan_projector(cfg, model)
+    rows = []
+    for name, scan in items:
+        upsample_scan(scan, cfg, projector)                     # warm-up
+        runs = []
+        for _ in range(repeat):
+            res = upsample_scan(scan, cfg, projector)
+            runs.append(res.timings)
+        stages = {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
+        row = dict(scan=name, n_in=res.kept_input, n_out=len(res.points), seeds=res.seeds, seconds=stages["total"],
+                   stages=stages, peak_rss_mib=_rss_mib())
+        # Where the new points land: distance to the scan's own surface (its full-resolution
+        # zipper mesh, BENCHMARK.md's "GT mesh"), metres.
+        V, T = build_gt_mesh(scan[:, :3].astype(np.float64))
+        dist = MeshDistance(V, T)(res.points[res.kept_input:, :3])
+        row.update(surface_mean=float(dist.mean()), surface_p95=float(np.percentile(dist, 95)))
+        if midpoint and float(rate).is_integer():
+            r = np.linalg.norm(scan[:, :3], axis=1)
+            pts = scan[(r >= R_MIN) & (r <= R_MAX), :3].astype(np.float64)
+            t0 = time.perf_counter()
+            lidar_midpoint(pts, up=int(rate))
+            row["midpoint_seconds"] = time.perf_counter() - t0
+            row["ratio"] = row["seconds"] / row["midpoint_seconds"]
+        rows.append(row)
+        log(f"{name}: {row['n_in']} -> {row['n_out']} in {row['seconds']:.3f} s"
+            + (f" (midpoint {row['midpoint_seconds']:.3f} s)" if "midpoint_seconds" in row else ""))
+    return dict(rate=rate, seeding=seeding, repeat=repeat, device=str(getattr(projector, "device", device)), rows=rows)
+
+
+def format_table(res: dict) -> str:
+    stages = [k for k in res["rows"][0]["stages"] if k != "total"]
+    head = (["scan", "in", "out", "sapcu s"] + stages
+            + ["midpoint s", "sapcu / midpoint", "peak RSS MiB", "new pts to surface, mean m", "p95 m"])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in res["rows"]:
+        vals = [r["scan"], str(r["n_in"]), str(r["n_out"]), f"{r['seconds']:.3f}"]
+        vals += [f"{r['stages'][k]:.3f}" for k in stages]
+        vals += [f"{r['midpoint_seconds']:.3f}" if "midpoint_seconds" in r else "-",
+                 f"{r['ratio']:.2f}" if "ratio" in r else "-", f"{r['peak_rss_mib']:.0f}",
+                 f"{r['surface_mean']:.4f}", f"{r['surface_p95']:.4f}"]
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines)

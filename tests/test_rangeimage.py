@@ -1,0 +1,150 @@
+"""The scan's own structure (rings, range-image neighbours, surface triangles, seeds, exact
+selection) and the encode-once scan networks: on simulated HDL-64E-like scans with known lasers."""
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import InputError
+from pipeline.rangeimage import RangeImage, estimate_rings, range_neighbours, rings_look_valid
+from pipeline.scan_net import ScanNet, ScanProjector, load_scan_projector, normal_frame
+from pipeline.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
+from pipeline.surfaces import Box, Plane, Union
+from replay.simulate import Raycaster, Sensor
+
+WALL = Box((0.5, 30.0, 6.0), (15.0, 0.0, 1.27))          # a wall 15 m ahead
+CRATE = Box((1.0, 1.0, 1.0), (7.0, 0.0, -1.23))          # a box in front of it
+SCENE = Union((Plane(-1.73, (-40, 40), (-40, 40)), WALL, CRATE))
+
+
+def scan_with_lasers(rings=16, step=0.4):
+    sensor = Sensor(elevations_deg=list(np.linspace(2.0, -24.9, rings)), azimuth_step_deg=step, fov_deg=(-60.0, 60.0))
+    dirs = sensor.directions()
+    t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
+    laser = np.repeat(np.arange(rings), len(dirs) // rings)
+    ok = np.isfinite(t) & (t < 40)
+    return (dirs[ok] * t[ok, None]).astype(np.float64), laser[ok]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return scan_with_lasers()
+
+
+def test_rings_are_the_lasers(scan):
+    xyz, laser = scan
+    ring = estimate_rings(xyz)
+    # ring ids count the lasers that returned points, in firing order
+    np.testing.assert_array_equal(ring, np.unique(laser, return_inverse=True)[1])
+    assert rings_look_valid(ring, len(xyz))
+    assert not rings_look_valid(estimate_rings(xyz[np.random.default_rng(0).permutation(len(xyz))]), len(xyz))
+
+
+def test_range_neighbours_follow_the_rings(scan):
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    nb = range_neighbours(img)
+    assert nb.shape == (len(xyz), 8)
+    dr = img.ring[nb] - img.ring[:, None]
+    assert (dr[:, :4] == 0).all()                             # along its own ring
+    inner = (img.ring > 0) & (img.ring < img.ring.max())
+    assert (dr[inner, 4:6] == -1).all() and (dr[inner, 6:] == 1).all()
+    # along-ring neighbours are the azimuth-adjacent points (0.4 deg here), not far ones
+    daz = np.abs((img.azimuth[nb[:, 1]] - img.azimuth + np.pi) % (2 * np.pi) - np.pi)
+    assert np.median(np.degrees(daz)) == pytest.approx(0.4, abs=0.05)
+
+
+def test_no_triangle_spans_the_occlusion_edge(scan):
+    """The crate hides part of the wall: a triangle joining crate and wall would put seeds in
+    the free space between them."""
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    T = surface_triangles(img, TriangleTests())
+    on_crate = CRATE.distance(xyz) < 1e-3
+    on_wall = WALL.distance(xyz) < 1e-3
+    assert on_crate.sum() > 20 and on_wall.sum() > 100
+    mixed = on_crate[T].any(1) & on_wall[T].any(1)
+    assert not mixed.any()
+    # ... while the surfaces themselves are covered: most candidate wall triangles stay
+    from pipeline.rangeimage import candidate_triangles
+
+    C = candidate_triangles(img.xyz, img.ring)
+    assert on_wall[T].all(1).sum() > 0.8 * on_wall[C].all(1).sum()
+
+
+def test_seeds_follow_angular_area_and_select_is_exact(scan):
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    T = surface_triangles(img, TriangleTests())
+    seeds = triangle_seeds(img, T, 40 * len(xyz), seed=1)
+    assert abs(len(seeds.xyz) - 40 * len(xyz)) < 0.02 * 40 * len(xyz)
+    assert (seeds.bary >= -1e-6).all() and np.allclose(seeds.bary.sum(1), 1, atol=1e-5)
+    # per triangle, counts follow the angular area (within stochastic rounding)
+    per = np.bincount(seeds.tri, minlength=len(T))
+    expect = angular_area(img, T) * len(seeds.xyz) / angular_area(img, T).sum()
+    assert np.abs(per - expect).max() < 1.0 + 1e-6
+    for n in (0, 1, 777, len(seeds.xyz) // 2, len(seeds.xyz)):
+        pick = select(seeds.key, n)
+        assert len(pick) == n and len(np.unique(pick)) == n
+    # half the keys -> about half of every well-populated triangle
+    half = np.bincount(seeds.tri[select(seeds.key, len(seeds.xyz) // 2)], minlength=len(T))
+    big = per >= 20
+    assert big.sum() > 100
+    assert np.abs(half[big] / per[big] - 0.5).max() < 0.2
+
+
+def test_normal_frame_is_a_rotation_to_x():
+    n = torch.nn.functional.normalize(torch.randn(1000, 3), dim=1)
+    n[0] = torch.tensor([0.0, 0.0, -1.0])
+    n[1] = torch.tensor([0.0, 0.0, 1.0])
+    R = torch.stack(normal_frame(n), 1)                       # rows
+    eye = torch.eye(3).expand(len(n), 3, 3)
+    torch.testing.assert_close(R @ R.transpose(1, 2), eye, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(len(n)), atol=1e-5, rtol=0)
+    torch.testing.assert_close((R @ n[:, :, None])[:, :, 0], torch.tensor([1.0, 0, 0]).expand(len(n), 3), atol=1e-5, rtol=0)
+
+
+def test_scan_projector_round_trips_and_projects(scan, tmp_path):
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    T = surface_triangles(img, TriangleTests())
+    seeds = triangle_seeds(img, T, 3 * len(xyz))
+    torch.manual_seed(0)
+    proj = ScanProjector(ScanNet(), device="cpu")
+    out, err = proj.project(img, proj.encode(img), seeds.corners, seeds.xyz, seeds.bary, batch_size=1000)
+    assert out.shape == seeds.xyz.shape and err.shape == (len(seeds.xyz),) and np.isfinite(out).all()
+    proj.save(tmp_path / "m.pt")
+    again = load_scan_projector(tmp_path / "m.pt", device="cpu", backend="torch")
+    out2, err2 = again.project(img, again.encode(img), seeds.corners, seeds.xyz, seeds.bary)
+    # the file round-trips, and torch (batched) and the fused numba kernels agree
+    assert proj.backend == "numba" and again.backend == "torch"
+    np.testing.assert_allclose(out2, out, atol=1e-4)
+    np.testing.assert_allclose(err2, err, atol=1e-4)
+
+
+def test_a_continued_draw_equals_one_larger_draw(scan):
+    """The retry loop's continuation: seeds of count a, then `after` up to b, are the seeds of
+    one draw of count b (same positions, same keys), so only the extra ones are projected."""
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    T = surface_triangles(img, TriangleTests())
+    one = triangle_seeds(img, T, 5 * len(xyz), unit=len(xyz), seed=3)
+    part = triangle_seeds(img, T, 2 * len(xyz), unit=len(xyz), seed=3)
+    both = part.concat(triangle_seeds(img, T, 5 * len(xyz), unit=len(xyz), seed=3, after=part.per))
+    o1, o2 = np.lexsort((one.key, one.tri)), np.lexsort((both.key, both.tri))
+    np.testing.assert_array_equal(one.tri[o1], both.tri[o2])
+    np.testing.assert_allclose(one.xyz[o1], both.xyz[o2])
+    np.testing.assert_allclose(one.key[o1], both.key[o2])
+
+
+def test_bad_scan_model_files(tmp_path):
+    with pytest.raises(InputError, match="no scan model"):
+        load_scan_projector(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a model")
+    with pytest.raises(InputError, match="not a sapcu scan model"):
+        load_scan_projector(tmp_path / "junk.pt")
+
+
+def test_shipped_scan_model_loads():
+    proj = load_scan_projector(device="cpu")
+    assert proj.meta.get("trained_by") == "sapcu train-scan"
