@@ -10,7 +10,7 @@ The paper's networks read each seed's raw k-neighbourhood: ~0.5 MFLOP per seed p
   (in the seed's ray frame, in units of s = RMS offset), their barycentric weights and the
   weighted mean of their descriptors, through 2-layer heads. f_n gives the direction n; f_d reads
   the offsets rotated by W_r (n -> (1, 0, 0)) as in the paper and gives the distance d / s.
-  ~4 kFLOP per seed for both.
+  ~8 kFLOP (4k multiply-adds) per seed for both.
 
 The projected point is c + n * d (paper 2.2). f_d also estimates how far that point still is
 from the surface; the outlier test (2.3) drops the seeds it is least sure of.
