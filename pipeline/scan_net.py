@@ -150,8 +150,11 @@ class ScanProjector:
             from pipeline import scan_kernels
 
             enc = self.net.encoder
-            self._enc_w = scan_kernels.layers(nn.Sequential(enc.mlp, enc.out))
-            self._n_w, self._d_w = scan_kernels.layers(self.net.f_n), scan_kernels.layers(self.net.f_d)
+            try:
+                self._enc_w = scan_kernels.layers(nn.Sequential(enc.mlp, enc.out))
+                self._n_w, self._d_w = scan_kernels.layers(self.net.f_n), scan_kernels.layers(self.net.f_d)
+            except ValueError:          # another architecture than the kernels': torch serves it
+                self.backend = "torch"
 
     def encode(self, img: RangeImage):
         """Descriptors (N, feature) of every input point, once per scan (numpy on the numba
