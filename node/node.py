@@ -12,6 +12,7 @@ Receiving overlaps processing: the next scan arrives while the current one is be
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
 import threading
@@ -49,19 +50,29 @@ class NodeParams:
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
-class LatestSlot:
-    """A 1-slot queue where put() replaces (and reports) an item nobody took yet."""
+PULL_QUEUE = 4      # scans the node keeps queued in pull mode (each one was asked for by a credit)
 
-    def __init__(self):
+
+class LatestSlot:
+    """The node's input queue: up to `capacity` items; put() into a full queue drops (and
+    reports) the oldest one nobody took yet. Capacity 1 (push mode) = newest wins. In pull mode
+    every queued scan was asked for, so the queue holds a few: a credit re-sent after
+    --credit-timeout while the replay was still making its frame brings one scan more, which is
+    then processed instead of replacing (dropping) the one before it."""
+
+    def __init__(self, capacity: int = 1):
         self.cond = threading.Condition()
-        self.item = None
+        self.items: collections.deque = collections.deque()
+        self.capacity = capacity
         self.refunds = 0  # credits to give back for messages that never reached the slot
 
     def put(self, item) -> bool:
-        """Store item; True when it replaced (dropped) an older one."""
+        """Store item; True when that dropped an older one."""
         with self.cond:
-            dropped = self.item is not None
-            self.item = item
+            dropped = len(self.items) >= self.capacity
+            if dropped:
+                self.items.popleft()
+            self.items.append(item)
             self.cond.notify()
             return dropped
 
@@ -71,13 +82,20 @@ class LatestSlot:
             self.cond.notify()
 
     def take(self, timeout: float):
-        """(item or None, refunds owed) after waiting up to timeout seconds."""
+        """(oldest item or None, refunds owed) after waiting up to timeout seconds."""
         with self.cond:
-            if self.item is None and not self.refunds:
+            if not self.items and not self.refunds:
                 self.cond.wait(timeout)
-            item, self.item = self.item, None
+            item = self.items.popleft() if self.items else None
             refunds, self.refunds = self.refunds, 0
             return item, refunds
+
+    def clear(self) -> int:
+        """Drop what is queued; returns how many."""
+        with self.cond:
+            n = len(self.items)
+            self.items.clear()
+            return n
 
 
 class Counters:
@@ -194,7 +212,7 @@ class UpsamplerNode:
         self.p = params
         self.projector = projector
         self.counters = Counters()
-        self.slot = LatestSlot()
+        self.slot = LatestSlot(PULL_QUEUE if params.credit else 1)
         self.out: queue.Queue = queue.Queue()
         self.subscribed = threading.Event()
         self.error: BaseException | None = None
@@ -340,9 +358,9 @@ class UpsamplerNode:
         finally:
             stop.set()
             rx.join(2.0)
-            leftover, _ = self.slot.take(0)
-            if leftover is not None:  # in-flight when stopped: dropped, and counted
-                self.counters.add(dropped=1)
+            leftover = self.slot.clear()
+            if leftover:  # in-flight when stopped: dropped, and counted
+                self.counters.add(dropped=leftover)
             done.set()
             tx.join(5.0)
             sub.close(0)

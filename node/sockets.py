@@ -126,13 +126,34 @@ def _attach(sock: zmq.Socket, endpoint: str, bind: bool, opts: SocketOptions | N
             if host not in LOOPBACK:  # the user asked for it explicitly: allowed, but said aloud
                 log.warning("binding %s: reachable from other machines%s", endpoint,
                             "" if opts is not None and opts.curve_secret else " WITHOUT encryption (see --curve-secret)")
-        sock.bind(endpoint) if bind else sock.connect(endpoint)
+        if bind:
+            _bind(sock, endpoint)
+        else:
+            sock.connect(endpoint)
     except zmq.ZMQError as exc:
         sock.close(0)
         raise InputError(f"cannot {'bind' if bind else 'connect'} {endpoint}: {exc}") from None
     except InputError:
         sock.close(0)
         raise
+
+
+BIND_RETRY_S = 5.0    # a port a process (or an earlier socket of ours) just closed may take a moment
+
+
+def _bind(sock: zmq.Socket, endpoint: str) -> None:
+    """bind, retrying while the address is still in use for up to BIND_RETRY_S: ZeroMQ closes a
+    socket's listener in its I/O thread, so a process restarted at once (or a replay re-created
+    on the same endpoint) can find the port still held for a moment, longer on a busy CPU."""
+    deadline = time.monotonic() + BIND_RETRY_S
+    while True:
+        try:
+            sock.bind(endpoint)
+            return
+        except zmq.ZMQError as exc:
+            if exc.errno != zmq.EADDRINUSE or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
 
 
 class Publisher:

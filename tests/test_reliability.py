@@ -160,6 +160,45 @@ def test_a_subscriber_that_never_reads_does_not_slow_the_node():
     assert n_stuck < 40  # the stuck one only holds what its queues took: the rest were dropped for it
 
 
+def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeout():
+    """The demo's hang (issue 10): the replay takes longer to make its first scan than the node's
+    --credit-timeout (the simulator builds its street first), so the node re-sends its credit
+    and the replay answers both. In pull mode the node queues what it asked for: every scan is
+    upsampled, none is dropped."""
+    from replay.datasets import Dataset
+
+    mem = MemoryDrive(4, seed=4)
+    first = threading.Event()
+
+    class SlowStart(Dataset):
+        n = mem.n
+
+        def frame(self, i):
+            if i == 0:
+                first.wait(1.5)          # the source is busy: several credit time-outs pass
+            return mem.frame(i)
+
+    p = _node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    p.wait_subscribers = 1
+    stop, stop_rep = threading.Event(), threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    rep = Background(replay, SlowStart(), ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit,
+                                                        wait_subscribers=1, wait_timeout_s=30), stop_rep)
+    try:
+        clouds, _ = recv_until(sub, lambda c, s: len(c) >= 4, 60)
+        node.join(30)
+    finally:
+        stop.set()
+        stop_rep.set()
+        node.join(10)
+        rep.join(10)
+        sub.close(0)
+    assert node.error is None and rep.error is None
+    assert [c[0] for c in clouds] == [0, 1, 2, 3]
+    assert node.result["frames_out"] == 4 and node.result["dropped"] == 0
+
+
 def test_recorder_killed_with_sigkill_leaves_a_readable_bag(tmp_path):
     from replay import bag
     from replay.datasets import Bag
