@@ -307,7 +307,8 @@ class ConnectionGuard:
     because the peer went away (then ZeroMQ reports CONNECT_RETRIED and reconnects by itself,
     and nothing must be touched: a disconnect() would discard messages still queued). The guard
     watches the socket's events and connects an endpoint again when a DISCONNECTED is not
-    followed by a retry within grace_s. Use it from the socket's thread.
+    followed by a CONNECTED within grace_s (once per drop; where the peer is simply gone, the new
+    connect() retries like the old one). Use it from the socket's thread.
     """
 
     def __init__(self, sock: zmq.Socket, endpoints: str | list[str], grace_s: float = 1.0):
@@ -327,8 +328,11 @@ class ConnectionGuard:
             ep = ev["endpoint"].decode("utf-8", "replace")
             if ev["event"] == zmq.EVENT_DISCONNECTED:
                 self.pending[ep] = now
-            else:  # ZeroMQ is on it (retrying) or connected again
+            elif ev["event"] == zmq.EVENT_CONNECTED:  # up again: nothing to do
                 self.pending.pop(ep, None)
+            # CONNECT_RETRIED is no proof of recovery: counting it as one left the stream stopped
+            # for good after a message over --maxmsgsize in 1 of 4 runs beside a CPU-bound process
+            # (tests/test_security.py); waiting for CONNECTED, 0 of 5.
         redone = 0
         for ep, t in list(self.pending.items()):
             if now - t < self.grace:
