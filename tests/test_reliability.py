@@ -85,6 +85,22 @@ def _replay_thread(ds, inp, credit, stop):
                                                 wait_subscribers=1, wait_timeout_s=60), stop)
 
 
+def _pull_node_and_replay(p: NodeParams, ds, loop: bool):
+    """An in-process node on params p and a replay of ds paced by its credits; (node, replay,
+    stop_all), stop_all stopping and joining both."""
+    stop, stop_rep = threading.Event(), threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit, loop=loop,
+                                               wait_subscribers=1, wait_timeout_s=30), stop_rep)
+
+    def stop_all():
+        stop.set()
+        stop_rep.set()
+        node.join(10)
+        rep.join(10)
+    return node, rep, stop_all
+
+
 def test_replay_node_and_subscriber_restarts_reconnect_by_themselves():
     """Kill and restart each process of replay -> node -> subscriber; frames flow again each time
     without restarting anything else (ZeroMQ reconnects; the node re-sends a lost credit)."""
@@ -136,18 +152,12 @@ def test_a_subscriber_that_never_reads_does_not_slow_the_node():
     stuck = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED], opts=sockets.SocketOptions(rcvhwm=1))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     p.wait_subscribers = 2  # one subscription each covers the output topic
-    stop, stop_rep = threading.Event(), threading.Event()
-    node = Background(UpsamplerNode(p).run, stop)
-    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit, loop=True,
-                                               wait_subscribers=1, wait_timeout_s=30), stop_rep)
+    node, rep, stop_all = _pull_node_and_replay(p, ds, loop=True)
     try:
         clouds, _ = recv_until(sub, lambda c, s: len(c) >= 40, 45)
         node.join(20)
     finally:
-        stop.set()
-        stop_rep.set()
-        node.join(10)
-        rep.join(10)
+        stop_all()
         n_stuck = 0
         while sockets.recv_frames(stuck, 0) is not None:
             n_stuck += 1
@@ -181,18 +191,12 @@ def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeo
     p = _node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     p.wait_subscribers = 1
-    stop, stop_rep = threading.Event(), threading.Event()
-    node = Background(UpsamplerNode(p).run, stop)
-    rep = Background(replay, SlowStart(), ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit,
-                                                        wait_subscribers=1, wait_timeout_s=30), stop_rep)
+    node, rep, stop_all = _pull_node_and_replay(p, SlowStart(), loop=False)
     try:
         clouds, _ = recv_until(sub, lambda c, s: len(c) >= 4, 60)
         node.join(30)
     finally:
-        stop.set()
-        stop_rep.set()
-        node.join(10)
-        rep.join(10)
+        stop_all()
         sub.close(0)
     assert node.error is None and rep.error is None
     assert [c[0] for c in clouds] == [0, 1, 2, 3]
