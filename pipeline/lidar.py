@@ -37,7 +37,7 @@ from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree, knn
 from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.patches import split_patches
-from pipeline.rangeimage import RangeImage, rings_look_valid
+from pipeline.rangeimage import RangeImage, group_median, rings_look_valid
 from pipeline.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.sampling import fps, point_areas
 from pipeline.seeds import sample_seeds
@@ -72,13 +72,8 @@ def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
 
 
 def patch_median(values: np.ndarray, patch: np.ndarray, count: int) -> np.ndarray:
-    """Median (count,) of values (M,) grouped by patch id (M,), one sort for all patches."""
-    order = np.lexsort((values, patch))
-    sizes = np.bincount(patch, minlength=count)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    out = np.ones(count)
-    out[sizes > 0] = values[order][(starts + sizes // 2)[sizes > 0]]
-    return out
+    """Median (count,) of values (M,) grouped by patch id (M,); 1 for an empty patch."""
+    return group_median(values, patch, count, fill=1.0)
 
 
 def dedup(points: np.ndarray, eps: float, against=None) -> np.ndarray:

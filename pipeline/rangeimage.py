@@ -13,6 +13,18 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def group_median(values: np.ndarray, group: np.ndarray, count: int, fill: float = np.nan) -> np.ndarray:
+    """Median (count,) of values (M,) grouped by id group (M,) in 0..count-1 (upper median for
+    even sizes), one sort for all groups; `fill` where a group is empty."""
+    order = np.lexsort((values, group))
+    sizes = np.bincount(group, minlength=count)
+    starts = np.cumsum(sizes) - sizes
+    out = np.full(count, fill, dtype=np.float64)
+    ok = sizes > 0
+    out[ok] = values[order][(starts + sizes // 2)[ok]]
+    return out
+
+
 def estimate_rings(xyz: np.ndarray, T: float = 20.0, J: float = 5.0) -> np.ndarray:
     """(N,) int64 ring id per point (0 = top ring present), from the scan order.
 
@@ -103,14 +115,14 @@ class RangeImage:
         rng = np.linalg.norm(xyz, axis=1)
         az = np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
         el = np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1))
-        count = int(ring.max()) + 1
-        order = np.lexsort((el, ring))
-        bounds = np.searchsorted(ring[order], np.arange(count + 1))
-        sizes = np.diff(bounds)
-        med = np.full(count, np.nan)
-        ok = sizes > 0
-        med[ok] = el[order][(bounds[:-1] + sizes // 2)[ok]]
-        return RangeImage(xyz, ring, az, el, rng, med)
+        return RangeImage(xyz, ring, az, el, rng, group_median(el, ring, int(ring.max()) + 1))
+
+    @property
+    def order(self) -> np.ndarray:
+        """(N,) point indices sorted by (ring, azimuth), made once: the range image row by row."""
+        if getattr(self, "_order", None) is None:
+            self._order = np.lexsort((self.azimuth, self.ring))
+        return self._order
 
     @property
     def xyz32(self) -> np.ndarray:
@@ -129,7 +141,7 @@ def range_neighbours(img: RangeImage) -> np.ndarray:
     (clamped at a ring's ends), and the 2 azimuth-nearest points of each adjacent ring (the point
     itself where that ring is absent). All rings at once: one sort, one searchsorted."""
     n = len(img.ring)
-    order = np.lexsort((img.azimuth, img.ring))
+    order = img.order
     ring_s = img.ring[order]
     count = int(img.ring.max()) + 1
     start = np.searchsorted(ring_s, np.arange(count + 1))

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.rangeimage import RangeImage, candidate_triangles
+from pipeline.rangeimage import RangeImage, candidate_triangles, group_median
 
 # R2 sequence (Roberts 2018): the plastic-number lattice, even for every prefix length.
 _G = 1.32471795724474602596
@@ -79,20 +79,10 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
 
 
 def along_ring_step(img: RangeImage) -> np.ndarray:
-    """(R,) median azimuth step between consecutive points of each ring, radians."""
-    order = np.lexsort((img.azimuth, img.ring))
-    ring, az = img.ring[order], img.azimuth[order]
-    step = np.diff(az)
+    """(R,) median azimuth step between consecutive points of each ring, radians (0: no step)."""
+    ring, az = img.ring[img.order], img.azimuth[img.order]
     same = ring[1:] == ring[:-1]
-    count = int(img.ring.max()) + 1
-    out = np.full(count, np.inf)
-    rs, st = ring[1:][same], step[same]
-    o = np.lexsort((st, rs))
-    bounds = np.searchsorted(rs[o], np.arange(count + 1))
-    sizes = np.diff(bounds)
-    ok = sizes > 0
-    out[ok] = st[o][(bounds[:-1] + sizes // 2)[ok]]
-    return np.where(np.isfinite(out), out, 0.0)
+    return group_median(np.diff(az)[same], ring[1:][same], int(img.ring.max()) + 1, fill=0.0)
 
 
 def angular_area(img: RangeImage, T: np.ndarray) -> np.ndarray:
