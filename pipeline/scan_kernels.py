@@ -2,10 +2,12 @@
 
 Why numba: f_n and f_d are narrow (29-32-32-3 and 29-32-32-2) and run on a million seeds a scan.
 In torch each layer and each elementwise step is a separate pass over (S, 32) arrays, so the
-work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s). Here each
-seed goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in registers and
-L1, one pass over its inputs. torch (`pipeline.scan_net`) stays the reference, the training
-path and the CUDA path; `tests/test_rangeimage.py` checks that both give the same points.
+work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s). Here a block of
+B seeds goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in L1: the
+per-seed geometry in scalar loops, every layer as one (B, in) @ (in, out) BLAS product (numba's
+np.dot, ~65 GMAC/s here against ~13 for a dot product per seed and output). torch
+(`pipeline.scan_net`) stays the reference, the training path and the CUDA path;
+`tests/test_rangeimage.py` checks that both give the same points.
 
 Both kernels assume the shipped shapes: 2 hidden layers per MLP (ScanNetSpec's defaults).
 """
@@ -19,25 +21,17 @@ from numba import config, njit, prange
 # one open3d brings, and its default search warns about that on every first parallel call.
 config.THREADING_LAYER = "omp"
 
-CHUNK = 2048          # seeds (or points) per parallel work item; scratch arrays are per chunk
+SEED_BLOCK = 128      # seeds per block: rows of each layer's matrix product
+POINT_BLOCK = 16      # input points per encoder block (x 8 neighbours = 128 rows)
 
 
 @njit(inline="always", fastmath=True)
-def _dense(x, W, b, out, relu):
-    """out = W x + b (ReLU if relu), W (out, in): one dot product in a register per output."""
-    for o in range(W.shape[0]):
-        acc = b[o]
-        for i in range(W.shape[1]):
-            acc += W[o, i] * x[i]
-        out[o] = max(acc, 0.0) if relu else acc
-
-
-@njit(inline="always", fastmath=True)
-def _mlp2(x, W1, b1, W2, b2, W3, b3, h1, h2, out):
-    """out = W3 relu(W2 relu(W1 x + b1) + b2) + b3, in the scratch rows h1, h2."""
-    _dense(x, W1, b1, h1, True)
-    _dense(h1, W2, b2, h2, True)
-    _dense(h2, W3, b3, out, False)
+def _add_bias_relu(h, b, m, relu=True):
+    """h[:m] += b (then ReLU), h (B, out)."""
+    for r in range(m):
+        for o in range(h.shape[1]):
+            v = h[r, o] + b[o]
+            h[r, o] = max(v, 0.0) if relu else v
 
 
 @njit(inline="always", fastmath=True)
@@ -53,123 +47,163 @@ def _ray_frame(p, fr):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def encode_points(xyz, nb, W1, b1, W2, b2, Wo, bo):
-    """Descriptors (N, F) of points xyz (N, 3) from their neighbours nb (N, K) (PointEncoder)."""
+def encode_points(xyz, nb, W1, b1, W2, b2, Wo, bo, post):
+    """Descriptors (N, F) of points xyz (N, 3) from their neighbours nb (N, K) (PointEncoder),
+    times post (F, C): (N, C). Weights as `layers` gives them: W (in, out). post is what the
+    seeds read of each point: both heads' descriptor rows of layer 1 (`head_layers`), so that
+    this product is made once per point, not once per seed (an identity gives the descriptors)."""
     n, k = nb.shape
-    h = W2.shape[0]
-    out = np.empty((n, Wo.shape[0]), np.float32)
-    for c in prange((n + CHUNK - 1) // CHUNK):
+    h = W2.shape[1]
+    out = np.empty((n, post.shape[1]), np.float32)
+    rows = POINT_BLOCK * k
+    for blk in prange((n + POINT_BLOCK - 1) // POINT_BLOCK):
         fr = np.empty((3, 3), np.float32)
-        off = np.empty((k, 4), np.float32)
-        h1 = np.empty(W1.shape[0], np.float32)
-        h2 = np.empty(h, np.float32)
-        pool = np.empty(2 * h, np.float32)
-        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            p = xyz[i]
+        x = np.zeros((rows, 4), np.float32)          # per neighbour: offset (ray frame, / spacing), |offset|
+        h1 = np.empty((rows, W1.shape[1]), np.float32)
+        h2 = np.empty((rows, h), np.float32)
+        pool = np.empty((POINT_BLOCK, 2 * h), np.float32)
+        res = np.empty((POINT_BLOCK, Wo.shape[1]), np.float32)
+        cols = np.empty((POINT_BLOCK, post.shape[1]), np.float32)
+        p0 = blk * POINT_BLOCK
+        m = min(POINT_BLOCK, n - p0)
+        for l in range(m):
+            p = xyz[p0 + l]
             _ray_frame(p, fr)
             ss = 0.0
             for j in range(k):
-                q = xyz[nb[i, j]]
+                q = xyz[nb[p0 + l, j]]
                 d0, d1, d2 = q[0] - p[0], q[1] - p[1], q[2] - p[2]
+                r = l * k + j
                 for a in range(3):
-                    off[j, a] = fr[a, 0] * d0 + fr[a, 1] * d1 + fr[a, 2] * d2
-                ss += off[j, 0] ** 2 + off[j, 1] ** 2 + off[j, 2] ** 2
+                    x[r, a] = fr[a, 0] * d0 + fr[a, 1] * d1 + fr[a, 2] * d2
+                ss += x[r, 0] ** 2 + x[r, 1] ** 2 + x[r, 2] ** 2
             scale = max(np.sqrt(ss / k), 1e-6)
-            for o in range(h):
-                pool[o] = -np.inf
-                pool[h + o] = 0.0
-            for j in range(k):
+            for r in range(l * k, (l + 1) * k):
                 for a in range(3):
-                    off[j, a] /= scale
-                off[j, 3] = np.sqrt(off[j, 0] ** 2 + off[j, 1] ** 2 + off[j, 2] ** 2)
-                _dense(off[j], W1, b1, h1, True)
-                _dense(h1, W2, b2, h2, True)
-                for o in range(h):
-                    pool[o] = max(pool[o], h2[o])
-                    pool[h + o] += h2[o] / k
-            _dense(pool, Wo, bo, out[i], False)
+                    x[r, a] /= scale
+                x[r, 3] = np.sqrt(x[r, 0] ** 2 + x[r, 1] ** 2 + x[r, 2] ** 2)
+        np.dot(x, W1, h1)
+        _add_bias_relu(h1, b1, m * k)
+        np.dot(h1, W2, h2)
+        _add_bias_relu(h2, b2, m * k)
+        for l in range(m):                            # max || mean over the K neighbours
+            for o in range(h):
+                mx, sm = h2[l * k, o], 0.0
+                for j in range(k):
+                    v = h2[l * k + j, o]
+                    mx = max(mx, v)
+                    sm += v
+                pool[l, o], pool[l, h + o] = mx, sm / k
+        np.dot(pool, Wo, res)
+        _add_bias_relu(res, bo, m, False)
+        np.dot(res, post, cols)
+        out[p0 : p0 + m] = cols[:m]
     return out
 
 
+@njit(inline="always", fastmath=True)
+def _first_layer(x, W1, pre, col, tri, bary, s0, m, b1, h1):
+    """h1 = relu(x W1 + sum_v bary_v pre[corner_v, col:col + H] + b1): layer 1 of a head, whose
+    descriptor rows were applied per input point (encode_points' post) and are mixed here."""
+    np.dot(x, W1, h1)
+    for r in range(m):
+        for v in range(3):
+            w = bary[s0 + r, v]
+            row = pre[tri[s0 + r, v]]
+            for o in range(h1.shape[1]):
+                h1[r, o] += w * row[col + o]
+    _add_bias_relu(h1, b1, m)
+
+
 @njit(parallel=True, fastmath=True, cache=True)
-def project_seeds(xyz, feats, tri, bary, n_w, d_w):
+def project_seeds(xyz, pre, tri, bary, n_w, d_w):
     """Projected points (S, 3) and expected residual errors (S,) of seeds on triangles tri (S, 3) with
-    weights bary (S, 3) (ScanNet.heads plus the seed inputs). n_w / d_w: the f_n / f_d layers
-    (W1, b1, W2, b2, W3, b3)."""
+    weights bary (S, 3) (ScanNet.heads plus the seed inputs). pre (N, 2H): encode_points of the
+    scan with post = both heads' descriptor rows (f_n's H columns, then f_d's); n_w / d_w: the f_n / f_d layers as `head_layers` gives them."""
     S = tri.shape[0]
-    F = feats.shape[1]
-    out = np.empty((S, 3), np.float32)
-    error = np.empty(S, np.float32)
     nW1, nb1, nW2, nb2, nW3, nb3 = n_w
     dW1, db1, dW2, db2, dW3, db3 = d_w
-    for c in prange((S + CHUNK - 1) // CHUNK):
-        fr = np.empty((3, 3), np.float32)
+    H = nW1.shape[1]
+    out = np.empty((S, 3), np.float32)
+    error = np.empty(S, np.float32)
+    for blk in prange((S + SEED_BLOCK - 1) // SEED_BLOCK):
+        x = np.zeros((SEED_BLOCK, 13), np.float32)    # offsets (9), sorted bary (3), log s
+        h1 = np.empty((SEED_BLOCK, H), np.float32)
+        h2 = np.empty((SEED_BLOCK, nW2.shape[1]), np.float32)
+        nv = np.empty((SEED_BLOCK, 3), np.float32)
+        dv = np.empty((SEED_BLOCK, 2), np.float32)
+        fr = np.empty((SEED_BLOCK, 3, 3), np.float32)
+        seed = np.empty((SEED_BLOCK, 3), np.float32)
+        scale = np.empty(SEED_BLOCK, np.float32)
         off = np.empty((3, 3), np.float32)
-        x = np.empty(F + 13, np.float32)
-        h1 = np.empty(nW1.shape[0], np.float32)
-        h2 = np.empty(nW2.shape[0], np.float32)
-        nv = np.empty(3, np.float32)
-        dv = np.empty(2, np.float32)
-        order = np.empty(3, np.int64)
-        seed = np.empty(3, np.float32)
-        for s_i in range(c * CHUNK, min(S, (c + 1) * CHUNK)):
+        s0 = blk * SEED_BLOCK
+        m = min(SEED_BLOCK, S - s0)
+        for r in range(m):
+            s_i = s0 + r
             # corners by weight, largest first (a 3-element sort, stable like torch's)
-            order[0], order[1], order[2] = 0, 1, 2
-            for a in range(2):
-                for b in range(2 - a):
-                    if bary[s_i, order[b]] < bary[s_i, order[b + 1]]:
-                        order[b], order[b + 1] = order[b + 1], order[b]
-            seed[0], seed[1], seed[2] = 0.0, 0.0, 0.0
-            for v in range(3):
-                w = bary[s_i, v]
-                for a in range(3):
-                    seed[a] += w * xyz[tri[s_i, v], a]
-            _ray_frame(seed, fr)
+            o0, o1, o2 = 0, 1, 2
+            if bary[s_i, o0] < bary[s_i, o1]:
+                o0, o1 = o1, o0
+            if bary[s_i, o1] < bary[s_i, o2]:
+                o1, o2 = o2, o1
+            if bary[s_i, o0] < bary[s_i, o1]:
+                o0, o1 = o1, o0
+            for a in range(3):
+                seed[r, a] = (bary[s_i, 0] * xyz[tri[s_i, 0], a] + bary[s_i, 1] * xyz[tri[s_i, 1], a]
+                              + bary[s_i, 2] * xyz[tri[s_i, 2], a])
+            _ray_frame(seed[r], fr[r])
             ss = 0.0
-            for v in range(3):
-                q = xyz[tri[s_i, order[v]]]
-                d0, d1, d2 = q[0] - seed[0], q[1] - seed[1], q[2] - seed[2]
+            for v, ov in enumerate((o0, o1, o2)):
+                q = xyz[tri[s_i, ov]]
+                d0, d1, d2 = q[0] - seed[r, 0], q[1] - seed[r, 1], q[2] - seed[r, 2]
                 for a in range(3):
-                    off[v, a] = fr[a, 0] * d0 + fr[a, 1] * d1 + fr[a, 2] * d2
+                    off[v, a] = fr[r, a, 0] * d0 + fr[r, a, 1] * d1 + fr[r, a, 2] * d2
                     ss += off[v, a] ** 2
+                x[r, 9 + v] = bary[s_i, ov]
             s = max(np.sqrt(ss / 3), 1e-6)
-            for f in range(F):
-                acc = 0.0
-                for v in range(3):
-                    acc += bary[s_i, order[v]] * feats[tri[s_i, order[v]], f]
-                x[f] = acc
+            scale[r] = s
             for v in range(3):
                 for a in range(3):
-                    off[v, a] /= s
-                    x[F + 3 * v + a] = off[v, a]
-                x[F + 9 + v] = bary[s_i, order[v]]
-            x[F + 12] = np.log(s)
-            _mlp2(x, nW1, nb1, nW2, nb2, nW3, nb3, h1, h2, nv)
-            nn = max(np.sqrt(nv[0] ** 2 + nv[1] ** 2 + nv[2] ** 2), 1e-12)
-            n0, n1, n2 = nv[0] / nn, nv[1] / nn, nv[2] / nn
+                    x[r, 3 * v + a] = off[v, a] / s
+            x[r, 12] = np.log(s)
+        # f_n (the descriptor is a bary-weighted mean, so its layer-1 term is too)
+        _first_layer(x, nW1, pre, 0, tri, bary, s0, m, nb1, h1)
+        np.dot(h1, nW2, h2)
+        _add_bias_relu(h2, nb2, m)
+        np.dot(h2, nW3, nv)
+        for r in range(m):
+            n0, n1, n2 = nv[r, 0] + nb3[0], nv[r, 1] + nb3[1], nv[r, 2] + nb3[2]
+            nn = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
+            n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
+            nv[r, 0], nv[r, 1], nv[r, 2] = n0, n1, n2
             # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.scan_net.normal_frame
             sign = 1.0 if n2 >= 0 else -1.0
             aa = -1.0 / (sign + n2)
             bb = n0 * n1 * aa
-            r1 = (1.0 + sign * n0 * n0 * aa, sign * bb, -sign * n0)
-            r2 = (bb, sign + n1 * n1 * aa, -n1)
+            r10, r11, r12 = 1.0 + sign * n0 * n0 * aa, sign * bb, -sign * n0
+            r20, r21, r22 = bb, sign + n1 * n1 * aa, -n1
             for v in range(3):
-                o0, o1, o2 = off[v, 0], off[v, 1], off[v, 2]
-                x[F + 3 * v] = n0 * o0 + n1 * o1 + n2 * o2
-                x[F + 3 * v + 1] = r1[0] * o0 + r1[1] * o1 + r1[2] * o2
-                x[F + 3 * v + 2] = r2[0] * o0 + r2[1] * o1 + r2[2] * o2
-            _mlp2(x, dW1, db1, dW2, db2, dW3, db3, h1, h2, dv)
-            d = dv[0]
+                p0, p1, p2 = x[r, 3 * v], x[r, 3 * v + 1], x[r, 3 * v + 2]
+                x[r, 3 * v] = n0 * p0 + n1 * p1 + n2 * p2
+                x[r, 3 * v + 1] = r10 * p0 + r11 * p1 + r12 * p2
+                x[r, 3 * v + 2] = r20 * p0 + r21 * p1 + r22 * p2
+        # f_d on the offsets rotated by W_r
+        _first_layer(x, dW1, pre, H, tri, bary, s0, m, db1, h1)
+        np.dot(h1, dW2, h2)
+        _add_bias_relu(h2, db2, m)
+        np.dot(h2, dW3, dv)
+        for r in range(m):
+            s_i = s0 + r
+            step = (dv[r, 0] + db3[0]) * scale[r]
             for a in range(3):
-                step = (n0 * fr[0, a] + n1 * fr[1, a] + n2 * fr[2, a]) * d * s
-                out[s_i, a] = seed[a] + step
-            error[s_i] = dv[1]
+                out[s_i, a] = seed[r, a] + (nv[r, 0] * fr[r, 0, a] + nv[r, 1] * fr[r, 1, a] + nv[r, 2] * fr[r, 2, a]) * step
+            error[s_i] = dv[r, 1] + db3[1]
     return out, error
 
 
 def layers(seq) -> tuple:
-    """(W1, b1, W2, b2, W3, b3) float32 arrays (W as (out, in)) of an f_n / f_d module: an MLP of
-    2 hidden layers and the output layer."""
+    """(W1, b1, W2, b2, W3, b3) float32 arrays, W as (in, out), of an MLP of 2 hidden layers and
+    its output layer (an f_n / f_d head, or the encoder's MLP and output layer)."""
     import torch
 
     lin = [m for m in seq.modules() if isinstance(m, torch.nn.Linear)]
@@ -177,9 +211,16 @@ def layers(seq) -> tuple:
         raise ValueError(f"the numba kernels take 2 hidden layers, this head has {len(lin) - 1}")
     out = []
     for m in lin:
-        out += [np.ascontiguousarray(m.weight.detach().cpu().numpy(), np.float32),
+        out += [np.ascontiguousarray(m.weight.detach().cpu().numpy().T, np.float32),
                 np.ascontiguousarray(m.bias.detach().cpu().numpy(), np.float32)]
     return tuple(out)
+
+
+def head_layers(seq, feature: int) -> tuple[tuple, np.ndarray]:
+    """A head's `layers` with layer 1 split: (layers without the descriptor rows of W1, those rows
+    (feature, H)). The descriptor part is applied once per input point, not once per seed."""
+    W1, *rest = layers(seq)
+    return (np.ascontiguousarray(W1[feature:]), *rest), np.ascontiguousarray(W1[:feature])
 
 
 @njit(parallel=True, fastmath=True, cache=True)

@@ -149,21 +149,24 @@ class ScanProjector:
         if self.backend == "numba":
             from pipeline import scan_kernels
 
-            enc = self.net.encoder
+            enc, F = self.net.encoder, self.net.spec.feature
             try:
                 self._enc_w = scan_kernels.layers(nn.Sequential(enc.mlp, enc.out))
-                self._n_w, self._d_w = scan_kernels.layers(self.net.f_n), scan_kernels.layers(self.net.f_d)
+                self._n_w, n_desc = scan_kernels.head_layers(self.net.f_n, F)
+                self._d_w, d_desc = scan_kernels.head_layers(self.net.f_d, F)
+                self._desc_rows = np.ascontiguousarray(np.hstack([n_desc, d_desc]))    # (F, 2 H)
             except ValueError:          # another architecture than the kernels': torch serves it
                 self.backend = "torch"
 
     def encode(self, img: RangeImage):
-        """Descriptors (N, feature) of every input point, once per scan (numpy on the numba
-        backend, a device tensor on torch)."""
+        """What the seeds read of every input point, once per scan: descriptors (N, feature) as a
+        device tensor on torch; on the numba backend those descriptors already through both
+        heads' first-layer descriptor rows, (N, 2 H) numpy."""
         nb = range_neighbours(img)
         if self.backend == "numba":
             from pipeline import scan_kernels
 
-            return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w)
+            return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w, self._desc_rows)
         with torch.inference_mode():
             xyz = torch.from_numpy(img.xyz32).to(self.device)
             return self.net.encoder(point_inputs(xyz, torch.from_numpy(nb).to(self.device)))
