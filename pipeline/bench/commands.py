@@ -20,6 +20,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "midpoint", "midpoint_4x4x")
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
+RINGS16_METHODS = ("sapcu", "interp", "nearest", "linear", "midpoint")
 
 
 def register(subparsers) -> None:
@@ -49,6 +50,19 @@ def register(subparsers) -> None:
     _common(li)
     _add_seeding(li)
     li.set_defaults(func=cmd_lidar)
+
+    r16 = sub.add_parser("rings16", help="KITTI 4x range-image protocol, 16 -> 64 beams: MAE, CD, voxel IoU/P/R/F1 (TULIP)")
+    r16.add_argument("--scans", nargs="+", default=None,
+                     help="KITTI .bin files or names full/000000 (default: every scan of DATA/kitti/full)")
+    r16.add_argument("--methods", nargs="*", default=list(RINGS16_METHODS), choices=RINGS16_METHODS,
+                     help="methods run here (give none with --pred-dir to score outputs only)")
+    r16.add_argument("--pred-dir", action="append", default=[], metavar="NAME=DIR",
+                     help="also score DIR/<frame>_rings16.bin|.npy (e.g. full_000000_rings16.bin) under NAME")
+    r16.add_argument("--emit-inputs", default=None, metavar="DIR",
+                     help="write the 16-beam inputs DIR/<frame>_rings16.bin, then exit")
+    _common(r16)
+    _add_seeding(r16)
+    r16.set_defaults(func=cmd_rings16)
 
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
     sp.add_argument("--scans", nargs="+", default=None,
@@ -175,6 +189,58 @@ def cmd_lidar(args) -> int:
     res = lidar.run_lidar(args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out)
     print()
     print(lidar.format_table(res))
+    if args.json:
+        _write_json(args.json, res)
+    return 0
+
+
+def _scan_method(name: str, rate: float, args):
+    """The product's scan path as a bench method: KITTI rows (N, 4) float32 -> (points (P, 3)
+    float64, stage timings); "interp" is the same path with pipeline.baselines.RangeInterpolation."""
+    from pipeline import baselines
+    from pipeline.config import ScanConfig
+    from pipeline.lidar import load_scan_projector, upsample_scan
+
+    cfg = ScanConfig(rate=float(rate), seeding="rangeimage" if name == "interp" else args.seeding)
+    cfg.upsample = cfg.upsample.replace(device=args.device)
+    projector = baselines.RangeInterpolation() if name == "interp" else load_scan_projector(cfg, args.model)
+
+    def run(rows):
+        t0 = time.perf_counter()
+        res = upsample_scan(np.ascontiguousarray(rows, np.float32), cfg, projector)
+        st = dict(res.timings)
+        st.setdefault("total", time.perf_counter() - t0)
+        return np.asarray(res.points[:, :3], np.float64), st
+    return run
+
+
+def cmd_rings16(args) -> int:
+    from pipeline.bench import rings16
+
+    files = rings16.resolve_scans(args.data, args.scans)
+    if args.emit_inputs:
+        for m in rings16.emit_inputs(files, args.emit_inputs):
+            print(f"{m['file']}: {m['n_points']} pts -> target {m['n_target']} pts")
+        return 0
+    pred_dirs = {}
+    for p in args.pred_dir:
+        name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
+        if name in pred_dirs:
+            raise InputError(f"duplicate --pred-dir name {name}")
+        pred_dirs[name] = d
+    if not args.methods and not pred_dirs:
+        raise InputError("nothing to score: give --methods and/or --pred-dir")
+    methods = {}
+    for m in args.methods:
+        if m in ("nearest", "linear"):
+            methods[m] = m
+        elif m == "midpoint":
+            methods[m] = rings16.midpoint_points
+        else:
+            methods[m] = (lambda run: lambda rows: run(rows)[0])(_scan_method(m, rings16.UP, args))
+    res = rings16.run_rings16(files, methods, pred_dirs)
+    print()
+    print(rings16.format_table(res))
     if args.json:
         _write_json(args.json, res)
     return 0
