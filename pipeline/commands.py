@@ -55,15 +55,19 @@ def register(sub) -> None:
     _add_exec_options(p)
     p.set_defaults(func=cmd_upsample)
 
-    p = sub.add_parser("upsample-scan", help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8)")
-    p.add_argument("input", help="KITTI .bin, .npy, .pcd or .ply")
+    p = sub.add_parser("upsample-scan", help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8), "
+                                             "or every scan of a dataset (folder of .bin, bag, KITTI raw/odometry)")
+    p.add_argument("input", help="KITTI .bin, .npy, .pcd or .ply; or a dataset: .bin folder, bag, KITTI root (--source)")
     p.add_argument("-r", "--rate", type=float, default=8.0)
-    p.add_argument("-o", "--output", required=True)
+    p.add_argument("-o", "--output", required=True, help="output file; for a dataset, the output folder")
     p.add_argument("--min-range", type=float, default=0.0, help="metres; drop closer points (0 = no limit)")
     p.add_argument("--max-range", type=float, default=0.0, help="metres; drop farther points (0 = no limit)")
     p.add_argument("--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees")
     add_seeding_option(p)
     _add_exec_options(p)
+    from pipeline.dataset_job import add_dataset_options
+
+    add_dataset_options(p)   # issue 12: whole datasets, --engine ray (pipeline/dataset_job.py)
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
@@ -151,7 +155,6 @@ def cmd_upsample(args) -> int:
 
 def cmd_upsample_scan(args) -> int:
     from pipeline.io import read_points, write_points
-    from pipeline.lidar import load_scan_projector, upsample_scan
 
     ucfg = _upsample_config(args, ScanConfig().upsample)
     _apply_threads(args.threads)
@@ -159,8 +162,14 @@ def cmd_upsample_scan(args) -> int:
         raise InputError("--min-range/--max-range must be >= 0")
     cfg = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
                      fov_deg=tuple(args.fov) if args.fov else None, upsample=ucfg, seeding=args.seeding)
+    from pipeline.dataset_job import ScanUpsampler, cmd_dataset, is_dataset_input
+
+    if is_dataset_input(args.input, args.source):
+        return cmd_dataset(args, cfg)
+    if args.engine != "local":
+        raise InputError(f"--engine {args.engine} runs datasets; {args.input} is one scan file")
     scan = read_points(args.input, channels=4)
-    res = upsample_scan(scan, cfg, load_scan_projector(cfg, args.model))
+    res = ScanUpsampler(cfg, args.model).upsample(scan)
     write_points(args.output, res.points)
     print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
     print(format_timings(res.timings))

@@ -12,9 +12,10 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-if ! .venv/bin/python -c "import pipeline, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest" 2>/dev/null; then
+# ray: the optional [ray] extra (--engine ray, issue 12), installed here so its tests run
+if ! .venv/bin/python -c "import pipeline, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest, ray" 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
   # torch first and pinned, so nothing later pulls a CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0"
-  .venv/bin/python -m pip install -q -e ".[test]"
+  .venv/bin/python -m pip install -q -e ".[test,ray]"
 fi

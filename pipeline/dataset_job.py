@@ -1,0 +1,420 @@
+"""`sapcu upsample-scan DATASET -o FOLDER`: every scan of a dataset, one KITTI .bin each.
+
+The dataset is any of replay/datasets.py's dataloaders (KITTI raw drive, KITTI odometry sequence,
+folder of .bin scans, rosbag2 bag); each scan goes through the same entry as the single-file
+command, `ScanUpsampler` (pipeline.lidar.load_scan_projector once, upsample_scan per scan).
+
+Output folder:
+
+    <name>.bin      one per scan, KITTI layout (N x 4 little-endian float32: x, y, z metres,
+                    reflectance), named after its input file (bags: the message index, 000000.bin)
+    manifest.csv    one row per finished scan, appended as it finishes: index, name, input and
+                    output point counts, seconds spent upsampling, the worker that did it
+    manifest.json   the run: counts, seconds, scans/s, failed scans and why, the options
+
+Resumable: a scan whose .bin exists is skipped. A .bin only ever appears by an atomic rename of a
+complete, fsynced temporary file (.NAME.part.bin), so a killed run leaves no half file that
+counts as done; leftovers of a killed run are removed on the next start.
+
+Engines: "local" (this process, one model load) or "ray" (pipeline/ray_engine.py: one actor per
+worker, one model load each). Both write through `ScanWriter` in the driver, so the files are
+the same bytes whatever the engine (tests/test_dataset_job.py compares them).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import ScanConfig
+from pipeline.errors import InputError
+
+MANIFEST_CSV = "manifest.csv"
+MANIFEST_JSON = "manifest.json"
+CSV_FIELDS = ("index", "name", "input_points", "output_points", "seconds", "worker")
+BAG_SUFFIXES = (".mcap", ".db3")
+SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")
+
+
+# --------------------------------------------------------------------------------------------
+# The one scan code path
+
+
+class ScanUpsampler:
+    """One model load, then any number of scans: what the single-file command, the local engine
+    and every Ray actor run.
+
+    cfg: the scan configuration (rate, region, seeding, device; "auto" picks CUDA when this
+    process sees a GPU). model: a model file, or None for the shipped one of cfg.seeding.
+    threads: torch CPU threads (0 = leave torch's default).
+    """
+
+    def __init__(self, cfg: ScanConfig, model: str | None = None, threads: int = 0):
+        from pipeline.lidar import load_scan_projector
+
+        if threads:
+            import torch
+
+            torch.set_num_threads(threads)
+        self.cfg = cfg
+        self.projector = load_scan_projector(cfg, model or None)
+        self.worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    def upsample(self, scan: np.ndarray):
+        """scan (N, C>=3) float32 -> pipeline.lidar.ScanResult (points (M, 4) float32, timings s)."""
+        from pipeline.lidar import upsample_scan
+
+        return upsample_scan(scan, self.cfg, self.projector)
+
+    def job(self, index: int, scan: np.ndarray) -> dict:
+        """Upsample one dataset scan; never raises for a bad scan.
+
+        Returns {"index", "input_points", "points" (M, 4) float32 or None, "seconds" (upsampling
+        wall time), "worker" (host:pid), "error" (one line) or None}.
+        """
+        from pipeline.errors import InputError as _InputError  # a Ray actor imports it here
+
+        t0 = time.perf_counter()
+        out = {"index": index, "input_points": int(len(scan)), "points": None, "error": None, "worker": self.worker}
+        try:
+            out["points"] = self.upsample(scan).points
+        except _InputError as exc:
+            out["error"] = str(exc)
+        out["seconds"] = time.perf_counter() - t0
+        return out
+
+    def device(self) -> str:
+        """Where this worker's networks run ("cpu", "cuda:0", ...)."""
+        dev = getattr(self.projector, "device", None)
+        return str(dev) if dev is not None else "cpu"
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+
+
+def is_dataset_input(path: str, source: str = "auto") -> bool:
+    """True when `path` (with --source) names a dataset rather than one scan file."""
+    if source not in ("auto", "file"):
+        return True
+    if source == "file":
+        return False
+    from pipeline.io import FORMATS
+
+    p = Path(path)
+    if not p.exists() and p.suffix.lower() not in FORMATS:
+        return True                  # a missing folder: say so, not "unknown point-cloud format"
+    return p.is_dir() or p.suffix.lower() in BAG_SUFFIXES
+
+
+def open_scan_dataset(path: str, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
+                      bag_topics: list[str] | None = None):
+    """The replay dataloader (replay/datasets.py) for `path`.
+
+    auto: a folder with metadata.yaml or .mcap/.db3 files, or an .mcap/.db3 file, is a bag; a
+    folder with .bin files is a .bin folder; raw/odometry need --date/--drive or --sequence.
+    """
+    from replay.datasets import Bag, BinFolder, KittiOdometry, KittiRaw
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if source == "auto":
+        if p.is_file():
+            source = "bag"
+        elif (p / "metadata.yaml").exists() or any(p.glob("*.mcap")) or any(p.glob("*.db3")):
+            source = "bag"
+        else:
+            source = "folder"
+    if source == "folder":
+        return BinFolder(str(p))
+    if source == "raw":
+        if not (date and drive):
+            raise InputError("--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)")
+        return KittiRaw(str(p), date, drive)
+    if source == "odometry":
+        if not sequence:
+            raise InputError("--source odometry needs --sequence (e.g. 00)")
+        return KittiOdometry(str(p), sequence)
+    if source == "bag":
+        return Bag(str(p), bag_topics)
+    raise InputError(f"unknown --source {source!r}")
+
+
+def scan_names(ds) -> list[str]:
+    """Output file name per scan of ds: the input .bin's name, or NNNNNN.bin (bags: log order)."""
+    files = getattr(ds, "files", None)
+    for attr in ("raw", "odo"):
+        if files is None and hasattr(ds, attr):
+            files = getattr(ds, attr).velo_files
+    if files is not None:
+        names = [Path(f).stem + ".bin" for f in files]
+        if len(set(names)) == len(names):
+            return names
+    return [f"{i:06d}.bin" for i in range(len(ds))]
+
+
+def iter_scans(ds, indices: list[int]):
+    """(index, points (N, C) float32 or None, error line or None) for each wanted index, in
+    order. A bag is streamed once (its messages cannot be seeked); files are read one by one."""
+    from replay.datasets import Bag
+
+    if not indices:
+        return
+    if isinstance(ds, Bag):
+        wanted, last = set(indices), indices[0] - 1
+        try:
+            for i, frame in enumerate(ds.iter(indices[0]), start=indices[0]):
+                last = i
+                if i in wanted:
+                    yield i, frame.points, None
+        except InputError as exc:  # a bag cannot be read past a broken message: the rest fails with it
+            for i in indices:
+                if i > last:
+                    yield i, None, f"bag unreadable from message {last + 1} on: {exc}"
+        return
+    for i in indices:
+        try:
+            yield i, ds.frame(i).points, None
+        except InputError as exc:
+            yield i, None, str(exc)
+        except OSError as exc:
+            yield i, None, f"{getattr(exc, 'filename', '') or 'scan'}: cannot read ({exc.strerror or exc})"
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+
+
+class ScanWriter:
+    """The output folder: atomic .bin files, the append-only manifest.csv, resume bookkeeping."""
+
+    def __init__(self, out: str | os.PathLike):
+        self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise InputError(f"{out}: exists and is not a folder (a dataset's output is a folder)")
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
+        for stale in self.out.glob(".*.part.bin"):       # a killed run's unfinished file
+            stale.unlink(missing_ok=True)
+        self.rows: dict[str, dict] = self._read_rows()
+        self._rewrite_csv()                               # drops a torn last line of a killed run
+        self._csv = open(self.out / MANIFEST_CSV, "a", newline="")
+
+    def done(self, name: str) -> bool:
+        return (self.out / name).is_file()
+
+    def recover_row(self, index: int, name: str) -> None:
+        """A finished .bin without its manifest row (killed between the two): rebuild the row."""
+        if name not in self.rows:
+            self._append({"index": index, "name": name, "input_points": "",
+                          "output_points": (self.out / name).stat().st_size // 16, "seconds": "", "worker": ""})
+
+    def write(self, index: int, name: str, points: np.ndarray, input_points: int, seconds: float, worker: str) -> None:
+        """points (M, 4) float32 -> NAME.bin (fsynced temporary, then renamed), then its row."""
+        final, tmp = self.out / name, self.out / f".{Path(name).stem}.part.bin"
+        data = np.ascontiguousarray(points, dtype="<f4")
+        if data.ndim != 2 or data.shape[1] != 4:
+            raise ValueError(f"expected (M, 4) points, got {data.shape}")
+        try:
+            with open(tmp, "wb") as f:
+                data.tofile(f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise InputError(f"{final}: cannot write ({exc.strerror or exc})") from None
+        self._append({"index": index, "name": name, "input_points": input_points, "output_points": len(data),
+                      "seconds": f"{seconds:.4f}", "worker": worker})
+
+    def write_summary(self, summary: dict) -> Path:
+        path = self.out / MANIFEST_JSON
+        tmp = self.out / f".{MANIFEST_JSON}.part"
+        tmp.write_text(json.dumps(summary, indent=1))
+        os.replace(tmp, path)
+        return path
+
+    def close(self) -> None:
+        self._csv.close()
+
+    def _append(self, row: dict) -> None:
+        self.rows[row["name"]] = row
+        csv.DictWriter(self._csv, CSV_FIELDS).writerow(row)
+        self._csv.flush()
+
+    def _read_rows(self) -> dict[str, dict]:
+        path = self.out / MANIFEST_CSV
+        if not path.is_file():
+            return {}
+        rows = {}
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                # a row is kept only if complete and its file is there
+                if None in row.values() or len(row) != len(CSV_FIELDS) or not row.get("name"):
+                    continue
+                if (self.out / row["name"]).is_file():
+                    rows[row["name"]] = row
+        return rows
+
+    def _rewrite_csv(self) -> None:
+        tmp = self.out / f".{MANIFEST_CSV}.part"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, CSV_FIELDS)
+            w.writeheader()
+            w.writerows(self.rows.values())
+        os.replace(tmp, self.out / MANIFEST_CSV)
+
+
+# --------------------------------------------------------------------------------------------
+# The job
+
+
+@dataclass
+class JobOptions:
+    """What `sapcu upsample-scan DATASET -o FOLDER` was asked to do."""
+
+    engine: str = "local"            # "local" | "ray"
+    workers: int = 0                 # Ray actors (0 = one per CPU of the cluster, or per GPU when it has GPUs)
+    address: str = ""                # Ray cluster address ("" = start a local Ray)
+    cpus_per_worker: float = 1.0     # Ray CPUs an actor reserves
+    gpus_per_worker: float = -1.0    # Ray GPUs an actor reserves (-1 = 1 when the cluster has a GPU each, else 0)
+    threads: int = 0                 # torch threads per worker (0 = default: all cores locally, Ray's OMP_NUM_THREADS)
+    model: str | None = None
+    progress: bool = True
+
+
+@dataclass
+class JobSummary:
+    scans: int = 0
+    done: int = 0                    # upsampled in this run
+    skipped: int = 0                 # already in the output folder
+    failed: list[dict] = field(default_factory=list)
+    input_points: int = 0            # of the scans done in this run
+    output_points: int = 0
+    seconds_wall: float = 0.0        # this run, worker start and model loads included
+    seconds_upsample: float = 0.0    # summed over workers
+    scans_per_s: float = 0.0         # done / seconds_wall
+
+
+def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "", log=print) -> JobSummary:
+    """Upsample every scan of ds (a replay.datasets.Dataset) not yet in `out` (a folder)."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    writer = ScanWriter(out)
+    names = scan_names(ds)
+    summary = JobSummary(scans=len(names))
+    todo = []
+    for i, name in enumerate(names):
+        if writer.done(name):
+            writer.recover_row(i, name)
+            summary.skipped += 1
+        else:
+            todo.append(i)
+    bar = tqdm(total=len(names), initial=summary.skipped, unit="scan", desc="upsample-scan", file=sys.stderr,
+               disable=not opts.progress, dynamic_ncols=True)
+
+    def finish(res: dict) -> None:
+        i = res["index"]
+        if res["error"] is None:
+            writer.write(i, names[i], res["points"], res["input_points"], res["seconds"], res["worker"])
+            summary.done += 1
+            summary.input_points += res["input_points"]
+            summary.output_points += len(res["points"])
+            summary.seconds_upsample += res["seconds"]
+        else:
+            summary.failed.append({"index": i, "name": names[i], "error": res["error"]})
+            line = f"sapcu upsample-scan: error: scan {names[i]}: {res['error']}"
+            bar.write(line, file=sys.stderr) if opts.progress else print(line, file=sys.stderr)
+        bar.update(1)
+
+    extra: dict = {}
+    try:
+        if opts.engine == "local":
+            worker = ScanUpsampler(cfg, opts.model, opts.threads) if todo else None
+            extra = {"workers": 1, "devices": [worker.device()] if worker else [],
+                     "seconds_start": time.perf_counter() - t0}
+            for i, pts, err in iter_scans(ds, todo):
+                finish(worker.job(i, pts) if err is None else _read_error(i, err))
+        elif opts.engine == "ray":
+            from pipeline.ray_engine import run_on_ray
+
+            extra = run_on_ray(iter_scans(ds, todo), len(todo), cfg, opts, finish)
+        else:
+            raise InputError(f"unknown --engine {opts.engine!r} (local or ray)")
+    finally:
+        bar.close()
+        summary.seconds_wall = time.perf_counter() - t0
+        summary.scans_per_s = summary.done / summary.seconds_wall if summary.seconds_wall > 0 else 0.0
+        steady = summary.seconds_wall - extra.get("seconds_start", 0.0)
+        extra["scans_per_s_after_start"] = summary.done / steady if summary.done and steady > 0 else 0.0
+        record = asdict(summary) | {"source": source, "engine": opts.engine, **extra, "address": opts.address,
+                                    "config": _config_dict(cfg, opts), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        record["manifest_rows"] = len(writer.rows)
+        writer.write_summary(record)
+        writer.close()
+    return summary
+
+
+def _read_error(index: int, error: str) -> dict:
+    return {"index": index, "input_points": 0, "points": None, "error": error, "seconds": 0.0, "worker": "driver"}
+
+
+def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
+    return {"rate": cfg.rate, "seeding": cfg.seeding, "min_range": cfg.min_range, "max_range": cfg.max_range,
+            "fov_deg": cfg.fov_deg, "seed": cfg.upsample.seed, "seed_ratio": cfg.upsample.seed_ratio,
+            "device": cfg.upsample.device, "model": opts.model or "(shipped)"}
+
+
+# --------------------------------------------------------------------------------------------
+# CLI glue (pipeline/commands.py calls these)
+
+
+def add_dataset_options(p) -> None:
+    """The dataset form's options of `sapcu upsample-scan`."""
+    g = p.add_argument_group("datasets (INPUT a folder, bag or KITTI root; -o a folder)")
+    g.add_argument("--source", choices=SOURCES, default="auto",
+                   help="auto: a scan file -> one scan; a folder of .bin -> folder; a bag folder/.mcap -> bag; "
+                        "raw / odometry: a KITTI root with --date/--drive or --sequence")
+    g.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
+    g.add_argument("--drive", default="", help="KITTI raw drive, e.g. 0001")
+    g.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
+    g.add_argument("--bag-topics", nargs="*", default=None, help="bag topics (default: all PointCloud2)")
+    g.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local: this process; ray: Ray actors, one model load each (pip install '.[ray]')")
+    g.add_argument("--workers", type=int, default=0, help="Ray actors (0 = one per cluster CPU, or per GPU if it has GPUs)")
+    g.add_argument("--address", default="", help="Ray cluster to join, e.g. ray://head:10001 or auto (default: start a local one)")
+    g.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray CPUs each actor reserves")
+    g.add_argument("--gpus-per-worker", type=float, default=-1.0,
+                   help="Ray GPUs each actor reserves (-1 = 1 if the cluster has a GPU per worker, else 0)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_dataset(args, cfg: ScanConfig) -> int:
+    """`sapcu upsample-scan DATASET -o FOLDER` with the scan config the single-file form builds."""
+    if args.workers < 0 or args.cpus_per_worker <= 0:
+        raise InputError("--workers must be >= 0 and --cpus-per-worker > 0")
+    if args.engine != "ray" and (args.address or args.workers):
+        raise InputError("--address and --workers are options of --engine ray")
+    ds = open_scan_dataset(args.input, args.source, args.date, args.drive, args.sequence, args.bag_topics)
+    opts = JobOptions(engine=args.engine, workers=args.workers, address=args.address,
+                      cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker,
+                      threads=args.threads, model=args.model or None,
+                      progress=not args.no_progress and sys.stderr.isatty())
+    s = run_job(ds, args.output, cfg.replace(upsample=cfg.upsample.replace(progress=False)), opts,
+                source=f"{type(ds).__name__} {args.input}")
+    print(f"{args.input}: {s.scans} scans: {s.done} upsampled, {s.skipped} already done, {len(s.failed)} failed; "
+          f"{s.input_points} -> {s.output_points} points in {s.seconds_wall:.1f} s "
+          f"({s.scans_per_s:.3f} scans/s, engine {opts.engine}) -> {args.output}/ ({MANIFEST_JSON}, {MANIFEST_CSV})")
+    return 2 if s.failed else 0
