@@ -89,6 +89,9 @@ def register(subparsers) -> None:
     v.add_argument("--max-frames", type=int, default=0, help="exit after this many output frames (0 = until stopped)")
     v.add_argument("--timeout", type=float, default=0.0, help="fail if no frame arrives for this many seconds (0 = wait)")
     v.add_argument("--window", action="store_true", help="open3d window (needs a display)")
+    from node.foxglove_view import add_foxglove_options
+
+    add_foxglove_options(v)  # issue 12: --foxglove live view (node/foxglove_view.py)
     add_socket_args(v)
     v.set_defaults(func=run_view, _parser=v)
 
@@ -194,6 +197,10 @@ def run_view(args) -> int:
     args = parse_with_params(args._parser, args, "view")
     if args.every < 1 or args.max_frames < 0 or args.timeout < 0:
         raise InputError("--every >= 1, --max-frames >= 0 and --timeout >= 0 are required")
+    if args.foxglove:
+        from node.foxglove_view import run_foxglove_view
+
+        return run_foxglove_view(args, stop)
     params = ViewerParams(
         connect=args.connect, input_connect=args.input_connect, topic=args.topic, input_topic=args.input_topic,
         stats_topic=args.stats_topic, out=args.out, every=args.every, color=args.color,
