@@ -173,8 +173,11 @@ def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, proje
     else:
         raise InputError(f"scan: only {len(keep)} new points after {MAX_TRIES} tries, {target_new} needed")
     with timer.stage("thin"):
-        # Same fraction of every triangle; sorted, so the gathers below run in memory order.
-        chosen = np.sort(keep[select(seeds.key[keep], target_new)])
+        # Same fraction of every triangle; in seed order (a mask, not a sort: linear time), so
+        # the gathers below run in memory order.
+        mask = np.zeros(len(error), bool)
+        mask[keep[select(seeds.key[keep], target_new)]] = True
+        chosen = np.flatnonzero(mask)
         out = np.empty((n + target_new, 4), np.float32)
         out[:n] = pts
         out[n:, :3] = projected[chosen]
