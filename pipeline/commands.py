@@ -90,20 +90,11 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("train-scan", help="train the scan networks (encode-once f_n, f_d) on simulated scans of procedural streets")
-    from pipeline.scan_train import ScanTrainConfig
+    p = sub.add_parser("train-scan", help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
+                                          "the user's own raw scans (self-supervised)")
+    from pipeline.scan_train import add_train_scan_options
 
-    d = ScanTrainConfig()
-    p.add_argument("--out", default=d.out, help="run folder: model.pt, loss.csv, config.json")
-    p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets")
-    p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
-    p.add_argument("--scans", nargs="*", default=[], metavar="BIN",
-                   help="full-resolution KITTI .bin scans that label their own decimations (no mesh needed)")
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (cosine decay)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--threads", type=int, default=d.threads)
+    add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
 
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
@@ -194,19 +185,9 @@ def cmd_train(args) -> int:
 
 
 def cmd_train_scan(args) -> int:
-    from pipeline.scan_train import ScanTrainConfig, train_scan
+    from pipeline.scan_train import cmd_train_scan as run
 
-    if args.steps < 1 or args.batch < 1 or args.lr <= 0 or args.scenes < 0 or args.frames < 1:
-        raise InputError("--steps, --batch and --frames must be >= 1, --scenes >= 0 and --lr > 0")
-    for f in args.scans:
-        if not Path(f).is_file():
-            raise InputError(f"{f}: no such scan file")
-    if args.scenes == 0 and not args.scans:
-        raise InputError("nothing to train on: give --scenes >= 1 and/or --scans")
-    cfg = ScanTrainConfig(out=args.out, scenes=args.scenes, frames=args.frames, steps=args.steps, batch=args.batch,
-                          lr=args.lr, seed=args.seed, threads=args.threads, scans=tuple(args.scans))
-    train_scan(cfg)
-    return 0
+    return run(args)
 
 
 def cmd_demo(args) -> int:

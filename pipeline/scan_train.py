@@ -10,21 +10,35 @@ A second pretext needs no mesh at all (issue 11's idea): a full-resolution scan 
 the same ways, and the labels come from that scan's own surface, the zipper triangulation of
 its full-resolution rings (`pipeline.bench.lidar.build_gt_mesh`, "GT mesh" in BENCHMARK.md).
 The full scan supervises its own sparse version: still no dense ground truth, no other sensor.
+So a user adapts the networks to their own sensor from its raw scans alone: `--scans` takes .bin
+files and whole datasets (a .bin folder, a KITTI raw drive or odometry sequence, a rosbag2 bag;
+`pipeline.scan_sources`), `--init` starts from a trained model (fine-tuning), and `--mix` sets
+the share of steps drawn from those scans rather than from the procedural streets.
+
+A third decimation, 'range:m', is range-dependent dropout: a point is dropped with a probability
+rising with its range (weak far returns), 1/m of the points kept on average.
+
+Runs are resumable: OUT/train.pt (weights, Adam and schedule state, the step, the sampler's
+random state) is written every `ckpt_every` steps; `--resume` continues from it, and loss.csv,
+written as it goes, continues where the checkpoint stands.
 
     sapcu train-scan --out runs/scan --scenes 16 --frames 3 --steps 6000 [--scans A.bin B.bin ...]
+    sapcu train-scan --out runs/mine --scenes 0 --scans /data/my_drive_bins --init pipeline/models/sapcu_scan.pt --steps 1000
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from pipeline.errors import InputError
 from pipeline.rangeimage import RangeImage, range_neighbours, rings_look_valid
 from pipeline.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
 from pipeline.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
@@ -37,8 +51,12 @@ class ScanTrainConfig:
     scenes: int = 12              # procedural streets (seeds 1000.. so none is the demo's drive)
     frames: int = 3               # scans per street
     decimations: tuple = ("beams:8", "beams:4", "beams:2", "random:8", "random:4", "random:2")
-    scans: tuple = ()             # full-resolution KITTI .bin scans: their own surface labels them
-    scan_repeats: int = 4         # decimations of each scan per kind (other phases / subsets)
+    scans: tuple = ()             # full-resolution scans / datasets (pipeline.scan_sources): their own surface labels them
+    scan_repeats: int = 4         # decimations per kind of each source (other phases / subsets), spread over its frames
+    scan_frames: int = 8          # frames read per dataset, evenly spaced (0 = all)
+    mix: float | None = None      # share of steps on scan episodes (None: every episode equally likely)
+    init: str | None = None       # scan model to start from (fine-tuning); None = random init
+    ckpt_every: int = 250         # steps between OUT/train.pt checkpoints
     seeds_per_episode: int = 40000
     min_range: float = 2.0
     max_range: float = 50.0
@@ -64,13 +82,37 @@ class Episode:
     target: np.ndarray      # (S, 3) float32: closest mesh point - seed, seed ray frame, / s
 
 
+DECIMATIONS = ("beams", "random", "range")
+
+
+def parse_decimation(how: str) -> tuple[str, int]:
+    """'kind:m' -> (kind, m); InputError unless kind is beams / random / range and m an integer >= 2."""
+    kind, _, m = str(how).partition(":")
+    if kind not in DECIMATIONS or not m.isdigit() or int(m) < 2:
+        raise InputError(f"decimation {how!r}: expected KIND:M, KIND one of {', '.join(DECIMATIONS)}, M an integer >= 2")
+    return kind, int(m)
+
+
+def range_keep_probability(r: np.ndarray, m: int) -> np.ndarray:
+    """(N,) probability of keeping each point of ranges r (N,) metres under 'range:m': falling
+    linearly with the point's range rank, 2/m for the nearest to 0 for the farthest, so 1/m of
+    the points are kept on average, whatever the scene's scale. Its complement, the dropout
+    probability, rises with range, as a sensor's weak far returns drop out."""
+    rank = np.empty(len(r), np.float64)
+    rank[np.argsort(r, kind="stable")] = (np.arange(len(r)) + 0.5) / max(len(r), 1)   # empirical CDF
+    return (2.0 / m) * (1.0 - rank)
+
+
 def decimate(scan: np.ndarray, how: str, rng: np.random.Generator, ring: np.ndarray) -> np.ndarray:
-    """Row indices (scan order) of a sparse version of scan: 'beams:m' keeps 1 ring in m (random
-    phase), 'random:m' a random 1/m of the points."""
-    kind, m = how.split(":")
-    m = int(m)
+    """Row indices (scan order) of a sparse version of scan (N, 3) metres: 'beams:m' keeps 1 ring
+    in m (random phase), 'random:m' a random 1/m of the points, 'range:m' each point with
+    `range_keep_probability` (dropout rising with range, 1/m kept on average)."""
+    kind, m = parse_decimation(how)
     if kind == "beams":
         return np.flatnonzero(ring % m == rng.integers(m))
+    if kind == "range":
+        p = range_keep_probability(np.linalg.norm(scan, axis=1), m)
+        return np.flatnonzero(rng.random(len(scan)) < p)
     keep = np.sort(rng.choice(len(scan), len(scan) // m, replace=False))
     return keep
 
@@ -89,7 +131,9 @@ def make_episode(scan_xyz: np.ndarray, origin: np.ndarray, caster, how: str, rng
     if not rings_look_valid(img.ring, len(sparse)):
         return None
     T = surface_triangles(img, tests)
-    m = int(how.split(":")[1])
+    if len(T) == 0:
+        return None
+    m = parse_decimation(how)[1]
     seeds = triangle_seeds(img, T, (m - 1) * len(sparse), seed=int(rng.integers(2**31)))
     pick = rng.choice(len(seeds.xyz), min(count, len(seeds.xyz)), replace=False)
     xyz, tri, bary = seeds.xyz[pick], seeds.corners[pick], seeds.bary[pick]
@@ -106,24 +150,54 @@ def make_episode(scan_xyz: np.ndarray, origin: np.ndarray, caster, how: str, rng
                    s.log().numpy(), target.numpy())
 
 
-def build_episodes(cfg: ScanTrainConfig, log=print) -> list[Episode]:
-    from pipeline.bench.lidar import build_gt_mesh, load_scan
+def scan_episodes(xyz: np.ndarray, cfg: ScanTrainConfig, rng: np.random.Generator, tests: TriangleTests,
+                  repeats: int) -> list[Episode]:
+    """Episodes of one full-resolution scan xyz (N, 3) metres in firing order, labelled by its own
+    zipper surface (in-range points, 2-50 m): `repeats` of each decimation. None when the scan is
+    not a spinning scan in firing order (its rings do not look valid) or has no surface."""
+    from pipeline.bench.lidar import build_gt_mesh
     from pipeline.metrics import MeshDistance
+    from pipeline.rangeimage import estimate_rings
+
+    if len(xyz) < 64 or not rings_look_valid(estimate_rings(xyz), len(xyz)):
+        return []
+    V, T = build_gt_mesh(xyz)          # the in-range points (2-50 m) and their surface
+    if len(T) == 0:
+        return []
+    labels = MeshDistance(V, T)        # its RaycastingScene gives the closest points
+    eps = []
+    for how in cfg.decimations:
+        for _ in range(repeats):
+            ep = make_episode(V, np.zeros(3), labels, how, rng, cfg.seeds_per_episode, tests)
+            if ep is not None:
+                eps.append(ep)
+    return eps
+
+
+def build_episodes(cfg: ScanTrainConfig, log=print) -> tuple[list[Episode], list[Episode]]:
+    """(scan episodes, street episodes): the decimations of every frame read from cfg.scans
+    (`pipeline.scan_sources`), and of cfg.frames simulated scans of cfg.scenes procedural streets.
+    A source that gives no episode at all is an InputError."""
+    from pipeline.scan_sources import frames_of, open_sources, pick
     from replay.simulate import Drive
 
     rng = np.random.default_rng(cfg.seed)
     tests = TriangleTests()
-    eps: list[Episode] = []
+    scan_eps: list[Episode] = []
     for path in cfg.scans:
-        xyz = load_scan(path)[:, :3].astype(np.float64)
-        V, T = build_gt_mesh(xyz)          # the in-range points (2-50 m) and their surface
-        labels = MeshDistance(V, T)        # its RaycastingScene gives the closest points
-        for how in cfg.decimations:
-            for _ in range(cfg.scan_repeats):
-                ep = make_episode(V, np.zeros(3), labels, how, rng, cfg.seeds_per_episode, tests)
-                if ep is not None:
-                    eps.append(ep)
-        log(f"scan {path}: {len(eps)} episodes")
+        for name, src in open_sources(path):
+            n_frames = 1 if isinstance(src, Path) else len(pick(len(src), cfg.scan_frames))
+            repeats = max(1, round(cfg.scan_repeats / n_frames))
+            before, used = len(scan_eps), 0
+            for i, xyz in frames_of(src, cfg.scan_frames):
+                got = scan_episodes(xyz, cfg, rng, tests, repeats)
+                used += bool(got)
+                scan_eps += got
+            if len(scan_eps) == before:
+                raise InputError(f"--scans {name}: no frame gave a training episode (not full-resolution "
+                                 "spinning-LiDAR scans in firing order?)")
+            log(f"{name}: {used}/{n_frames} frames, {len(scan_eps) - before} episodes")
+    street_eps: list[Episode] = []
     for k in range(cfg.scenes):
         drive = Drive(n_frames=max(cfg.frames, 1) * 5, seed=1000 + k)
         for f in range(cfg.frames):
@@ -135,9 +209,9 @@ def build_episodes(cfg: ScanTrainConfig, log=print) -> list[Episode]:
             for how in cfg.decimations:
                 ep = make_episode(scan, origin, drive.caster, how, rng, cfg.seeds_per_episode, tests)
                 if ep is not None:
-                    eps.append(ep)
-        log(f"scene {k + 1}/{cfg.scenes}: {len(eps)} episodes")
-    return eps
+                    street_eps.append(ep)
+        log(f"scene {k + 1}/{cfg.scenes}: {len(street_eps)} episodes")
+    return scan_eps, street_eps
 
 
 def losses(net: ScanNet, ep: Episode, idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -169,47 +243,241 @@ def losses(net: ScanNet, ep: Episode, idx: np.ndarray) -> tuple[torch.Tensor, to
     return loss_vec + loss_err, loss_n
 
 
-def train_scan(cfg: ScanTrainConfig, log=print) -> Path:
+def check_config(cfg: ScanTrainConfig) -> None:
+    """InputError (one line) for a config that cannot train."""
+    if cfg.steps < 1 or cfg.batch < 1 or not cfg.lr > 0 or cfg.scenes < 0 or cfg.frames < 1:
+        raise InputError("--steps, --batch and --frames must be >= 1, --scenes >= 0 and --lr > 0")
+    if cfg.ckpt_every < 1 or cfg.scan_frames < 0 or cfg.scan_repeats < 1:
+        raise InputError("--ckpt-every and --scan-repeats must be >= 1, --scan-frames >= 0")
+    if not cfg.decimations:
+        raise InputError("--decimations: give at least one KIND:M")
+    for how in cfg.decimations:
+        parse_decimation(how)
+    if cfg.scenes == 0 and not cfg.scans:
+        raise InputError("nothing to train on: give --scenes >= 1 and/or --scans")
+    if cfg.mix is not None:
+        if not 0.0 <= cfg.mix <= 1.0:
+            raise InputError(f"--mix must be within 0..1 (the share of steps on --scans), got {cfg.mix:g}")
+        if cfg.mix > 0 and not cfg.scans:
+            raise InputError(f"--mix {cfg.mix:g} draws from --scans, but none are given")
+        if cfg.mix < 1 and cfg.scenes == 0:
+            raise InputError(f"--mix {cfg.mix:g} draws {1 - cfg.mix:g} of the steps from streets, but --scenes is 0")
+
+
+# Options a resumed run must share with its checkpoint (they decide the data or the optimisation).
+RESUME_KEYS = ("scenes", "frames", "decimations", "scans", "scan_repeats", "scan_frames", "seeds_per_episode",
+               "min_range", "max_range", "steps", "batch", "lr", "seed", "mix", "init")
+
+
+def _checkpoint(path: Path, net, opt, sched, step: int, rng: np.random.Generator, counts: dict, cfg) -> None:
+    """OUT/train.pt, written atomically: everything a resumed run needs to continue as if never stopped."""
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save({"net": net.state_dict(), "spec": net.spec.to_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "step": step, "rng": rng.bit_generator.state, "counts": dict(counts), "config": _jsonable(cfg)}, tmp)
+    tmp.replace(path)
+
+
+def _jsonable(cfg: ScanTrainConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg), default=str))
+
+
+class _Progress:
+    """One stderr line updated in place (tqdm), or nothing."""
+
+    def __init__(self, total: int, initial: int, enabled: bool):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, desc="train-scan", unit="step", file=sys.stderr,
+                        disable=not enabled, dynamic_ncols=True)
+
+    def update(self, **post) -> None:
+        if post:
+            self.bar.set_postfix(post, refresh=False)
+        self.bar.update(1)
+
+    def write(self, msg: str, log) -> None:
+        if self.bar.disable:
+            log(msg)
+        else:
+            self.bar.write(msg)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: bool = False) -> Path:
+    """Train the scan networks; writes OUT/model.pt, OUT/train.pt (resumable), OUT/loss.csv
+    (step, displacement, direction, source, seconds; one row at step 1, every 50 steps and at the
+    end), OUT/loss.png and OUT/config.json. resume: continue from OUT/train.pt (InputError when
+    absent or made with other data / optimisation options). progress: a tqdm bar on stderr."""
+    check_config(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    state_path, csv_path = out / "train.pt", out / "loss.csv"
+    state = None
+    if resume:
+        if not state_path.is_file():
+            raise InputError(f"--resume: {state_path} does not exist (no checkpoint to continue)")
+        try:
+            state = torch.load(state_path, map_location="cpu", weights_only=False)
+            saved = state["config"]
+        except Exception as exc:
+            raise InputError(f"--resume: {state_path} is not a train-scan checkpoint ({type(exc).__name__})") from None
+        now = _jsonable(cfg)
+        diff = [k for k in RESUME_KEYS if saved.get(k) != now.get(k)]
+        if diff:
+            raise InputError(f"--resume: {state_path} was made with other options: "
+                             + ", ".join(f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in diff))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    if cfg.init:
+        from pipeline.scan_net import load_scan_projector
+
+        net = load_scan_projector(cfg.init, device="cpu", backend="torch").net
+    else:
+        net = ScanNet(ScanNetSpec())
     t0 = time.perf_counter()
-    eps = build_episodes(cfg, log)
+    scan_eps, street_eps = build_episodes(cfg, log)
     t_data = time.perf_counter() - t0
-    log(f"pretext data: {len(eps)} episodes, {sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s")
-    net = ScanNet(ScanNetSpec())
+    eps = scan_eps + street_eps
+    log(f"pretext data: {len(scan_eps)} scan + {len(street_eps)} street episodes, "
+        f"{sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s")
+    if cfg.mix is not None and ((cfg.mix > 0 and not scan_eps) or (cfg.mix < 1 and not street_eps)):
+        raise InputError(f"--mix {cfg.mix:g}: no {'scan' if not scan_eps else 'street'} episodes to draw from")
+    if not eps:
+        raise InputError("no training episodes could be made")
+    net.train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     rng = np.random.default_rng(cfg.seed + 1)
-    rows = []
-    net.train()
-    for step in range(1, cfg.steps + 1):
-        ep = eps[int(rng.integers(len(eps)))]
-        idx = rng.choice(len(ep.verts), min(cfg.batch, len(ep.verts)), replace=False)
-        loss_disp, loss_dir = losses(net, ep, idx)
-        opt.zero_grad()
-        (loss_disp + AUX_DIRECTION * loss_dir).backward()
-        opt.step()
-        sched.step()
-        if step == 1 or step % 50 == 0 or step == cfg.steps:
-            rows.append((step, loss_disp.item(), loss_dir.item(), time.perf_counter() - t0))
+    counts = {"scans": 0, "streets": 0}
+    step = 0
+    if state is not None:
+        if state["spec"] != net.spec.to_dict():
+            raise InputError(f"--resume: {state_path} holds networks of another shape than --init's")
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        rng.bit_generator.state = state["rng"]
+        step, counts = int(state["step"]), dict(state["counts"])
+        log(f"resumed at step {step} from {state_path}")
+    _trim_csv(csv_path, step)           # rows past the checkpoint (a run killed after it) go
+    new_file = not csv_path.exists()
+    fh = open(csv_path, "a", newline="")
+    writer = csv.writer(fh)
+    if new_file:
+        writer.writerow(["step", "displacement", "direction", "source", "seconds"])
+    bar = _Progress(cfg.steps, step, progress)
+    recent: list[tuple[float, float]] = []
+    try:
+        while step < cfg.steps:
+            step += 1
+            if cfg.mix is None:
+                k = int(rng.integers(len(eps)))
+                src, ep = ("scans" if k < len(scan_eps) else "streets"), eps[k]
+            else:
+                src = "scans" if rng.random() < cfg.mix else "streets"
+                pool = scan_eps if src == "scans" else street_eps
+                ep = pool[int(rng.integers(len(pool)))]
+            counts[src] += 1
+            idx = rng.choice(len(ep.verts), min(cfg.batch, len(ep.verts)), replace=False)
+            loss_disp, loss_dir = losses(net, ep, idx)
+            opt.zero_grad()
+            (loss_disp + AUX_DIRECTION * loss_dir).backward()
+            opt.step()
+            sched.step()
+            recent = (recent + [(loss_disp.item(), loss_dir.item())])[-50:]
+            if step == 1 or step % 50 == 0 or step == cfg.steps:
+                writer.writerow([step, f"{recent[-1][0]:.6g}", f"{recent[-1][1]:.6g}", src, f"{time.perf_counter() - t0:.1f}"])
+                fh.flush()
+            bar.update(**({"disp": f"{recent[-1][0]:.4f}", "dir": f"{recent[-1][1]:.4f}"} if step % 10 == 0 else {}))
             if step % 500 == 0 or step == cfg.steps:
-                log(f"step {step}: displacement {np.mean([r[1] for r in rows[-10:]]):.4f} "
-                    f"direction {np.mean([r[2] for r in rows[-10:]]):.4f}")
+                m = np.mean(recent, axis=0)
+                bar.write(f"step {step}: displacement {m[0]:.4f} direction {m[1]:.4f}", log)
+            if step % cfg.ckpt_every == 0 or step == cfg.steps:
+                _checkpoint(state_path, net, opt, sched, step, rng, counts, cfg)
+    finally:
+        bar.close()
+        fh.close()
     net.eval()
-    with open(out / "loss.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "displacement", "direction", "seconds"])
-        w.writerows(rows)
+    rows = list(csv.DictReader(open(csv_path)))
     meta = dict(trained_by="sapcu train-scan", config=asdict(cfg), data_seconds=round(t_data, 1),
-                total_seconds=round(time.perf_counter() - t0, 1), final_displacement=rows[-1][1], final_direction=rows[-1][2],
-                data="simulated HDL-64E scans of procedural streets (replay.simulate), labels from the meshes")
+                total_seconds=round(time.perf_counter() - t0, 1), final_displacement=float(rows[-1]["displacement"]),
+                final_direction=float(rows[-1]["direction"]), steps_per_source=counts,
+                episodes=dict(scans=len(scan_eps), streets=len(street_eps)),
+                data=("simulated HDL-64E scans of procedural streets (replay.simulate), labels from the meshes"
+                      if cfg.scenes else "") + ("; " if cfg.scenes and cfg.scans else "")
+                     + ("full-resolution scans of --scans, labels from their own zipper surface" if cfg.scans else ""))
     ScanProjector(net, device="cpu").save(out / "model.pt", meta)
-    plot_losses(out / "loss.csv", out / "loss.png",
+    plot_losses(csv_path, out / "loss.png",
                 {"displacement": "displacement + confidence (MSE, units of s)", "direction": "direction (weighted MSE)"},
                 log_scale=("displacement", "direction"))
     (out / "config.json").write_text(json.dumps(meta, indent=1, default=str))
-    log(f"wrote {out / 'model.pt'} ({meta['total_seconds']:.0f} s)")
+    log(f"wrote {out / 'model.pt'} ({meta['total_seconds']:.0f} s; steps on scans {counts['scans']}, "
+        f"on streets {counts['streets']})")
     return out / "model.pt"
+
+
+def _trim_csv(path: Path, step: int) -> None:
+    """Keep loss.csv's rows up to `step` (0: remove the file): a resumed run continues it."""
+    if not path.exists():
+        return
+    if step == 0:
+        path.unlink()
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+    with open(path, "w", newline="") as fh:
+        csv.writer(fh).writerows(keep)
+
+
+# ------------------------------------------------------------------------------ command line
+def add_train_scan_options(p) -> None:
+    """`sapcu train-scan`'s options (registered by pipeline.commands)."""
+    d = ScanTrainConfig()
+    p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
+    p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets (0 = train on --scans only)")
+    p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
+    p.add_argument("--scans", nargs="*", default=[], metavar="PATH",
+                   help="full-resolution scans that label their own decimations (no mesh needed): KITTI .bin files, "
+                        ".bin folders, KITTI raw drive (<date>_drive_<id>_sync) or odometry (sequences/<seq>) folders, bags")
+    p.add_argument("--scan-frames", type=int, default=d.scan_frames,
+                   help="frames read per dataset of --scans, evenly spaced (0 = all; default %(default)s)")
+    p.add_argument("--scan-repeats", type=int, default=d.scan_repeats,
+                   help="decimations of each kind per --scans source, spread over its frames (default %(default)s)")
+    p.add_argument("--mix", type=float, default=None, metavar="W",
+                   help="share of steps drawn from --scans, the rest from the streets (0..1; default: every episode "
+                        "equally likely)")
+    p.add_argument("--decimations", nargs="+", default=list(d.decimations), metavar="KIND:M",
+                   help="pretext decimations: beams:M (1 ring in M), random:M (1/M of the points), range:M (dropout "
+                        "rising with range, 1/M kept); default: %(default)s")
+    p.add_argument("--init", default=None, metavar="MODEL", help="start from this scan model (fine-tune), e.g. "
+                                                               "pipeline/models/sapcu_scan.pt")
+    p.add_argument("--resume", action="store_true", help="continue the run of OUT/train.pt (same options)")
+    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between OUT/train.pt checkpoints")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (cosine decay)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads)
+
+
+def cmd_train_scan(args) -> int:
+    """`sapcu train-scan`: bad options and unreadable --scans are one InputError line (exit 2)."""
+    cfg = ScanTrainConfig(out=args.out, scenes=args.scenes, frames=args.frames, steps=args.steps, batch=args.batch,
+                          lr=args.lr, seed=args.seed, threads=args.threads, scans=tuple(args.scans),
+                          scan_frames=args.scan_frames, scan_repeats=args.scan_repeats, mix=args.mix,
+                          decimations=tuple(args.decimations), init=args.init, ckpt_every=args.ckpt_every)
+    check_config(cfg)
+    if cfg.init:
+        from pipeline.scan_net import load_scan_projector
+
+        load_scan_projector(cfg.init, device="cpu", backend="torch")   # a bad model fails before the data is built
+    from pipeline.scan_sources import open_sources
+
+    for path in cfg.scans:                   # a bad path fails before the data is built
+        open_sources(path)
+    train_scan(cfg, resume=args.resume, progress=sys.stderr.isatty())
+    return 0
