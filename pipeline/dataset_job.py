@@ -80,13 +80,11 @@ class ScanUpsampler:
         Returns {"index", "input_points", "points" (M, 4) float32 or None, "seconds" (upsampling
         wall time), "worker" (host:pid), "error" (one line) or None}.
         """
-        from pipeline.errors import InputError as _InputError  # a Ray actor imports it here
-
         t0 = time.perf_counter()
         out = {"index": index, "input_points": int(len(scan)), "points": None, "error": None, "worker": self.worker}
         try:
             out["points"] = self.upsample(scan).points
-        except _InputError as exc:
+        except InputError as exc:
             out["error"] = str(exc)
         out["seconds"] = time.perf_counter() - t0
         return out
@@ -336,7 +334,10 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "", l
         else:
             summary.failed.append({"index": i, "name": names[i], "error": res["error"]})
             line = f"sapcu upsample-scan: error: scan {names[i]}: {res['error']}"
-            bar.write(line, file=sys.stderr) if opts.progress else print(line, file=sys.stderr)
+            if opts.progress:
+                bar.write(line, file=sys.stderr)              # above the bar, not through it
+            else:
+                print(line, file=sys.stderr)
         bar.update(1)
 
     extra: dict = {}

@@ -93,7 +93,10 @@ def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
     try:
         resources = ray.cluster_resources()
         workers, gpw = plan_workers(resources, n_todo, opts.workers, opts.cpus_per_worker, opts.gpus_per_worker)
-        actor_cls = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=gpw)(ScanUpsampler)
+        # numba's kernels get the actor's CPUs, as Ray gives torch (OMP_NUM_THREADS): not every core each
+        threads = str(max(1, int(opts.threads or opts.cpus_per_worker)))
+        actor_cls = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=gpw,
+                               runtime_env={"env_vars": {"NUMBA_NUM_THREADS": threads}})(ScanUpsampler)
         actors = [actor_cls.remote(cfg, opts.model, opts.threads) for _ in range(workers)]
         probes = [a.device.remote() for a in actors]
         ready, _ = ray.wait(probes, num_returns=len(probes), timeout=START_TIMEOUT_S)
