@@ -305,11 +305,30 @@ class JobSummary:
     scans_per_s: float = 0.0         # done / seconds_wall
 
 
-def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "", log=print) -> JobSummary:
+def check_resume_config(out: str | os.PathLike, config: dict) -> None:
+    """Refuse to resume into a folder whose manifest.json was made with other options (rate,
+    seeding, region, seed, model): its finished scans would be skipped and mixed with new ones."""
+    path = Path(out) / MANIFEST_JSON
+    if not path.is_file():
+        return
+    try:
+        before = json.loads(path.read_text()).get("config")
+    except (ValueError, OSError, AttributeError):
+        return                                        # unreadable: the .bin files still decide
+    if isinstance(before, dict):
+        before = {k: tuple(v) if isinstance(v, list) else v for k, v in before.items()}
+        diff = [f"{k} {before.get(k)!r} -> {v!r}" for k, v in config.items() if before.get(k) != v]
+        if diff:
+            raise InputError(f"{out} holds scans made with other options ({'; '.join(diff)}); "
+                             "give another output folder, or the same options to resume")
+
+
+def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -> JobSummary:
     """Upsample every scan of ds (a replay.datasets.Dataset) not yet in `out` (a folder)."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
+    check_resume_config(out, _config_dict(cfg, opts))
     writer = ScanWriter(out)
     names = scan_names(ds)
     summary = JobSummary(scans=len(names))
@@ -373,9 +392,10 @@ def _read_error(index: int, error: str) -> dict:
 
 
 def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
+    """The options that decide an output's bytes (a resumed run must repeat them)."""
     return {"rate": cfg.rate, "seeding": cfg.seeding, "min_range": cfg.min_range, "max_range": cfg.max_range,
-            "fov_deg": cfg.fov_deg, "seed": cfg.upsample.seed, "seed_ratio": cfg.upsample.seed_ratio,
-            "device": cfg.upsample.device, "model": opts.model or "(shipped)"}
+            "fov_deg": tuple(cfg.fov_deg) if cfg.fov_deg else None, "seed": cfg.upsample.seed,
+            "seed_ratio": cfg.upsample.seed_ratio, "model": opts.model or "(shipped)"}
 
 
 # --------------------------------------------------------------------------------------------

@@ -99,6 +99,12 @@ def test_manifest_and_resume(tmp_path, sim_folder, reference):
     rows = list(csv.DictReader(open(out / "manifest.csv")))
     assert sorted(r_["name"] for r_ in rows) == sorted(reference)           # one row each, torn line dropped
 
+    # Resuming with other options would mix two rates in one folder: refused, nothing touched.
+    (out / "000002.bin").unlink()
+    err = one_line_error(sapcu("upsample-scan", sim_folder, "-o", out, "-r", "4"))
+    assert "rate 8.0 -> 4.0" in err
+    assert not (out / "000002.bin").exists()
+
 
 def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     """SIGKILL mid-run: every .bin left is complete (identical to the reference); the rerun
