@@ -147,12 +147,18 @@ def open_scan_dataset(path: str, source: str = "auto", date: str = "", drive: st
     raise InputError(f"unknown --source {source!r}")
 
 
-def scan_names(ds) -> list[str]:
-    """Output file name per scan of ds: the input .bin's name, or NNNNNN.bin (bags: log order)."""
+def input_files(ds) -> list[str] | None:
+    """The .bin file of every scan of ds (folders, KITTI raw/odometry), None for a bag."""
     files = getattr(ds, "files", None)
     for attr in ("raw", "odo"):
         if files is None and hasattr(ds, attr):
             files = getattr(ds, attr).velo_files
+    return None if files is None else list(files)
+
+
+def scan_names(ds) -> list[str]:
+    """Output file name per scan of ds: the input .bin's name, or NNNNNN.bin (bags: log order)."""
+    files = input_files(ds)
     if files is not None:
         names = [Path(f).stem + ".bin" for f in files]
         if len(set(names)) == len(names):
@@ -328,6 +334,9 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
     from tqdm import tqdm
 
     t0 = time.perf_counter()
+    files = input_files(ds)
+    if files and Path(out).resolve() in {Path(f).resolve().parent for f in files}:
+        raise InputError(f"{out} is the input folder: its scans would be overwritten; give another output folder")
     check_resume_config(out, _config_dict(cfg, opts))
     writer = ScanWriter(out)
     names = scan_names(ds)

@@ -30,6 +30,12 @@ def sapcu(*args, timeout=600):
                           capture_output=True, text=True, timeout=timeout)
 
 
+def outputs(folder: Path) -> dict[str, bytes]:
+    """The finished scans of an output folder: {name: bytes}; not the hidden .NAME.part.bin
+    temporaries (pathlib's glob, unlike a shell, matches names starting with a dot)."""
+    return {p.name: p.read_bytes() for p in sorted(folder.glob("*.bin")) if not p.name.startswith(".")}
+
+
 def one_line_error(r) -> str:
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     assert "Traceback" not in r.stderr, r.stderr
@@ -58,7 +64,7 @@ def reference(tmp_path_factory, sim_folder):
     out = tmp_path_factory.mktemp("ref")
     r = sapcu("upsample-scan", sim_folder, "-o", out)
     assert r.returncode == 0, r.stderr
-    return {p.name: p.read_bytes() for p in sorted(out.glob("*.bin"))}
+    return outputs(out)
 
 
 def test_folder_job_matches_single_file_form(tmp_path, sim_folder, reference):
@@ -95,7 +101,7 @@ def test_manifest_and_resume(tmp_path, sim_folder, reference):
     assert "1 upsampled, 2 already done, 0 failed" in r.stdout
     assert (out / "000000.bin").stat().st_mtime_ns == kept_mtime        # not redone
     assert not list(out.glob(".*.part.bin"))
-    assert {p.name: p.read_bytes() for p in out.glob("*.bin")} == reference
+    assert outputs(out) == reference
     rows = list(csv.DictReader(open(out / "manifest.csv")))
     assert sorted(r_["name"] for r_ in rows) == sorted(reference)           # one row each, torn line dropped
 
@@ -120,11 +126,11 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "upsample-scan", str(src), "-o", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and proc.poll() is None and len(list(out.glob("*.bin"))) < 3:
+    while time.monotonic() < deadline and proc.poll() is None and len(outputs(out) if out.is_dir() else {}) < 3:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    left = sorted(p.name for p in out.glob("*.bin"))
+    left = sorted(outputs(out))
     assert 0 < len(left) < len(names), "the kill came too late to test anything"
     for name in left:
         assert (out / name).read_bytes() == reference[f"{int(name[:6]) % 3:06d}.bin"], name
@@ -133,6 +139,7 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     assert f"{len(names) - len(left)} upsampled, {len(left)} already done" in r.stdout
     for name in names:
         assert (out / name).read_bytes() == reference[f"{int(name[:6]) % 3:06d}.bin"], name
+    assert not list(out.glob(".*.part.bin"))                                 # a killed run's temporary is gone
     rows = list(csv.DictReader(open(out / "manifest.csv")))
     assert sorted(r_["name"] for r_ in rows) == names
 
@@ -152,12 +159,12 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
     assert len(err.splitlines()) == 3
     assert "b.bin" in err and "c.bin" in err and "d.bin" in err
     assert (out / "a.bin").read_bytes() == reference["000000.bin"]
-    assert sorted(p.name for p in out.glob("*.bin")) == ["a.bin"]       # failed scans are not "done"
+    assert sorted(outputs(out)) == ["a.bin"]       # failed scans are not "done"
     m = json.loads((out / "manifest.json").read_text())
     assert m["done"] == 1 and sorted(f["name"] for f in m["failed"]) == ["b.bin", "c.bin", "d.bin"]
 
 
-@pytest.mark.parametrize("case", ["missing", "missing_auto", "empty_folder", "output_is_file", "raw_without_date", "ray_single_file",
+@pytest.mark.parametrize("case", ["missing", "missing_auto", "empty_folder", "output_is_file", "output_is_input", "raw_without_date", "ray_single_file",
                                   "ray_no_cluster"])
 def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
     out = tmp_path / "out"
@@ -166,6 +173,7 @@ def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
         "missing_auto": [tmp_path / "nope", "-o", out],
         "empty_folder": [tmp_path, "-o", out],
         "output_is_file": [sim_folder, "-o", sim_folder / "000000.bin"],
+        "output_is_input": [sim_folder, "-o", sim_folder],
         "raw_without_date": [tmp_path, "-o", out, "--source", "raw"],
         "ray_single_file": [sim_folder / "000000.bin", "-o", tmp_path / "x.bin", "--engine", "ray"],
         "ray_no_cluster": [sim_folder, "-o", out, "--engine", "ray", "--address", "127.0.0.1:1"],
@@ -183,7 +191,7 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     out = tmp_path / "out_raw"
     r = sapcu("upsample-scan", root, "-o", out, "--source", "raw", "--date", "2011_09_30", "--drive", "0001")
     assert r.returncode == 0, r.stderr
-    assert {p.name: p.read_bytes() for p in out.glob("*.bin")} == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
+    assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
 
     bag = tmp_path / "drive_bag"
     with BagRecorder(bag) as rec:
@@ -193,7 +201,7 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     out = tmp_path / "out_bag"
     r = sapcu("upsample-scan", bag, "-o", out)
     assert r.returncode == 0, r.stderr
-    assert {p.name: p.read_bytes() for p in out.glob("*.bin")} == reference      # bags: 000000.bin... in log order
+    assert outputs(out) == reference      # bags: 000000.bin... in log order
 
 
 def test_plan_workers():
@@ -211,7 +219,7 @@ def test_ray_engine_is_bit_identical(tmp_path, sim_folder, reference):
     out = tmp_path / "out"
     r = sapcu("upsample-scan", sim_folder, "-o", out, "--engine", "ray", "--workers", "2")
     assert r.returncode == 0, r.stderr
-    assert {p.name: p.read_bytes() for p in out.glob("*.bin")} == reference
+    assert outputs(out) == reference
     m = json.loads((out / "manifest.json").read_text())
     assert (m["engine"], m["workers"], m["done"]) == ("ray", 2, 3)
     rows = list(csv.DictReader(open(out / "manifest.csv")))
