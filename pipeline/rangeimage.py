@@ -1,9 +1,12 @@
-"""A spinning LiDAR scan's own structure: rings from the firing order, the zipper triangulation
-between consecutive rings, and each point's neighbours in the range image.
+"""A spinning LiDAR scan's own structure: rings (from the firing order, or from the elevations
+where the order does not give them), the zipper triangulation between consecutive rings, and each
+point's neighbours in the range image.
 
 This is the one neighbour structure of the scan path (issue 9): it gives every stage its
 neighbours in O(1) per point, so no KD-tree is built or queried per scan. The benchmark's GT mesh
-(`pipeline.bench.lidar.build_gt_mesh`) uses the same rings and zipper.
+(`pipeline.bench.lidar.build_gt_mesh`) uses the same zipper on the order-based rings
+(`estimate_rings`, the protocol's); the scan path uses `scan_rings`, which returns those same
+rings whenever the firing order gives them.
 """
 
 from __future__ import annotations
@@ -58,6 +61,104 @@ def estimate_rings(xyz: np.ndarray, T: float = 20.0, J: float = 5.0) -> np.ndarr
     return np.cumsum(ring)
 
 
+def elevation(xyz: np.ndarray) -> np.ndarray:
+    """(N,) elevation of each point xyz (N, 3) above the sensor's horizontal plane, radians."""
+    return np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1))
+
+
+def elevation_rings(xyz: np.ndarray, max_beams: int = 256, separation: float = 3.0,
+                    stray_deg: float = 0.05, stray_count: int = 3, elevation_rad: np.ndarray | None = None
+                    ) -> np.ndarray | None:
+    """(N,) int64 ring id per point (0 = top beam) of xyz (N, 3) metres from the elevations alone
+    (`elevation_rad` (N,), if given, instead of computing them), or None when the elevations do
+    not fall into separate beams. Ignores the order of the points.
+
+    Elevations (degrees) are sorted; points with fewer than `stray_count` points (themselves
+    included) within +-`stray_deg` deg are strays and do not shape the beams. The beams are split
+    at the K-1 largest gaps between consecutive sorted elevations, K-1 <= `max_beams` - 1 chosen
+    where the sorted gap sizes drop most (ratio of a gap to the next smaller one). The split is
+    accepted as beams only if that drop is >= `separation` (smallest gap between beams >= 3x the
+    largest gap inside one) and every beam's elevation extent is <= the smallest gap between
+    beams (beams are narrow bands with wider empty bands between them). A 16-beam sensor, an
+    elevation-cut 64-beam scan or a simulated sensor passes; a KITTI HDL-64E scan, whose lasers
+    each scatter over ~1-2 deg (more than the ~0.4 deg between lasers), does not. Every point,
+    strays included, gets the beam whose band (split at the gaps' midpoints) holds it.
+    """
+    el = np.degrees(elevation(np.asarray(xyz, np.float64)) if elevation_rad is None else elevation_rad)
+    se = np.sort(el)
+    # crowded: some run of stray_count consecutive sorted elevations holding the point lies within
+    # +-stray_deg of it (= stray_count points, itself included, within +-stray_deg), O(N * count)
+    c, n = max(int(stray_count), 1), len(se)
+    crowd = np.zeros(n, bool)
+    pad = np.r_[np.full(c - 1, -np.inf), se, np.full(c - 1, np.inf)]
+    for j in range(c):                                    # run = sorted points i - j .. i - j + c - 1
+        first, last = pad[c - 1 - j: c - 1 - j + n], pad[2 * c - 2 - j: 2 * c - 2 - j + n]
+        crowd |= (se - first <= stray_deg) & (last - se <= stray_deg)
+    bulk = se[crowd]
+    if len(bulk) < 4:
+        return None
+    gaps = np.diff(bulk)                                   # deg, between consecutive bulk elevations
+    m = min(int(max_beams), len(gaps))
+    top = np.argpartition(-gaps, m - 1)[:m] if m < len(gaps) else np.arange(len(gaps))
+    top = top[np.argsort(-gaps[top], kind="stable")]       # the m largest gaps, largest first
+    if len(top) < 2:
+        return None
+    g = gaps[top]
+    ratio = g[:-1] / np.maximum(g[1:], 1e-9)
+    k = int(np.argmax(ratio))                              # boundaries: the k + 1 largest gaps
+    if ratio[k] < separation:
+        return None
+    cut = np.sort(top[: k + 1])                            # bulk[cut] | bulk[cut + 1] is a boundary
+    lo = np.r_[bulk[0], bulk[cut + 1]]                     # (K,) each beam's lowest, highest elevation
+    hi = np.r_[bulk[cut], bulk[-1]]
+    if (hi - lo).max() > gaps[cut].min():
+        return None
+    band = np.searchsorted(0.5 * (bulk[cut] + bulk[cut + 1]), el)   # 0 = lowest beam
+    return (len(cut) - band).astype(np.int64)
+
+
+def ring_impurity(ring: np.ndarray, beam: np.ndarray) -> float:
+    """Share of points (0..1) outside the beam that holds most of their ring: 0 when every ring
+    of `ring` (N,) lies inside one beam of `beam` (N,), both int ids >= 0."""
+    if len(ring) == 0:
+        return 0.0
+    pairs, count = np.unique(ring * (int(beam.max()) + 1) + beam, return_counts=True)
+    owner = pairs // (int(beam.max()) + 1)
+    best = np.zeros(int(ring.max()) + 1, np.int64)
+    np.maximum.at(best, owner, count)
+    return float(1.0 - best.sum() / len(ring))
+
+
+MAX_IMPURITY = 0.05      # order-based rings straddling beams for more than 5 % of the points: wrong
+
+
+def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int64 ring id per point (0 = top ring present) of a scan xyz (N, 3) metres: the
+    order-based rings (`estimate_rings`) where the firing order gives them, else the elevation
+    beams (`elevation_rings`). `elevation_rad` (N,): the points' elevations, rad, if already known.
+
+    When the elevations fall into separate beams, those beams are the rows of the range image,
+    and the order-based rings are kept only if they agree with them: they pass
+    `rings_look_valid`, there are no more rings than beams, and at most 5 % of the points lie
+    outside the beam that holds most of their ring. Otherwise they are fragments (a scan cut by
+    elevation, such as the 16 rows of the range-image benchmark: each row holds pieces of several
+    lasers, joined in firing order across rows), or no rings at all (an unordered or column-major
+    cloud), and the beams are returned. When the elevations do not form beams (a KITTI HDL-64E
+    scan: ~1-2 deg scatter per laser), the result is `estimate_rings(xyz)` itself. So scans in
+    firing order keep their rings exactly.
+    """
+    xyz = np.asarray(xyz[:, :3], np.float64)
+    order = estimate_rings(xyz)
+    if len(xyz) == 0:
+        return order
+    beam = elevation_rings(xyz, elevation_rad=elevation_rad)
+    if beam is None:
+        return order
+    agree = (rings_look_valid(order, len(xyz)) and int(order.max()) <= int(beam.max())
+             and ring_impurity(order, beam) <= MAX_IMPURITY)
+    return order if agree else beam
+
+
 def _zipper(ia, pa, ib, pb):
     """Triangles of the strip between two rings, both closed circles sorted by azimuth (deg).
     Walks both rings in azimuth order; each step advances the ring whose next point comes
@@ -93,15 +194,17 @@ def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
 
 
 def rings_look_valid(ring: np.ndarray, n: int) -> bool:
-    """True when the ring estimate describes a spinning scan in firing order: at least 2 rings,
-    and rings that hold on average 8+ points. A shuffled cloud gives ~N/2 'rings' of 1-2 points."""
+    """True when the ring estimate describes a spinning scan: at least 2 rings, and rings that
+    hold on average 8+ points. A shuffled cloud's order-based estimate gives ~N/2 'rings' of 1-2
+    points (`scan_rings` then uses its elevation beams, where it has some)."""
     count = int(ring.max()) + 1 if len(ring) else 0
     return count >= 2 and n >= 8 * count
 
 
 @dataclass
 class RangeImage:
-    """A scan (N, 3) metres in firing order, seen as the sensor sees it.
+    """A scan (N, 3) metres, seen as the sensor sees it (rings from `scan_rings` by default:
+    the firing order, or the elevations where the order does not give rings).
 
     ring (N,) int64, azimuth (N,) rad in [0, 2 pi), elevation (N,) rad, range (N,) metres;
     ring_elevation (R,) median elevation per ring, rad.
@@ -117,10 +220,10 @@ class RangeImage:
     @staticmethod
     def from_points(xyz: np.ndarray, ring: np.ndarray | None = None) -> "RangeImage":
         xyz = np.asarray(xyz[:, :3], np.float64)
-        ring = estimate_rings(xyz) if ring is None else ring
+        el = elevation(xyz)
+        ring = scan_rings(xyz, el) if ring is None else ring
         rng = np.linalg.norm(xyz, axis=1)
         az = np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
-        el = np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1))
         return RangeImage(xyz, ring, az, el, rng, group_median(el, ring, int(ring.max()) + 1))
 
     @property

@@ -1,12 +1,15 @@
 """The scan's own structure (rings, range-image neighbours, surface triangles, seeds, exact
 selection) and the encode-once scan networks: on simulated HDL-64E-like scans with known lasers."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.rangeimage import RangeImage, estimate_rings, range_neighbours, rings_look_valid
+from pipeline.rangeimage import (RangeImage, candidate_triangles, elevation_rings, estimate_rings, range_neighbours,
+                                 ring_impurity, rings_look_valid, scan_rings)
 from pipeline.scan_net import ScanNet, ScanProjector, load_scan_projector, normal_frame
 from pipeline.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
 from pipeline.surfaces import Box, Plane, Union
@@ -40,6 +43,121 @@ def test_rings_are_the_lasers(scan):
     assert not rings_look_valid(estimate_rings(xyz[np.random.default_rng(0).permutation(len(xyz))]), len(xyz))
 
 
+# --- rings when the firing order does not give them: elevation beams ----------------------------
+ROOM = Union((SCENE, Box((0.5, 30.0, 6.0), (-20.0, 0.0, 1.27)),
+              Box((40.0, 0.5, 6.0), (0.0, 18.0, 1.27)), Box((40.0, 0.5, 6.0), (0.0, -12.0, 1.27))))
+
+
+@pytest.fixture(scope="module")
+def hdl64():
+    """A 360 deg scan of replay.simulate's HDL-64E (64 lasers, +2 .. -24.9 deg) in a walled yard,
+    in firing order (N, 3) metres, each point's laser (N,), and the same points in a frame pitched
+    by 1.5 deg (a scan levelled into the vehicle frame): there each laser's elevation swings
+    +-1.5 deg with azimuth, more than the 0.33-0.52 deg between lasers, as the KITTI lasers scatter."""
+    sensor = Sensor(azimuth_step_deg=0.5)
+    dirs = sensor.directions()
+    t, _ = Raycaster(ROOM.mesh()).cast(np.zeros(3, np.float32), dirs)
+    laser = np.repeat(np.arange(len(sensor.elevations_deg)), len(dirs) // len(sensor.elevations_deg))
+    ok = np.isfinite(t) & (t < 60)
+    xyz = (dirs[ok] * t[ok, None]).astype(np.float64)
+    p = np.radians(1.5)
+    pitch = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    return xyz, laser[ok], xyz @ pitch.T
+
+
+def test_scans_in_firing_order_keep_their_order_rings(scan, hdl64):
+    """scan_rings is estimate_rings itself wherever the order gives the rings (bit-identical
+    scan path), whether the elevations form beams (simulated lasers) or not (pitched scan)."""
+    xyz, laser, pitched = hdl64
+    for X in (scan[0], xyz, pitched):
+        np.testing.assert_array_equal(scan_rings(X), estimate_rings(X))
+    np.testing.assert_array_equal(elevation_rings(xyz), np.unique(laser, return_inverse=True)[1])
+    assert elevation_rings(pitched) is None           # per-laser scatter > laser spacing: no beams
+
+
+def test_an_elevation_cut_scan_gets_its_rows_as_rings(hdl64):
+    """The range-image benchmark's 16-beam input (rows 0, 4, ..., 60 of the 64 x 1024 image) of
+    a scan whose lasers cross rows: each row holds pieces of several lasers, which the firing
+    order joins across rows. scan_rings gives one ring per row, top first, and the zipper
+    between them passes the surface tests ~7x as often as between the order's fragments."""
+    from pipeline.bench.rings16 import pixels, sparse_rows
+
+    X = hdl64[2][sparse_rows(hdl64[2])]
+    row = pixels(X)[0]
+    rows = np.unique(-row, return_inverse=True)[1]    # 0 = top row present
+    assert rows.max() + 1 == 16
+    order = estimate_rings(X)
+    assert ring_impurity(order, rows) > 0.2           # fragments straddle rows
+    np.testing.assert_array_equal(scan_rings(X), rows)
+    assert rings_look_valid(scan_rings(X), len(X))
+    kept = [len(surface_triangles(RangeImage.from_points(X, r), TriangleTests())) for r in (order, None)]
+    assert kept[1] > 5 * kept[0]
+    # RangeImage.from_points uses scan_rings by default
+    np.testing.assert_array_equal(RangeImage.from_points(X).ring, rows)
+
+
+def test_a_shuffled_scan_is_read_by_its_beams(hdl64):
+    """An unordered cloud of a spinning sensor whose elevations cluster into beams gets the
+    lasers as rings (the same triangles as the ordered scan); one without beams (the pitched
+    scan, random points) still has no ring structure and the scan path refuses it."""
+    from pipeline.baselines import RangeInterpolation
+    from pipeline.config import ScanConfig
+    from pipeline.lidar import upsample_scan
+
+    xyz, laser, pitched = hdl64
+    perm = np.random.default_rng(0).permutation(len(xyz))
+    ring = scan_rings(xyz[perm])
+    assert not rings_look_valid(estimate_rings(xyz[perm]), len(xyz))
+    assert rings_look_valid(ring, len(xyz))
+    np.testing.assert_array_equal(ring, np.unique(laser, return_inverse=True)[1][perm])
+    shuffled_tris = np.unique(np.sort(perm[candidate_triangles(xyz[perm], ring)], 1), axis=0)
+    ordered_tris = np.unique(np.sort(candidate_triangles(xyz, estimate_rings(xyz)), 1), axis=0)
+    np.testing.assert_array_equal(shuffled_tris, ordered_tris)
+    cloud = np.hstack([xyz[perm], np.zeros((len(xyz), 1))]).astype(np.float32)
+    out = upsample_scan(cloud, ScanConfig(rate=2.0), RangeInterpolation())
+    assert len(out.points) == 2 * len(xyz)
+    noise = np.random.default_rng(1).uniform(-20, 20, (5000, 3))
+    for bad in (pitched[perm], noise):
+        assert not rings_look_valid(scan_rings(bad), len(bad))
+        with pytest.raises(InputError, match="rings found"):
+            upsample_scan(np.hstack([bad, np.zeros((len(bad), 1))]).astype(np.float32), ScanConfig(rate=2.0),
+                          RangeInterpolation())
+
+
+KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"
+
+
+@pytest.mark.skipif(not (KITTI / "full" / "000000.bin").exists(), reason="no ../shared KITTI dev scans")
+def test_kitti_dev_scans_keep_their_order_rings():
+    """The 4 dev scans and their beams / random inputs (`sapcu bench lidar`) keep the order-based
+    rings exactly, so their scan-path outputs do not change; the 16-row range-image input (its
+    fragmented order gives 43-58 rings) gets one ring per non-empty row."""
+    from pipeline.bench import rings16
+    from pipeline.bench.lidar import load_scan, sparse_rows
+
+    for f in sorted(KITTI.glob("*/*.bin")):
+        scan = load_scan(f)[:, :3].astype(np.float64)
+        inputs = [scan] + [scan[sparse_rows(scan, p)] for p in ("beams", "random")]
+        for X in inputs:
+            np.testing.assert_array_equal(scan_rings(X), estimate_rings(X))
+        if f.parent.name == "full":
+            X = scan[rings16.sparse_rows(scan)]
+            rows = np.unique(-rings16.pixels(X)[0], return_inverse=True)[1]
+            np.testing.assert_array_equal(scan_rings(X), rows)
+
+
+def test_elevation_beams_ignore_stray_points(scan):
+    """A few returns between beams (elevation outliers) neither split nor merge the beams: each
+    joins the beam whose band holds it."""
+    xyz, laser = scan
+    el = np.radians(np.linspace(2.0, -24.9, 16))
+    between = 0.5 * (el[3] + el[4]) + np.radians([-0.1, 0.0, 0.1])  # three strays between lasers 3 and 4
+    stray = 10.0 * np.stack([np.cos(between), np.zeros(3), np.sin(between)], 1)
+    beam = elevation_rings(np.vstack([xyz, stray]))
+    np.testing.assert_array_equal(beam[: len(xyz)], np.unique(laser, return_inverse=True)[1])
+    assert set(beam[len(xyz):]) <= {3, 4}
+
+
 def test_range_neighbours_follow_the_rings(scan):
     xyz, _ = scan
     img = RangeImage.from_points(xyz)
@@ -66,8 +184,6 @@ def test_no_triangle_spans_the_occlusion_edge(scan):
     mixed = on_crate[T].any(1) & on_wall[T].any(1)
     assert not mixed.any()
     # ... while the surfaces themselves are covered: most candidate wall triangles stay
-    from pipeline.rangeimage import candidate_triangles
-
     C = candidate_triangles(img.xyz, img.ring)
     assert on_wall[T].all(1).sum() > 0.8 * on_wall[C].all(1).sum()
 
