@@ -62,13 +62,15 @@ class ScanConfig:
     # projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
     seeding: str = "rangeimage"
     tests: TriangleTests = field(default_factory=TriangleTests)   # which triangles are surface
-    # Outliers: drop seeds whose projection f_d expects to be > max_error seed spacings off the
-    # surface; oversample seeds per new point make up for them. Chosen by 2-fold cross-validation
-    # on the dev scans (models trained on one half, scored on the other): at 0.15 the learned
-    # projection ties plain interpolation on beams F@0.1 (0.709 vs 0.710) and beats it on random
-    # (0.840 vs 0.839), with new points 5.6 vs 6.2 cm (beams) and 2.3 vs 2.4 cm (random) off.
+    # Outliers: drop seeds whose projection f_d expects to be more than max_error metres off the
+    # surface (its second output, in units of the seed's spacing, times that spacing); oversample
+    # seeds per new point make up for them. 0.1 m is the benchmark's tolerance (F@0.1). On held-out
+    # dev scans (a model trained on full/000000 + fov/000003, scored on full/000001 + fov/002155):
+    # beams F@0.1 0.666 / new points 4.6 cm off, random 0.814 / 1.8 cm, against interpolation on
+    # the same seeds 0.665 / 7.0 cm and 0.807 / 2.7 cm; 0.12-0.15 m gain <= 0.002 F for 0.3-0.7 cm
+    # worse new points, 0.05 m loses 0.03 F (beams) for 1 cm better.
     oversample: float = 1.3
-    max_error: float = 0.15
+    max_error: float = 0.1
     min_range: float = 0.0               # metres; 0 = no limit
     max_range: float = 0.0               # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360

@@ -117,8 +117,8 @@ def _first_layer(x, W1, pre, col, tri, bary, s0, m, b1, h1):
 
 @njit(parallel=True, fastmath=True, cache=True)
 def project_seeds(xyz, pre, tri, bary, n_w, d_w):
-    """Projected points (S, 3) and expected residual errors (S,) of seeds on triangles tri (S, 3) with
-    weights bary (S, 3) (ScanNet.heads plus the seed inputs). pre (N, 2H): encode_points of the
+    """Projected points (S, 3) and expected residual errors (S,) metres of seeds on triangles
+    tri (S, 3) with weights bary (S, 3) (ScanNet.heads plus the seed inputs). pre (N, 2H): encode_points of the
     scan with post = both heads' descriptor rows (f_n's H columns, then f_d's); n_w / d_w: the f_n / f_d layers as `head_layers` gives them."""
     S = tri.shape[0]
     nW1, nb1, nW2, nb2, nW3, nb3 = n_w
@@ -197,7 +197,7 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
             step = (dv[r, 0] + db3[0]) * scale[r]
             for a in range(3):
                 out[s_i, a] = seed[r, a] + (nv[r, 0] * fr[r, 0, a] + nv[r, 1] * fr[r, 1, a] + nv[r, 2] * fr[r, 2, a]) * step
-            error[s_i] = dv[r, 1] + db3[1]
+            error[s_i] = (dv[r, 1] + db3[1]) * scale[r]        # units of s -> metres
     return out, error
 
 

@@ -174,9 +174,8 @@ class ScanProjector:
     def project(self, img: RangeImage, feats, tri: np.ndarray, seed_xyz: np.ndarray, bary: np.ndarray,
                 batch_size: int = 131072) -> tuple[np.ndarray, np.ndarray]:
         """Seeds (S, 3) metres on triangles tri (S, 3) with weights bary (S, 3), the scan's
-        descriptors `feats` (from encode) -> projected points (S, 3) float32 and their expected
-        distance from the surface in units of each seed's spacing s, (S,) float32 (the outlier
-        test's input)."""
+        descriptors `feats` (from encode) -> projected points (S, 3) float32 and f_d's estimate of
+        their remaining distance from the surface, (S,) float32 metres (the outlier test's input)."""
         if self.backend == "numba":
             from pipeline import scan_kernels
 
@@ -201,7 +200,7 @@ class ScanProjector:
             n, d, err = self.net.heads(feat, off, b, s.log())
             n_world = sum(n[:, j : j + 1] * frame[j] for j in range(3))     # seed frame -> sensor frame
             out[sl] = (seed_b + n_world * (d * s)[:, None]).cpu()
-            error[sl] = err.cpu()
+            error[sl] = (err * s).cpu()                                     # units of s -> metres
         return out.numpy(), error.numpy()
 
     def save(self, path: str | Path, meta: dict | None = None) -> None:

@@ -137,3 +137,28 @@ def test_unordered_cloud_is_rejected_by_the_range_image_path(scan):
     shuffled = scan[np.random.default_rng(0).permutation(len(scan))]
     with pytest.raises(InputError, match="firing order"):
         upsample_scan(shuffled, ScanConfig(), OracleScanProjector(SCENE))
+
+
+class UnsureBeyond(OracleScanProjector):
+    """The oracle's exact projections, but claiming an expected error of 1 m for every seed
+    farther than `radius` metres from the sensor (and 0 elsewhere)."""
+
+    def __init__(self, surface, radius: float):
+        super().__init__(surface)
+        self.radius = radius
+
+    def project(self, img, feats, tri, seed_xyz, bary, batch_size=0):
+        points, _ = super().project(img, feats, tri, seed_xyz, bary)
+        far = np.linalg.norm(np.asarray(seed_xyz, np.float64), axis=1) > self.radius
+        return points, np.where(far, 1.0, 0.0).astype(np.float32)
+
+
+def test_outlier_test_drops_seeds_expected_further_than_max_error_metres(scan):
+    n = len(scan)
+    res = upsample_scan(scan, ScanConfig(rate=4, max_error=0.5), UnsureBeyond(SCENE, radius=12.0))
+    new = res.points[n:, :3]
+    assert len(res.points) == 4 * n                           # the retry loop made up the count
+    assert np.linalg.norm(new, axis=1).max() < 12.5           # seeds dropped: none beyond 12 m
+    # a looser test keeps them: the 1 m claims pass a 2 m limit
+    loose = upsample_scan(scan, ScanConfig(rate=4, max_error=2.0), UnsureBeyond(SCENE, radius=12.0))
+    assert np.linalg.norm(loose.points[n:, :3], axis=1).max() > 15.0
