@@ -69,6 +69,15 @@ def register(subparsers) -> None:
     p.add_argument("--credit-timeout", type=float, default=2.0,
                    help="seconds without a scan after a credit before the node sends another (a lost credit)")
     p.add_argument("--wait-subscribers", type=int, default=0, help="output subscribers to wait for before pulling scans")
+    p.add_argument("--wait-timeout", type=float, default=0.0,
+                   help="seconds to wait for them; then exit 1 with one line (0 = as long as it takes)")
+    p.add_argument("--input-timeout", type=float, default=0.0,
+                   help="exit 1 with one line after this many seconds without any input message (0 = never)")
+    p.add_argument("--keep-running", action="store_true",
+                   help="after forwarding an end of stream, wait for the next stream instead of exiting")
+    p.add_argument("--end-timeout", type=float, default=30.0,
+                   help="seconds to wait for frames an end of stream names but that never came, and for "
+                        "room at every subscriber to deliver the end")
     p.add_argument("--stats-period", type=float, default=1.0, help="seconds between stats messages")
     p.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = run until stopped)")
     p.add_argument("--name", default="upsampler")
@@ -87,7 +96,8 @@ def register(subparsers) -> None:
     v.add_argument("--every", type=int, default=1, help="write a PNG every Nth output frame")
     v.add_argument("--color", choices=["height", "reflectance"], default="height")
     v.add_argument("--max-frames", type=int, default=0, help="exit after this many output frames (0 = until stopped)")
-    v.add_argument("--timeout", type=float, default=0.0, help="fail if no frame arrives for this many seconds (0 = wait)")
+    v.add_argument("--timeout", type=float, default=0.0,
+                   help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)")
     v.add_argument("--window", action="store_true", help="open3d window (needs a display)")
     from node.foxglove_view import add_foxglove_options
 
@@ -142,6 +152,9 @@ def register(subparsers) -> None:
     la.add_argument("file", help="launch file, e.g. launch/default.toml")
     la.add_argument("overrides", nargs="*", metavar="NAME:=VALUE", help="launch arguments, ROS 2 style")
     la.add_argument("--grace", type=float, default=15.0, help="seconds a process gets to stop before it is killed")
+    la.add_argument("--finish-timeout", type=float, default=30.0,
+                    help="seconds the others may take to finish after a required process did (the stream ended)")
+    la.add_argument("--timeout", type=float, default=0.0, help="seconds the whole launch may take (0 = no limit)")
     la.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     la.set_defaults(func=run_launch)
 
@@ -158,6 +171,8 @@ def node_params(args):
         raise InputError("--batch-size >= 1, --threads >= 0, --stats-period > 0 and --max-frames >= 0 are required")
     if args.max_points < 0 or not args.credit_timeout > 0:
         raise InputError("--max-points >= 0 and --credit-timeout > 0 are required")
+    if args.wait_timeout < 0 or args.input_timeout < 0 or not args.end_timeout > 0:
+        raise InputError("--wait-timeout >= 0, --input-timeout >= 0 and --end-timeout > 0 are required")
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
     up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size, threads=args.threads)
@@ -168,12 +183,13 @@ def node_params(args):
         stats_topic=args.stats_topic, credit=args.credit, wait_subscribers=args.wait_subscribers,
         stats_period=args.stats_period, max_frames=args.max_frames, name=args.name, scan=scan,
         model=args.model, method=args.method, max_points=args.max_points, credit_timeout=args.credit_timeout,
-        socket=socket_options(args),
+        wait_timeout=args.wait_timeout, input_timeout=args.input_timeout, exit_on_end=not args.keep_running,
+        end_timeout=args.end_timeout, socket=socket_options(args),
     )
 
 
 def run_node(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from node.node import UpsamplerNode
@@ -184,12 +200,21 @@ def run_node(args) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    UpsamplerNode(params).run(stop)
+    node = UpsamplerNode(params)
+    try:
+        node.run(stop)
+    except StreamTimeout as exc:
+        return timed_out("node", exc)
+    finally:
+        t = node.counters.total
+        print_summary(params.name, frames_in=t["frames_in"], frames_out=t["frames_out"], dropped=t["dropped"],
+                      rejected=t["rejected"], failed=t["failed"], lost_before=t["seq_gaps"],
+                      ended=node.ended)
     return 0
 
 
 def run_view(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from node.viewer import Viewer, ViewerParams
@@ -206,7 +231,14 @@ def run_view(args) -> int:
         stats_topic=args.stats_topic, out=args.out, every=args.every, color=args.color,
         max_frames=args.max_frames, timeout_s=args.timeout, window=args.window, socket=socket_options(args),
     )
-    return Viewer(params).run(stop)
+    viewer = Viewer(params)
+    try:
+        return viewer.run(stop)
+    except StreamTimeout as exc:
+        return timed_out("view", exc)
+    finally:
+        print_summary("viewer", frames_in=viewer.frames, frames_out=len(viewer.pngs), dropped=viewer.missed,
+                      rejected=viewer.rejected, ended=viewer.end is not None)
 
 
 def _positive(**vals) -> None:
@@ -239,7 +271,8 @@ def run_worker(args) -> int:
     args = parse_with_params(args._parser, args, "worker")
     # node_params needs the node-only options; a worker has no input/output sockets of its own.
     for k, v in dict(input="", output="", stats_topic=wire.TOPIC_STATS, credit="", wait_subscribers=0,
-                     stats_period=1.0, max_frames=0, credit_timeout=1.0).items():
+                     stats_period=1.0, max_frames=0, credit_timeout=1.0, wait_timeout=0.0, input_timeout=0.0,
+                     keep_running=True, end_timeout=30.0).items():
         setattr(args, k, v)
     if args.max_jobs < 0:
         raise InputError("--max-jobs must be >= 0")
@@ -278,4 +311,7 @@ def run_keys(args) -> int:
 def run_launch(args) -> int:
     from node.launch import launch
 
-    return launch(args.file, args.overrides, grace_s=args.grace, dry_run=args.dry_run)
+    if args.grace < 0 or not args.finish_timeout > 0 or args.timeout < 0:
+        raise InputError("--grace >= 0, --finish-timeout > 0 and --timeout >= 0 are required")
+    return launch(args.file, args.overrides, grace_s=args.grace, dry_run=args.dry_run,
+                  finish_timeout_s=args.finish_timeout, timeout_s=args.timeout)

@@ -8,19 +8,28 @@ command line, used as ${name} in any string; ${launch_dir} is the file's folder)
     name = "upsampler"          # log prefix [upsampler]
     command = "node"            # a sapcu subcommand
     args = []                   # positional arguments (optional)
-    required = false            # true: when it exits, whatever its code, everything stops
+    required = false            # true: when it exits 0, the stream has ended: the others get
+                                #       --finish-timeout seconds to finish by themselves
+    stop_at_end = false         # true: a process that never finishes by itself (scale-out roles):
+                                #       stopped, without error, once the stream has ended
     [process.params]            # options: key -> --key value (true -> --key, false -> omitted,
     rate = 8.0                  #          a list -> --key v1 v2 ...)
 
 Every process runs as `python -m node.lifecycle <command> ...` (the sapcu CLI, with stop signals
-caught from the first instruction) in its own session, its output
-prefixed with [name]. Everything is stopped (SIGINT, then SIGKILL after the grace period) on
-Ctrl-C / SIGTERM, when a process fails (non-zero exit) or when a required one exits. The exit
-code is 0 when nothing failed, 1 otherwise.
+caught from the first instruction) in its own session, its output prefixed with [name].
+
+The launch ends when every process has exited. Nothing waits for ever: a process that fails
+(non-zero exit) stops everything; after a required process finishes, one that is still running
+--finish-timeout seconds later is stopped and reported; --timeout bounds the whole launch; a
+stopped process gets --grace seconds after SIGINT before SIGKILL. Each limit that runs out is
+one `[launch] error: ...` line. At the end a table gives each process's frames in, out, dropped
+and rejected (from the `sapcu.summary` line each streaming command prints as it exits). The exit
+code is 0 when every process finished or was stopped cleanly and no limit ran out, 1 otherwise.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -43,6 +52,7 @@ class ProcessSpec:
     command: str
     argv: list[str]
     required: bool = False
+    stop_at_end: bool = False
 
 
 @dataclass
@@ -53,6 +63,7 @@ class Running:
     code: int | None = None
     stopping: bool = False
     lines: list[str] = field(default_factory=list)
+    summary: dict | None = None      # its `sapcu.summary` line, once printed
 
 
 def _substitute(value, env: dict[str, str], where: str):
@@ -111,26 +122,40 @@ def load_launch(path: str, overrides: list[str] = ()) -> list[ProcessSpec]:
     specs, names = [], set()
     for i, entry in enumerate(procs):
         where = f"{path}: process {i}"
-        bad = set(entry) - {"name", "command", "args", "params", "required"}
+        bad = set(entry) - {"name", "command", "args", "params", "required", "stop_at_end"}
         if bad or "name" not in entry or "command" not in entry:
-            raise InputError(f"{where}: needs name and command (and optional args, params, required), got {sorted(entry)}")
+            raise InputError(f"{where}: needs name and command (and optional args, params, required, stop_at_end), "
+                             f"got {sorted(entry)}")
         if entry["name"] in names:
             raise InputError(f"{where}: duplicate name {entry['name']!r}")
         names.add(entry["name"])
         args = [str(a) for a in _substitute(list(entry.get("args", [])), env, where)]
         argv = [entry["command"], *args, *_to_argv(entry.get("params", {}), env, where)]
-        specs.append(ProcessSpec(entry["name"], entry["command"], argv, bool(entry.get("required", False))))
+        specs.append(ProcessSpec(entry["name"], entry["command"], argv, bool(entry.get("required", False)),
+                                 bool(entry.get("stop_at_end", False))))
     return specs
 
 
 def _pump(run: Running, lock: threading.Lock) -> None:
+    from node.lifecycle import SUMMARY
+
     for line in run.proc.stdout:
+        if line.startswith(SUMMARY + " "):
+            try:
+                run.summary = json.loads(line[len(SUMMARY) + 1:])
+                continue
+            except ValueError:
+                pass  # not ours after all: print it
         with lock:
             sys.stdout.write(f"[{run.spec.name}] {line}")
             sys.stdout.flush()
 
 
-def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_run: bool = False) -> int:
+def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_run: bool = False,
+           finish_timeout_s: float = 30.0, timeout_s: float = 0.0) -> int:
+    """Run a launch file to its end (docs above); returns the exit code. finish_timeout_s: how
+    long the others may take to finish after a required process did; timeout_s: the whole
+    launch (0 = no limit); grace_s: SIGINT to SIGKILL."""
     specs = load_launch(path, overrides)
     base = [sys.executable, "-m", "node.lifecycle"]  # = sapcu, with stop signals caught from the start
     if dry_run:
@@ -138,13 +163,13 @@ def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_r
             print(f"[{s.name}] sapcu " + " ".join(s.argv))
         return 0
     stop = threading.Event()
-    reason = {"text": ""}
     prev = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)} \
         if threading.current_thread() is threading.main_thread() else {}
     lock = threading.Lock()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     running: list[Running] = []
     failed = False
+    t0 = time.monotonic()
     try:
         for s in specs:
             # Blocked stop signals are inherited: one sent before the child's handlers exist stays
@@ -160,53 +185,100 @@ def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_r
             run.reader.start()
             running.append(run)
             print(f"[launch] started {s.name} (pid {proc.pid}): sapcu {' '.join(s.argv)}", flush=True)
-        while not stop.is_set():
-            for r in running:
-                if r.code is None and (code := r.proc.poll()) is not None:
-                    r.code = code
-                    print(f"[launch] {r.spec.name} exited with code {code}", flush=True)
-                    if code != 0:
-                        failed = True
-                        reason["text"] = f"{r.spec.name} failed"
-                        stop.set()
-                    elif r.spec.required:
-                        reason["text"] = f"{r.spec.name} (required) finished"
-                        stop.set()
-            if all(r.code is not None for r in running):
-                break
-            time.sleep(0.05)
-        if reason["text"]:
-            print(f"[launch] {reason['text']}: stopping all", flush=True)
+        failed = _supervise(running, stop, grace_s, finish_timeout_s, timeout_s, t0)
     finally:
         failed |= _stop_all(running, grace_s)
         for sig, handler in prev.items():
             signal.signal(sig, handler)
+        for r in running:
+            r.reader.join(2.0)
+        _print_summary(running, time.monotonic() - t0)
     return 1 if failed else 0
+
+
+def _supervise(running: list[Running], stop: threading.Event, grace_s: float, finish_timeout_s: float,
+               timeout_s: float, t0: float) -> bool:
+    """Watch the processes until all have exited (or a stop / limit); True if the launch failed."""
+    failed = False
+    t_end = None  # when a required process finished: the stream has ended
+    while not stop.is_set():
+        now = time.monotonic()
+        for r in running:
+            if r.code is None and (code := r.proc.poll()) is not None:
+                r.code = code
+                print(f"[launch] {r.spec.name} exited with code {code}", flush=True)
+                if code != 0:
+                    print(f"[launch] {r.spec.name} failed: stopping all", flush=True)
+                    return True
+                if r.spec.required and t_end is None:
+                    t_end = now
+                    print(f"[launch] {r.spec.name} (required) finished: the stream has ended", flush=True)
+        alive = [r for r in running if r.code is None]
+        if not alive:
+            print("[launch] every process finished", flush=True)
+            return failed
+        if t_end is not None:
+            for r in alive:
+                if r.spec.stop_at_end and not r.stopping:
+                    _interrupt(r)
+            late = [r for r in alive if not r.spec.stop_at_end]
+            if late and now - t_end > finish_timeout_s:
+                names = ", ".join(r.spec.name for r in late)
+                print(f"[launch] error: {names} still running {finish_timeout_s:g} s after the stream ended "
+                      f"(--finish-timeout): stopping", flush=True)
+                return True
+        if timeout_s and now - t0 > timeout_s:
+            names = ", ".join(r.spec.name for r in alive)
+            print(f"[launch] error: {names} still running after {timeout_s:g} s (--timeout): stopping", flush=True)
+            return True
+        time.sleep(0.05)
+    print("[launch] stop requested: stopping all", flush=True)
+    return failed
+
+
+def _interrupt(r: Running) -> None:
+    r.stopping = True
+    try:
+        r.proc.send_signal(signal.SIGINT)
+    except ProcessLookupError:
+        pass
 
 
 def _stop_all(running: list[Running], grace_s: float) -> bool:
     """SIGINT every live process (last started first), SIGKILL stragglers; True if any failed."""
     failed = False
     for r in reversed(running):
-        if r.proc.poll() is None:
-            r.stopping = True
-            try:
-                r.proc.send_signal(signal.SIGINT)
-            except ProcessLookupError:
-                pass
+        if r.proc.poll() is None and not r.stopping:
+            _interrupt(r)
     deadline = time.monotonic() + grace_s
     for r in running:
         try:
             r.proc.wait(max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            print(f"[launch] {r.spec.name} did not stop within {grace_s:.0f} s: killing it", flush=True)
+            print(f"[launch] error: {r.spec.name} did not stop within {grace_s:g} s of SIGINT (--grace): killing it",
+                  flush=True)
             r.proc.kill()
             r.proc.wait()
             failed = True
-        if r.stopping:
+        if r.code is None:
             r.code = r.proc.returncode
             if r.code != 0:
                 print(f"[launch] {r.spec.name} exited with code {r.code} while stopping", flush=True)
                 failed = True
-        r.reader.join(2.0)
     return failed
+
+
+def _print_summary(running: list[Running], wall_s: float) -> None:
+    """The end-of-launch table: per process, its exit and frames in / out / dropped / rejected."""
+    rows = [("process", "exit", "in", "out", "dropped", "rejected", "end")]
+    for r in running:
+        s = r.summary or {}
+        get = lambda k: "-" if k not in s else str(s[k])
+        code = "-" if r.code is None else ("stopped" if r.stopping and r.code == 0 else str(r.code))
+        rows.append((r.spec.name, code, get("frames_in"), get("frames_out"), get("dropped"), get("rejected"),
+                     "-" if "ended" not in s else ("yes" if s["ended"] else "no")))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    print(f"[launch] summary after {wall_s:.1f} s:", flush=True)
+    for row in rows:
+        print("[launch]   " + "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths))),
+              flush=True)

@@ -9,11 +9,31 @@ blocked until then, so not even one sent during interpreter start-up is lost or 
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import threading
 
 _pending = False  # a stop signal arrived before stop_on_signals() was called
+
+SUMMARY = "sapcu.summary"   # prefix of the one stdout line each streaming command prints at exit
+
+
+class StreamTimeout(Exception):
+    """A bounded wait of the streaming system ran out (no subscriber, no input, no end
+    acknowledgement); the text is one line naming the limit and its option."""
+
+
+def print_summary(process: str, **counts) -> None:
+    """One line `sapcu.summary {"process": ..., "frames_in": ..., ...}` on stdout: the launcher
+    collects these into its end-of-launch table (frames in, out, dropped, rejected per process)."""
+    print(f"{SUMMARY} {json.dumps({'process': process, **counts}, separators=(',', ':'))}", flush=True)
+
+
+def timed_out(command: str, exc: StreamTimeout) -> int:
+    """Report a StreamTimeout in one line on stderr (like an InputError) and give exit code 1."""
+    print(f"sapcu {command}: error: {exc}", file=sys.stderr, flush=True)
+    return 1
 
 
 def _early(signum, frame):

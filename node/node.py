@@ -20,8 +20,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import zmq
 
 from node import sockets, wire
+from node.lifecycle import StreamTimeout
 from pipeline.config import ScanConfig
 from pipeline.errors import InputError
 
@@ -46,7 +48,12 @@ class NodeParams:
     model: str = ""                               # projector file ("" = the shipped model)
     method: str = "sapcu"                         # node.methods.METHODS: sapcu | midpoint (baseline, no model)
     max_points: int = 2_000_000                   # larger clouds are rejected (0 = no limit)
-    credit_timeout: float = 2.0                   # s without a scan after a credit: send another (lost credit)
+    credit_timeout: float = 2.0                   # s without a scan after a credit: send a retry (lost credit)
+    wait_timeout: float = 0.0                     # s to wait for wait_subscribers (0 = as long as it takes)
+    input_timeout: float = 0.0                    # s without any input message before giving up (0 = never)
+    exit_on_end: bool = True                      # finish after forwarding the end of stream
+    end_timeout: float = 30.0                     # s to wait for frames an end names but that never came, and
+                                                  # for room at every subscriber to deliver the end
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -56,15 +63,15 @@ PULL_QUEUE = 4      # scans the node keeps queued in pull mode (each one was ask
 class LatestSlot:
     """The node's input queue: up to `capacity` items; put() into a full queue drops (and
     reports) the oldest one nobody took yet. Capacity 1 (push mode) = newest wins. In pull mode
-    every queued scan was asked for, so the queue holds a few: a credit re-sent after
-    --credit-timeout while the replay was still making its frame brings one scan more, which is
-    then processed instead of replacing (dropping) the one before it."""
+    every queued scan was asked for (a retry never brings an extra one, docs/wire_format.md),
+    so at most two are in flight; the queue holds a few more as a margin, so none is dropped."""
 
     def __init__(self, capacity: int = 1):
         self.cond = threading.Condition()
         self.items: collections.deque = collections.deque()
         self.capacity = capacity
         self.refunds = 0  # credits to give back for messages that never reached the slot
+        self.peak = 0     # the most items it ever held (pull mode: 1 = never a frame more than asked)
 
     def put(self, item) -> bool:
         """Store item; True when that dropped an older one."""
@@ -73,12 +80,15 @@ class LatestSlot:
             if dropped:
                 self.items.popleft()
             self.items.append(item)
+            self.peak = max(self.peak, len(self.items))
             self.cond.notify()
             return dropped
 
-    def refund(self) -> None:
+    def refund(self, n: int = 1) -> None:
+        """Owe the producer n credits (a message that cost one never reached the slot); n = 0
+        only wakes the worker."""
         with self.cond:
-            self.refunds += 1
+            self.refunds += n
             self.cond.notify()
 
     def take(self, timeout: float):
@@ -104,7 +114,8 @@ class Counters:
     def __init__(self):
         self.lock = threading.Lock()
         self.total = dict(frames_in=0, frames_out=0, dropped=0, rejected=0, failed=0, points_in=0, points_out=0,
-                          send_dropped=0, seq_gaps=0, connections_dropped=0)
+                          send_dropped=0, seq_gaps=0, connections_dropped=0, duplicates=0, retries=0,
+                          queue_peak=0)
         self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
@@ -118,6 +129,12 @@ class Counters:
                 self.total[k] += v
                 if k in self.period:
                     self.period[k] += v
+
+    def maximum(self, **values) -> None:
+        """Keep the largest value seen for each key (e.g. queue_peak)."""
+        with self.lock:
+            for k, v in values.items():
+                self.total[k] = max(self.total[k], v)
 
     def reject(self, reason: str) -> None:
         with self.lock:
@@ -217,40 +234,61 @@ class UpsamplerNode:
         self.subscribed = threading.Event()
         self.error: BaseException | None = None
         self.rejects = RateLimitedLog(log)
+        self.last_seq: int | None = None     # seq of the latest scan received (the receiver's)
+        self.last_stamp: int | None = None
+        self.t_input = time.monotonic()      # when the latest input message arrived
+        self.end: wire.End | None = None     # the input stream's end, once announced
+        self.ended = False                   # the end was forwarded downstream
+        self.last_out: int | None = None     # seq of the latest output published
 
     # -- threads -----------------------------------------------------------------------------
 
-    def _receive(self, stop: threading.Event, sub) -> None:
-        guard = sockets.ConnectionGuard(sub, self.p.input)  # reconnects after a message over --maxmsgsize
-        last_seq = None
+    def _receive(self, stop: threading.Event, sub, guard) -> None:
         try:
             while not stop.is_set():
                 frames = sockets.recv_frames(sub, 100)
                 if dropped := guard.check():
                     self.counters.add(connections_dropped=dropped)
                 if frames is not None:
-                    last_seq = self._take(frames, last_seq)
+                    self.t_input = time.monotonic()
+                    self._take(frames)
         finally:
             guard.close()
 
-    def _take(self, frames, last_seq: int | None) -> int | None:
-        """Vet one received message into the slot (or reject it); returns the latest input seq."""
+    def _take(self, frames) -> None:
+        """Vet one received message into the slot (or reject it, or note the end of stream)."""
         t_recv = time.perf_counter()
         try:
+            if wire.is_end(frames) and wire.topic_of(frames) == self.p.input_topic:
+                end = wire.decode_end(frames)
+                if self.end is None:
+                    log.info("end of stream on %s after seq %s (%d frames published)",
+                             self.p.input_topic, end.last_seq, end.frames)
+                self.end = end
+                self.slot.refund(0)  # wake the worker
+                return
             cloud = check_input(frames, self.p.input_topic, self.p.max_points)
         except wire.WireError as exc:
             self.counters.reject(exc.reason)
             self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
-            if exc.reason != "topic":  # our producer spent a credit on it (another topic's did not)
+            if exc.reason != "topic" and len(frames) == 3:  # our producer spent a credit on it
                 self.slot.refund()
-            return last_seq
-        if last_seq is not None and cloud.seq > last_seq + 1:  # lost before us (upstream HWM, restarts)
-            self.counters.add(seq_gaps=cloud.seq - last_seq - 1)
+            return
+        if self.p.credit and (cloud.seq, cloud.stamp_ns) == (self.last_seq, self.last_stamp):
+            self.counters.add(duplicates=1)  # a retry crossed the scan it asked for: have it already
+            return
+        end, lo = self.end, -1 if self.last_seq is None else self.last_seq
+        if end is not None and not (end.last_seq is not None and lo < cloud.seq <= end.last_seq):
+            self.end = None  # not a frame the end promised: a new stream (a restarted replay)
+        last = self.last_seq
+        if last is not None and cloud.seq > last + 1:  # lost before us (upstream HWM, restarts)
+            self.counters.add(seq_gaps=cloud.seq - last - 1)
+        self.last_seq, self.last_stamp = cloud.seq, cloud.stamp_ns
         self.counters.add(frames_in=1, points_in=cloud.n_points)
         decode_ms = (time.perf_counter() - t_recv) * 1e3
         if self.slot.put((cloud, frames, t_recv, decode_ms)):
             self.counters.add(dropped=1)
-        return cloud.seq
+        self.counters.maximum(queue_peak=self.slot.peak)
 
     def _publish(self, done: threading.Event, pub) -> None:
         next_stats = time.monotonic() + self.p.stats_period
@@ -263,10 +301,15 @@ class UpsamplerNode:
                 item = self.out.get(timeout=max(0.0, min(0.05, next_stats - time.monotonic())))
             except queue.Empty:
                 item = None
-            if item is not None:
-                msg, t_recv, lat = item
+            if isinstance(item, wire.End):  # after every output before it: final stats, then the end
+                pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
+                self._send_end(pub, item)
+                next_stats = time.monotonic() + self.p.stats_period
+            elif item is not None:
+                msg, t_recv, lat, seq = item
                 if not pub.send(msg):
                     self.counters.add(send_dropped=1)
+                self.last_out = seq
                 lat["end_to_end"] = (time.perf_counter() - t_recv) * 1e3
                 self.counters.sample(lat)
                 self.counters.add(frames_out=1)
@@ -274,8 +317,32 @@ class UpsamplerNode:
                 pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
                 next_stats += self.p.stats_period
             if done.is_set() and self.out.empty():
-                pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
+                if not self.ended:
+                    pub.send(wire.encode_stats(self.p.stats_topic, self.counters.snapshot(self.p.name)))
                 return
+
+    def _send_end(self, pub, end: wire.End) -> None:
+        """Forward the end of stream (our output topic, the seq of our last output, our counts)
+        to every subscriber: a PUB drops a message for a subscriber whose queue is full (one that
+        reads slowly), so this one waits, up to end_timeout, until every queue has room
+        (XPUB_NODROP), then goes out lossy with a warning."""
+        t = dict(self.counters.total)
+        end = wire.encode_end(self.p.output_topic, self.last_out, t["frames_out"],
+                              {"node": self.p.name, **t, "input_last_seq": end.last_seq, "input_frames": end.frames})
+        pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
+        deadline = time.monotonic() + self.p.end_timeout
+        try:
+            while not pub.send(end):
+                if time.monotonic() > deadline:
+                    log.warning("a subscriber of %s took nothing for %g s: the end of stream may not reach it",
+                                self.p.output_topic, self.p.end_timeout)
+                    pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+                    pub.send(end)
+                    break
+                time.sleep(0.01)
+        finally:
+            pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+        self.ended = True
 
     # -- worker ------------------------------------------------------------------------------
 
@@ -307,64 +374,127 @@ class UpsamplerNode:
         self.counters.add(points_out=int(points.shape[0]))
         return msg, lat
 
+    def _missing(self, end: wire.End) -> int:
+        """Frames the end names (up to its last_seq) that have not arrived."""
+        return 0 if end.last_seq is None else end.last_seq - (-1 if self.last_seq is None else self.last_seq)
+
+    def _end_ready(self, credit, state: dict) -> bool:
+        """True when the announced end may be forwarded: every scan before it has been taken.
+        In pull mode a frame the end names but that never arrived is asked for again (the
+        retries of the idle loop) for up to end_timeout, then counted as lost (seq_gaps)."""
+        end = self.end
+        if end is None:
+            return False
+        missing = self._missing(end)
+        if missing > 0 and credit is not None:
+            t0 = state.setdefault("since", time.monotonic())
+            if time.monotonic() - t0 < self.p.end_timeout:
+                return False
+            log.warning("%d frame(s) before the end of stream never arrived within %g s", missing, self.p.end_timeout)
+        if missing > 0:
+            self.counters.add(seq_gaps=missing)
+        if credit is not None and state.get("acked") is not end:
+            sockets.send_credit(credit, sockets.END_ACK)
+        state.clear()
+        return True
+
+    def _ack_end(self, credit, state: dict) -> None:
+        """Tell the replay its end arrived with nothing missing, so it may exit now (it would
+        otherwise stay, answering retries, up to its --end-timeout)."""
+        end = self.end
+        if credit is not None and end is not None and state.get("acked") is not end and self._missing(end) <= 0:
+            sockets.send_credit(credit, sockets.END_ACK)
+            state["acked"] = end
+
     def run(self, stop: threading.Event) -> dict:
-        """Run until stop is set (or max_frames outputs); returns the final counters."""
+        """Run until stop is set, max_frames outputs, or (exit_on_end) the input stream's end has
+        been forwarded; returns the final counters. Raises StreamTimeout when a bounded wait
+        (wait_timeout, input_timeout) runs out."""
         from node.methods import make_upsampler
 
         p = self.p
         upsample = make_upsampler(p.method, p.scan, self.projector, p.model)
-        sub = sockets.make_sub(p.input, [p.input_topic], opts=p.socket)
+        sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
         try:
             pub = sockets.make_pub(p.output, opts=p.socket)
         except InputError:
+            guard.close()
             sub.close(0)
             raise
         credit = sockets.make_credit_source(p.credit, opts=p.socket) if p.credit else None
         done = threading.Event()
-        rx = threading.Thread(target=self._receive, args=(stop, sub), name="receiver", daemon=True)
+        rx = threading.Thread(target=self._receive, args=(stop, sub, guard), name="receiver", daemon=True)
         tx = threading.Thread(target=self._publish, args=(done, pub), name="publisher", daemon=True)
         rx.start()
         tx.start()
         published = 0
+        timeout: str | None = None
         try:
+            t_wait = time.monotonic()
             while not stop.is_set() and not self.subscribed.wait(0.05):
-                pass
+                if p.wait_timeout and time.monotonic() - t_wait > p.wait_timeout:
+                    timeout = (f"{p.name}: fewer than {p.wait_subscribers} subscriber(s) of {p.output_topic} on "
+                               f"{p.output} within {p.wait_timeout:g} s (--wait-timeout)")
+                    raise StreamTimeout(timeout)
             if credit is not None and not stop.is_set():
                 sockets.send_credit(credit)
-            t_credit = time.monotonic()
+            t_credit = self.t_input = time.monotonic()
+            end_state: dict = {}
             log.info("%s: %s -> %s (%s), %s rate %.3g", p.name, p.input, p.output, p.output_topic, p.method, p.scan.rate)
             while not stop.is_set():
+                self._ack_end(credit, end_state)
                 item, refunds = self.slot.take(0.1)
                 for _ in range(refunds if credit is not None else 0):
                     sockets.send_credit(credit)
                 if item is None:
-                    # A credit can be lost (the replay restarted, its connection dropped): without
-                    # this both sides would wait for each other for ever.
+                    if self._end_ready(credit, end_state):
+                        self.out.put(self.end)
+                        log.info("%s: end of stream forwarded after seq %s", p.name, self.last_seq)
+                        if p.exit_on_end:
+                            break
+                        self.end = None
+                        continue
+                    # A credit can be lost (the replay restarted, it was sent before the connection
+                    # was up) or the frame it brought (a dropped connection): without a retry both
+                    # sides would wait for each other for ever. It names the last seq received, so
+                    # the replay sends that frame's successor again rather than a new one.
                     if credit is not None and time.monotonic() - t_credit > p.credit_timeout:
-                        sockets.send_credit(credit)
+                        sockets.send_retry(credit, self.last_seq)
+                        self.counters.add(retries=1)
                         t_credit = time.monotonic()
+                    if p.input_timeout and time.monotonic() - self.t_input > p.input_timeout:
+                        timeout = f"{p.name}: no input on {p.input} for {p.input_timeout:g} s (--input-timeout)"
+                        raise StreamTimeout(timeout)
                     continue
                 if credit is not None:  # ask for the next scan now so it arrives while we work
                     sockets.send_credit(credit)
                     t_credit = time.monotonic()
                 cloud, frames, t_recv, decode_ms = item
+                seq = cloud.seq
                 out = self._process(cloud, t_recv, decode_ms, upsample)
                 del frames, cloud  # release the zero-copy receive buffers
                 if out is not None:
-                    self.out.put((out[0], t_recv, out[1]))
+                    self.out.put((out[0], t_recv, out[1], seq))
                     published += 1
                     if p.max_frames and published >= p.max_frames:
                         break
         finally:
             stop.set()
-            rx.join(2.0)
+            rx.join(10.0)  # it polls every 100 ms: at once, unless the CPU is starved
             leftover = self.slot.clear()
             if leftover:  # in-flight when stopped: dropped, and counted
                 self.counters.add(dropped=leftover)
             done.set()
-            tx.join(5.0)
-            sub.close(0)
-            pub.close()
+            tx.join(10.0 + (p.end_timeout if self.end is not None else 0.0))
+            # A socket is closed only once the thread using it is gone (closing it under a thread
+            # still polling it can abort the process in libzmq); else it is left to the process exit.
+            if not rx.is_alive():
+                sub.close(0)
+            if not tx.is_alive():
+                pub.close()
+            if rx.is_alive() or tx.is_alive():
+                log.error("%s: a %s thread did not stop within 10 s; its socket is left open",
+                          p.name, "receiver" if rx.is_alive() else "publisher")
             if credit is not None:
                 credit.close(0)
         totals = dict(self.counters.total)

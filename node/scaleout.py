@@ -81,7 +81,8 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
     counts = dict(frames_in=0, dispatched=0, dropped=0, rejected=0, workers=0, connections_dropped=0)
     reasons: dict[str, int] = {}
     rejects, unreachable = RateLimitedLog(log), RateLimitedLog(log, per_s=1)
-    sub = sockets.make_sub(p.input, [p.input_topic], opts=p.socket)
+    # Guarded before it connects: reconnects after a message over --maxmsgsize.
+    sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
     router = sockets.make_socket(zmq.ROUTER, p.work, bind=True, opts=p.socket)
     router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a job for a worker that left fails loudly: try the next
     to_merger = sockets.make_socket(zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(
@@ -117,7 +118,6 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
             except zmq.ZMQError as exc:  # EHOSTUNREACH: that worker is gone
                 log.info("worker %s gone (%s): job %d goes to the next", ident.hex(), exc.strerror, pending[0])
 
-    guard = sockets.ConnectionGuard(sub, p.input)  # reconnects after a message over --maxmsgsize
     log.info("distributor: %s -> workers on %s, results to %s", p.input, p.work, p.results)
     try:
         while not stop.is_set():
@@ -134,6 +134,11 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
                     continue
                 frames = sub.recv_multipart(copy=False)
                 try:
+                    if wire.is_end(frames) and wire.topic_of(frames) == p.input_topic:
+                        end = wire.decode_end(frames)  # valid: the stream ended (not a rejection)
+                        counts["ends"] = counts.get("ends", 0) + 1
+                        log.info("end of stream on %s after seq %s", p.input_topic, end.last_seq)
+                        continue
                     check_input(frames, p.input_topic, p.max_points)
                 except wire.WireError as exc:
                     counts["rejected"] += 1

@@ -18,7 +18,9 @@ import zmq
 
 from pipeline.errors import InputError
 
-CREDIT = b"credit"
+CREDIT = b"credit"      # one more frame, please
+RETRY = b"retry"        # "retry SEQ": nothing came since my last credit; SEQ = last seq I received
+END_ACK = b"end"        # the end of stream reached me: the replay may exit
 log = logging.getLogger("sapcu.sockets")
 
 
@@ -226,16 +228,37 @@ def make_sub(
     conflate: bool = False,
 ) -> zmq.Socket:
     """A SUB socket subscribed to topics (prefix match: check the topic frame exactly on receipt)."""
+    return _sub(endpoints, topics, bind, opts, conflate, guarded=False)[0]
+
+
+def make_guarded_sub(
+    endpoints: str | list[str], topics: list[str], *, opts: SocketOptions | None = None
+) -> tuple[zmq.Socket, "ConnectionGuard"]:
+    """A connecting SUB socket and its ConnectionGuard, the guard watching the socket *before*
+    it connects: a connection ZeroMQ cuts at once (a message over --maxmsgsize sent as soon as
+    the subscription arrived) is then seen and made again. A guard made after connect() can
+    miss that drop, and the stream stops for good (tests/test_security.py, beside a busy CPU)."""
+    return _sub(endpoints, topics, False, opts, False, guarded=True)
+
+
+def _sub(endpoints, topics, bind, opts, conflate, guarded):
     opts = opts or SocketOptions()
+    eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
     sock = context().socket(zmq.SUB)
     _apply(sock, opts)
     if conflate:
         sock.setsockopt(zmq.CONFLATE, 1)
     for t in topics:
         sock.setsockopt(zmq.SUBSCRIBE, t.encode("utf-8"))
-    for ep in [endpoints] if isinstance(endpoints, str) else endpoints:
-        _attach(sock, ep, bind, opts)
-    return sock
+    guard = ConnectionGuard(sock, eps) if guarded else None
+    try:
+        for ep in eps:
+            _attach(sock, ep, bind, opts)
+    except InputError:
+        if guard is not None:
+            guard.close()
+        raise
+    return sock, guard
 
 
 def make_credit_source(endpoint: str, *, opts: SocketOptions | None = None) -> zmq.Socket:
@@ -260,11 +283,21 @@ def make_credit_sink(endpoint: str, *, opts: SocketOptions | None = None) -> zmq
     return sock
 
 
-def send_credit(sock: zmq.Socket) -> None:
+def send_credit(sock: zmq.Socket, msg: bytes = CREDIT) -> bool:
+    """Send one flow-control message without blocking; False when it could not leave (no live
+    connection: the producer is gone or not connected yet). A lost credit is recovered by the
+    consumer's retry (send_retry) after --credit-timeout."""
     try:
-        sock.send(CREDIT, zmq.NOBLOCK)
-    except zmq.Again:  # the producer is gone or saturated with credits already: nothing to wait for
-        pass
+        sock.send(msg, zmq.NOBLOCK)
+        return True
+    except zmq.Again:
+        return False
+
+
+def send_retry(sock: zmq.Socket, last_seq: int | None) -> bool:
+    """Repeat a credit that may have been lost, naming the last seq received (None: none yet),
+    so the producer sends that frame's successor again rather than a new frame."""
+    return send_credit(sock, RETRY if last_seq is None else RETRY + b" %d" % last_seq)
 
 
 def recv_frames(sock: zmq.Socket, timeout_ms: int):
@@ -345,7 +378,8 @@ class ConnectionGuard:
                     pass  # not connected any more
                 self.sock.connect(target)
             redone += 1
-            log.warning("connection to %s cut (a message over --maxmsgsize, or a broken peer): connecting again", ep)
+            log.info("connection to %s dropped and not made again by ZeroMQ within %g s (the peer left, sent a "
+                     "message over --maxmsgsize, or broke the protocol): connecting again", ep, self.grace)
         self.drops += redone
         return redone
 

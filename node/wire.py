@@ -9,6 +9,8 @@ integer nanosecond stamp. Encoding is deterministic (fixed key order, compact se
 decode -> encode reproduces the bytes exactly; the bag round trip relies on that.
 
 A stats message is two frames: [topic, JSON object with "schema": "sapcu.stats"].
+An end-of-stream message is two frames on the stream's own topic: [topic, JSON object with
+"schema": "sapcu.end"]; it follows the stream's last cloud (docs/wire_format.md, "End of stream").
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pipeline.errors import InputError
 
 SCHEMA = "sapcu.pointcloud2"
 STATS_SCHEMA = "sapcu.stats"
+END_SCHEMA = "sapcu.end"
 VERSION = 1
 
 # PointCloud2 datatype codes (sensor_msgs/msg/PointField). Only FLOAT32 is carried today; the
@@ -128,6 +131,19 @@ def _header(seq, stamp_ns, frame_id, fields, width, height, dense) -> bytes:
     return json.dumps(head, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
 
 
+def _reject_constant(name):
+    """json.loads hook: NaN, Infinity and -Infinity are not JSON (RFC 8259); refuse them."""
+    raise ValueError(f"{name} is not a JSON value")
+
+
+def _json(buf, what: str, reason: str = "header"):
+    """Strict UTF-8 JSON of a frame: WireError(reason) for anything else."""
+    try:
+        return json.loads(bytes(buf).decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # RecursionError: "[[[[..."; JSONDecodeError is a ValueError
+        raise WireError(f"{what} is not utf-8 JSON ({exc.__class__.__name__})", reason) from None
+
+
 def _frame_bytes(frame) -> memoryview:
     """A memoryview on a zmq.Frame (copy=False receive), bytes or memoryview, without copying."""
     buf = getattr(frame, "buffer", frame)
@@ -149,10 +165,7 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
         raise WireError("topic frame is not utf-8", "topic") from None
     if len(head_b) > MAX_HEADER_BYTES:
         raise WireError(f"header frame is {len(head_b)} bytes, limit {MAX_HEADER_BYTES}")
-    try:
-        head = json.loads(bytes(head_b).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # RecursionError: "[[[[..."
-        raise WireError(f"header frame is not utf-8 JSON ({exc.__class__.__name__})") from None
+    head = _json(head_b, "header frame")
     if not isinstance(head, dict):
         raise WireError("header is not a JSON object")
     if head.get("schema") != SCHEMA:
@@ -165,6 +178,8 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
     for key in ("seq", "stamp_ns", "height", "width", "point_step", "row_step"):
         if not _is_uint(head[key]):
             raise WireError(f"header {key} must be a non-negative integer, got {head[key]!r}")
+    if head["height"] < 1:
+        raise WireError(f"header height must be >= 1, got {head['height']}")
     if not isinstance(head["frame_id"], str):
         raise WireError("header frame_id must be a string")
     if not isinstance(head["is_bigendian"], bool) or not isinstance(head["is_dense"], bool):
@@ -226,15 +241,75 @@ def encode_stats(topic: str, stats: dict) -> list[bytes]:
 def decode_stats(frames) -> tuple[str, dict]:
     """(topic, stats dict) from a 2-frame stats message; WireError when it is not one."""
     if len(frames) != 2:
-        raise WireError(f"expected 2 frames (topic, stats JSON), got {len(frames)}")
-    try:
-        topic = bytes(_frame_bytes(frames[0])).decode("utf-8")
-        body = json.loads(bytes(_frame_bytes(frames[1])).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise WireError("stats message is not utf-8 JSON") from None
+        raise WireError(f"expected 2 frames (topic, stats JSON), got {len(frames)}", "frames")
+    topic = _topic(frames[0])
+    body = _json(_frame_bytes(frames[1]), "stats message")
     if not isinstance(body, dict) or body.get("schema") != STATS_SCHEMA:
-        raise WireError("not a sapcu.stats message")
+        raise WireError("not a sapcu.stats message", "schema")
+    if not _is_uint(body.get("version")) or body["version"] != VERSION:
+        raise WireError(f"unsupported stats version {body.get('version')!r} (this build reads {VERSION})", "version")
     return topic, body
+
+
+# --- end of stream -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class End:
+    """A decoded end-of-stream message: the stream on `topic` has ended.
+
+    last_seq: seq of the stream's last cloud (None: the stream had none); frames: clouds the
+    sender published on the topic; counts: the sender's own counters (the node's frames_in,
+    frames_out, dropped, rejected, ...), {} when it has none to report.
+    """
+
+    topic: str
+    last_seq: int | None
+    frames: int
+    counts: dict
+
+
+def encode_end(topic: str, last_seq: int | None, frames: int, counts: dict | None = None) -> list[bytes]:
+    """The 2-frame end-of-stream message for the stream on topic."""
+    body = {"schema": END_SCHEMA, "version": VERSION, "last_seq": last_seq, "frames": int(frames),
+            "counts": _finite(counts or {})}
+    return [topic.encode("utf-8"), json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")]
+
+
+def is_end(frames) -> bool:
+    """True for a message that claims to be an end of stream (2 frames, schema sapcu.end):
+    decode_end then says whether it is a valid one."""
+    if len(frames) != 2:
+        return False
+    try:
+        body = json.loads(bytes(_frame_bytes(frames[1])).decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    return isinstance(body, dict) and body.get("schema") == END_SCHEMA
+
+
+def decode_end(frames) -> End:
+    """Validate an end-of-stream message; WireError(reason) when it breaks docs/wire_format.md."""
+    if len(frames) != 2:
+        raise WireError(f"expected 2 frames (topic, end JSON), got {len(frames)}", "frames")
+    topic = _topic(frames[0])
+    body = _json(_frame_bytes(frames[1]), "end-of-stream message")
+    if not isinstance(body, dict) or body.get("schema") != END_SCHEMA:
+        raise WireError("not a sapcu.end message", "schema")
+    if not _is_uint(body.get("version")) or body["version"] != VERSION:
+        raise WireError(f"unsupported end-of-stream version {body.get('version')!r} (this build reads {VERSION})", "version")
+    last, n, counts = body.get("last_seq", ...), body.get("frames"), body.get("counts", ...)
+    if not (last is None or _is_uint(last)) or not _is_uint(n) or not isinstance(counts, dict):
+        raise WireError("end-of-stream message needs last_seq (integer >= 0 or null), frames (integer >= 0) "
+                        "and counts (object)")
+    return End(topic, last, n, counts)
+
+
+def _topic(frame) -> str:
+    try:
+        return bytes(_frame_bytes(frame)).decode("utf-8")
+    except UnicodeDecodeError:
+        raise WireError("topic frame is not utf-8", "topic") from None
 
 
 def _finite(obj):

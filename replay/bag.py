@@ -82,6 +82,7 @@ class BagRecorder:
             raise InputError(f"{path} exists already; rosbag2 bags are never overwritten")
         self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self.connections: dict[tuple[str, str], object] = {}
+        self.kinds: dict[str, str] = {}   # topic -> "cloud" | "stats": one kind of message per topic
         self.seqs: dict[str, list[int]] = {}
         self.count = 0
         self.path = Path(path)
@@ -110,17 +111,26 @@ class BagRecorder:
             self.connections[key] = self.writer.add_connection(topic, msgtype, typestore=self.ts)
         return self.connections[key]
 
+    def _kind(self, topic: str, kind: str) -> None:
+        """A topic carries one kind of message (its bag connection has one type)."""
+        have = self.kinds.setdefault(topic, kind)
+        if have != kind:
+            want = "3-frame point clouds" if have == "cloud" else "2-frame stats messages"
+            raise wire.WireError(f"topic {topic[:80]!r} carries {want}, not a {kind} message", "frames")
+
     def write_frames(self, frames, log_time_ns: int | None = None) -> None:
         """Store one received message (3-frame cloud or 2-frame stats); WireError if neither."""
         log_time_ns = time.time_ns() if log_time_ns is None else log_time_ns
         if len(frames) == 2:
             topic, body = wire.decode_stats(frames)
+            self._kind(topic, "stats")
             msg = self.T[STRING_TYPE](data=bytes(wire._frame_bytes(frames[1])).decode("utf-8"))
             self.writer.write(self._connection(topic, STRING_TYPE), log_time_ns, self.ts.serialize_cdr(msg, STRING_TYPE))
             self._flush()
             self.count += 1
             return
         cloud = wire.decode(frames)
+        self._kind(cloud.topic, "cloud")
         self.writer.write(self._connection(cloud.topic, PC2_TYPE), log_time_ns, self._pc2_cdr(cloud))
         self._flush()
         if self.journal is not None:  # after the chunk: the journal never names a message the bag lacks
@@ -346,19 +356,38 @@ def record(
     duration_s: float = 0.0,
     opts: sockets.SocketOptions | None = None,
     ready: threading.Event | None = None,
+    stop_at_end: bool = True,
+    end_timeout_s: float = 30.0,
 ) -> dict:
-    """Subscribe to topics on endpoints and store every message until stop / limits; counts dict.
+    """Subscribe to topics on endpoints and store every message until stop / limits / the end of
+    stream; counts dict (received, recorded, rejected, rejected_by_reason, ended, end_timed_out).
 
-    Only exact topic matches are stored (ZeroMQ subscriptions are prefixes). Bad messages are
-    logged, counted and skipped.
+    Only exact topic matches are stored (ZeroMQ subscriptions are prefixes); a message on another
+    topic sharing a prefix, or one that breaks docs/wire_format.md, is logged (rate-limited),
+    counted by reason and skipped. End-of-stream messages are not stored (a replay of the bag
+    announces its own end): with stop_at_end the recorder finishes once every recorded
+    point-cloud topic has announced its end, waiting up to end_timeout_s after the first end
+    for the others (then end_timed_out is set and one line logged).
     """
+    from node.node import RateLimitedLog
+
     if not topics:
         raise InputError("record needs at least one --topic")
     wanted = set(topics)
-    sub = sockets.make_sub(endpoints, topics, opts=opts)
-    counts = {"recorded": 0, "rejected": 0}
+    sub, guard = sockets.make_guarded_sub(endpoints, topics, opts=opts)  # reconnects after a message over --maxmsgsize
+    counts = {"received": 0, "recorded": 0, "rejected": 0, "rejected_by_reason": {}, "ended": False,
+              "end_timed_out": False, "connections_dropped": 0}
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
-    guard = sockets.ConnectionGuard(sub, endpoints)  # reconnects after a message over --maxmsgsize
+    ends: dict[str, wire.End] = {}
+    end_deadline = None
+    rejects = RateLimitedLog(log)
+
+    def reject(topic: str, exc: wire.WireError) -> None:
+        counts["rejected"] += 1
+        by = counts["rejected_by_reason"]
+        by[exc.reason] = by.get(exc.reason, 0) + 1
+        rejects.log("rejected message on %s (%s): %s", topic[:80], exc.reason, exc)
+
     try:
         with BagRecorder(bag_path) as rec:
             if ready is not None:
@@ -366,19 +395,46 @@ def record(
             while not stop.is_set():
                 if deadline is not None and time.monotonic() > deadline:
                     break
+                if end_deadline is not None and time.monotonic() > end_deadline:
+                    missing = sorted(t for t, k in rec.kinds.items() if k == "cloud" and t not in ends)
+                    silent = sorted(wanted - set(rec.kinds) - set(ends))
+                    if missing:
+                        log.error("no end of stream on %s within %g s of the first one (--end-timeout)",
+                                  ", ".join(missing), end_timeout_s)
+                        counts["end_timed_out"] = True
+                    else:
+                        log.warning("nothing ever arrived on %s; stopping %g s after the end of stream",
+                                    ", ".join(silent), end_timeout_s)
+                    break
                 frames = sockets.recv_frames(sub, 100)
-                guard.check()
-                if frames is None or wire.topic_of(frames) not in wanted:
+                counts["connections_dropped"] += guard.check()
+                if frames is None:
                     continue
+                counts["received"] += 1
+                topic = wire.topic_of(frames)
                 try:
+                    if topic not in wanted:
+                        raise wire.WireError(f"unexpected topic {topic[:80]!r}", "topic")
+                    if wire.is_end(frames):
+                        if rec.kinds.get(topic) == "stats":
+                            raise wire.WireError(f"topic {topic[:80]!r} carries stats, not a stream", "frames")
+                        ends[topic] = wire.decode_end(frames)
+                        counts["received"] -= 1  # not a message of the stream
+                        if stop_at_end:
+                            end_deadline = end_deadline or time.monotonic() + end_timeout_s
+                            # every wanted topic ended, or known to carry stats (they have no end)
+                            if all(t in ends or rec.kinds.get(t) == "stats" for t in wanted):
+                                counts["ended"] = True
+                                break
+                        continue
                     rec.write_frames(frames)
                     counts["recorded"] += 1
                 except wire.WireError as exc:
-                    counts["rejected"] += 1
-                    log.warning("rejected message on %s: %s", wire.topic_of(frames), exc)
+                    reject(topic, exc)
                 if max_messages and counts["recorded"] >= max_messages:
                     break
     finally:
         guard.close()
         sub.close(0)
+    counts["ended"] = counts["ended"] or bool(ends)
     return counts

@@ -34,7 +34,10 @@ def register(subparsers) -> None:
     p.add_argument("--stop", type=int, default=None, help="frame index to stop before")
     p.add_argument("--wait-subscribers", type=int, default=None,
                    help="subscribers to wait for before the first frame (default 1 with --pull, else 0)")
-    p.add_argument("--wait-timeout", type=float, default=0.0, help="seconds to wait for them (0 = forever)")
+    p.add_argument("--wait-timeout", type=float, default=0.0,
+                   help="seconds to wait for them; then exit 1 with one line (0 = forever)")
+    p.add_argument("--end-timeout", type=float, default=30.0,
+                   help="--pull: seconds to wait, after the end of stream, for the consumer's acknowledgement")
     g = p.add_argument_group("simulated drive (--source sim)")
     g.add_argument("--frames", type=int, default=20, help="frames in the drive")
     g.add_argument("--seed", type=int, default=0, help="street and noise seed")
@@ -53,20 +56,25 @@ def register(subparsers) -> None:
     r.add_argument("--topics", nargs="+", default=[wire.TOPIC_POINTS], help="exact topics to record")
     r.add_argument("--max-messages", type=int, default=0, help="stop after this many (0 = until stopped)")
     r.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until stopped)")
+    r.add_argument("--end-timeout", type=float, default=30.0,
+                   help="after a first end of stream, seconds to wait for the other recorded streams' ends")
+    r.add_argument("--ignore-end", action="store_true", help="keep recording past the end of stream")
     add_socket_args(r)
     r.set_defaults(func=run_record)
 
 
 def run_replay(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from replay.datasets import open_dataset
-    from replay.replay import ReplayOptions, replay
+    from replay.replay import ReplayOptions, ReplayStats, replay
 
     args = parse_with_params(args._parser, args, "replay")
     if args.rate < 0 or args.frames < 1 or args.start < 0:
         raise InputError("--rate >= 0, --frames >= 1 and --start >= 0 are required")
+    if args.wait_timeout < 0 or not args.end_timeout > 0:
+        raise InputError("--wait-timeout >= 0 and --end-timeout > 0 are required")
     if args.write_drive:
         if args.source != "sim":
             raise InputError("--write-drive writes the simulated drive; use it with --source sim")
@@ -81,21 +89,32 @@ def run_replay(args) -> int:
         endpoint=args.bind, topic=args.topic, frame_id=args.frame_id,
         pace="pull" if args.pull else ("fixed" if args.rate else "recorded"), rate_hz=args.rate or 10.0,
         credit_endpoint=args.credit, loop=args.loop, start=args.start, stop=args.stop,
-        wait_subscribers=wait, wait_timeout_s=args.wait_timeout, socket=socket_options(args),
+        wait_subscribers=wait, wait_timeout_s=args.wait_timeout, end_timeout_s=args.end_timeout,
+        socket=socket_options(args),
     )
-    replay(ds, opts, stop)
+    stats = ReplayStats()
+    try:
+        stats = replay(ds, opts, stop, stats=stats)
+    except StreamTimeout as exc:
+        return timed_out("replay", exc)
+    finally:
+        print_summary("replay", frames_in=stats.read, frames_out=stats.sent, dropped=0, rejected=0,
+                      resent=stats.resent, ended=stats.ended)
     return 0
 
 
 def run_record(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from node.lifecycle import print_summary, stop_on_signals
 
     stop = stop_on_signals()
     from replay.bag import record
 
-    if args.max_messages < 0 or args.duration < 0:
-        raise InputError("--max-messages and --duration must be >= 0")
+    if args.max_messages < 0 or args.duration < 0 or not args.end_timeout > 0:
+        raise InputError("--max-messages >= 0, --duration >= 0 and --end-timeout > 0 are required")
     counts = record(args.output, args.connect, args.topics, stop=stop, max_messages=args.max_messages,
-                    duration_s=args.duration, opts=socket_options(args))
+                    duration_s=args.duration, opts=socket_options(args), stop_at_end=not args.ignore_end,
+                    end_timeout_s=args.end_timeout)
     log.info("recorded %d message(s) to %s, %d rejected", counts["recorded"], args.output, counts["rejected"])
-    return 0
+    print_summary("recorder", frames_in=counts["received"], frames_out=counts["recorded"], dropped=0,
+                  rejected=counts["rejected"], ended=counts["ended"])
+    return 1 if counts.get("end_timed_out") else 0

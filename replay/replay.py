@@ -10,6 +10,7 @@ Before the first frame it can wait for N subscribers on its XPUB socket (no lost
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 import zmq
 
 from node import sockets, wire
+from node.lifecycle import StreamTimeout
 from pipeline.errors import InputError
 from replay.datasets import Dataset
 
@@ -37,47 +39,134 @@ class ReplayOptions:
     stop: int | None = None           # exclusive frame index
     wait_subscribers: int = 0         # subscribers on topic to wait for before the first frame
     wait_timeout_s: float = 0.0       # 0 = wait as long as it takes
+    end_timeout_s: float = 30.0       # pull: s to wait for the consumer's "end" acknowledgement
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
 @dataclass
 class ReplayStats:
-    sent: int = 0
+    read: int = 0                     # frames read from the source
+    sent: int = 0                     # frames published (each once; re-sends are counted apart)
+    resent: int = 0                   # retries answered by publishing a frame again (pull)
+    retry_granted: int = 0            # retries answered as a lost credit: a new frame
+    retry_ignored: int = 0            # retries answered by nothing: a credit was still unspent
     loops: int = 0
+    ended: bool = False               # the end of stream was announced (the source ran out)
+    end_acked: bool = False           # pull: the consumer acknowledged it
+    last_seq: int | None = None
     send_times_ns: dict = field(default_factory=dict)  # seq -> time.time_ns() at send (benchmarks)
 
 
-def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None) -> ReplayStats:
+class _Credits:
+    """The replay's side of flow control (docs/wire_format.md, "Flow control"): counts credits,
+    answers a consumer's retry and records its end acknowledgement.
+
+    A retry ("retry SEQ": nothing arrived for a while after a credit, SEQ = the last seq the
+    consumer received) is answered without ever putting an extra frame in flight: a frame sent
+    after SEQ that the consumer lacks is sent again; else, with a credit still unspent (the
+    frame is on its way, the source was slow), nothing; else the credit was lost (this replay
+    restarted, or it was sent before the connection was up) and the retry counts as one.
+    """
+
+    CACHE = 8  # frames kept for re-sending
+
+    def __init__(self, sock, pub: sockets.Publisher, stats: ReplayStats):
+        self.sock, self.pub, self.stats = sock, pub, stats
+        self.have = 0
+        self.cache: collections.deque = collections.deque(maxlen=self.CACHE)  # (seq, frames)
+        self.end_msg = None   # the end-of-stream message, once sent
+        self.acked = False
+
+    def sent(self, seq: int, msg) -> None:
+        self.cache.append((seq, [bytes(f) for f in msg]))
+
+    def drain(self, timeout_ms: int) -> None:
+        """Handle every message waiting (after up to timeout_ms for the first)."""
+        if not self.sock.poll(timeout_ms):
+            return
+        while True:
+            try:
+                msg = self.sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self._handle(msg)
+
+    def _handle(self, msg: bytes) -> None:
+        kind, _, arg = msg.partition(b" ")
+        if kind == sockets.CREDIT:
+            self.have += 1
+        elif kind == sockets.END_ACK:
+            self.acked = True
+        elif kind == sockets.RETRY:
+            try:
+                last = int(arg) if arg else -1
+            except ValueError:
+                log.warning("ignored a malformed retry %r", msg[:40])
+                return
+            missing = [m for seq, m in self.cache if seq > last]
+            if missing:                       # sent, never received: send that one again
+                self.pub.send(missing[0])
+                self.stats.resent += 1
+            elif self.end_msg is not None:    # everything arrived but the end: announce it again
+                self.pub.send(self.end_msg)
+            elif self.have <= 0:              # the credit it repeats never reached us
+                self.have += 1
+                self.stats.retry_granted += 1
+            else:                             # its frame is on the way (the source is slow)
+                self.stats.retry_ignored += 1
+        else:
+            log.warning("ignored an unknown flow-control message %r", msg[:40])
+
+    def take(self, stop: threading.Event) -> bool:
+        """Spend one credit, waiting for it; False when stop is set first."""
+        while self.have <= 0:
+            if stop.is_set():
+                return False
+            self.drain(100)
+        self.have -= 1
+        return True
+
+
+def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None,
+           stats: ReplayStats | None = None) -> ReplayStats:
     """Publish ds[start:stop] (looping if asked) until done or stop is set; returns counts.
 
-    on_sent(seq, frames) is called after each send (the benchmark uses it for timestamps).
+    When the source runs out (not when stopped) the end of stream is announced on the topic
+    (docs/wire_format.md); with pace "pull" the replay then waits up to end_timeout_s for the
+    consumer's acknowledgement, answering its retries, and raises StreamTimeout without one.
+    on_sent(seq, frames) is called after each send (the benchmark uses it for timestamps);
+    stats, when given, is filled in place (its counts stay readable after a StreamTimeout).
     """
     if opts.pace not in ("recorded", "fixed", "pull"):
         raise InputError(f"unknown pace {opts.pace!r}; use recorded, fixed or pull")
     if opts.pace == "fixed" and not opts.rate_hz > 0:
         raise InputError(f"--rate must be > 0 Hz, got {opts.rate_hz}")
     pub = sockets.make_pub(opts.endpoint, opts=opts.socket)
-    credits = sockets.make_credit_sink(opts.credit_endpoint, opts=opts.socket) if opts.pace == "pull" else None
-    stats = ReplayStats()
+    try:
+        sink = sockets.make_credit_sink(opts.credit_endpoint, opts=opts.socket) if opts.pace == "pull" else None
+    except InputError:
+        pub.close()
+        raise
+    stats = ReplayStats() if stats is None else stats
+    credits = _Credits(sink, pub, stats) if sink is not None else None
     try:
         if opts.wait_subscribers > 0:
             log.info("waiting for %d subscriber(s) of %s on %s", opts.wait_subscribers, opts.topic, opts.endpoint)
             ok = pub.wait_for_subscribers(opts.topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
             if not ok:
                 if not stop.is_set():
-                    raise InputError(f"no subscriber on {opts.topic} at {opts.endpoint} within {opts.wait_timeout_s} s")
+                    raise StreamTimeout(f"no subscriber on {opts.topic} at {opts.endpoint} within {opts.wait_timeout_s:g} s")
                 return stats
         seq = 0
-        have_credit = 0
         clock = _Clock(opts.pace, opts.rate_hz)
         while not stop.is_set():
             clock.restart()
             for frame in ds.iter(opts.start, opts.stop):
+                stats.read += 1
                 if stop.is_set():
                     break
                 if credits is not None:
-                    have_credit = _take_credit(credits, have_credit, stop)
-                    if have_credit < 0:
+                    if not credits.take(stop):
                         break
                 else:
                     clock.wait(frame.pace_ns, stop)
@@ -86,36 +175,46 @@ def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None
                                   frame_id=frame.frame_id if frame.topic else opts.frame_id,
                                   fields=frame.fields, height=frame.height)
                 pub.send(msg)
+                if credits is not None:
+                    credits.sent(frame_seq, msg)
                 pub.poll_subscriptions(0)
                 stats.send_times_ns[frame_seq] = time.time_ns()
                 stats.sent += 1
+                stats.last_seq = frame_seq
                 seq += 1
                 if on_sent is not None:
                     on_sent(frame_seq, msg)
-            stats.loops += 1
-            if not opts.loop:
-                break
-        log.info("replay done: %d frames sent, %d loop(s)", stats.sent, stats.loops)
+            else:
+                stats.loops += 1
+                if opts.loop:
+                    continue
+                _announce_end(pub, credits, opts, stats, stop)
+            break
+        log.info("replay done: %d frames sent (%d sent again on retries), %d loop(s)%s",
+                 stats.sent, stats.resent, stats.loops, ", end of stream announced" if stats.ended else "")
         return stats
     finally:
         pub.close()
-        if credits is not None:
-            credits.close(0)
+        if sink is not None:
+            sink.close(0)
 
 
-def _take_credit(credits, have: int, stop: threading.Event) -> int:
-    """Block until a credit is available (returns the count left after taking one) or stop (-1)."""
-    while have <= 0:
-        if stop.is_set():
-            return -1
-        if credits.poll(100):
-            while True:  # drain: credits may come in bursts from several consumers
-                try:
-                    credits.recv(zmq.NOBLOCK)
-                    have += 1
-                except zmq.Again:
-                    break
-    return have - 1
+def _announce_end(pub, credits, opts: ReplayOptions, stats: ReplayStats, stop: threading.Event) -> None:
+    """Publish the end of stream after the last frame; in pull mode wait (bounded) for the
+    consumer's acknowledgement, re-sending what its retries ask for."""
+    end = wire.encode_end(opts.topic, stats.last_seq, stats.sent)
+    pub.send(end)
+    stats.ended = True
+    if credits is None:
+        return
+    credits.end_msg = end
+    deadline = time.monotonic() + opts.end_timeout_s
+    while not credits.acked and not stop.is_set():
+        if time.monotonic() > deadline:
+            raise StreamTimeout(f"no consumer acknowledged the end of stream on {opts.credit_endpoint} "
+                                f"within {opts.end_timeout_s:g} s (--end-timeout)")
+        credits.drain(100)
+    stats.end_acked = credits.acked
 
 
 class _Clock:

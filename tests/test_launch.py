@@ -29,11 +29,63 @@ def test_default_launch_finishes_by_itself(tmp_path):
     assert proc.returncode == 0, log
     for name in ("replay", "upsampler", "viewer"):
         assert f"[{name}]" in log
-    assert "viewer (required) finished" in log and "Traceback" not in log
+    # The stream's end travels replay -> node -> viewer; each process finishes by itself.
+    assert "viewer (required) finished: the stream has ended" in log and "every process finished" in log
+    assert "Traceback" not in log and "stopping" not in log and "error" not in log
+    for name in ("replay", "upsampler", "viewer"):
+        assert f"[launch] {name} exited with code 0" in log
+    rows = {line.split()[1]: line.split()[2:] for line in log.splitlines()
+            if line.startswith("[launch]   ") and line.split()[1] in ("replay", "upsampler", "viewer")}
+    # exit, frames in, out, dropped, rejected, end seen: nothing dropped or rejected anywhere
+    assert rows["replay"] == ["0", "2", "2", "0", "0", "yes"], log
+    assert rows["upsampler"] == ["0", "2", "2", "0", "0", "yes"], log
+    assert rows["viewer"][:2] == ["0", "2"] and rows["viewer"][3:] == ["0", "0", "yes"], log
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 2 and len(summary["pngs"]) == 2
+    assert summary["frames"] == 2 and summary["ended"] and summary["missed"] == 0
+    assert 1 <= len(summary["pngs"]) == int(rows["viewer"][2])  # the viewer draws what it has time for
     assert all((out / p).stat().st_size > 10_000 for p in summary["pngs"])
     assert summary["mean_points_per_frame"] > 8 * 500  # 8x of a ~1.4k-point scan
+    assert summary["last_node_stats"]["frames_out"] == 2  # the node's final stats came before its end
+
+
+def test_every_wait_of_a_launch_has_a_limit_and_a_one_line_error(tmp_path):
+    """A replay whose subscribers never come gives up after --wait-timeout (one line, exit 1)
+    and fails the launch; a viewer still waiting after the required process finished is stopped
+    after --finish-timeout, one line again."""
+    f = _write(tmp_path, """
+[arguments]
+port = 1
+[[process]]
+name = "replay"
+command = "replay"
+[process.params]
+source = "sim"
+frames = 1
+beams = 4
+azimuth_step = 5.0
+bind = "tcp://127.0.0.1:${port}"
+wait_subscribers = 1
+wait_timeout = 2
+""")
+    t0 = time.monotonic()
+    proc = sapcu("launch", f, f"port:={free_port()}")
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1, log
+    assert "sapcu replay: error: no subscriber on /sapcu/points" in log and "within 2 s" in log, log
+    assert "Traceback" not in log and time.monotonic() - t0 < 100
+
+    f = _write(tmp_path, VIEW_FOREVER + """
+[[process]]
+name = "done"
+command = "keys"
+required = true
+args = ["${launch_dir}/keys"]
+""")
+    proc = sapcu("launch", f, f"port:={free_port()}", "--finish-timeout", "2")
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1, log
+    assert "[launch] error: viewer still running 2 s after the stream ended (--finish-timeout)" in log, log
+    assert "Traceback" not in log
 
 
 def _write(tmp_path, text: str):
@@ -172,7 +224,9 @@ def test_viewer_writes_pngs_and_summary_headless(tmp_path):
         for seq in range(3):
             scan = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
             pub_in.send(wire.encode(wire.TOPIC_POINTS, scan, seq=seq, stamp_ns=seq))
-            time.sleep(0.1)
+            deadline = time.monotonic() + 30  # the input goes on another connection: wait until it is in
+            while seq not in viewer.inputs and time.monotonic() < deadline:
+                time.sleep(0.01)
             pub_out.send(wire.encode(wire.TOPIC_UPSAMPLED, np.repeat(scan, 8, 0), seq=seq, stamp_ns=seq))
             pub_out.send(wire.encode_stats(wire.TOPIC_STATS, {"node": "t", "frames_out": seq + 1}))
         run.join(60)

@@ -185,7 +185,7 @@ def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeo
 
         def frame(self, i):
             if i == 0:
-                first.wait(1.5)          # the source is busy: several credit time-outs pass
+                first.wait(2.0)          # the source is busy: several credit time-outs pass
             return mem.frame(i)
 
     p = _node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
@@ -200,7 +200,16 @@ def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeo
         sub.close(0)
     assert node.error is None and rep.error is None
     assert [c[0] for c in clouds] == [0, 1, 2, 3]
-    assert node.result["frames_out"] == 4 and node.result["dropped"] == 0
+    r = node.result
+    assert r["frames_out"] == 4 and r["dropped"] == 0
+    # The node's retries (one per 0.2 s of the 1.5 s wait) repeat the credit the replay still
+    # holds: they are answered by nothing, never by a new frame, so no scan more than asked for
+    # is ever queued. A retry that crossed the frame it asked for is answered by that frame
+    # again, which the node recognises and discards (duplicates), never processing it twice.
+    # (A retry is granted only where the node's first credit left before its connection was up.)
+    rr = rep.result
+    assert r["retries"] >= 1 and rr.retry_ignored + rr.retry_granted >= 1 and rr.retry_granted <= 1
+    assert rr.sent == 4 and r["queue_peak"] <= 1 and rr.resent == r["duplicates"]
 
 
 def test_recorder_killed_with_sigkill_leaves_a_readable_bag(tmp_path):

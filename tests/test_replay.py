@@ -133,12 +133,72 @@ def test_pull_mode_sends_one_frame_per_credit():
             sockets.send_credit(push)
         got = [wire.decode(sub.recv_multipart()).seq for _ in range(3) if sub.poll(20000)]
         assert got == [2, 3, 4]
+        assert sub.poll(20000)
+        end = wire.decode_end(sub.recv_multipart())  # the source ran out: the end of stream follows
+        assert (end.topic, end.last_seq, end.frames) == (wire.TOPIC_POINTS, 4, 5)
+        assert rep.is_alive()  # waiting for the consumer to acknowledge it
+        sockets.send_credit(push, sockets.END_ACK)
         rep.join(10)
         assert not rep.is_alive() and rep.error is None and rep.result.sent == 5
+        assert rep.result.ended and rep.result.end_acked
     finally:
         stop.set()
         sub.close(0)
         push.close(0)
+
+
+def _recv_seq(sub, timeout_ms=20000):
+    assert sub.poll(timeout_ms), "no frame came"
+    frames = sub.recv_multipart()
+    return ("end", wire.decode_end(frames).last_seq) if wire.is_end(frames) else wire.decode(frames).seq
+
+
+def test_a_retry_resends_the_lost_frame_never_an_extra_one():
+    """The consumer's retry names the last seq it received: a frame sent after it is sent again
+    (it was lost), a retry repeating a credit the replay still holds brings nothing, and a retry
+    after a lost credit brings the next frame; after the end, a retry brings the end again."""
+    ds = SimDrive(Drive(n_frames=4, seed=6, sensor=small_sensor()))
+    ep, credit_ep, stop = endpoint(free_port()), endpoint(free_port()), threading.Event()
+    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="pull", credit_endpoint=credit_ep,
+                                               wait_subscribers=1, wait_timeout_s=20), stop)
+    push = sockets.make_credit_source(credit_ep)
+    sub = None
+
+    def send(msg):  # a PUSH with IMMEDIATE drops what it cannot deliver yet: retry until it leaves
+        deadline = time.monotonic() + 20
+        while not sockets.send_credit(push, msg):
+            assert time.monotonic() < deadline, "credit socket never connected"
+            time.sleep(0.01)
+
+    try:
+        # Both reach the replay before it can publish (it waits for the subscriber made after
+        # them): the retry repeats a credit it holds, so it brings no second frame.
+        send(sockets.CREDIT)
+        send(sockets.RETRY)
+        sub = sockets.make_sub(ep, [wire.TOPIC_POINTS])
+        assert _recv_seq(sub) == 0
+        send(sockets.CREDIT)
+        assert _recv_seq(sub) == 1    # ... and is "lost" here: the consumer acts as if it never came
+        send(sockets.RETRY + b" 0")
+        assert _recv_seq(sub) == 1    # sent again: not frame 2
+        send(sockets.RETRY + b" 1")   # nothing missing, no credit unspent: the credit was lost
+        assert _recv_seq(sub) == 2
+        send(sockets.CREDIT)
+        assert _recv_seq(sub) == 3
+        assert _recv_seq(sub) == ("end", 3)
+        send(sockets.RETRY + b" 3")   # the end did not arrive: announced again
+        assert _recv_seq(sub) == ("end", 3)
+        send(sockets.END_ACK)
+        rep.join(10)
+    finally:
+        stop.set()
+        if sub is not None:
+            sub.close(0)
+        push.close(0)
+    assert not rep.is_alive() and rep.error is None
+    r = rep.result
+    assert (r.sent, r.resent, r.retry_granted, r.retry_ignored) == (4, 1, 1, 1)
+    assert r.ended and r.end_acked
 
 
 @pytest.mark.parametrize(

@@ -86,7 +86,8 @@ def test_two_workers_share_the_work_in_seq_order_and_every_scan_is_accounted_for
     pub = sockets.make_pub(eps["input"], opts=sockets.SocketOptions(sndhwm=1000))
     try:
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
-        time.sleep(0.3)  # the workers' "ready"
+        _, ready = _collect(sub, lambda c, s: s["workers"] == 2, 30)  # both workers said "ready"
+        assert ready and ready["workers"] == 2, ready
         bad = 0
         for seq in range(n):  # faster than two workers: some are dropped (newest wins)
             pub.send(wire.encode(wire.TOPIC_POINTS, ds.frame(seq % 3).points, seq=seq, stamp_ns=seq))

@@ -117,8 +117,10 @@ def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
         _, stats = recv_until(viewer, lambda c, s: s, 15)  # the viewer is in (its handshake is done)
         pub.send(_scan(5))
         clouds, _ = recv_until(viewer, lambda c, s: c, 15)
-        time.sleep(0.5)  # several stats periods: all of them would have reached an admitted peer
-        leaked = [sockets.recv_frames(s, 500) for s in (intruder, plain)]
+        # Five more stats messages reached the admitted viewer; an admitted intruder would have
+        # had them (and the cloud) too, connected as early as the viewer.
+        _, more = recv_until(viewer, lambda c, s: len(s) >= 5, 15)
+        leaked = [sockets.recv_frames(s, 0) for s in (intruder, plain)]
     finally:
         stop.set()
         node.join(10)
@@ -126,7 +128,7 @@ def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
             s.close(0)
         pub.close()
     assert node.error is None
-    assert clouds == [(5, 800)] and stats  # the allowed viewer gets clouds and stats
+    assert clouds == [(5, 800)] and stats and len(more) >= 5  # the allowed viewer gets clouds and stats
     assert leaked == [None, None]  # the wrong key and no key: nothing at all
 
 
@@ -175,3 +177,55 @@ def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
     assert clouds and {c[0] for c in clouds} == {2}  # the oversized scan never reached the upsampler
     assert stats[-1]["points_in"] % 200 == 0 and stats[-1]["rejected"] == 0
     assert stats[-1]["connections_dropped"] >= 1  # ZeroMQ cut the sender off; the node connected again
+
+
+def _until(cond, timeout_s: float, step=None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if step is not None:
+            step()
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def test_a_connection_cut_before_its_guard_first_looks_is_made_again():
+    """The cause of the oversized-message test's flakes beside a busy CPU: the node's receiver
+    thread made its ConnectionGuard (a monitor) after the socket had connected, so when the
+    oversized message came first and ZeroMQ cut the connection before the thread got the CPU,
+    the guard never saw the drop and the stream stopped for good. make_guarded_sub watches the
+    socket before it connects: the drop is seen whenever the guard is first checked."""
+    limit = 64 << 10
+    ep = endpoint(free_port())
+    pub = sockets.make_pub(ep, opts=sockets.SocketOptions(sndhwm=100))
+    opts = sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50, reconnect_ivl_max_ms=100)
+    big = _scan(1, n=limit // 16 * 4)
+    late_sub = sockets.make_sub(ep, [wire.TOPIC_POINTS], opts=opts)  # the old order: connect, then guard
+    sub, guard = sockets.make_guarded_sub(ep, [wire.TOPIC_POINTS], opts=opts)
+    late = None
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 2, timeout_s=20)
+        pub.send(big)  # both connections are cut at once (the XPUB sees both unsubscribe) ...
+        assert _until(lambda: pub.subscribers(wire.TOPIC_POINTS) == 0, 20, lambda: pub.poll_subscriptions(10))
+        late = sockets.ConnectionGuard(late_sub, ep)  # ... before either guard looked
+        # The guard made before connect() saw the drop and connects again after its 1 s grace.
+        assert _until(lambda: pub.subscribers(wire.TOPIC_POINTS) >= 1, 20,
+                      lambda: (guard.check(), late.check(), pub.poll_subscriptions(10)))
+        assert guard.drops == 1
+        # The late one saw nothing: two graces later its socket is still cut off.
+        t_end = time.monotonic() + 2 * guard.grace
+        while time.monotonic() < t_end:
+            late.check()
+            pub.poll_subscriptions(10)
+        assert late.drops == 0 and pub.subscribers(wire.TOPIC_POINTS) == 1
+        pub.send(_scan(2))
+        got = sockets.recv_frames(sub, 10_000)
+        assert got is not None and wire.decode(got).seq == 2
+    finally:
+        for g in (guard, late):
+            if g is not None:
+                g.close()
+        sub.close(0)
+        late_sub.close(0)
+        pub.close()
