@@ -195,3 +195,24 @@ def test_fuzzed_messages_are_each_rejected_and_the_node_keeps_working():
     assert sum(stats["rejected_by_reason"].values()) == len(sent)
     assert stats["frames_in"] == 1 and stats["frames_out"] == 1
     print(f"fuzzed {len(sent)} messages, rejected {stats['rejected']}: {stats['rejected_by_reason']}")
+
+
+def test_every_rule_of_the_wire_page_is_enforced_by_node_distributor_and_recorder():
+    """The CI run of scripts/bench_fuzz.py (the benchmark sends 10,000): 600 generated malformed
+    messages, every category of node/malformed.py, at a real node, distributor (+ worker and
+    merger) and recorder at once: each rejects every one, under its reason, and publishes nothing."""
+    import importlib.util
+
+    from stream_helpers import REPO
+
+    spec = importlib.util.spec_from_file_location("bench_fuzz", REPO / "scripts" / "bench_fuzz.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = bench.run(600, seed=3, timeout_s=120)
+    assert res["errors"] == {} and res["clouds_published_downstream"] == 0
+    for name, row in res["receivers"].items():
+        assert row["exact"] and row["published"] == 0 and row["rejected"] == row["sent"], (name, row)
+    assert res["receivers"]["node"]["sent"] == res["receivers"]["distributor"]["sent"] == 600
+    assert set(res["by_category"]) == set(bench.malformed.CATEGORIES)  # every rule, every reason
+    assert set(res["receivers"]["node"]["rejected_by_reason"]) == set(wire.REASONS) - {"upsampler"}
+    assert res["node_finished_on_end"] and res["recorder_finished_on_end"] and res["exact"]
