@@ -133,10 +133,22 @@ def test_bad_scans_are_rejected(bad, seeding):
 
 
 def test_unordered_cloud_is_rejected_by_the_range_image_path(scan):
-    """A shuffled scan has no rings: one clear error that names the way out, not a bad output."""
-    shuffled = scan[np.random.default_rng(0).permutation(len(scan))]
+    """A shuffled scan whose lasers scatter in elevation (as KITTI's do: tilted 1.5 deg here) has
+    neither firing order nor beams: one clear error that names the way out, not a bad output."""
+    c, s = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
+    tilted = scan.copy()
+    tilted[:, :3] = scan[:, :3] @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], np.float32).T
+    shuffled = tilted[np.random.default_rng(0).permutation(len(scan))]
     with pytest.raises(InputError, match="firing order"):
         upsample_scan(shuffled, ScanConfig(), OracleScanProjector(SCENE))
+
+
+def test_shuffled_scan_with_clean_beams_gets_its_rings_from_elevation(scan):
+    """Without firing order, beams that stand apart in elevation still give the rings."""
+    shuffled = scan[np.random.default_rng(0).permutation(len(scan))]
+    res = upsample_scan(shuffled, ScanConfig(rate=4), OracleScanProjector(SCENE))
+    assert len(res.points) == 4 * len(scan)
+    assert np.abs(SCENE.distance(res.points[len(scan):, :3].astype(np.float64))).max() < 1e-3
 
 
 class UnsureBeyond(OracleScanProjector):
