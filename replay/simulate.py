@@ -64,8 +64,47 @@ class Sensor:
 
 def street_mesh(seed: int, length: float = 100.0) -> o3d.geometry.TriangleMesh:
     """The street for a seed covering a drive of `length` metres centred on x = 0, with 30 m of
-    margin each way (pipeline.shapes.street_scene; a pure function of the seed)."""
-    return street_scene(int(seed), half_length=max(30.0, length / 2 + 30.0))
+    margin each way (pipeline.shapes.street_scene; a pure function of the seed).
+
+    Building it (marching cubes of every car, pole and tree) takes 14-20 s on a 2-core CPU, the
+    whole cost of a full-resolution simulated drive's first scan (each later scan is a ~0.1 s ray
+    cast). So the exact mesh (float64 vertices, triangles) is cached on disk after the first
+    build: under $SAPCU_CACHE, else $XDG_CACHE_HOME/sapcu or ~/.cache/sapcu, keyed by seed,
+    length and a hash of the generator's source; SAPCU_CACHE=off disables it.
+    """
+    half = max(30.0, length / 2 + 30.0)
+    path = _mesh_cache(int(seed), half)
+    if path is not None and path.is_file():
+        try:
+            with np.load(path) as z:
+                mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(z["vertices"]),
+                                                 o3d.utility.Vector3iVector(z["triangles"]))
+            return mesh
+        except (OSError, ValueError, KeyError):
+            pass  # a broken cache file: rebuild it
+    mesh = street_scene(int(seed), half_length=half)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, vertices=np.asarray(mesh.vertices), triangles=np.asarray(mesh.triangles))
+            tmp.replace(path)
+        except OSError:
+            pass  # read-only home: no cache, still correct
+    return mesh
+
+
+def _mesh_cache(seed: int, half_length: float) -> Path | None:
+    root = os.environ.get("SAPCU_CACHE", "")
+    if root.lower() in ("off", "0", "none"):
+        return None
+    import hashlib
+
+    import pipeline.shapes
+
+    src = hashlib.sha1(Path(pipeline.shapes.__file__).read_bytes()).hexdigest()[:12]
+    base = Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sapcu"
+    return base / f"street_{seed}_{half_length:.3f}_{src}.npz"
 
 
 class Raycaster:
