@@ -158,31 +158,11 @@ def cmd_lidar(args) -> int:
         for m in man:
             print(f"{m['file']}: {m['n_points']} pts -> write {m['n_target']} pts as {m['expected_output']}")
         return 0
-    pred_dirs = {}
-    for p in args.pred_dir:
-        name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
-        if name in pred_dirs:
-            raise InputError(f"duplicate --pred-dir name {name}")
-        pred_dirs[name] = d
-    if not args.methods and not pred_dirs:
-        raise InputError("nothing to score: give --methods and/or --pred-dir")
+    pred_dirs = _pred_dirs(args)
     methods = {}
     for m in args.methods:
         if m in ("sapcu", "interp"):
-            from pipeline.config import ScanConfig
-            from pipeline.lidar import load_scan_projector, upsample_scan
-
-            cfg = ScanConfig(rate=float(lidar.UP), seeding="rangeimage" if m == "interp" else args.seeding)
-            cfg.upsample = cfg.upsample.replace(device=args.device)
-            projector = baselines.RangeInterpolation() if m == "interp" else load_scan_projector(cfg, args.model)
-
-            def run_sapcu(rows, cfg=cfg, projector=projector):
-                t0 = time.perf_counter()
-                res = upsample_scan(np.ascontiguousarray(rows, np.float32), cfg, projector)
-                st = dict(res.timings)
-                st.setdefault("total", time.perf_counter() - t0)
-                return np.asarray(res.points[:, :3], np.float64), st
-            methods[m] = run_sapcu
+            methods[m] = _scan_method(m, lidar.UP, args)
         else:
             methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
                 baselines.LIDAR_BASELINES[m])
@@ -192,6 +172,19 @@ def cmd_lidar(args) -> int:
     if args.json:
         _write_json(args.json, res)
     return 0
+
+
+def _pred_dirs(args) -> dict[str, str]:
+    """--pred-dir NAME=DIR (or DIR, named by its folder) -> {name: dir}; something must be scored."""
+    pred_dirs = {}
+    for p in args.pred_dir:
+        name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
+        if name in pred_dirs:
+            raise InputError(f"duplicate --pred-dir name {name}")
+        pred_dirs[name] = d
+    if not args.methods and not pred_dirs:
+        raise InputError("nothing to score: give --methods and/or --pred-dir")
+    return pred_dirs
 
 
 def _scan_method(name: str, rate: float, args):
@@ -222,14 +215,7 @@ def cmd_rings16(args) -> int:
         for m in rings16.emit_inputs(files, args.emit_inputs):
             print(f"{m['file']}: {m['n_points']} pts -> target {m['n_target']} pts")
         return 0
-    pred_dirs = {}
-    for p in args.pred_dir:
-        name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
-        if name in pred_dirs:
-            raise InputError(f"duplicate --pred-dir name {name}")
-        pred_dirs[name] = d
-    if not args.methods and not pred_dirs:
-        raise InputError("nothing to score: give --methods and/or --pred-dir")
+    pred_dirs = _pred_dirs(args)
     methods = {}
     for m in args.methods:
         if m in ("nearest", "linear"):

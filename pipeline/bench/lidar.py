@@ -127,10 +127,16 @@ def fname(scan: str, protocol: str) -> str:
 
 def load_pred(d: str | os.PathLike, scan: str, protocol: str) -> np.ndarray:
     """(P,3) float64 from d/<scan>_<protocol>.bin (KITTI float32 Nx4, 4th column ignored) or .npy."""
-    b, n = Path(d) / (fname(scan, protocol) + ".bin"), Path(d) / (fname(scan, protocol) + ".npy")
+    return load_pred_file(d, fname(scan, protocol))
+
+
+def load_pred_file(d: str | os.PathLike, stem: str) -> np.ndarray:
+    """(P,3) float64 from d/<stem>.bin (KITTI float32 Nx4, 4th column ignored) or d/<stem>.npy
+    (N x >=3); exactly one of the two must exist."""
+    b, n = Path(d) / (stem + ".bin"), Path(d) / (stem + ".npy")
     have = [p for p in (b, n) if p.exists()]
     if len(have) != 1:
-        raise InputError(f"{'no' if not have else 'both .bin and .npy'} prediction for {scan} {protocol} in {d}")
+        raise InputError(f"{'no' if not have else 'both .bin and .npy'} prediction {stem} in {d}")
     if have[0] == b:
         return load_scan(b)[:, :3].astype(np.float64)
     try:

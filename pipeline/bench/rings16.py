@@ -177,20 +177,9 @@ def resolve_scans(data: str | os.PathLike, scans: list[str] | None) -> list[Path
 
 def load_pred(d: str | os.PathLike, name: str) -> np.ndarray:
     """(P, 3) float64 from d/<name>_rings16.bin (KITTI float32 N x 4) or .npy (N x >=3)."""
-    from pipeline.bench.lidar import load_scan
+    from pipeline.bench.lidar import load_pred_file
 
-    b, n = Path(d) / f"{name}_rings16.bin", Path(d) / f"{name}_rings16.npy"
-    if b.is_file():
-        return load_scan(b)[:, :3].astype(np.float64)
-    if n.is_file():
-        try:
-            a = np.load(n)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read {n}: {exc}") from None
-        if a.ndim != 2 or a.shape[1] < 3 or len(a) == 0:
-            raise InputError(f"{n}: expected an (N, 3) array, got {a.shape}")
-        return a[:, :3].astype(np.float64)
-    raise InputError(f"no prediction {b.name} (or .npy) in {d}")
+    return load_pred_file(d, f"{name}_rings16")
 
 
 def emit_inputs(files: list[Path], out_dir: str | os.PathLike) -> list[dict]:
