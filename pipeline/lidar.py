@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -43,6 +44,9 @@ from pipeline.sampling import fps, point_areas
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
 from pipeline.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
+
+if TYPE_CHECKING:                       # scan_net imports torch: only for the annotation
+    from pipeline.scan_net import SeedProjector
 
 DEDUP_EPS = 1e-3     # metres: closer new points are duplicates
 
@@ -138,7 +142,8 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
     return res
 
 
-def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:
+def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector,
+                        timer: StageTimer) -> ScanResult:
     """The default path on the points of the region of interest pts (n, 4), in firing order."""
     n = len(pts)
     with timer.stage("rings"):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -129,6 +130,20 @@ def seed_inputs(corners: torch.Tensor, seed: torch.Tensor, bary: torch.Tensor):
     off = in_frame(corners - seed[:, None], frame)
     s = off.square().sum(-1).mean(-1).sqrt().clamp_min(1e-6)
     return order, bary, off / s[:, None, None], s, frame
+
+
+class SeedProjector(Protocol):
+    """What the range-image path (`pipeline.lidar.upsample_rangeimage`) asks of a projector:
+    `ScanProjector` (the networks), `OracleScanProjector` (exact, for tests) and
+    `pipeline.baselines.RangeInterpolation` (seeds left on their triangles) all have this shape."""
+
+    def encode(self, img: RangeImage) -> Any:
+        """Whatever project() reads of every input point, made once per scan."""
+
+    def project(self, img: RangeImage, feats: Any, tri: np.ndarray, seed_xyz: np.ndarray, bary: np.ndarray,
+                batch_size: int = ...) -> tuple[np.ndarray, np.ndarray]:
+        """Seeds (S, 3) metres on triangles tri (S, 3) with weights bary (S, 3) -> their surface
+        points (S, 3) float32 metres and expected remaining distance to the surface (S,) metres."""
 
 
 class ScanProjector:
