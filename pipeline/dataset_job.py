@@ -40,8 +40,7 @@ from pipeline.errors import InputError
 MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
 CSV_FIELDS = ("index", "name", "input_points", "output_points", "seconds", "worker")
-BAG_SUFFIXES = (".mcap", ".db3")
-SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")
+SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")   # replay.datasets.SOURCES + "file": one scan
 
 
 # --------------------------------------------------------------------------------------------
@@ -100,12 +99,14 @@ class ScanUpsampler:
 
 
 def is_dataset_input(path: str, source: str = "auto") -> bool:
-    """True when `path` (with --source) names a dataset rather than one scan file."""
+    """True when `path` (with --source) names a dataset rather than one scan file: a folder, a
+    bag file, or a missing path that is not a scan file name (replay.datasets.open_path says why)."""
     if source not in ("auto", "file"):
         return True
     if source == "file":
         return False
     from pipeline.io import FORMATS
+    from replay.datasets import BAG_SUFFIXES
 
     p = Path(path)
     if not p.exists() and p.suffix.lower() not in FORMATS:
@@ -115,36 +116,11 @@ def is_dataset_input(path: str, source: str = "auto") -> bool:
 
 def open_scan_dataset(path: str, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
                       bag_topics: list[str] | None = None):
-    """The replay dataloader (replay/datasets.py) for `path`.
+    """The one replay dataloader (replay/datasets.py) that `path` names: `open_one`, the layout
+    recognised from the path unless --source says it (see replay.datasets.open_path)."""
+    from replay.datasets import open_one
 
-    auto: a folder with metadata.yaml or .mcap/.db3 files, or an .mcap/.db3 file, is a bag; a
-    folder with .bin files is a .bin folder; raw/odometry need --date/--drive or --sequence.
-    """
-    from replay.datasets import Bag, BinFolder, KittiOdometry, KittiRaw
-
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{path}: no such file or folder")
-    if source == "auto":
-        if p.is_file():
-            source = "bag"
-        elif (p / "metadata.yaml").exists() or any(p.glob("*.mcap")) or any(p.glob("*.db3")):
-            source = "bag"
-        else:
-            source = "folder"
-    if source == "folder":
-        return BinFolder(str(p))
-    if source == "raw":
-        if not (date and drive):
-            raise InputError("--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)")
-        return KittiRaw(str(p), date, drive)
-    if source == "odometry":
-        if not sequence:
-            raise InputError("--source odometry needs --sequence (e.g. 00)")
-        return KittiOdometry(str(p), sequence)
-    if source == "bag":
-        return Bag(str(p), bag_topics)
-    raise InputError(f"unknown --source {source!r}")
+    return open_one(path, source, date, drive, sequence, bag_topics)
 
 
 def input_files(ds) -> list[str] | None:
@@ -415,8 +391,9 @@ def add_dataset_options(p) -> None:
     """The dataset form's options of `sapcu upsample-scan`."""
     g = p.add_argument_group("datasets (INPUT a folder, bag or KITTI root; -o a folder)")
     g.add_argument("--source", choices=SOURCES, default="auto",
-                   help="auto: a scan file -> one scan; a folder of .bin -> folder; a bag folder/.mcap -> bag; "
-                        "raw / odometry: a KITTI root with --date/--drive or --sequence")
+                   help="auto: a scan file -> one scan; a bag folder/.mcap -> bag; a KITTI raw drive folder "
+                        "(<date>/<date>_drive_<id>_sync) -> raw; an odometry sequences/<seq> folder -> odometry; "
+                        "a folder of .bin -> folder; raw / odometry: a KITTI root with --date/--drive or --sequence")
     g.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
     g.add_argument("--drive", default="", help="KITTI raw drive, e.g. 0001")
     g.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")

@@ -186,7 +186,7 @@ def build_episodes(cfg: ScanTrainConfig, log=print) -> tuple[list[Episode], list
     scan_eps: list[Episode] = []
     for path in cfg.scans:
         for name, src in open_sources(path):
-            n_frames = 1 if isinstance(src, Path) else len(pick(len(src), cfg.scan_frames))
+            n_frames = len(pick(len(src), cfg.scan_frames))
             repeats = max(1, round(cfg.scan_repeats / n_frames))
             before, used = len(scan_eps), 0
             for i, xyz in frames_of(src, cfg.scan_frames):

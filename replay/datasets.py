@@ -1,14 +1,19 @@
 """Dataloaders behind one interface: `len(ds)`, `ds.frame(i) -> Frame`, `ds.iter(start, stop)`.
 
 Formats: KITTI raw drives (pykitti.raw), KITTI odometry sequences (pykitti.odometry), plain
-folders of KITTI .bin files (stamps from a given rate), rosbag2 bags (PointCloud2), and the
-simulated drive (replay/simulate.py).
+folders of KITTI .bin files (stamps from a given rate) or one such file, rosbag2 bags
+(PointCloud2), and the simulated drive (replay/simulate.py).
+
+`open_path` is the one place a path (and --source/--date/--drive/--sequence) becomes dataloaders:
+`sapcu replay` (through `open_dataset`), `sapcu upsample-scan DATASET` (pipeline/dataset_job.py)
+and `sapcu train-scan --scans` (pipeline/scan_sources.py) all go through it.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +23,10 @@ from node.wire import DEFAULT_FIELDS
 from pipeline.errors import InputError
 
 _EPOCH = dt.datetime(1970, 1, 1)
+
+SOURCES = ("auto", "folder", "raw", "odometry", "bag")      # what open_path reads ("sim" is not a path)
+BAG_SUFFIXES = (".mcap", ".db3")
+RAW_DRIVE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_(sync|extract)$")
 
 
 @dataclass
@@ -140,22 +149,39 @@ class KittiOdometry(Dataset):
         return Frame(_load_bin(self.odo.velo_files[i]), self.stamps[i], i)
 
 
+def bin_files(folder: str | os.PathLike) -> list[str]:
+    """The KITTI .bin scans of a folder, sorted by name; hidden files (a writer's temporary
+    .NAME.part.bin, which pathlib's glob matches unlike a shell's) are not scans."""
+    return sorted(str(p) for p in Path(folder).glob("*.bin") if not p.name.startswith("."))
+
+
 class BinFolder(Dataset):
     """A plain folder of KITTI .bin scans, sorted by name; stamps i / rate_hz from start_ns."""
 
     def __init__(self, folder: str, rate_hz: float = 10.0, start_ns: int = 0):
         if not Path(folder).is_dir():
             raise InputError(f"{folder} is not a folder of .bin scans")
-        if not rate_hz > 0:
-            raise InputError(f"--rate must be > 0 Hz, got {rate_hz}")
-        self.files = sorted(str(p) for p in Path(folder).glob("*.bin"))
-        self.n = len(self.files)
+        self._set(bin_files(folder), rate_hz, start_ns)
         if self.n == 0:
             raise InputError(f"{folder} holds no .bin files")
+
+    def _set(self, files: list[str], rate_hz: float, start_ns: int) -> None:
+        if not rate_hz > 0:
+            raise InputError(f"--rate must be > 0 Hz, got {rate_hz}")
+        self.files, self.n = files, len(files)
         self.rate_hz, self.start_ns = rate_hz, start_ns
 
     def frame(self, i: int) -> Frame:
         return Frame(_load_bin(self.files[i]), self.start_ns + int(round(i * 1e9 / self.rate_hz)), i)
+
+
+class BinFile(BinFolder):
+    """One KITTI .bin scan as a one-frame dataset (stamp start_ns)."""
+
+    def __init__(self, path: str, rate_hz: float = 10.0, start_ns: int = 0):
+        if not Path(path).is_file():
+            raise InputError(f"{path} is not a .bin scan file")
+        self._set([str(path)], rate_hz, start_ns)
 
 
 class SimDrive(Dataset):
@@ -191,28 +217,106 @@ class Bag(Dataset):
         return next(iter(self.iter(i, i + 1)))
 
 
+def is_bag(path: str | os.PathLike) -> bool:
+    """A rosbag2 bag: an .mcap/.db3 file, or a folder holding metadata.yaml or such files."""
+    p = Path(path)
+    if p.is_file():
+        return p.suffix.lower() in BAG_SUFFIXES
+    return (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3"))
+
+
+def open_path(path: str | os.PathLike, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
+              bag_topics: list[str] | None = None, rate_hz: float = 10.0, label: str = "") -> list[tuple[str, Dataset]]:
+    """[(a name for messages, a Dataset)] that `path` names: one entry, or one per drive / sequence
+    when the path is a KITTI raw date folder or an odometry root.
+
+    source "auto" recognises the layout from the path alone:
+
+    * a KITTI ``.bin`` file (float32 N x 4): that one scan (`BinFile`);
+    * a rosbag2 bag (an .mcap / .db3 file, or a folder holding metadata.yaml / .mcap / .db3):
+      its PointCloud2 messages on bag_topics (`Bag`);
+    * a KITTI raw drive folder ``<root>/<date>/<date>_drive_<id>_sync`` (`KittiRaw`, pykitti.raw;
+      needs the drive's calibration files), or a date folder holding such drives: every drive;
+    * a KITTI odometry sequence folder ``<root>/sequences/<seq>`` (`KittiOdometry`), or an odometry
+      root holding ``sequences/``: every sequence;
+    * any other folder of (non-hidden) ``.bin`` files (`BinFolder`, stamps from rate_hz).
+
+    With --date/--drive (or --sequence) "auto" means "raw" (or "odometry"). An explicit source
+    ("folder", "raw" with date and drive under the KITTI root `path`, "odometry" with sequence,
+    "bag") opens that dataloader, which reports what is wrong with the path. Errors are one-line
+    InputErrors; label (e.g. "--scans") prefixes the path in those of the auto-detection.
+    """
+    where = f"{label} {path}" if label else str(path)
+    if source == "auto" and (date or drive):
+        source = "raw"
+    elif source == "auto" and sequence:
+        source = "odometry"
+    if source == "folder":
+        return [(f"folder {path}", BinFolder(str(path), rate_hz))]
+    if source == "raw":
+        if not (date and drive):
+            raise InputError("--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)")
+        return [(f"KITTI raw {date} drive {drive}", KittiRaw(str(path), date, drive))]
+    if source == "odometry":
+        if not sequence:
+            raise InputError("--source odometry needs --sequence (e.g. 00)")
+        return [(f"KITTI odometry sequence {sequence}", KittiOdometry(str(path), sequence))]
+    if source == "bag":
+        return [(f"bag {path}", Bag(str(path), bag_topics))]
+    if source != "auto":
+        raise InputError(f"unknown --source {source!r}")
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{where}: no such file or folder")
+    if p.is_file() and p.suffix.lower() == ".bin":
+        return [(str(p), BinFile(str(p), rate_hz))]
+    if is_bag(p):
+        return open_path(p, "bag", bag_topics=bag_topics)
+    if p.is_file():
+        raise InputError(f"{where}: not a KITTI .bin scan nor a bag (.mcap/.db3)")
+    m = RAW_DRIVE.match(p.name)
+    if m and m.group(1) == p.parent.name:
+        return open_path(p.parent.parent, "raw", date=m.group(1), drive=m.group(2))
+    drives = sorted(d for d in p.iterdir() if d.is_dir() and (dm := RAW_DRIVE.match(d.name)) and dm.group(1) == p.name)
+    if drives:
+        return [s for d in drives for s in open_path(d, label=label)]
+    if p.parent.name == "sequences" and (p / "velodyne").is_dir():
+        return open_path(p.parent.parent, "odometry", sequence=p.name)
+    if (p / "sequences").is_dir():
+        seqs = sorted(d for d in (p / "sequences").iterdir() if (d / "velodyne").is_dir())
+        if not seqs:
+            raise InputError(f"{where}: {p / 'sequences'} holds no <seq>/velodyne folder")
+        return [s for d in seqs for s in open_path(d, label=label)]
+    if bin_files(p):
+        return open_path(p, "folder", rate_hz=rate_hz)
+    raise InputError(f"{where}: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence")
+
+
+def open_one(path: str | os.PathLike, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
+             bag_topics: list[str] | None = None, rate_hz: float = 10.0, label: str = "") -> Dataset:
+    """open_path for commands that take one dataset: a path naming several (a KITTI raw date
+    folder with several drives, an odometry root with several sequences) is a one-line InputError
+    naming them."""
+    found = open_path(path, source, date, drive, sequence, bag_topics, rate_hz, label)
+    if len(found) > 1:
+        where = f"{label} {path}" if label else str(path)
+        names = ", ".join(name for name, _ in found)
+        raise InputError(f"{where} holds {len(found)} datasets ({names}); give one of their folders")
+    return found[0][1]
+
+
 def open_dataset(args) -> Dataset:
-    """The dataset an argparse namespace names (see replay/commands.py for the options)."""
+    """The dataset an argparse namespace names (`sapcu replay`; see replay/commands.py for the
+    options): the simulated drive, or open_one of --path with --source and its options."""
     src = args.source
     if src == "sim":
         from replay.simulate import Drive
 
         return SimDrive(Drive(n_frames=args.frames, seed=args.seed, sensor=sim_sensor(args)))
-    if not args.path:
+    if src in SOURCES and not args.path:
         raise InputError(f"--source {src} needs --path")
-    if src == "folder":
-        return BinFolder(args.path, args.rate or 10.0)
-    if src == "raw":
-        if not (args.date and args.drive):
-            raise InputError("--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)")
-        return KittiRaw(args.path, args.date, args.drive)
-    if src == "odometry":
-        if not args.sequence:
-            raise InputError("--source odometry needs --sequence (e.g. 00)")
-        return KittiOdometry(args.path, args.sequence)
-    if src == "bag":
-        return Bag(args.path, args.bag_topics)
-    raise InputError(f"unknown --source {src!r}")
+    return open_one(args.path, src, args.date, args.drive, args.sequence, args.bag_topics, args.rate or 10.0)
 
 
 def sim_sensor(args):

@@ -192,6 +192,10 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     r = sapcu("upsample-scan", root, "-o", out, "--source", "raw", "--date", "2011_09_30", "--drive", "0001")
     assert r.returncode == 0, r.stderr
     assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
+    out = tmp_path / "out_raw_auto"                 # the drive folder alone: recognised as a KITTI raw drive
+    r = sapcu("upsample-scan", root / "2011_09_30" / "2011_09_30_drive_0001_sync", "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
 
     bag = tmp_path / "drive_bag"
     with BagRecorder(bag) as rec:
