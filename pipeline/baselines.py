@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-LIDAR_K = 16   # neighbours of the LiDAR baselines
-LIDAR_UP = 8   # LiDAR upsampling rate
+LIDAR_K = 16  # neighbours of the LiDAR baselines
+LIDAR_UP = 8  # LiDAR upsampling rate
 
 
 # ------------------------------------------------------------------------------ objects
@@ -33,7 +33,7 @@ def object_midpoint(pts: np.ndarray, rate: int) -> np.ndarray:
     pts = np.asarray(pts, np.float64)
     k = int(2 * rate)
     _, idx = cKDTree(pts).query(pts, k=k, workers=-1)
-    mids = 0.5 * (pts[:, None, :] + pts[idx])          # (n, k, 3)
+    mids = 0.5 * (pts[:, None, :] + pts[idx])  # (n, k, 3)
     return fps_exact(mids.reshape(-1, 3), int(len(pts) * rate))
 
 
@@ -74,23 +74,24 @@ def lidar_midpoint(sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP) -> np.n
     return thin_fps(cand, up * len(sp))
 
 
-def lidar_mls(sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP, m: int = 16,
-              rel_sigma: float = 0.5, seed: int = 0) -> np.ndarray:
+def lidar_mls(
+    sp: np.ndarray, k: int = LIDAR_K, up: int = LIDAR_UP, m: int = 16, rel_sigma: float = 0.5, seed: int = 0
+) -> np.ndarray:
     """(up*N,3) metres, MLS-style plane projection: per sparse point, m Gaussian jitters
     (sigma = rel_sigma * mean distance to its k neighbours) plus the point itself, all projected
     onto the PCA plane of its k nearest neighbours (self included); thinned by FPS."""
     sp = np.asarray(sp, np.float64)
     dist, nn = cKDTree(sp).query(sp, k=k, workers=-1)
-    nb = sp[nn]                                        # (N,k,3)
+    nb = sp[nn]  # (N,k,3)
     c = nb.mean(1)
     X = nb - c[:, None]
     cov = np.einsum("nki,nkj->nij", X, X) / k
     _, V = np.linalg.eigh(cov)
-    nrm = V[:, :, 0]                                   # normal = smallest eigenvector
+    nrm = V[:, :, 0]  # normal = smallest eigenvector
     sigma = rel_sigma * dist[:, 1:].mean(1)
     rng = np.random.default_rng(seed)
     x = sp[:, None] + sigma[:, None, None] * rng.standard_normal((len(sp), m, 3))
-    x = np.concatenate([sp[:, None], x], 1)            # (N,m+1,3), original first
+    x = np.concatenate([sp[:, None], x], 1)  # (N,m+1,3), original first
     off = np.einsum("nmi,ni->nm", x - c[:, None], nrm)
     q = x - off[..., None] * nrm[:, None]
     return thin_fps(q.reshape(-1, 3), up * len(sp))

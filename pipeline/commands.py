@@ -16,15 +16,22 @@ log = logging.getLogger("sapcu")
 
 
 def _add_exec_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="model file (default: the shipped one, pipeline/models/sapcu_default.pt for "
-                                   "objects and --seeding voxel, sapcu_scan.pt for scans)")
+    p.add_argument(
+        "--model",
+        help="model file (default: the shipped one, pipeline/models/sapcu_default.pt for "
+        "objects and --seeding voxel, sapcu_scan.pt for scans)",
+    )
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output for a seed)")
-    p.add_argument("--seed-ratio", type=float, default=None,
-                   help="seeds per output point (0 = the paper's fixed voxel l=0.004; "
-                        f"default {UpsampleConfig.seed_ratio:g} for objects, {ScanConfig().upsample.seed_ratio:g} for scans)")
+    p.add_argument(
+        "--seed-ratio",
+        type=float,
+        default=None,
+        help="seeds per output point (0 = the paper's fixed voxel l=0.004; "
+        f"default {UpsampleConfig.seed_ratio:g} for objects, {ScanConfig().upsample.seed_ratio:g} for scans)",
+    )
 
 
 def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig:
@@ -35,8 +42,13 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
     if args.seed_ratio is not None and args.seed_ratio < 0:
         raise InputError("--seed-ratio must be >= 0")
     return base.replace(
-        device=args.device, batch_size=args.batch_size, threads=args.threads, seed=args.seed,
-        seed_ratio=base.seed_ratio if args.seed_ratio is None else args.seed_ratio, progress=sys.stderr.isatty())
+        device=args.device,
+        batch_size=args.batch_size,
+        threads=args.threads,
+        seed=args.seed,
+        seed_ratio=base.seed_ratio if args.seed_ratio is None else args.seed_ratio,
+        progress=sys.stderr.isatty(),
+    )
 
 
 def _apply_threads(threads: int) -> None:
@@ -51,23 +63,34 @@ def register(sub) -> None:
     p.add_argument("input", help=".xyz/.txt, .ply, .pcd, .npy or KITTI .bin")
     p.add_argument("-r", "--rate", type=float, default=4.0, help="upsampling rate (output = floor(r * n))")
     p.add_argument("-o", "--output", required=True, help="output file (format from the suffix)")
-    p.add_argument("--oracle", choices=["sphere", "torus", "box"], help="project onto an analytic surface instead of the networks (testing)")
+    p.add_argument(
+        "--oracle",
+        choices=["sphere", "torus", "box"],
+        help="project onto an analytic surface instead of the networks (testing)",
+    )
     _add_exec_options(p)
     p.set_defaults(func=cmd_upsample)
 
-    p = sub.add_parser("upsample-scan", help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8), "
-                                             "or every scan of a dataset (folder of .bin, bag, KITTI raw/odometry)")
-    p.add_argument("input", help="KITTI .bin, .npy, .pcd or .ply; or a dataset: .bin folder, bag, KITTI root (--source)")
+    p = sub.add_parser(
+        "upsample-scan",
+        help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8), "
+        "or every scan of a dataset (folder of .bin, bag, KITTI raw/odometry)",
+    )
+    p.add_argument(
+        "input", help="KITTI .bin, .npy, .pcd or .ply; or a dataset: .bin folder, bag, KITTI root (--source)"
+    )
     p.add_argument("-r", "--rate", type=float, default=8.0)
     p.add_argument("-o", "--output", required=True, help="output file; for a dataset, the output folder")
     p.add_argument("--min-range", type=float, default=0.0, help="metres; drop closer points (0 = no limit)")
     p.add_argument("--max-range", type=float, default=0.0, help="metres; drop farther points (0 = no limit)")
-    p.add_argument("--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees")
+    p.add_argument(
+        "--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees"
+    )
     add_seeding_option(p)
     _add_exec_options(p)
     from pipeline.dataset_job import add_dataset_options
 
-    add_dataset_options(p)   # issue 12: whole datasets, --engine ray (pipeline/dataset_job.py)
+    add_dataset_options(p)  # issue 12: whole datasets, --engine ray (pipeline/dataset_job.py)
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
@@ -83,15 +106,20 @@ def register(sub) -> None:
     p.add_argument("--clouds", type=int, default=d.clouds, help="pretext draws (sparse clouds) in the pool")
     p.add_argument("--seeds-per-cloud", type=int, default=d.seeds_per_cloud)
     p.add_argument("--mesh-dir", help="folder of extra meshes (.off/.obj/.ply/.stl)")
-    p.add_argument("--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="dgcnn = the paper's architecture")
+    p.add_argument(
+        "--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="dgcnn = the paper's architecture"
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/train.pt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("train-scan", help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
-                                          "the user's own raw scans (self-supervised)")
+    p = sub.add_parser(
+        "train-scan",
+        help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
+        "the user's own raw scans (self-supervised)",
+    )
     from pipeline.scan_train import add_train_scan_options
 
     add_train_scan_options(p)
@@ -108,10 +136,14 @@ def add_seeding_option(p: argparse.ArgumentParser) -> None:
     """--seeding for every scan entry point (upsample-scan, node, bench lidar / speed)."""
     from pipeline.lidar import SEEDINGS
 
-    p.add_argument("--seeding", choices=SEEDINGS, default=ScanConfig.seeding,
-                   help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
-                        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
-                        "(models/sapcu_default.pt)")
+    p.add_argument(
+        "--seeding",
+        choices=SEEDINGS,
+        default=ScanConfig.seeding,
+        help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
+        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
+        "(models/sapcu_default.pt)",
+    )
 
 
 def _projector(args):
@@ -139,7 +171,9 @@ def cmd_upsample(args) -> int:
     res = upsample(pts, args.rate, projector, cfg)
     res.timings["total"] = time.perf_counter() - t0
     write_points(args.output, res.points)
-    print(f"{args.input}: {len(pts)} -> {len(res.points)} points ({res.seeds} seeds, voxel {res.voxel:.4f}) -> {args.output}")
+    print(
+        f"{args.input}: {len(pts)} -> {len(res.points)} points ({res.seeds} seeds, voxel {res.voxel:.4f}) -> {args.output}"
+    )
     print(format_timings(res.timings))
     return 0
 
@@ -151,8 +185,14 @@ def cmd_upsample_scan(args) -> int:
     _apply_threads(args.threads)
     if args.min_range < 0 or args.max_range < 0:
         raise InputError("--min-range/--max-range must be >= 0")
-    cfg = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
-                     fov_deg=tuple(args.fov) if args.fov else None, upsample=ucfg, seeding=args.seeding)
+    cfg = ScanConfig(
+        rate=args.rate,
+        min_range=args.min_range,
+        max_range=args.max_range,
+        fov_deg=tuple(args.fov) if args.fov else None,
+        upsample=ucfg,
+        seeding=args.seeding,
+    )
     from pipeline.dataset_job import ScanUpsampler, cmd_dataset, is_dataset_input
 
     if is_dataset_input(args.input, args.source):
@@ -174,13 +214,26 @@ def cmd_train(args) -> int:
     spec = NetSpec() if args.encoder == "pointnet" else NetSpec.paper()
     if args.steps < 1 or args.batch < 1 or args.lr <= 0:
         raise InputError("--steps and --batch must be >= 1 and --lr > 0")
-    cfg = TrainConfig(out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, cosine=not args.no_cosine,
-                      shapes=args.shapes, clouds=args.clouds, seeds_per_cloud=args.seeds_per_cloud,
-                      mesh_dir=args.mesh_dir, spec=spec.to_dict(), seed=args.seed, device=args.device,
-                      threads=args.threads)
+    cfg = TrainConfig(
+        out=args.out,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        cosine=not args.no_cosine,
+        shapes=args.shapes,
+        clouds=args.clouds,
+        seeds_per_cloud=args.seeds_per_cloud,
+        mesh_dir=args.mesh_dir,
+        spec=spec.to_dict(),
+        seed=args.seed,
+        device=args.device,
+        threads=args.threads,
+    )
     t0 = time.perf_counter()
     model = train(cfg, resume=args.resume, progress=sys.stderr.isatty())
-    print(f"trained in {time.perf_counter() - t0:.0f} s -> {model} (losses: {Path(cfg.out) / 'loss.csv'}, plot: {Path(cfg.out) / 'loss.png'})")
+    print(
+        f"trained in {time.perf_counter() - t0:.0f} s -> {model} (losses: {Path(cfg.out) / 'loss.csv'}, plot: {Path(cfg.out) / 'loss.png'})"
+    )
     return 0
 
 
@@ -207,7 +260,14 @@ def cmd_demo(args) -> int:
     res = upsample(pts, args.rate, _projector(args), cfg)
     res.timings["total"] = time.perf_counter() - t0
     write_points(out / "upsampled.xyz", res.points)
-    save_side_by_side(pts, res.points, out / "input_vs_output.png", titles=(f"input ({len(pts)})", f"{args.rate:g}x ({len(res.points)})"))
-    print(f"{sample.name}: {len(pts)} -> {len(res.points)} points -> {out / 'upsampled.xyz'}, {out / 'input_vs_output.png'}")
+    save_side_by_side(
+        pts,
+        res.points,
+        out / "input_vs_output.png",
+        titles=(f"input ({len(pts)})", f"{args.rate:g}x ({len(res.points)})"),
+    )
+    print(
+        f"{sample.name}: {len(pts)} -> {len(res.points)} points -> {out / 'upsampled.xyz'}, {out / 'input_vs_output.png'}"
+    )
     print(format_timings(res.timings))
     return 0

@@ -15,9 +15,9 @@ from pipeline.scan_seeds import TriangleTests
 @dataclass
 class UpsampleConfig:
     # Seeds sampling (paper 2.1), unit-cube frame.
-    voxel: float = 0.004                 # l: finest voxel side (paper value)
+    voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]
-    tri_neighbours: int = 10             # M: nearest inputs forming the triangles (p1, p2, pm)
+    tri_neighbours: int = 10  # M: nearest inputs forming the triangles (p1, p2, pm)
     # Seeds per output point. The paper's fixed l makes 88k-148k seeds per shape whatever r is
     # (10-20x the 4x target); a coarser l chosen so seeds ~ seed_ratio * N keeps the cost in
     # step with N. 0 = always the paper's l.
@@ -30,8 +30,8 @@ class UpsampleConfig:
     # with the model (the shipped one was trained on k in [20, 40] and stores 32).
     k: int = 0
     # Outlier removal (paper 2.3).
-    outlier_k: int = 30                  # v
-    outlier_lambda: float = 1.5          # lambda
+    outlier_k: int = 30  # v
+    outlier_lambda: float = 1.5  # lambda
     # Also drop projections farther than max_gap input spacings (sqrt of the area per input
     # point) from every input point; 0 = off (the paper has no such test).
     max_gap: float = 0.5
@@ -41,13 +41,13 @@ class UpsampleConfig:
     # Thinning to exactly N (paper 2.4): "poisson" (sample elimination, more uniform) or "fps".
     thinning: str = "poisson"
     # Execution.
-    device: str = "auto"                 # "auto" (CUDA when present), "cpu", "cuda", "cuda:1"
-    batch_size: int = 32768              # seeds per network batch
-    threads: int = 0                     # torch / kNN threads; 0 = all cores
-    seed: int = 0                        # RNG seed: same input + seed -> same output
-    progress: bool = False               # tqdm bar over projection batches
+    device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda", "cuda:1"
+    batch_size: int = 32768  # seeds per network batch
+    threads: int = 0  # torch / kNN threads; 0 = all cores
+    seed: int = 0  # RNG seed: same input + seed -> same output
+    progress: bool = False  # tqdm bar over projection batches
 
-    def replace(self, **changes) -> "UpsampleConfig":
+    def replace(self, **changes) -> UpsampleConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -55,13 +55,13 @@ class UpsampleConfig:
 class ScanConfig:
     """LiDAR scan path: region of interest in metres, seeding, and the stages' parameters."""
 
-    rate: float = 8.0                    # output = floor(rate * input points in range)
+    rate: float = 8.0  # output = floor(rate * input points in range)
     # Seeding (issue 9): "rangeimage" (default) = seeds on the surface triangles of the scan's
     # own range image, projected by the encode-once networks of pipeline.scan_net
     # (pipeline/models/sapcu_scan.pt); "voxel" = the paper's voxel-band seeds over patches,
     # projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
     seeding: str = "rangeimage"
-    tests: TriangleTests = field(default_factory=TriangleTests)   # which triangles are surface
+    tests: TriangleTests = field(default_factory=TriangleTests)  # which triangles are surface
     # Outliers: drop seeds whose projection f_d expects to be more than max_error metres off the
     # surface (its second output, in units of the seed's spacing, times that spacing); oversample
     # seeds per new point make up for them. 0.1 m is the benchmark's tolerance (F@0.1). On held-out
@@ -71,12 +71,12 @@ class ScanConfig:
     # worse new points, 0.05 m loses 0.03 F (beams) for 1 cm better.
     oversample: float = 1.3
     max_error: float = 0.1
-    min_range: float = 0.0               # metres; 0 = no limit
-    max_range: float = 0.0               # metres; 0 = no limit
+    min_range: float = 0.0  # metres; 0 = no limit
+    max_range: float = 0.0  # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
     # The voxel path's patches (view embedding, ring stretch, unit cubes).
-    patch_points: int = 256              # points owned per patch
-    patch_overlap: float = 1.3           # patch radius / ownership radius (context at borders)
+    patch_points: int = 256  # points owned per patch
+    patch_overlap: float = 1.3  # patch radius / ownership radius (context at borders)
     # Stage parameters for scans: the object ones, with more seeds per output point: after the
     # ownership, outlier and max_gap tests only ~30 % of a scan's seeds remain, and at
     # seed_ratio 4 a full scan needed a second, finer try (330k + 504k seeds projected instead
@@ -87,5 +87,5 @@ class ScanConfig:
     # Entry points start from these defaults (ScanConfig().upsample.replace(...)).
     upsample: UpsampleConfig = field(default_factory=lambda: UpsampleConfig(seed_ratio=6.0))
 
-    def replace(self, **changes) -> "ScanConfig":
+    def replace(self, **changes) -> ScanConfig:
         return dataclasses.replace(self, **changes)

@@ -40,7 +40,7 @@ from pipeline.errors import InputError
 MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
 CSV_FIELDS = ("index", "name", "input_points", "output_points", "seconds", "worker")
-SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")   # replay.datasets.SOURCES + "file": one scan
+SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")  # replay.datasets.SOURCES + "file": one scan
 
 
 # --------------------------------------------------------------------------------------------
@@ -110,12 +110,18 @@ def is_dataset_input(path: str, source: str = "auto") -> bool:
 
     p = Path(path)
     if not p.exists() and p.suffix.lower() not in FORMATS:
-        return True                  # a missing folder: say so, not "unknown point-cloud format"
+        return True  # a missing folder: say so, not "unknown point-cloud format"
     return p.is_dir() or p.suffix.lower() in BAG_SUFFIXES
 
 
-def open_scan_dataset(path: str, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
-                      bag_topics: list[str] | None = None):
+def open_scan_dataset(
+    path: str,
+    source: str = "auto",
+    date: str = "",
+    drive: str = "",
+    sequence: str = "",
+    bag_topics: list[str] | None = None,
+):
     """The one replay dataloader (replay/datasets.py) that `path` names: `open_one`, the layout
     recognised from the path unless --source says it (see replay.datasets.open_path)."""
     from replay.datasets import open_one
@@ -185,10 +191,10 @@ class ScanWriter:
             self.out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
-        for stale in self.out.glob(".*.part.bin"):       # a killed run's unfinished file
+        for stale in self.out.glob(".*.part.bin"):  # a killed run's unfinished file
             stale.unlink(missing_ok=True)
         self.rows: dict[str, dict] = self._read_rows()
-        self._rewrite_csv()                               # drops a torn last line of a killed run
+        self._rewrite_csv()  # drops a torn last line of a killed run
         self._csv = open(self.out / MANIFEST_CSV, "a", newline="")
 
     def done(self, name: str) -> bool:
@@ -197,8 +203,16 @@ class ScanWriter:
     def recover_row(self, index: int, name: str) -> None:
         """A finished .bin without its manifest row (killed between the two): rebuild the row."""
         if name not in self.rows:
-            self._append({"index": index, "name": name, "input_points": "",
-                          "output_points": (self.out / name).stat().st_size // 16, "seconds": "", "worker": ""})
+            self._append(
+                {
+                    "index": index,
+                    "name": name,
+                    "input_points": "",
+                    "output_points": (self.out / name).stat().st_size // 16,
+                    "seconds": "",
+                    "worker": "",
+                }
+            )
 
     def write(self, index: int, name: str, points: np.ndarray, input_points: int, seconds: float, worker: str) -> None:
         """points (M, 4) float32 -> NAME.bin (fsynced temporary, then renamed), then its row."""
@@ -215,8 +229,16 @@ class ScanWriter:
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             raise InputError(f"{final}: cannot write ({exc.strerror or exc})") from None
-        self._append({"index": index, "name": name, "input_points": input_points, "output_points": len(data),
-                      "seconds": f"{seconds:.4f}", "worker": worker})
+        self._append(
+            {
+                "index": index,
+                "name": name,
+                "input_points": input_points,
+                "output_points": len(data),
+                "seconds": f"{seconds:.4f}",
+                "worker": worker,
+            }
+        )
 
     def write_summary(self, summary: dict) -> Path:
         path = self.out / MANIFEST_JSON
@@ -264,12 +286,12 @@ class ScanWriter:
 class JobOptions:
     """What `sapcu upsample-scan DATASET -o FOLDER` was asked to do."""
 
-    engine: str = "local"            # "local" | "ray"
-    workers: int = 0                 # Ray actors (0 = one per CPU of the cluster, or per GPU when it has GPUs)
-    address: str = ""                # Ray cluster address ("" = start a local Ray)
-    cpus_per_worker: float = 1.0     # Ray CPUs an actor reserves
-    gpus_per_worker: float = -1.0    # Ray GPUs an actor reserves (-1 = 1 when the cluster has a GPU each, else 0)
-    threads: int = 0                 # torch threads per worker (0 = default: all cores locally, Ray's OMP_NUM_THREADS)
+    engine: str = "local"  # "local" | "ray"
+    workers: int = 0  # Ray actors (0 = one per CPU of the cluster, or per GPU when it has GPUs)
+    address: str = ""  # Ray cluster address ("" = start a local Ray)
+    cpus_per_worker: float = 1.0  # Ray CPUs an actor reserves
+    gpus_per_worker: float = -1.0  # Ray GPUs an actor reserves (-1 = 1 when the cluster has a GPU each, else 0)
+    threads: int = 0  # torch threads per worker (0 = default: all cores locally, Ray's OMP_NUM_THREADS)
     model: str | None = None
     progress: bool = True
 
@@ -277,14 +299,14 @@ class JobOptions:
 @dataclass
 class JobSummary:
     scans: int = 0
-    done: int = 0                    # upsampled in this run
-    skipped: int = 0                 # already in the output folder
+    done: int = 0  # upsampled in this run
+    skipped: int = 0  # already in the output folder
     failed: list[dict] = field(default_factory=list)
-    input_points: int = 0            # of the scans done in this run
+    input_points: int = 0  # of the scans done in this run
     output_points: int = 0
-    seconds_wall: float = 0.0        # this run, worker start and model loads included
-    seconds_upsample: float = 0.0    # summed over workers
-    scans_per_s: float = 0.0         # done / seconds_wall
+    seconds_wall: float = 0.0  # this run, worker start and model loads included
+    seconds_upsample: float = 0.0  # summed over workers
+    scans_per_s: float = 0.0  # done / seconds_wall
 
 
 def check_resume_config(out: str | os.PathLike, config: dict) -> None:
@@ -296,13 +318,15 @@ def check_resume_config(out: str | os.PathLike, config: dict) -> None:
     try:
         before = json.loads(path.read_text()).get("config")
     except (ValueError, OSError, AttributeError):
-        return                                        # unreadable: the .bin files still decide
+        return  # unreadable: the .bin files still decide
     if isinstance(before, dict):
         before = {k: tuple(v) if isinstance(v, list) else v for k, v in before.items()}
         diff = [f"{k} {before.get(k)!r} -> {v!r}" for k, v in config.items() if before.get(k) != v]
         if diff:
-            raise InputError(f"{out} holds scans made with other options ({'; '.join(diff)}); "
-                             "give another output folder, or the same options to resume")
+            raise InputError(
+                f"{out} holds scans made with other options ({'; '.join(diff)}); "
+                "give another output folder, or the same options to resume"
+            )
 
 
 def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -> JobSummary:
@@ -324,8 +348,15 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
             summary.skipped += 1
         else:
             todo.append(i)
-    bar = tqdm(total=len(names), initial=summary.skipped, unit="scan", desc="upsample-scan", file=sys.stderr,
-               disable=not opts.progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(names),
+        initial=summary.skipped,
+        unit="scan",
+        desc="upsample-scan",
+        file=sys.stderr,
+        disable=not opts.progress,
+        dynamic_ncols=True,
+    )
 
     def finish(res: dict) -> None:
         i = res["index"]
@@ -339,7 +370,7 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
             summary.failed.append({"index": i, "name": names[i], "error": res["error"]})
             line = f"sapcu upsample-scan: error: scan {names[i]}: {res['error']}"
             if opts.progress:
-                bar.write(line, file=sys.stderr)              # above the bar, not through it
+                bar.write(line, file=sys.stderr)  # above the bar, not through it
             else:
                 print(line, file=sys.stderr)
         bar.update(1)
@@ -348,8 +379,11 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
     try:
         if opts.engine == "local":
             worker = ScanUpsampler(cfg, opts.model, opts.threads) if todo else None
-            extra = {"workers": 1, "devices": [worker.device()] if worker else [],
-                     "seconds_start": time.perf_counter() - t0}
+            extra = {
+                "workers": 1,
+                "devices": [worker.device()] if worker else [],
+                "seconds_start": time.perf_counter() - t0,
+            }
             for i, pts, err in iter_scans(ds, todo):
                 finish(worker.job(i, pts) if err is None else _read_error(i, err))
         elif opts.engine == "ray":
@@ -364,8 +398,14 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
         summary.scans_per_s = summary.done / summary.seconds_wall if summary.seconds_wall > 0 else 0.0
         steady = summary.seconds_wall - extra.get("seconds_start", 0.0)
         extra["scans_per_s_after_start"] = summary.done / steady if summary.done and steady > 0 else 0.0
-        record = asdict(summary) | {"source": source, "engine": opts.engine, **extra, "address": opts.address,
-                                    "config": _config_dict(cfg, opts), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        record = asdict(summary) | {
+            "source": source,
+            "engine": opts.engine,
+            **extra,
+            "address": opts.address,
+            "config": _config_dict(cfg, opts),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
         record["manifest_rows"] = len(writer.rows)
         writer.write_summary(record)
         writer.close()
@@ -378,9 +418,16 @@ def _read_error(index: int, error: str) -> dict:
 
 def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
     """The options that decide an output's bytes (a resumed run must repeat them)."""
-    return {"rate": cfg.rate, "seeding": cfg.seeding, "min_range": cfg.min_range, "max_range": cfg.max_range,
-            "fov_deg": tuple(cfg.fov_deg) if cfg.fov_deg else None, "seed": cfg.upsample.seed,
-            "seed_ratio": cfg.upsample.seed_ratio, "model": opts.model or "(shipped)"}
+    return {
+        "rate": cfg.rate,
+        "seeding": cfg.seeding,
+        "min_range": cfg.min_range,
+        "max_range": cfg.max_range,
+        "fov_deg": tuple(cfg.fov_deg) if cfg.fov_deg else None,
+        "seed": cfg.upsample.seed,
+        "seed_ratio": cfg.upsample.seed_ratio,
+        "model": opts.model or "(shipped)",
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,21 +437,37 @@ def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
 def add_dataset_options(p) -> None:
     """The dataset form's options of `sapcu upsample-scan`."""
     g = p.add_argument_group("datasets (INPUT a folder, bag or KITTI root; -o a folder)")
-    g.add_argument("--source", choices=SOURCES, default="auto",
-                   help="auto: a scan file -> one scan; a bag folder/.mcap -> bag; a KITTI raw drive folder "
-                        "(<date>/<date>_drive_<id>_sync) -> raw; an odometry sequences/<seq> folder -> odometry; "
-                        "a folder of .bin -> folder; raw / odometry: a KITTI root with --date/--drive or --sequence")
+    g.add_argument(
+        "--source",
+        choices=SOURCES,
+        default="auto",
+        help="auto: a scan file -> one scan; a bag folder/.mcap -> bag; a KITTI raw drive folder "
+        "(<date>/<date>_drive_<id>_sync) -> raw; an odometry sequences/<seq> folder -> odometry; "
+        "a folder of .bin -> folder; raw / odometry: a KITTI root with --date/--drive or --sequence",
+    )
     g.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
     g.add_argument("--drive", default="", help="KITTI raw drive, e.g. 0001")
     g.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
     g.add_argument("--bag-topics", nargs="*", default=None, help="bag topics (default: all PointCloud2)")
-    g.add_argument("--engine", choices=["local", "ray"], default="local",
-                   help="local: this process; ray: Ray actors, one model load each (pip install '.[ray]')")
-    g.add_argument("--workers", type=int, default=0, help="Ray actors (0 = one per cluster CPU, or per GPU if it has GPUs)")
-    g.add_argument("--address", default="", help="Ray cluster to join, e.g. ray://head:10001 or auto (default: start a local one)")
+    g.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="local: this process; ray: Ray actors, one model load each (pip install '.[ray]')",
+    )
+    g.add_argument(
+        "--workers", type=int, default=0, help="Ray actors (0 = one per cluster CPU, or per GPU if it has GPUs)"
+    )
+    g.add_argument(
+        "--address", default="", help="Ray cluster to join, e.g. ray://head:10001 or auto (default: start a local one)"
+    )
     g.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray CPUs each actor reserves")
-    g.add_argument("--gpus-per-worker", type=float, default=-1.0,
-                   help="Ray GPUs each actor reserves (-1 = 1 if the cluster has a GPU per worker, else 0)")
+    g.add_argument(
+        "--gpus-per-worker",
+        type=float,
+        default=-1.0,
+        help="Ray GPUs each actor reserves (-1 = 1 if the cluster has a GPU per worker, else 0)",
+    )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -415,13 +478,26 @@ def cmd_dataset(args, cfg: ScanConfig) -> int:
     if args.engine != "ray" and (args.address or args.workers):
         raise InputError("--address and --workers are options of --engine ray")
     ds = open_scan_dataset(args.input, args.source, args.date, args.drive, args.sequence, args.bag_topics)
-    opts = JobOptions(engine=args.engine, workers=args.workers, address=args.address,
-                      cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker,
-                      threads=args.threads, model=args.model or None,
-                      progress=not args.no_progress and sys.stderr.isatty())
-    s = run_job(ds, args.output, cfg.replace(upsample=cfg.upsample.replace(progress=False)), opts,
-                source=f"{type(ds).__name__} {args.input}")
-    print(f"{args.input}: {s.scans} scans: {s.done} upsampled, {s.skipped} already done, {len(s.failed)} failed; "
-          f"{s.input_points} -> {s.output_points} points in {s.seconds_wall:.1f} s "
-          f"({s.scans_per_s:.3f} scans/s, engine {opts.engine}) -> {args.output}/ ({MANIFEST_JSON}, {MANIFEST_CSV})")
+    opts = JobOptions(
+        engine=args.engine,
+        workers=args.workers,
+        address=args.address,
+        cpus_per_worker=args.cpus_per_worker,
+        gpus_per_worker=args.gpus_per_worker,
+        threads=args.threads,
+        model=args.model or None,
+        progress=not args.no_progress and sys.stderr.isatty(),
+    )
+    s = run_job(
+        ds,
+        args.output,
+        cfg.replace(upsample=cfg.upsample.replace(progress=False)),
+        opts,
+        source=f"{type(ds).__name__} {args.input}",
+    )
+    print(
+        f"{args.input}: {s.scans} scans: {s.done} upsampled, {s.skipped} already done, {len(s.failed)} failed; "
+        f"{s.input_points} -> {s.output_points} points in {s.seconds_wall:.1f} s "
+        f"({s.scans_per_s:.3f} scans/s, engine {opts.engine}) -> {args.output}/ ({MANIFEST_JSON}, {MANIFEST_CSV})"
+    )
     return 2 if s.failed else 0

@@ -23,15 +23,13 @@ def point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.n
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
     denom = va + vb + vc
-    with np.errstate(divide="ignore", invalid="ignore"):   # degenerate triangles: masked below
+    with np.errstate(divide="ignore", invalid="ignore"):  # degenerate triangles: masked below
         v = vb / denom
         w = vc / denom
         # Interior projection; edge closest points wherever the projection is outside.
         closest = a + v[..., None] * ab + w[..., None] * ac
     inside = (va >= 0) & (vb >= 0) & (vc >= 0) & (denom > 1e-30)
-    edge_best = np.minimum(
-        np.minimum(_segment_dist2(p, a, b), _segment_dist2(p, a, c)), _segment_dist2(p, b, c)
-    )
+    edge_best = np.minimum(np.minimum(_segment_dist2(p, a, b), _segment_dist2(p, a, c)), _segment_dist2(p, b, c))
     inside_d2 = _dot(p - closest, p - closest)
     d2_all = np.where(inside, np.minimum(inside_d2, edge_best), edge_best)
     return np.sqrt(np.maximum(d2_all, 0.0))
@@ -60,14 +58,17 @@ def rotation_to_x(n: np.ndarray) -> np.ndarray:
     t = torch.as_tensor(n)
     ex = torch.zeros_like(t)
     ex[:, 0] = 1.0
-    v = torch.cross(t, ex, dim=1)                 # rotation axis * sin
+    v = torch.cross(t, ex, dim=1)  # rotation axis * sin
     cos = t[:, 0]
     zero = torch.zeros_like(cos)
-    vx = torch.stack([
-        torch.stack([zero, -v[:, 2], v[:, 1]], 1),
-        torch.stack([v[:, 2], zero, -v[:, 0]], 1),
-        torch.stack([-v[:, 1], v[:, 0], zero], 1),
-    ], 1)
+    vx = torch.stack(
+        [
+            torch.stack([zero, -v[:, 2], v[:, 1]], 1),
+            torch.stack([v[:, 2], zero, -v[:, 0]], 1),
+            torch.stack([-v[:, 1], v[:, 0], zero], 1),
+        ],
+        1,
+    )
     eye = torch.eye(3, dtype=t.dtype, device=t.device).expand_as(vx)
     factor = (1.0 / (1.0 + cos).clamp_min(1e-8))[:, None, None]
     rot = eye + vx + vx @ vx * factor

@@ -39,7 +39,7 @@ def read_points(path: str | os.PathLike, channels: int | None = None) -> np.ndar
     try:
         if suffix in (".xyz", ".txt"):
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore")        # "input contained no data": handled below
+                warnings.simplefilter("ignore")  # "input contained no data": handled below
                 pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
             if pts.size == 0:
                 raise InputError(f"{path}: the cloud is empty (no numeric rows)")
@@ -55,7 +55,9 @@ def read_points(path: str | os.PathLike, channels: int | None = None) -> np.ndar
     except InputError:
         raise
     except Exception as exc:  # numpy / open3d parse errors -> one line
-        raise InputError(f"{path}: cannot read {suffix} file ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        raise InputError(
+            f"{path}: cannot read {suffix} file ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
     pts = np.asarray(pts)
     if pts.ndim != 2 or pts.shape[1] < 3 or not np.issubdtype(pts.dtype, np.number):
         raise InputError(f"{path}: expected an N x 3 (or more) numeric array, got shape {pts.shape} {pts.dtype}")

@@ -39,25 +39,25 @@ from pipeline.neighbours import build_tree, knn
 from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.patches import split_patches
 from pipeline.rangeimage import RangeImage, group_median, rings_look_valid
-from pipeline.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.sampling import fps, point_areas
+from pipeline.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
 from pipeline.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
 
-if TYPE_CHECKING:                       # scan_net imports torch: only for the annotation
+if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
     from pipeline.scan_net import SeedProjector
 
-DEDUP_EPS = 1e-3     # metres: closer new points are duplicates
+DEDUP_EPS = 1e-3  # metres: closer new points are duplicates
 
 
 @dataclass
 class ScanResult:
-    points: np.ndarray                                 # (M, 4) float32: x, y, z metres, reflectance
+    points: np.ndarray  # (M, 4) float32: x, y, z metres, reflectance
     timings: dict[str, float] = field(default_factory=dict)
-    kept_input: int = 0                                # input points in the region of interest
+    kept_input: int = 0  # input points in the region of interest
     seeds: int = 0
-    patches: int = 0                                   # patches (voxel path) or surface triangles (range image)
+    patches: int = 0  # patches (voxel path) or surface triangles (range image)
 
 
 def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
@@ -134,7 +134,9 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         pts = scan[region_mask(scan, cfg)]
         n = len(pts)
         if n < cfg.upsample.tri_neighbours + 2:
-            raise InputError(f"scan: {n} points in the region of interest, need at least {cfg.upsample.tri_neighbours + 2}")
+            raise InputError(
+                f"scan: {n} points in the region of interest, need at least {cfg.upsample.tri_neighbours + 2}"
+            )
         target_new = target_count(n, cfg.rate) - n
     path = upsample_rangeimage if cfg.seeding == "rangeimage" else upsample_voxel
     res = path(pts, target_new, cfg, projector, timer)
@@ -142,28 +144,32 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
     return res
 
 
-def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector,
-                        timer: StageTimer) -> ScanResult:
+def upsample_rangeimage(
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+) -> ScanResult:
     """The default path on the points of the region of interest pts (n, 4), in firing order."""
     n = len(pts)
     with timer.stage("rings"):
         img = RangeImage.from_points(pts[:, :3])
         if not rings_look_valid(img.ring, n):
-            raise InputError(f"scan: {int(img.ring.max()) + 1} rings found in {n} points: not a spinning "
-                             "LiDAR scan in firing order; use --seeding voxel for unordered clouds")
+            raise InputError(
+                f"scan: {int(img.ring.max()) + 1} rings found in {n} points: not a spinning "
+                "LiDAR scan in firing order; use --seeding voxel for unordered clouds"
+            )
     with timer.stage("triangles"):
         T = surface_triangles(img, cfg.tests)
         if len(T) == 0 and target_new > 0:
             raise InputError("scan: no surface triangles between its rings (too sparse or all occlusion edges)")
     with timer.stage("encode"):
-        feats = projector.encode(img)                        # once per scan, whatever the tries
+        feats = projector.encode(img)  # once per scan, whatever the tries
     seeds = projected = error = None
     count = cfg.oversample * target_new
-    for attempt in range(1, MAX_TRIES + 1):                  # one retry loop: more seeds if too few survive
+    for _ in range(MAX_TRIES):  # one retry loop: more seeds if too few survive
         with timer.stage("seeds"):
             # A retry continues every triangle's sequence: only the extra seeds are projected.
-            more = triangle_seeds(img, T, count, unit=target_new, seed=cfg.upsample.seed,
-                                  after=None if seeds is None else seeds.per)
+            more = triangle_seeds(
+                img, T, count, unit=target_new, seed=cfg.upsample.seed, after=None if seeds is None else seeds.per
+            )
         with timer.stage("f_n+f_d"):
             p, e = projector.project(img, feats, more.corners, more.xyz, more.bary, batch_size=cfg.upsample.batch_size)
         if seeds is None:
@@ -186,7 +192,7 @@ def upsample_rangeimage(pts: np.ndarray, target_new: int, cfg: ScanConfig, proje
         out = np.empty((n + target_new, 4), np.float32)
         out[:n] = pts
         out[n:, :3] = projected[chosen]
-        refl = np.ascontiguousarray(pts[:, 3])[seeds.corners[chosen]]   # corners' reflectance (M, 3)
+        refl = np.ascontiguousarray(pts[:, 3])[seeds.corners[chosen]]  # corners' reflectance (M, 3)
         b = seeds.bary[chosen]
         out[n:, 3] = b[:, 0] * refl[:, 0] + b[:, 1] * refl[:, 1] + b[:, 2] * refl[:, 2]
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
@@ -209,16 +215,32 @@ def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector,
         spacing = np.maximum(np.sqrt(patch_median(areas, patches.patch, len(patches.centres))), 1e-9)
         # Seeds are only made in each patch's own part, ~n / members of the stack's surface.
         voxel, band = choose_grid(float(areas.sum()), max(int(target_new * len(patches.index) / n), 1), ucfg)
-        input_tree = build_tree(pts[:, :3])                 # for de-duplication and reflectance
+        input_tree = build_tree(pts[:, :3])  # for de-duplication and reflectance
 
-    for attempt in range(1, MAX_TRIES + 1):
+    for _ in range(MAX_TRIES):
         with timer.stage("seeds"):
             # Fill only (a little beyond) each patch's own part: the rest would be dropped below.
-            seeds = sample_seeds(stack, tree, voxel, band, ucfg.tri_neighbours, ucfg.jitter, ucfg.seed,
-                                 region=lambda c: patches.owned(c, margin=1.15))
+            seeds = sample_seeds(
+                stack,
+                tree,
+                voxel,
+                band,
+                ucfg.tri_neighbours,
+                ucfg.jitter,
+                ucfg.seed,
+                region=lambda c: patches.owned(c, margin=1.15),
+            )
         proj_times: dict[str, float] = {}
-        projected = projector.project(seeds, stack, tree, patches, batch_size=ucfg.batch_size,
-                                      timings=proj_times, progress=ucfg.progress, k=ucfg.k)
+        projected = projector.project(
+            seeds,
+            stack,
+            tree,
+            patches,
+            batch_size=ucfg.batch_size,
+            timings=proj_times,
+            progress=ucfg.progress,
+            k=ucfg.k,
+        )
         timer.merge(proj_times)
         with timer.stage("merge"):
             projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-SURF_TAUS = (0.05, 0.1, 0.2)   # m: thresholds of the LiDAR P/R/F
-NEW_EPS = 1e-6                 # m: a pred point this close to a sparse input point is a copy
+SURF_TAUS = (0.05, 0.1, 0.2)  # m: thresholds of the LiDAR P/R/F
+NEW_EPS = 1e-6  # m: a pred point this close to a sparse input point is a copy
 
 
 # ------------------------------------------------------------------------------ shared parts
@@ -35,11 +35,12 @@ class MeshDistance:
 
         self._o3d = o3d
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),
-                                 o3d.core.Tensor(np.ascontiguousarray(T, np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(V, np.float32)), o3d.core.Tensor(np.ascontiguousarray(T, np.uint32))
+        )
 
     @classmethod
-    def from_file(cls, path: str) -> "MeshDistance":
+    def from_file(cls, path: str) -> MeshDistance:
         """Mesh file readable by open3d (.off, .ply, .obj)."""
         import open3d as o3d
 
@@ -55,7 +56,7 @@ class MeshDistance:
 def unit_sphere(x: np.ndarray) -> np.ndarray:
     """(N,3) points moved to their own centroid and scaled so the furthest is at distance 1."""
     y = x - x.mean(0, keepdims=True)
-    return y / np.sqrt((y ** 2).sum(1)).max()
+    return y / np.sqrt((y**2).sum(1)).max()
 
 
 def object_scores(pred: np.ndarray, gt: np.ndarray, mesh: MeshDistance) -> tuple[dict, np.ndarray]:
@@ -66,10 +67,14 @@ def object_scores(pred: np.ndarray, gt: np.ndarray, mesh: MeshDistance) -> tuple
     p, g = unit_sphere(pred), unit_sphere(gt)
     d_pg, d_gp = nn_dist(p, g) ** 2, nn_dist(g, p) ** 2
     p2f = mesh(pred)
-    return {"n_pred": int(len(pred)), "n_gt": int(len(gt)),
-            "CD": float(d_pg.mean() + d_gp.mean()),
-            "HD": float(d_pg.max() + d_gp.max()),
-            "P2F": float(np.nanmean(p2f)), "P2F_std": float(np.nanstd(p2f))}, p2f
+    return {
+        "n_pred": int(len(pred)),
+        "n_gt": int(len(gt)),
+        "CD": float(d_pg.mean() + d_gp.mean()),
+        "HD": float(d_pg.max() + d_gp.max()),
+        "P2F": float(np.nanmean(p2f)),
+        "P2F_std": float(np.nanstd(p2f)),
+    }, p2f
 
 
 def object_split_mean(per_shape: dict[str, dict], p2f_pooled: list[np.ndarray]) -> dict:
@@ -77,10 +82,13 @@ def object_split_mean(per_shape: dict[str, dict], p2f_pooled: list[np.ndarray]) 
     if not per_shape:
         return {}
     cat = np.concatenate(p2f_pooled)
-    return {"CD": float(np.mean([r["CD"] for r in per_shape.values()])),
-            "HD": float(np.mean([r["HD"] for r in per_shape.values()])),
-            "P2F": float(np.nanmean(cat)), "P2F_std": float(np.nanstd(cat)),
-            "n_shapes": len(per_shape)}
+    return {
+        "CD": float(np.mean([r["CD"] for r in per_shape.values()])),
+        "HD": float(np.mean([r["HD"] for r in per_shape.values()])),
+        "P2F": float(np.nanmean(cat)),
+        "P2F_std": float(np.nanstd(cat)),
+        "n_shapes": len(per_shape),
+    }
 
 
 # ------------------------------------------------------------------------------ LiDAR
@@ -89,15 +97,17 @@ def _acc_stats(d: np.ndarray, prefix: str, taus) -> dict:
         out = {f"{prefix}_{s}": float("nan") for s in ("mean", "median", "p95")}
         out.update({f"{prefix}_prec@{t}": float("nan") for t in taus})
         return out
-    out = {f"{prefix}_mean": float(d.mean()), f"{prefix}_median": float(np.median(d)),
-           f"{prefix}_p95": float(np.percentile(d, 95))}
+    out = {
+        f"{prefix}_mean": float(d.mean()),
+        f"{prefix}_median": float(np.median(d)),
+        f"{prefix}_p95": float(np.percentile(d, 95)),
+    }
     for t in taus:
         out[f"{prefix}_prec@{t}"] = float((d < t).mean())
     return out
 
 
-def lidar_scores(pred: np.ndarray, gt: np.ndarray, sparse: np.ndarray, mesh: MeshDistance,
-                 taus=SURF_TAUS) -> dict:
+def lidar_scores(pred: np.ndarray, gt: np.ndarray, sparse: np.ndarray, mesh: MeshDistance, taus=SURF_TAUS) -> dict:
     """Surface metrics of one upsampled scan, metres. pred (P,3), gt (G,3), sparse (N,3) float64.
 
     acc: d_acc(p) = min(distance to the GT mesh, NN distance to a GT point);
@@ -107,8 +117,7 @@ def lidar_scores(pred: np.ndarray, gt: np.ndarray, sparse: np.ndarray, mesh: Mes
     """
     d_pg = nn_dist(pred, gt)
     d_gp = nn_dist(gt, pred)
-    out = {"n_pred": int(len(pred)), "ratio": float(len(pred) / len(sparse)),
-           "cd": float(d_pg.mean() + d_gp.mean())}
+    out = {"n_pred": int(len(pred)), "ratio": float(len(pred) / len(sparse)), "cd": float(d_pg.mean() + d_gp.mean())}
     d_acc = np.minimum(mesh(pred), d_pg)
     out.update(_acc_stats(d_acc, "acc", taus))
     out["comp_mean"] = float(d_gp.mean())

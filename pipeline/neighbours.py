@@ -24,9 +24,7 @@ def knn(tree: cKDTree, queries: np.ndarray, k: int, workers: int = -1) -> tuple[
     return dist.astype(np.float32), idx.astype(np.int64)
 
 
-def gather_neighbourhoods(
-    cloud: np.ndarray, seeds: np.ndarray, idx: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def gather_neighbourhoods(cloud: np.ndarray, seeds: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Network input for each seed: its k neighbours relative to the seed, scale-normalised.
 
     cloud (n, 3), seeds (S, 3), idx (S, k) neighbour indices into cloud.

@@ -22,13 +22,13 @@ from torch import nn
 
 @dataclass
 class NetSpec:
-    encoder: str = "pointnet"                       # "pointnet" | "dgcnn"
-    widths: list[int] = field(default_factory=lambda: [64, 128])   # per-neighbour MLP (pointnet)
-    head: list[int] = field(default_factory=lambda: [128, 64])     # FC layers before the output
-    graph_k: int = 20                               # EdgeConv neighbours (dgcnn)
+    encoder: str = "pointnet"  # "pointnet" | "dgcnn"
+    widths: list[int] = field(default_factory=lambda: [64, 128])  # per-neighbour MLP (pointnet)
+    head: list[int] = field(default_factory=lambda: [128, 64])  # FC layers before the output
+    graph_k: int = 20  # EdgeConv neighbours (dgcnn)
 
     @staticmethod
-    def paper() -> "NetSpec":
+    def paper() -> NetSpec:
         return NetSpec(encoder="dgcnn", widths=[64, 64, 128, 256], head=[1024, 512, 128])
 
     def to_dict(self) -> dict:
@@ -68,7 +68,9 @@ class DGCNNEncoder(nn.Module):
         self.convs = nn.ModuleList()
         last = 3
         for w in widths:
-            self.convs.append(nn.Sequential(nn.Conv2d(2 * last, w, 1, bias=False), nn.BatchNorm2d(w), nn.LeakyReLU(0.2)))
+            self.convs.append(
+                nn.Sequential(nn.Conv2d(2 * last, w, 1, bias=False), nn.BatchNorm2d(w), nn.LeakyReLU(0.2))
+            )
             last = w
         self.embed = nn.Sequential(nn.Conv1d(sum(widths), emb, 1, bias=False), nn.BatchNorm1d(emb), nn.LeakyReLU(0.2))
         self.out_dim = 2 * emb
@@ -76,12 +78,14 @@ class DGCNNEncoder(nn.Module):
     def _edge_features(self, x: torch.Tensor) -> torch.Tensor:  # x (B, C, k)
         k = min(self.k, x.shape[2])
         idx = torch.cdist(x.transpose(1, 2), x.transpose(1, 2)).topk(k, largest=False).indices  # (B, k, g)
-        nb = torch.gather(x.unsqueeze(2).expand(-1, -1, x.shape[2], -1), 3, idx.unsqueeze(1).expand(-1, x.shape[1], -1, -1))
+        nb = torch.gather(
+            x.unsqueeze(2).expand(-1, -1, x.shape[2], -1), 3, idx.unsqueeze(1).expand(-1, x.shape[1], -1, -1)
+        )
         centre = x.unsqueeze(3).expand_as(nb)
-        return torch.cat([nb - centre, centre], dim=1)                       # (B, 2C, k, g)
+        return torch.cat([nb - centre, centre], dim=1)  # (B, 2C, k, g)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.transpose(1, 2)                                                # (B, 3, k)
+        x = x.transpose(1, 2)  # (B, 3, k)
         feats = []
         for conv in self.convs:
             x = conv(self._edge_features(x)).amax(dim=-1)

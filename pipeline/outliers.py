@@ -19,7 +19,7 @@ def outlier_mask(points: np.ndarray, v: int = 30, lam: float = 1.5) -> np.ndarra
     """Boolean keep-mask (N,) for points (N, 3)."""
     if len(points) <= v:
         return np.ones(len(points), bool)
-    dist, _ = knn(build_tree(points), points, v + 1)     # first neighbour is the point itself
+    dist, _ = knn(build_tree(points), points, v + 1)  # first neighbour is the point itself
     bias = dist[:, 1:].mean(axis=1)
     return bias <= lam * bias.mean()
 

@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.neighbours import build_tree, knn
 from pipeline.sampling import fps
 
-CELL = 2.0           # lattice pitch of the stack (a patch spans [-0.5, 0.5]^3 plus the seed band)
+CELL = 2.0  # lattice pitch of the stack (a patch spans [-0.5, 0.5]^3 plus the seed band)
 
 
 def view_embedding(points: np.ndarray, range_weight: float = 0.15) -> np.ndarray:
@@ -38,15 +38,15 @@ def view_embedding(points: np.ndarray, range_weight: float = 0.15) -> np.ndarray
 class Patches:
     """Overlapping patches, flattened: member m is point `index[m]` of the scan in patch `patch[m]`."""
 
-    centres: np.ndarray      # (P, 3) embedding-space centres
-    index: np.ndarray        # (T,) int64 point index per member
-    patch: np.ndarray        # (T,) int64 patch id per member
-    owner: np.ndarray        # (N,) int64 patch that owns each point (nearest centre)
-    origin: np.ndarray       # (P, 3) float64 metres: patch centre
-    axis: np.ndarray         # (P, 3) ring direction (unit)
-    alpha: np.ndarray        # (P,) stretch along the ring direction
-    scale: np.ndarray        # (P,) metres per unit after stretching
-    cell: np.ndarray         # (P, 3) float64 lattice offset of each patch in the stack
+    centres: np.ndarray  # (P, 3) embedding-space centres
+    index: np.ndarray  # (T,) int64 point index per member
+    patch: np.ndarray  # (T,) int64 patch id per member
+    owner: np.ndarray  # (N,) int64 patch that owns each point (nearest centre)
+    origin: np.ndarray  # (P, 3) float64 metres: patch centre
+    axis: np.ndarray  # (P, 3) ring direction (unit)
+    alpha: np.ndarray  # (P,) stretch along the ring direction
+    scale: np.ndarray  # (P,) metres per unit after stretching
+    cell: np.ndarray  # (P, 3) float64 lattice offset of each patch in the stack
 
     def stretch(self, x: np.ndarray, ids: np.ndarray, inverse: bool = False) -> np.ndarray:
         """Apply the ring stretch x + (alpha - 1)(x.e)e (or its inverse) to (M, 3) offsets."""
@@ -80,7 +80,7 @@ class Patches:
         emb = view_embedding(self.from_stack(stacked) if world is None else world)
         nearest, _ = knn(self.centre_tree, emb, 1)
         own = np.linalg.norm(emb - self.centres[ids], axis=1)
-        return own <= margin * nearest[:, 0] * (1 + 1e-5) + 1e-9      # knn distances are float32
+        return own <= margin * nearest[:, 0] * (1 + 1e-5) + 1e-9  # knn distances are float32
 
     @property
     def centre_tree(self):
@@ -101,8 +101,15 @@ class Patches:
         return self.to_stack(p, ids)
 
 
-def ring_stretch(points: np.ndarray, axis: np.ndarray, owner: np.ndarray, count: int,
-                 k: int = 160, max_alpha: float = 128.0, queries: int = 64) -> np.ndarray:
+def ring_stretch(
+    points: np.ndarray,
+    axis: np.ndarray,
+    owner: np.ndarray,
+    count: int,
+    k: int = 160,
+    max_alpha: float = 128.0,
+    queries: int = 64,
+) -> np.ndarray:
     """Per-patch anisotropy (count,): nearest 'across' neighbour distance / nearest 'along' one,
     geometric mean over up to `queries` points of each patch.
 
@@ -115,14 +122,14 @@ def ring_stretch(points: np.ndarray, axis: np.ndarray, owner: np.ndarray, count:
     order = np.argsort(owner, kind="stable")
     sizes = np.bincount(owner, minlength=count)
     rank[order] = np.arange(n) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    q = np.flatnonzero(rank < queries)                      # up to `queries` points per patch
+    q = np.flatnonzero(rank < queries)  # up to `queries` points per patch
     dist, idx = knn(build_tree(points), points[q], min(k + 1, n))
     off = points[idx[:, 1:]] - points[q, None, :3]
     d = dist[:, 1:]
     cos = np.abs(np.einsum("nkj,nj->nk", off, axis[q])) / np.maximum(d, 1e-9)
     along = np.where(cos > 0.9, d, np.inf).min(1)
     across = np.where(cos < 0.5, d, np.inf).min(1)
-    across = np.where(np.isfinite(across), across, d[:, -1])      # gap beyond k: a lower bound
+    across = np.where(np.isfinite(across), across, d[:, -1])  # gap beyond k: a lower bound
     along = np.where(np.isfinite(along), along, d[:, 0])
     ratio = np.log(np.clip(across / np.maximum(along, 1e-9), 1.0, max_alpha))
     per_patch = np.bincount(owner[q], ratio, minlength=count) / np.maximum(np.bincount(owner[q], minlength=count), 1)
@@ -164,7 +171,7 @@ def split_patches(points: np.ndarray, patch_points: int = 1024, overlap: float =
     np.minimum.at(lo, patch, local)
     np.maximum.at(hi, patch, local)
     p.scale = np.maximum((hi - lo).max(1), 1e-6)
-    p.origin = origin + p.stretch((lo + hi) / 2, np.arange(count), inverse=True)   # bbox centre
+    p.origin = origin + p.stretch((lo + hi) / 2, np.arange(count), inverse=True)  # bbox centre
     g = p.grid
     ijk = np.stack([np.arange(count) // (g * g), (np.arange(count) // g) % g, np.arange(count) % g], 1)
     p.cell = ijk * CELL

@@ -25,7 +25,7 @@ from pipeline.projector import UnitCube
 from pipeline.shapes import random_rotation
 
 MODES = ("uniform", "poisson", "nonuniform", "noise", "ring")
-LABEL_POINTS = 5          # paper: the nearest point and points around it, 5 in all
+LABEL_POINTS = 5  # paper: the nearest point and points around it, 5 in all
 
 
 @dataclass
@@ -34,16 +34,16 @@ class MeshScene:
 
     Build once per mesh (`MeshScene.from_mesh`); building the BVH costs ~10-50 ms."""
 
-    vertices: np.ndarray      # (V, 3) float64
-    triangles: np.ndarray     # (T, 3) int64
-    normals: np.ndarray       # (T, 3) float64, unit face normals
-    cdf: np.ndarray           # (T,) float64, cumulative area fraction
+    vertices: np.ndarray  # (V, 3) float64
+    triangles: np.ndarray  # (T, 3) int64
+    normals: np.ndarray  # (T, 3) float64, unit face normals
+    cdf: np.ndarray  # (T,) float64, cumulative area fraction
     area: float
     scene: o3d.t.geometry.RaycastingScene
-    threads: int = 0          # open3d query threads; 0 = all (use 1 in data-loader workers)
+    threads: int = 0  # open3d query threads; 0 = all (use 1 in data-loader workers)
 
     @classmethod
-    def from_mesh(cls, mesh: o3d.geometry.TriangleMesh, threads: int = 0) -> "MeshScene":
+    def from_mesh(cls, mesh: o3d.geometry.TriangleMesh, threads: int = 0) -> MeshScene:
         v = np.asarray(mesh.vertices, np.float64)
         t = np.asarray(mesh.triangles, np.int64)
         cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
@@ -96,17 +96,19 @@ def clear_scene_cache() -> None:
 # Sparse clouds
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass
 class RingScan:
-    points: np.ndarray        # (n, 3) float64, ray hits in the mesh frame
-    origin: np.ndarray        # (3,) virtual sensor position
-    up: np.ndarray            # (3,) sensor vertical axis; rings are cones of fixed elevation about it
-    ring: np.ndarray          # (n,) int, ring index of each point
-    elevations: np.ndarray    # (R,) ring elevation angles, radians
+    points: np.ndarray  # (n, 3) float64, ray hits in the mesh frame
+    origin: np.ndarray  # (3,) virtual sensor position
+    up: np.ndarray  # (3,) sensor vertical axis; rings are cones of fixed elevation about it
+    ring: np.ndarray  # (n,) int, ring index of each point
+    elevations: np.ndarray  # (R,) ring elevation angles, radians
 
 
-def ring_scan(mesh, n: int, rng: np.random.Generator, rings: tuple[int, int] = (12, 40),
-              aspect: tuple[float, float] = (4.0, 12.0)) -> RingScan:
+def ring_scan(
+    mesh, n: int, rng: np.random.Generator, rings: tuple[int, int] = (12, 40), aspect: tuple[float, float] = (4.0, 12.0)
+) -> RingScan:
     """LiDAR-like anisotropic cloud of exactly n points: rays from a virtual sensor 1.5-4 bbox
     radii from the centre, on a fixed set of elevation rings over the object's angular extent
     (12-40 rings across it) and azimuth steps `aspect` times finer. The azimuth step is refined
@@ -123,7 +125,7 @@ def ring_scan(mesh, n: int, rng: np.random.Generator, rings: tuple[int, int] = (
     up -= fwd * (up @ fwd)
     up /= np.linalg.norm(up)
     side = np.cross(up, fwd)
-    half = float(np.arcsin(min(radius / dist, 1.0)))        # angular radius of the bounding sphere
+    half = float(np.arcsin(min(radius / dist, 1.0)))  # angular radius of the bounding sphere
     n_rings = int(rng.integers(rings[0], rings[1] + 1))
     d_el = 2 * half / n_rings
     elev = -half + d_el * (np.arange(n_rings) + rng.random())
@@ -134,8 +136,9 @@ def ring_scan(mesh, n: int, rng: np.random.Generator, rings: tuple[int, int] = (
         az = np.arange(-half, half, d_az) + rng.random() * d_az
         e, a = np.meshgrid(elev, az, indexing="ij")
         ce = np.cos(e)[..., None]
-        dirs = (ce * (np.cos(a)[..., None] * fwd + np.sin(a)[..., None] * side)
-                + np.sin(e)[..., None] * up).reshape(-1, 3)
+        dirs = (ce * (np.cos(a)[..., None] * fwd + np.sin(a)[..., None] * side) + np.sin(e)[..., None] * up).reshape(
+            -1, 3
+        )
         rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], 1).astype(np.float32)
         t = ms.scene.cast_rays(o3d.core.Tensor(rays), nthreads=ms.threads)["t_hit"].numpy()
         ok = np.isfinite(t)
@@ -143,17 +146,19 @@ def ring_scan(mesh, n: int, rng: np.random.Generator, rings: tuple[int, int] = (
         ring_id = np.repeat(np.arange(n_rings), len(az))[ok]
         if len(hits) >= n or len(az) * n_rings > 400_000:
             break
-        d_az *= max(len(hits), 1) / (1.3 * n)                 # finer azimuth for the next pass
+        d_az *= max(len(hits), 1) / (1.3 * n)  # finer azimuth for the next pass
         d_az = max(d_az, 1e-5)
     if len(hits) == 0:
         raise ValueError("ring scan missed the mesh")
-    pick = rng.permutation(len(hits))[:n] if len(hits) >= n else \
-        np.concatenate([np.arange(len(hits)), rng.integers(0, len(hits), n - len(hits))])
+    pick = (
+        rng.permutation(len(hits))[:n]
+        if len(hits) >= n
+        else np.concatenate([np.arange(len(hits)), rng.integers(0, len(hits), n - len(hits))])
+    )
     return RingScan(hits[pick], origin, up, ring_id[pick], elev)
 
 
-def sample_cloud(mesh, n: int, rng: np.random.Generator, mode: str = "mix",
-                 noise: float = 0.005) -> np.ndarray:
+def sample_cloud(mesh, n: int, rng: np.random.Generator, mode: str = "mix", noise: float = 0.005) -> np.ndarray:
     """Sparse cloud (n, 3) float32 on the mesh (its frame), exactly n points.
 
     mode: "uniform" (area-weighted random), "poisson" (4x oversample thinned by a voxel grid of
@@ -175,7 +180,7 @@ def sample_cloud(mesh, n: int, rng: np.random.Generator, mode: str = "mix",
         kept = cand[np.sort(first)]
         if len(kept) >= n:
             pts = kept[rng.permutation(len(kept))[:n]]
-        else:                                   # rare: top up from the rest
+        else:  # rare: top up from the rest
             rest = np.setdiff1d(np.arange(len(cand)), first)
             pts = np.concatenate([kept, cand[rng.choice(rest, n - len(kept), replace=False)]])
     elif mode == "nonuniform":
@@ -202,9 +207,17 @@ def sample_cloud(mesh, n: int, rng: np.random.Generator, mode: str = "mix",
 # Seeds and labels
 # ---------------------------------------------------------------------------------------------
 
-def sample_seeds(mesh, count: int, band: tuple[float, float], eps: float, rng: np.random.Generator,
-                 near: np.ndarray | None = None, max_gap: float | None = None,
-                 max_rounds: int = 50) -> np.ndarray:
+
+def sample_seeds(
+    mesh,
+    count: int,
+    band: tuple[float, float],
+    eps: float,
+    rng: np.random.Generator,
+    near: np.ndarray | None = None,
+    max_gap: float | None = None,
+    max_rounds: int = 50,
+) -> np.ndarray:
     """count seeds (count, 3) float64 whose exact unsigned distance to the mesh lies in
     [band[0] - eps, band[1] + eps], on both sides of the surface.
 
@@ -256,7 +269,7 @@ def seed_labels(mesh, seeds: np.ndarray, radius: float = 0.002) -> tuple[np.ndar
     t1 = np.cross(n, helper)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     t2 = np.cross(n, t1)
-    jitter = np.stack([t1, -t1, t2, -t2], 1) * radius                   # (S, 4, 3)
+    jitter = np.stack([t1, -t1, t2, -t2], 1) * radius  # (S, 4, 3)
     qk = ms.closest((q0[:, None] + jitter).reshape(-1, 3)).reshape(-1, 4, 3)
     mean = (q0 + qk.sum(1)) / LABEL_POINTS - seeds
     direction = mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
@@ -267,27 +280,34 @@ def seed_labels(mesh, seeds: np.ndarray, radius: float = 0.002) -> tuple[np.ndar
 # Batches
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass
 class PretextBatch:
     """B sparse clouds and S seeds per cloud with labels, each cloud in its own unit-cube frame."""
 
-    clouds: np.ndarray        # (B, n, 3) float32
-    seeds: np.ndarray         # (B, S, 3) float32
-    directions: np.ndarray    # (B, S, 3) float32 unit, seed -> surface (f_n label)
-    distances: np.ndarray     # (B, S) float32, seed -> nearest surface point (f_d label)
-    mesh_index: np.ndarray    # (B,) int64, which mesh each cloud came from
-    modes: list[str]          # (B,) sampling mode of each cloud
+    clouds: np.ndarray  # (B, n, 3) float32
+    seeds: np.ndarray  # (B, S, 3) float32
+    directions: np.ndarray  # (B, S, 3) float32 unit, seed -> surface (f_n label)
+    distances: np.ndarray  # (B, S) float32, seed -> nearest surface point (f_d label)
+    mesh_index: np.ndarray  # (B,) int64, which mesh each cloud came from
+    modes: list[str]  # (B,) sampling mode of each cloud
     # Mesh frame -> cloud frame: x' = (rotations @ x - centres) / scales.
-    rotations: np.ndarray     # (B, 3, 3) float64
-    centres: np.ndarray       # (B, 3) float64
-    scales: np.ndarray        # (B,) float64
+    rotations: np.ndarray  # (B, 3, 3) float64
+    centres: np.ndarray  # (B, 3) float64
+    scales: np.ndarray  # (B,) float64
 
 
 class PretextSampler:
     """Samples batches from a fixed list of meshes (their MeshScenes are built once)."""
 
-    def __init__(self, meshes, cfg: UpsampleConfig | None = None, eps: float = 0.005,
-                 label_radius: float = 0.002, threads: int = 0):
+    def __init__(
+        self,
+        meshes,
+        cfg: UpsampleConfig | None = None,
+        eps: float = 0.005,
+        label_radius: float = 0.002,
+        threads: int = 0,
+    ):
         # Shallow copies share the cached BVHs; only the query thread count is per sampler.
         self.scenes = [dataclasses.replace(as_scene(m), threads=threads) for m in meshes]
         if not self.scenes:
@@ -296,8 +316,16 @@ class PretextSampler:
         self.eps = eps
         self.label_radius = label_radius
 
-    def draw(self, index: int, n: int, seeds: int, rng: np.random.Generator, mode: str = "mix",
-             rotate: bool = True, noise: float = 0.005) -> tuple[np.ndarray, ...]:
+    def draw(
+        self,
+        index: int,
+        n: int,
+        seeds: int,
+        rng: np.random.Generator,
+        mode: str = "mix",
+        rotate: bool = True,
+        noise: float = 0.005,
+    ) -> tuple[np.ndarray, ...]:
         """One cloud (n, 3), seeds (S, 3), directions (S, 3), distances (S,), all float32, the
         mode used and the frame (rotation, centre, scale). Work happens in the mesh frame with band, eps and radius scaled by the
         cloud's unit-cube scale, then everything is mapped by x -> (R x - centre) / scale."""
@@ -308,28 +336,52 @@ class PretextSampler:
         frame = UnitCube.fit(cloud @ rot.T)
         s = frame.scale
         spacing = np.sqrt(ms.area / n)
-        seeds_m = sample_seeds(ms, seeds, (self.band[0] * s, self.band[1] * s), self.eps * s, rng,
-                               near=cloud, max_gap=3.0 * spacing)
+        seeds_m = sample_seeds(
+            ms, seeds, (self.band[0] * s, self.band[1] * s), self.eps * s, rng, near=cloud, max_gap=3.0 * spacing
+        )
         dirs, dist = seed_labels(ms, seeds_m, self.label_radius * s)
-        return (frame.to_unit(cloud @ rot.T), frame.to_unit(seeds_m @ rot.T),
-                (dirs @ rot.T).astype(np.float32), (dist / s).astype(np.float32), mode,
-                rot, frame.centre, s)
+        return (
+            frame.to_unit(cloud @ rot.T),
+            frame.to_unit(seeds_m @ rot.T),
+            (dirs @ rot.T).astype(np.float32),
+            (dist / s).astype(np.float32),
+            mode,
+            rot,
+            frame.centre,
+            s,
+        )
 
-    def batch(self, rng: np.random.Generator, n_clouds: int, seeds_per_cloud: int = 16,
-              n_points: int | tuple[int, int] = 2048, mode: str = "mix", rotate: bool = True,
-              noise: float = 0.005) -> PretextBatch:
+    def batch(
+        self,
+        rng: np.random.Generator,
+        n_clouds: int,
+        seeds_per_cloud: int = 16,
+        n_points: int | tuple[int, int] = 2048,
+        mode: str = "mix",
+        rotate: bool = True,
+        noise: float = 0.005,
+    ) -> PretextBatch:
         """n_clouds draws from random meshes; n_points may be a (lo, hi) range, one n per batch."""
         n = int(rng.integers(n_points[0], n_points[1] + 1)) if isinstance(n_points, tuple) else int(n_points)
         idx = rng.integers(0, len(self.scenes), n_clouds)
         draws = [self.draw(int(i), n, seeds_per_cloud, rng, mode, rotate, noise) for i in idx]
         clouds, seeds, dirs, dists, modes, rots, centres, scales = zip(*draws)
-        return PretextBatch(np.stack(clouds), np.stack(seeds), np.stack(dirs), np.stack(dists),
-                            idx.astype(np.int64), list(modes), np.stack(rots), np.stack(centres),
-                            np.asarray(scales, np.float64))
+        return PretextBatch(
+            np.stack(clouds),
+            np.stack(seeds),
+            np.stack(dirs),
+            np.stack(dists),
+            idx.astype(np.int64),
+            list(modes),
+            np.stack(rots),
+            np.stack(centres),
+            np.asarray(scales, np.float64),
+        )
 
 
-def pretext_batch(meshes_or_scenes, rng: np.random.Generator, n_clouds: int, seeds_per_cloud: int = 16,
-                  **kwargs) -> PretextBatch:
+def pretext_batch(
+    meshes_or_scenes, rng: np.random.Generator, n_clouds: int, seeds_per_cloud: int = 16, **kwargs
+) -> PretextBatch:
     """One-off batch; for a training loop keep a PretextSampler (it caches the scenes)."""
     return PretextSampler(meshes_or_scenes).batch(rng, n_clouds, seeds_per_cloud, **kwargs)
 
@@ -353,12 +405,14 @@ def _main(argv: list[str] | None = None) -> None:
     sampler = PretextSampler(shape_library(args.shapes, seed=0, cache_dir=args.cache), threads=args.threads)
     t1 = time.perf_counter()
     rng = np.random.default_rng(0)
-    sampler.batch(rng, 2, n_points=args.points, mode=args.mode)       # warm-up
+    sampler.batch(rng, 2, n_points=args.points, mode=args.mode)  # warm-up
     t2 = time.perf_counter()
     sampler.batch(rng, args.clouds, n_points=args.points, mode=args.mode)
     t3 = time.perf_counter()
-    print(f"library + scenes: {t1 - t0:.1f} s for {args.shapes} shapes; "
-          f"{args.clouds / (t3 - t2):.1f} clouds/s ({args.points} points, 16 seeds, mode {args.mode})")
+    print(
+        f"library + scenes: {t1 - t0:.1f} s for {args.shapes} shapes; "
+        f"{args.clouds / (t3 - t2):.1f} clouds/s ({args.points} points, 16 seeds, mode {args.mode})"
+    )
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ import torch.nn.functional as F
 
 from pipeline.errors import InputError
 from pipeline.geometry import rotation_to_x
-from pipeline.networks import ImplicitNet, NetSpec
 from pipeline.neighbours import gather_neighbourhoods, knn
+from pipeline.networks import ImplicitNet, NetSpec
 
 DEFAULT_MODEL = Path(__file__).parent / "models" / "sapcu_default.pt"
 
@@ -42,7 +42,7 @@ class UnitCube:
     scale: float
 
     @staticmethod
-    def fit(points: np.ndarray) -> "UnitCube":
+    def fit(points: np.ndarray) -> UnitCube:
         lo, hi = points[:, :3].min(0), points[:, :3].max(0)
         return UnitCube(((lo + hi) / 2).astype(np.float64), float(max((hi - lo).max(), 1e-12)))
 
@@ -70,7 +70,7 @@ class NeuralProjector:
         t0 = time.perf_counter()
         n = F.normalize(self.f_n(x), dim=1)
         t1 = time.perf_counter()
-        rot = rotation_to_x(n)                                # W_r: n -> (1, 0, 0)
+        rot = rotation_to_x(n)  # W_r: n -> (1, 0, 0)
         d = self.f_d(torch.einsum("bij,bkj->bki", rot, x))[:, 0] * scale
         t2 = time.perf_counter()
         return n, d, t1 - t0, t2 - t1
@@ -85,7 +85,7 @@ class NeuralProjector:
             from tqdm import tqdm
 
             starts = tqdm(starts, desc="projecting", unit="batch", leave=False)
-        for s in starts:                                      # batches of seeds, not single seeds
+        for s in starts:  # batches of seeds, not single seeds
             c = seeds[s : s + batch_size]
             t0 = time.perf_counter()
             _, idx = knn(tree, c, k)
@@ -110,8 +110,14 @@ def save_projector(path: str | Path, f_n: ImplicitNet, f_d: ImplicitNet, k: int,
     """Write the shippable model file (weights as CPU tensors, the spec, k, free-form meta)."""
     cpu = lambda sd: {name: t.detach().cpu() for name, t in sd.items()}  # noqa: E731
     torch.save(
-        {"format": "sapcu-projector-1", "spec": f_n.spec.to_dict(), "k": k,
-         "f_n": cpu(f_n.state_dict()), "f_d": cpu(f_d.state_dict()), "meta": meta or {}},
+        {
+            "format": "sapcu-projector-1",
+            "spec": f_n.spec.to_dict(),
+            "k": k,
+            "f_n": cpu(f_n.state_dict()),
+            "f_d": cpu(f_d.state_dict()),
+            "meta": meta or {},
+        },
         path,
     )
 
@@ -128,7 +134,9 @@ def load_projector(path: str | Path | None = None, device: str = "auto") -> Neur
         f_n.load_state_dict(ckpt["f_n"])
         f_d.load_state_dict(ckpt["f_d"])
     except Exception as exc:
-        raise InputError(f"{path}: not a sapcu model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        raise InputError(
+            f"{path}: not a sapcu model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
     return NeuralProjector(f_n, f_d, int(ckpt["k"]), device=device, meta=ckpt.get("meta", {}))
 
 

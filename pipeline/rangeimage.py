@@ -66,9 +66,14 @@ def elevation(xyz: np.ndarray) -> np.ndarray:
     return np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1))
 
 
-def elevation_rings(xyz: np.ndarray, max_beams: int = 256, separation: float = 3.0,
-                    stray_deg: float = 0.05, stray_count: int = 3, elevation_rad: np.ndarray | None = None
-                    ) -> np.ndarray | None:
+def elevation_rings(
+    xyz: np.ndarray,
+    max_beams: int = 256,
+    separation: float = 3.0,
+    stray_deg: float = 0.05,
+    stray_count: int = 3,
+    elevation_rad: np.ndarray | None = None,
+) -> np.ndarray | None:
     """(N,) int64 ring id per point (0 = top beam) of xyz (N, 3) metres from the elevations alone
     (`elevation_rad` (N,), if given, instead of computing them), or None when the elevations do
     not fall into separate beams. Ignores the order of the points.
@@ -91,29 +96,29 @@ def elevation_rings(xyz: np.ndarray, max_beams: int = 256, separation: float = 3
     c, n = max(int(stray_count), 1), len(se)
     crowd = np.zeros(n, bool)
     pad = np.r_[np.full(c - 1, -np.inf), se, np.full(c - 1, np.inf)]
-    for j in range(c):                                    # run = sorted points i - j .. i - j + c - 1
-        first, last = pad[c - 1 - j: c - 1 - j + n], pad[2 * c - 2 - j: 2 * c - 2 - j + n]
+    for j in range(c):  # run = sorted points i - j .. i - j + c - 1
+        first, last = pad[c - 1 - j : c - 1 - j + n], pad[2 * c - 2 - j : 2 * c - 2 - j + n]
         crowd |= (se - first <= stray_deg) & (last - se <= stray_deg)
     bulk = se[crowd]
     if len(bulk) < 4:
         return None
-    gaps = np.diff(bulk)                                   # deg, between consecutive bulk elevations
+    gaps = np.diff(bulk)  # deg, between consecutive bulk elevations
     m = min(int(max_beams), len(gaps))
     top = np.argpartition(-gaps, m - 1)[:m] if m < len(gaps) else np.arange(len(gaps))
-    top = top[np.argsort(-gaps[top], kind="stable")]       # the m largest gaps, largest first
+    top = top[np.argsort(-gaps[top], kind="stable")]  # the m largest gaps, largest first
     if len(top) < 2:
         return None
     g = gaps[top]
     ratio = g[:-1] / np.maximum(g[1:], 1e-9)
-    k = int(np.argmax(ratio))                              # boundaries: the k + 1 largest gaps
+    k = int(np.argmax(ratio))  # boundaries: the k + 1 largest gaps
     if ratio[k] < separation:
         return None
-    cut = np.sort(top[: k + 1])                            # bulk[cut] | bulk[cut + 1] is a boundary
-    lo = np.r_[bulk[0], bulk[cut + 1]]                     # (K,) each beam's lowest, highest elevation
+    cut = np.sort(top[: k + 1])  # bulk[cut] | bulk[cut + 1] is a boundary
+    lo = np.r_[bulk[0], bulk[cut + 1]]  # (K,) each beam's lowest, highest elevation
     hi = np.r_[bulk[cut], bulk[-1]]
     if (hi - lo).max() > gaps[cut].min():
         return None
-    band = np.searchsorted(0.5 * (bulk[cut] + bulk[cut + 1]), el)   # 0 = lowest beam
+    band = np.searchsorted(0.5 * (bulk[cut] + bulk[cut + 1]), el)  # 0 = lowest beam
     return (len(cut) - band).astype(np.int64)
 
 
@@ -129,7 +134,7 @@ def ring_impurity(ring: np.ndarray, beam: np.ndarray) -> float:
     return float(1.0 - best.sum() / len(ring))
 
 
-MAX_IMPURITY = 0.05      # order-based rings straddling beams for more than 5 % of the points: wrong
+MAX_IMPURITY = 0.05  # order-based rings straddling beams for more than 5 % of the points: wrong
 
 
 def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.ndarray:
@@ -154,8 +159,11 @@ def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.n
     beam = elevation_rings(xyz, elevation_rad=elevation_rad)
     if beam is None:
         return order
-    agree = (rings_look_valid(order, len(xyz)) and int(order.max()) <= int(beam.max())
-             and ring_impurity(order, beam) <= MAX_IMPURITY)
+    agree = (
+        rings_look_valid(order, len(xyz))
+        and int(order.max()) <= int(beam.max())
+        and ring_impurity(order, beam) <= MAX_IMPURITY
+    )
     return order if agree else beam
 
 
@@ -168,7 +176,7 @@ def _zipper(ia, pa, ib, pb):
     ev = np.r_[pa2[1:], pb2[1:]]
     isa = np.r_[np.ones(len(pa2) - 1, bool), np.zeros(len(pb2) - 1, bool)]
     isa = isa[np.argsort(ev, kind="stable")]
-    i = np.cumsum(isa) - isa              # a-advances before this step = current a position
+    i = np.cumsum(isa) - isa  # a-advances before this step = current a position
     j = np.cumsum(~isa) - ~isa
     ta = np.stack([ia2[i], ia2[i + isa], ib2[j]], 1)
     tb = np.stack([ia2[i], ib2[j + ~isa], ib2[j]], 1)
@@ -178,7 +186,7 @@ def _zipper(ia, pa, ib, pb):
 def sorted_rings(P: np.ndarray, ring: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per ring id 0..max: (point indices sorted by azimuth, their azimuths in degrees [0, 360))."""
     phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
-    order = np.lexsort((phi, ring))                       # one sort for all rings
+    order = np.lexsort((phi, ring))  # one sort for all rings
     bounds = np.searchsorted(ring[order], np.arange(int(ring.max()) + 2))
     return [(order[a:b], phi[order[a:b]]) for a, b in zip(bounds[:-1], bounds[1:])]
 
@@ -188,8 +196,11 @@ def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
     if len(P) == 0:
         return np.zeros((0, 3), np.int64)
     rings = sorted_rings(P, ring)
-    tris = [_zipper(*rings[k], *rings[k + 1]) for k in range(len(rings) - 1)   # per ring, not per point
-            if len(rings[k][0]) and len(rings[k + 1][0])]
+    tris = [
+        _zipper(*rings[k], *rings[k + 1])
+        for k in range(len(rings) - 1)  # per ring, not per point
+        if len(rings[k][0]) and len(rings[k + 1][0])
+    ]
     return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
 
 
@@ -218,7 +229,7 @@ class RangeImage:
     ring_elevation: np.ndarray
 
     @staticmethod
-    def from_points(xyz: np.ndarray, ring: np.ndarray | None = None) -> "RangeImage":
+    def from_points(xyz: np.ndarray, ring: np.ndarray | None = None) -> RangeImage:
         xyz = np.asarray(xyz[:, :3], np.float64)
         el = elevation(xyz)
         ring = scan_rings(xyz, el) if ring is None else ring
@@ -241,8 +252,8 @@ class RangeImage:
         return self._xyz32
 
 
-ALONG = (-2, -1, 1, 2)        # range-image neighbours of a point along its own ring...
-ACROSS = (-1, 1)              # ... and in the rings above and below: the two nearest in azimuth
+ALONG = (-2, -1, 1, 2)  # range-image neighbours of a point along its own ring...
+ACROSS = (-1, 1)  # ... and in the rings above and below: the two nearest in azimuth
 
 
 def range_neighbours(img: RangeImage) -> np.ndarray:
@@ -258,7 +269,7 @@ def range_neighbours(img: RangeImage) -> np.ndarray:
     pos[order] = np.arange(n)
     lo, hi = start[img.ring], start[img.ring + 1] - 1
     cols = [order[np.clip(pos + d, lo, hi)] for d in ALONG]
-    key = ring_s * 10.0 + img.azimuth[order]            # azimuth < 2 pi < 10: sorted by (ring, az)
+    key = ring_s * 10.0 + img.azimuth[order]  # azimuth < 2 pi < 10: sorted by (ring, az)
     for dr in ACROSS:
         other = img.ring + dr
         ok = (other >= 0) & (other < count)

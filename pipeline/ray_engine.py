@@ -18,8 +18,8 @@ import time
 
 from pipeline.errors import InputError
 
-IN_FLIGHT_PER_WORKER = 2          # scans queued on an actor: one running, one arriving
-START_TIMEOUT_S = 300.0           # seconds the actors get to be placed and load the model
+IN_FLIGHT_PER_WORKER = 2  # scans queued on an actor: one running, one arriving
+START_TIMEOUT_S = 300.0  # seconds the actors get to be placed and load the model
 
 log = logging.getLogger("sapcu.ray")
 
@@ -28,7 +28,9 @@ def _ray():
     try:
         import ray
     except ModuleNotFoundError:
-        raise InputError("--engine ray needs Ray: pip install 'sapcu[ray]' (in a checkout: pip install '.[ray]')") from None
+        raise InputError(
+            "--engine ray needs Ray: pip install 'sapcu[ray]' (in a checkout: pip install '.[ray]')"
+        ) from None
     return ray
 
 
@@ -89,25 +91,30 @@ def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
                 ray.init(include_dashboard=False, **kw)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = opts.address or "a local Ray"
-            raise InputError(f"cannot start or reach {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+            raise InputError(
+                f"cannot start or reach {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            ) from None
     try:
         resources = ray.cluster_resources()
         workers, gpw = plan_workers(resources, n_todo, opts.workers, opts.cpus_per_worker, opts.gpus_per_worker)
         # numba's kernels get the actor's CPUs, as Ray gives torch (OMP_NUM_THREADS): not every core each
         threads = str(max(1, int(opts.threads or opts.cpus_per_worker)))
-        actor_cls = ray.remote(num_cpus=opts.cpus_per_worker, num_gpus=gpw,
-                               runtime_env={"env_vars": {"NUMBA_NUM_THREADS": threads}})(ScanUpsampler)
+        actor_cls = ray.remote(
+            num_cpus=opts.cpus_per_worker, num_gpus=gpw, runtime_env={"env_vars": {"NUMBA_NUM_THREADS": threads}}
+        )(ScanUpsampler)
         actors = [actor_cls.remote(cfg, opts.model, opts.threads) for _ in range(workers)]
         probes = [a.device.remote() for a in actors]
         ready, _ = ray.wait(probes, num_returns=len(probes), timeout=START_TIMEOUT_S)
         if len(ready) < len(probes):
-            raise InputError(f"Ray placed {len(ready)} of {workers} workers ({opts.cpus_per_worker:g} CPU, {gpw:g} GPU each) "
-                             f"in {START_TIMEOUT_S:.0f} s; the cluster has {dict((k, v) for k, v in resources.items() if k in ('CPU', 'GPU'))}")
+            raise InputError(
+                f"Ray placed {len(ready)} of {workers} workers ({opts.cpus_per_worker:g} CPU, {gpw:g} GPU each) "
+                f"in {START_TIMEOUT_S:.0f} s; the cluster has {dict((k, v) for k, v in resources.items() if k in ('CPU', 'GPU'))}"
+            )
         devices = ray.get(probes)
         ready_s = time.perf_counter() - t0
         log.info("ray: %d worker(s) on %s", workers, ", ".join(devices))
 
-        pending: dict = {}                       # ObjectRef -> actor
+        pending: dict = {}  # ObjectRef -> actor
         load = {i: 0 for i in range(workers)}
         for index, points, error in scans:
             if error is not None:

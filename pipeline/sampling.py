@@ -54,7 +54,7 @@ def poisson_eliminate(points: np.ndarray, n: int, area: float) -> np.ndarray:
 
     if n >= len(points):
         return np.asarray(points, np.float64)
-    side = float(np.sqrt(2.0 * area))   # a right triangle of the given area carries the radius
+    side = float(np.sqrt(2.0 * area))  # a right triangle of the given area carries the radius
     carrier = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.array([[0, 0, 0], [side, 0, 0], [0, side, 0]], np.float64)),
         o3d.utility.Vector3iVector(np.array([[0, 1, 2]], np.int32)),

@@ -21,8 +21,8 @@ from numba import config, njit, prange
 # one open3d brings, and its default search warns about that on every first parallel call.
 config.THREADING_LAYER = "omp"
 
-SEED_BLOCK = 128      # seeds per block: rows of each layer's matrix product
-POINT_BLOCK = 16      # input points per encoder block (x 8 neighbours = 128 rows)
+SEED_BLOCK = 128  # seeds per block: rows of each layer's matrix product
+POINT_BLOCK = 16  # input points per encoder block (x 8 neighbours = 128 rows)
 
 
 @njit(inline="always", fastmath=True)
@@ -58,7 +58,7 @@ def encode_points(xyz, nb, W1, b1, W2, b2, Wo, bo, post):
     rows = POINT_BLOCK * k
     for blk in prange((n + POINT_BLOCK - 1) // POINT_BLOCK):
         fr = np.empty((3, 3), np.float32)
-        x = np.zeros((rows, 4), np.float32)          # per neighbour: offset (ray frame, / spacing), |offset|
+        x = np.zeros((rows, 4), np.float32)  # per neighbour: offset (ray frame, / spacing), |offset|
         h1 = np.empty((rows, W1.shape[1]), np.float32)
         h2 = np.empty((rows, h), np.float32)
         pool = np.empty((POINT_BLOCK, 2 * h), np.float32)
@@ -86,7 +86,7 @@ def encode_points(xyz, nb, W1, b1, W2, b2, Wo, bo, post):
         _add_bias_relu(h1, b1, m * k)
         np.dot(h1, W2, h2)
         _add_bias_relu(h2, b2, m * k)
-        for l in range(m):                            # max || mean over the K neighbours
+        for l in range(m):  # max || mean over the K neighbours
             for o in range(h):
                 mx, sm = h2[l * k, o], 0.0
                 for j in range(k):
@@ -127,7 +127,7 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
     out = np.empty((S, 3), np.float32)
     error = np.empty(S, np.float32)
     for blk in prange((S + SEED_BLOCK - 1) // SEED_BLOCK):
-        x = np.zeros((SEED_BLOCK, 13), np.float32)    # offsets (9), sorted bary (3), log s
+        x = np.zeros((SEED_BLOCK, 13), np.float32)  # offsets (9), sorted bary (3), log s
         h1 = np.empty((SEED_BLOCK, H), np.float32)
         h2 = np.empty((SEED_BLOCK, nW2.shape[1]), np.float32)
         nv = np.empty((SEED_BLOCK, 3), np.float32)
@@ -149,8 +149,11 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
             if bary[s_i, o0] < bary[s_i, o1]:
                 o0, o1 = o1, o0
             for a in range(3):
-                seed[r, a] = (bary[s_i, 0] * xyz[tri[s_i, 0], a] + bary[s_i, 1] * xyz[tri[s_i, 1], a]
-                              + bary[s_i, 2] * xyz[tri[s_i, 2], a])
+                seed[r, a] = (
+                    bary[s_i, 0] * xyz[tri[s_i, 0], a]
+                    + bary[s_i, 1] * xyz[tri[s_i, 1], a]
+                    + bary[s_i, 2] * xyz[tri[s_i, 2], a]
+                )
             _ray_frame(seed[r], fr[r])
             ss = 0.0
             for v, ov in enumerate((o0, o1, o2)):
@@ -196,8 +199,10 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
             s_i = s0 + r
             step = (dv[r, 0] + db3[0]) * scale[r]
             for a in range(3):
-                out[s_i, a] = seed[r, a] + (nv[r, 0] * fr[r, 0, a] + nv[r, 1] * fr[r, 1, a] + nv[r, 2] * fr[r, 2, a]) * step
-            error[s_i] = (dv[r, 1] + db3[1]) * scale[r]        # units of s -> metres
+                out[s_i, a] = (
+                    seed[r, a] + (nv[r, 0] * fr[r, 0, a] + nv[r, 1] * fr[r, 1, a] + nv[r, 2] * fr[r, 2, a]) * step
+                )
+            error[s_i] = (dv[r, 1] + db3[1]) * scale[r]  # units of s -> metres
     return out, error
 
 
@@ -211,8 +216,10 @@ def layers(seq) -> tuple:
         raise ValueError(f"the numba kernels take 2 hidden layers, this head has {len(lin) - 1}")
     out = []
     for m in lin:
-        out += [np.ascontiguousarray(m.weight.detach().cpu().numpy().T, np.float32),
-                np.ascontiguousarray(m.bias.detach().cpu().numpy(), np.float32)]
+        out += [
+            np.ascontiguousarray(m.weight.detach().cpu().numpy().T, np.float32),
+            np.ascontiguousarray(m.bias.detach().cpu().numpy(), np.float32),
+        ]
     return tuple(out)
 
 
@@ -224,8 +231,9 @@ def head_layers(seq, feature: int) -> tuple[tuple, np.ndarray]:
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def triangle_keep(xyz, rng, az, el, T, along, ring_step, gap_factor, gap_metres, sin_graze, sin_graze_ground,
-                  cos_ground):
+def triangle_keep(
+    xyz, rng, az, el, T, along, ring_step, gap_factor, gap_metres, sin_graze, sin_graze_ground, cos_ground
+):
     """(K,) bool: the surface tests of pipeline.scan_seeds.surface_triangles, one pass per triangle.
     along (K,) the along-ring azimuth step of the triangle's rings, ring_step the typical
     elevation step between rings (rad); sin_* the sines of the grazing limits."""

@@ -36,9 +36,9 @@ FORMAT = "sapcu-scan-projector-1"
 
 @dataclass
 class ScanNetSpec:
-    point_widths: list[int] = field(default_factory=lambda: [32, 32])   # per-neighbour MLP
-    feature: int = 16                                                   # descriptor per input point
-    head: list[int] = field(default_factory=lambda: [32, 32])           # f_n / f_d hidden layers
+    point_widths: list[int] = field(default_factory=lambda: [32, 32])  # per-neighbour MLP
+    feature: int = 16  # descriptor per input point
+    head: list[int] = field(default_factory=lambda: [32, 32])  # f_n / f_d hidden layers
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -82,7 +82,7 @@ class ScanNet(nn.Module):
         n (S, 3) unit, seed frame; d (S,) and the expected residual error err (S,), units of s."""
         flat = lambda o: torch.cat([feat, o.reshape(len(o), 9), bary, log_s[:, None]], 1)  # noqa: E731
         n = F.normalize(self.f_n(flat(off)), dim=1)
-        w_r = normal_frame(n.detach() if self.training else n)          # W_r: n -> (1, 0, 0)
+        w_r = normal_frame(n.detach() if self.training else n)  # W_r: n -> (1, 0, 0)
         out = self.f_d(flat(in_frame(off, w_r)))
         return n, out[:, 0], out[:, 1]
 
@@ -140,8 +140,15 @@ class SeedProjector(Protocol):
     def encode(self, img: RangeImage) -> Any:
         """Whatever project() reads of every input point, made once per scan."""
 
-    def project(self, img: RangeImage, feats: Any, tri: np.ndarray, seed_xyz: np.ndarray, bary: np.ndarray,
-                batch_size: int = ...) -> tuple[np.ndarray, np.ndarray]:
+    def project(
+        self,
+        img: RangeImage,
+        feats: Any,
+        tri: np.ndarray,
+        seed_xyz: np.ndarray,
+        bary: np.ndarray,
+        batch_size: int = ...,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Seeds (S, 3) metres on triangles tri (S, 3) with weights bary (S, 3) -> their surface
         points (S, 3) float32 metres and expected remaining distance to the surface (S,) metres."""
 
@@ -169,8 +176,8 @@ class ScanProjector:
                 self._enc_w = scan_kernels.layers(nn.Sequential(enc.mlp, enc.out))
                 self._n_w, n_desc = scan_kernels.head_layers(self.net.f_n, F)
                 self._d_w, d_desc = scan_kernels.head_layers(self.net.f_d, F)
-                self._desc_rows = np.ascontiguousarray(np.hstack([n_desc, d_desc]))    # (F, 2 H)
-            except ValueError:          # another architecture than the kernels': torch serves it
+                self._desc_rows = np.ascontiguousarray(np.hstack([n_desc, d_desc]))  # (F, 2 H)
+            except ValueError:  # another architecture than the kernels': torch serves it
                 self.backend = "torch"
 
     def encode(self, img: RangeImage):
@@ -186,16 +193,18 @@ class ScanProjector:
             xyz = torch.from_numpy(img.xyz32).to(self.device)
             return self.net.encoder(point_inputs(xyz, torch.from_numpy(nb).to(self.device)))
 
-    def project(self, img: RangeImage, feats, tri: np.ndarray, seed_xyz: np.ndarray, bary: np.ndarray,
-                batch_size: int = 131072) -> tuple[np.ndarray, np.ndarray]:
+    def project(
+        self, img: RangeImage, feats, tri: np.ndarray, seed_xyz: np.ndarray, bary: np.ndarray, batch_size: int = 131072
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Seeds (S, 3) metres on triangles tri (S, 3) with weights bary (S, 3), the scan's
         descriptors `feats` (from encode) -> projected points (S, 3) float32 and f_d's estimate of
         their remaining distance from the surface, (S,) float32 metres (the outlier test's input)."""
         if self.backend == "numba":
             from pipeline import scan_kernels
 
-            return scan_kernels.project_seeds(img.xyz32, feats, tri, np.ascontiguousarray(bary, np.float32),
-                                              self._n_w, self._d_w)
+            return scan_kernels.project_seeds(
+                img.xyz32, feats, tri, np.ascontiguousarray(bary, np.float32), self._n_w, self._d_w
+            )
         return self._project_torch(img, feats, tri, bary, batch_size)
 
     @torch.inference_mode()
@@ -204,7 +213,7 @@ class ScanProjector:
         out = torch.empty((len(tri), 3), dtype=torch.float32)
         error = torch.empty(len(tri), dtype=torch.float32)
         tri_t, bary_t = torch.from_numpy(tri), torch.from_numpy(np.ascontiguousarray(bary, np.float32))
-        for a in range(0, len(tri), batch_size):                # batches of seeds = range-image tiles
+        for a in range(0, len(tri), batch_size):  # batches of seeds = range-image tiles
             sl = slice(a, a + batch_size)
             tri_b, bary_b = tri_t[sl].to(self.device), bary_t[sl].to(self.device)
             corners = xyz[tri_b]
@@ -213,14 +222,16 @@ class ScanProjector:
             verts = torch.take_along_dim(tri_b, order, 1)
             feat = (feats[verts] * b[:, :, None]).sum(1)
             n, d, err = self.net.heads(feat, off, b, s.log())
-            n_world = sum(n[:, j : j + 1] * frame[j] for j in range(3))     # seed frame -> sensor frame
+            n_world = sum(n[:, j : j + 1] * frame[j] for j in range(3))  # seed frame -> sensor frame
             out[sl] = (seed_b + n_world * (d * s)[:, None]).cpu()
-            error[sl] = (err * s).cpu()                                     # units of s -> metres
+            error[sl] = (err * s).cpu()  # units of s -> metres
         return out.numpy(), error.numpy()
 
     def save(self, path: str | Path, meta: dict | None = None) -> None:
         sd = {k: t.detach().cpu() for k, t in self.net.state_dict().items()}
-        torch.save({"format": FORMAT, "spec": self.net.spec.to_dict(), "net": sd, "meta": {**self.meta, **(meta or {})}}, path)
+        torch.save(
+            {"format": FORMAT, "spec": self.net.spec.to_dict(), "net": sd, "meta": {**self.meta, **(meta or {})}}, path
+        )
 
 
 def load_scan_projector(path: str | Path | None = None, device: str = "auto", backend: str = "auto") -> ScanProjector:
@@ -235,7 +246,9 @@ def load_scan_projector(path: str | Path | None = None, device: str = "auto", ba
         net = ScanNet(ScanNetSpec(**ckpt["spec"]))
         net.load_state_dict(ckpt["net"])
     except Exception as exc:
-        raise InputError(f"{path}: not a sapcu scan model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        raise InputError(
+            f"{path}: not a sapcu scan model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
     return ScanProjector(net, device=device, meta=ckpt.get("meta", {}), backend=backend)
 
 
@@ -251,4 +264,4 @@ class OracleScanProjector:
 
     def project(self, img, feats, tri, seed_xyz, bary, batch_size=0):
         cp = self.surface.closest_point(np.asarray(seed_xyz, np.float64)).astype(np.float32)
-        return cp, np.zeros(len(cp), np.float32)          # exact: no residual error
+        return cp, np.zeros(len(cp), np.float32)  # exact: no residual error

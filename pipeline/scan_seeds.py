@@ -34,26 +34,32 @@ class TriangleTests:
     # Chosen on the 4 dev scans x 2 protocols with plain interpolation (no network), e.g.
     # min_graze_ground 0.5 -> 3 deg took new-point accuracy from 11.7 to 6.9 cm (beams) and
     # 5.1 to 2.0 cm (random) at the same F@0.1 (0.697 -> 0.707, 0.811 -> 0.829).
-    gap_factor: float = 4.0      # extent <= gap_factor x the input's angular step (along / across rings)...
-    gap_metres: float = 0.5      # ... or, in azimuth, <= gap_metres at the triangle's range
-    min_graze: float = 6.0       # plane vs ray to each vertex, non-ground triangles
+    gap_factor: float = 4.0  # extent <= gap_factor x the input's angular step (along / across rings)...
+    gap_metres: float = 0.5  # ... or, in azimuth, <= gap_metres at the triangle's range
+    min_graze: float = 6.0  # plane vs ray to each vertex, non-ground triangles
     min_graze_ground: float = 3.0  # the same for triangles whose normal is within 30 deg of up
 
 
 @dataclass
 class Seeds:
-    xyz: np.ndarray        # (S, 3) float32 metres, on the chord triangles
-    tri: np.ndarray        # (S,) int64 triangle id
-    bary: np.ndarray       # (S, 3) float32 barycentric weights on the triangle's vertices
-    key: np.ndarray        # (S,) float32 stratified selection key (smaller = earlier)
-    corners: np.ndarray    # (S, 3) int64 the triangle's vertices, T[tri]
-    per: np.ndarray        # (K,) int64 seeds made so far in each triangle (for a continuation)
+    xyz: np.ndarray  # (S, 3) float32 metres, on the chord triangles
+    tri: np.ndarray  # (S,) int64 triangle id
+    bary: np.ndarray  # (S, 3) float32 barycentric weights on the triangle's vertices
+    key: np.ndarray  # (S,) float32 stratified selection key (smaller = earlier)
+    corners: np.ndarray  # (S, 3) int64 the triangle's vertices, T[tri]
+    per: np.ndarray  # (K,) int64 seeds made so far in each triangle (for a continuation)
 
-    def concat(self, more: "Seeds") -> "Seeds":
+    def concat(self, more: Seeds) -> Seeds:
         """These seeds and a continuation's (`triangle_seeds(..., after=self.per)`)."""
         cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
-        return Seeds(cat(self.xyz, more.xyz), cat(self.tri, more.tri), cat(self.bary, more.bary),
-                     cat(self.key, more.key), cat(self.corners, more.corners), more.per)
+        return Seeds(
+            cat(self.xyz, more.xyz),
+            cat(self.tri, more.tri),
+            cat(self.bary, more.bary),
+            cat(self.key, more.key),
+            cat(self.corners, more.corners),
+            more.per,
+        )
 
 
 def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
@@ -67,14 +73,25 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
     T = candidate_triangles(img.xyz, img.ring)
     if len(T) == 0:
         return T
-    k = np.minimum(img.ring[T[:, 0]], img.ring[T[:, 2]])          # the strip's upper ring
+    k = np.minimum(img.ring[T[:, 0]], img.ring[T[:, 2]])  # the strip's upper ring
     along = along_ring_step(img)
     along_t = np.maximum(along[k], along[np.minimum(k + 1, len(along) - 1)])
     d_ring = np.abs(np.diff(img.ring_elevation))
     ring_step = float(np.nanmedian(d_ring)) if np.isfinite(d_ring).any() else np.pi
-    keep = triangle_keep(img.xyz, img.range, img.azimuth, img.elevation, T, along_t, ring_step,
-                         tests.gap_factor, tests.gap_metres, np.sin(np.radians(tests.min_graze)),
-                         np.sin(np.radians(tests.min_graze_ground)), np.cos(np.radians(30.0)))
+    keep = triangle_keep(
+        img.xyz,
+        img.range,
+        img.azimuth,
+        img.elevation,
+        T,
+        along_t,
+        ring_step,
+        tests.gap_factor,
+        tests.gap_metres,
+        np.sin(np.radians(tests.min_graze)),
+        np.sin(np.radians(tests.min_graze_ground)),
+        np.cos(np.radians(30.0)),
+    )
     return T[keep]
 
 
@@ -88,13 +105,19 @@ def along_ring_step(img: RangeImage) -> np.ndarray:
 def angular_area(img: RangeImage, T: np.ndarray) -> np.ndarray:
     """(T,) solid-angle-like area of each triangle in (azimuth, elevation), rad^2."""
     az, el = img.azimuth[T], img.elevation[T]
-    daz = (az[:, 1:] - az[:, :1] + np.pi) % (2 * np.pi) - np.pi    # wrap across azimuth 0
+    daz = (az[:, 1:] - az[:, :1] + np.pi) % (2 * np.pi) - np.pi  # wrap across azimuth 0
     de = el[:, 1:] - el[:, :1]
     return 0.5 * np.abs(daz[:, 0] * de[:, 1] - daz[:, 1] * de[:, 0])
 
 
-def triangle_seeds(img: RangeImage, T: np.ndarray, count: float, unit: float | None = None, seed: int = 0,
-                   after: np.ndarray | None = None) -> Seeds:
+def triangle_seeds(
+    img: RangeImage,
+    T: np.ndarray,
+    count: float,
+    unit: float | None = None,
+    seed: int = 0,
+    after: np.ndarray | None = None,
+) -> Seeds:
     """About `count` seeds spread over the triangles T (K, 3) in proportion to angular area.
 
     Keys are (rank + u) / (unit x the triangle's share of the area), unit defaulting to count:
@@ -107,8 +130,8 @@ def triangle_seeds(img: RangeImage, T: np.ndarray, count: float, unit: float | N
     area = angular_area(img, T)
     share = area / max(area.sum(), 1e-300)
     u = rng.random(len(T), dtype=np.float32)
-    shift = rng.random((len(T), 2), dtype=np.float32)             # Cranley-Patterson shift per triangle
-    per = (share * count + u).astype(np.int64)                    # floor: stochastic rounding
+    shift = rng.random((len(T), 2), dtype=np.float32)  # Cranley-Patterson shift per triangle
+    per = (share * count + u).astype(np.int64)  # floor: stochastic rounding
     first = np.zeros(len(T), np.int64) if after is None else np.minimum(after, per)
     start = np.cumsum(per - first) - (per - first)
     unit_t = (share * (count if unit is None else unit)).astype(np.float32)

@@ -48,7 +48,7 @@ def frames_of(source, n: int) -> Iterator[tuple[int, np.ndarray]]:
     want = pick(len(source), n)
     from replay.datasets import Bag
 
-    if isinstance(source, Bag):              # a bag streams: one pass, keep the wanted frames
+    if isinstance(source, Bag):  # a bag streams: one pass, keep the wanted frames
         wanted = set(want.tolist())
         for frame in source.iter(0, int(want[-1]) + 1):
             if frame.index in wanted:

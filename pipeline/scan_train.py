@@ -32,7 +32,7 @@ import csv
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,38 +48,38 @@ from pipeline.train import plot_losses
 @dataclass
 class ScanTrainConfig:
     out: str = "runs/scan"
-    scenes: int = 12              # procedural streets (seeds 1000.. so none is the demo's drive)
-    frames: int = 3               # scans per street
+    scenes: int = 12  # procedural streets (seeds 1000.. so none is the demo's drive)
+    frames: int = 3  # scans per street
     decimations: tuple = ("beams:8", "beams:4", "beams:2", "random:8", "random:4", "random:2")
-    scans: tuple = ()             # full-resolution scans / datasets (pipeline.scan_sources): their own surface labels them
-    scan_repeats: int = 4         # decimations per kind of each source (other phases / subsets), spread over its frames
-    scan_frames: int = 8          # frames read per dataset, evenly spaced (0 = all)
-    mix: float | None = None      # share of steps on scan episodes (None: every episode equally likely)
-    init: str | None = None       # scan model to start from (fine-tuning); None = random init
-    ckpt_every: int = 250         # steps between OUT/train.pt checkpoints
+    scans: tuple = ()  # full-resolution scans / datasets (pipeline.scan_sources): their own surface labels them
+    scan_repeats: int = 4  # decimations per kind of each source (other phases / subsets), spread over its frames
+    scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
+    mix: float | None = None  # share of steps on scan episodes (None: every episode equally likely)
+    init: str | None = None  # scan model to start from (fine-tuning); None = random init
+    ckpt_every: int = 250  # steps between OUT/train.pt checkpoints
     seeds_per_episode: int = 40000
     min_range: float = 2.0
     max_range: float = 50.0
     steps: int = 4000
-    batch: int = 4096             # seeds per step
+    batch: int = 4096  # seeds per step
     lr: float = 2e-3
     seed: int = 0
     threads: int = 0
 
 
-AUX_DIRECTION = 0.05      # weight of the paper's direction loss beside the displacement loss
+AUX_DIRECTION = 0.05  # weight of the paper's direction loss beside the displacement loss
 
 
 @dataclass
 class Episode:
     """One decimated scan: what the encoder reads, and labelled seeds."""
 
-    point_off: np.ndarray   # (N, 8, 3) float32
-    verts: np.ndarray       # (S, 3) int64
-    bary: np.ndarray        # (S, 3) float32
-    off: np.ndarray         # (S, 3, 3) float32
-    log_s: np.ndarray       # (S,) float32
-    target: np.ndarray      # (S, 3) float32: closest mesh point - seed, seed ray frame, / s
+    point_off: np.ndarray  # (N, 8, 3) float32
+    verts: np.ndarray  # (S, 3) int64
+    bary: np.ndarray  # (S, 3) float32
+    off: np.ndarray  # (S, 3, 3) float32
+    log_s: np.ndarray  # (S,) float32
+    target: np.ndarray  # (S, 3) float32: closest mesh point - seed, seed ray frame, / s
 
 
 DECIMATIONS = ("beams", "random", "range")
@@ -89,7 +89,9 @@ def parse_decimation(how: str) -> tuple[str, int]:
     """'kind:m' -> (kind, m); InputError unless kind is beams / random / range and m an integer >= 2."""
     kind, _, m = str(how).partition(":")
     if kind not in DECIMATIONS or not m.isdigit() or int(m) < 2:
-        raise InputError(f"decimation {how!r}: expected KIND:M, KIND one of {', '.join(DECIMATIONS)}, M an integer >= 2")
+        raise InputError(
+            f"decimation {how!r}: expected KIND:M, KIND one of {', '.join(DECIMATIONS)}, M an integer >= 2"
+        )
     return kind, int(m)
 
 
@@ -99,7 +101,7 @@ def range_keep_probability(r: np.ndarray, m: int) -> np.ndarray:
     the points are kept on average, whatever the scene's scale. Its complement, the dropout
     probability, rises with range, as a sensor's weak far returns drop out."""
     rank = np.empty(len(r), np.float64)
-    rank[np.argsort(r, kind="stable")] = (np.arange(len(r)) + 0.5) / max(len(r), 1)   # empirical CDF
+    rank[np.argsort(r, kind="stable")] = (np.arange(len(r)) + 0.5) / max(len(r), 1)  # empirical CDF
     return (2.0 / m) * (1.0 - rank)
 
 
@@ -117,13 +119,21 @@ def decimate(scan: np.ndarray, how: str, rng: np.random.Generator, ring: np.ndar
     return keep
 
 
-def make_episode(scan_xyz: np.ndarray, origin: np.ndarray, caster, how: str, rng: np.random.Generator,
-                 count: int, tests: TriangleTests) -> Episode | None:
+def make_episode(
+    scan_xyz: np.ndarray,
+    origin: np.ndarray,
+    caster,
+    how: str,
+    rng: np.random.Generator,
+    count: int,
+    tests: TriangleTests,
+) -> Episode | None:
     """A decimated version of a full scan (N, 3) in scan order, with up to `count` labelled seeds.
     caster: anything with an open3d RaycastingScene `.scene` over the true surface in the frame
     of scan + origin (a simulator's Raycaster, or a MeshDistance over the scan's own surface)."""
-    from pipeline.rangeimage import estimate_rings
     import open3d as o3d
+
+    from pipeline.rangeimage import estimate_rings
 
     ring = estimate_rings(scan_xyz)
     sparse = scan_xyz[decimate(scan_xyz, how, rng, ring)]
@@ -146,12 +156,19 @@ def make_episode(scan_xyz: np.ndarray, origin: np.ndarray, caster, how: str, rng
     closest = caster.scene.compute_closest_points(q)["points"].numpy().astype(np.float64) - origin
     v = torch.from_numpy((closest - xyz).astype(np.float32))
     target = torch.stack([(v * e).sum(1) for e in frame], 1) / s[:, None]
-    return Episode(point_off.numpy(), torch.take_along_dim(tri_t, order, 1).numpy(), b.numpy(), off.numpy(),
-                   s.log().numpy(), target.numpy())
+    return Episode(
+        point_off.numpy(),
+        torch.take_along_dim(tri_t, order, 1).numpy(),
+        b.numpy(),
+        off.numpy(),
+        s.log().numpy(),
+        target.numpy(),
+    )
 
 
-def scan_episodes(xyz: np.ndarray, cfg: ScanTrainConfig, rng: np.random.Generator, tests: TriangleTests,
-                  repeats: int) -> list[Episode]:
+def scan_episodes(
+    xyz: np.ndarray, cfg: ScanTrainConfig, rng: np.random.Generator, tests: TriangleTests, repeats: int
+) -> list[Episode]:
     """Episodes of one full-resolution scan xyz (N, 3) metres in firing order, labelled by its own
     zipper surface (in-range points, 2-50 m): `repeats` of each decimation. None when the scan is
     not a spinning scan in firing order (its rings do not look valid) or has no surface."""
@@ -161,10 +178,10 @@ def scan_episodes(xyz: np.ndarray, cfg: ScanTrainConfig, rng: np.random.Generato
 
     if len(xyz) < 64 or not rings_look_valid(estimate_rings(xyz), len(xyz)):
         return []
-    V, T = build_gt_mesh(xyz)          # the in-range points (2-50 m) and their surface
+    V, T = build_gt_mesh(xyz)  # the in-range points (2-50 m) and their surface
     if len(T) == 0:
         return []
-    labels = MeshDistance(V, T)        # its RaycastingScene gives the closest points
+    labels = MeshDistance(V, T)  # its RaycastingScene gives the closest points
     eps = []
     for how in cfg.decimations:
         for _ in range(repeats):
@@ -189,13 +206,15 @@ def build_episodes(cfg: ScanTrainConfig, log=print) -> tuple[list[Episode], list
             n_frames = len(pick(len(src), cfg.scan_frames))
             repeats = max(1, round(cfg.scan_repeats / n_frames))
             before, used = len(scan_eps), 0
-            for i, xyz in frames_of(src, cfg.scan_frames):
+            for _, xyz in frames_of(src, cfg.scan_frames):
                 got = scan_episodes(xyz, cfg, rng, tests, repeats)
                 used += bool(got)
                 scan_eps += got
             if len(scan_eps) == before:
-                raise InputError(f"--scans {name}: no frame gave a training episode (not full-resolution "
-                                 "spinning-LiDAR scans in firing order?)")
+                raise InputError(
+                    f"--scans {name}: no frame gave a training episode (not full-resolution "
+                    "spinning-LiDAR scans in firing order?)"
+                )
             log(f"{name}: {used}/{n_frames} frames, {len(scan_eps) - before} episodes")
     street_eps: list[Episode] = []
     for k in range(cfg.scenes):
@@ -239,7 +258,7 @@ def losses(net: ScanNet, ep: Episode, idx: np.ndarray) -> tuple[torch.Tensor, to
     residual = n * d[:, None] - v
     loss_vec = (residual**2).sum(1).mean()
     loss_n = (w * ((n - nt) ** 2).sum(1)).mean()
-    loss_err = ((err - residual.detach().norm(dim=1)) ** 2).mean()   # f_d's confidence output
+    loss_err = ((err - residual.detach().norm(dim=1)) ** 2).mean()  # f_d's confidence output
     return loss_vec + loss_err, loss_n
 
 
@@ -265,15 +284,41 @@ def check_config(cfg: ScanTrainConfig) -> None:
 
 
 # Options a resumed run must share with its checkpoint (they decide the data or the optimisation).
-RESUME_KEYS = ("scenes", "frames", "decimations", "scans", "scan_repeats", "scan_frames", "seeds_per_episode",
-               "min_range", "max_range", "steps", "batch", "lr", "seed", "mix", "init")
+RESUME_KEYS = (
+    "scenes",
+    "frames",
+    "decimations",
+    "scans",
+    "scan_repeats",
+    "scan_frames",
+    "seeds_per_episode",
+    "min_range",
+    "max_range",
+    "steps",
+    "batch",
+    "lr",
+    "seed",
+    "mix",
+    "init",
+)
 
 
 def _checkpoint(path: Path, net, opt, sched, step: int, rng: np.random.Generator, counts: dict, cfg) -> None:
     """OUT/train.pt, written atomically: everything a resumed run needs to continue as if never stopped."""
     tmp = path.with_suffix(".pt.tmp")
-    torch.save({"net": net.state_dict(), "spec": net.spec.to_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                "step": step, "rng": rng.bit_generator.state, "counts": dict(counts), "config": _jsonable(cfg)}, tmp)
+    torch.save(
+        {
+            "net": net.state_dict(),
+            "spec": net.spec.to_dict(),
+            "opt": opt.state_dict(),
+            "sched": sched.state_dict(),
+            "step": step,
+            "rng": rng.bit_generator.state,
+            "counts": dict(counts),
+            "config": _jsonable(cfg),
+        },
+        tmp,
+    )
     tmp.replace(path)
 
 
@@ -287,8 +332,15 @@ class _Progress:
     def __init__(self, total: int, initial: int, enabled: bool):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=total, initial=initial, desc="train-scan", unit="step", file=sys.stderr,
-                        disable=not enabled, dynamic_ncols=True)
+        self.bar = tqdm(
+            total=total,
+            initial=initial,
+            desc="train-scan",
+            unit="step",
+            file=sys.stderr,
+            disable=not enabled,
+            dynamic_ncols=True,
+        )
 
     def update(self, **post) -> None:
         if post:
@@ -326,8 +378,10 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         now = _jsonable(cfg)
         diff = [k for k in RESUME_KEYS if saved.get(k) != now.get(k)]
         if diff:
-            raise InputError(f"--resume: {state_path} was made with other options: "
-                             + ", ".join(f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in diff))
+            raise InputError(
+                f"--resume: {state_path} was made with other options: "
+                + ", ".join(f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in diff)
+            )
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -341,8 +395,10 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
     scan_eps, street_eps = build_episodes(cfg, log)
     t_data = time.perf_counter() - t0
     eps = scan_eps + street_eps
-    log(f"pretext data: {len(scan_eps)} scan + {len(street_eps)} street episodes, "
-        f"{sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s")
+    log(
+        f"pretext data: {len(scan_eps)} scan + {len(street_eps)} street episodes, "
+        f"{sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s"
+    )
     if cfg.mix is not None and ((cfg.mix > 0 and not scan_eps) or (cfg.mix < 1 and not street_eps)):
         raise InputError(f"--mix {cfg.mix:g}: no {'scan' if not scan_eps else 'street'} episodes to draw from")
     if not eps:
@@ -362,7 +418,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         rng.bit_generator.state = state["rng"]
         step, counts = int(state["step"]), dict(state["counts"])
         log(f"resumed at step {step} from {state_path}")
-    _trim_csv(csv_path, step)           # rows past the checkpoint (a run killed after it) go
+    _trim_csv(csv_path, step)  # rows past the checkpoint (a run killed after it) go
     new_file = not csv_path.exists()
     fh = open(csv_path, "a", newline="")
     writer = csv.writer(fh)
@@ -389,7 +445,9 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
             sched.step()
             recent = (recent + [(loss_disp.item(), loss_dir.item())])[-50:]
             if step == 1 or step % 50 == 0 or step == cfg.steps:
-                writer.writerow([step, f"{recent[-1][0]:.6g}", f"{recent[-1][1]:.6g}", src, f"{time.perf_counter() - t0:.1f}"])
+                writer.writerow(
+                    [step, f"{recent[-1][0]:.6g}", f"{recent[-1][1]:.6g}", src, f"{time.perf_counter() - t0:.1f}"]
+                )
                 fh.flush()
             bar.update(**({"disp": f"{recent[-1][0]:.4f}", "dir": f"{recent[-1][1]:.4f}"} if step % 10 == 0 else {}))
             if step % 500 == 0 or step == cfg.steps:
@@ -402,20 +460,35 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         fh.close()
     net.eval()
     rows = list(csv.DictReader(open(csv_path)))
-    meta = dict(trained_by="sapcu train-scan", config=asdict(cfg), data_seconds=round(t_data, 1),
-                total_seconds=round(time.perf_counter() - t0, 1), final_displacement=float(rows[-1]["displacement"]),
-                final_direction=float(rows[-1]["direction"]), steps_per_source=counts,
-                episodes=dict(scans=len(scan_eps), streets=len(street_eps)),
-                data=("simulated HDL-64E scans of procedural streets (replay.simulate), labels from the meshes"
-                      if cfg.scenes else "") + ("; " if cfg.scenes and cfg.scans else "")
-                     + ("full-resolution scans of --scans, labels from their own zipper surface" if cfg.scans else ""))
+    meta = dict(
+        trained_by="sapcu train-scan",
+        config=asdict(cfg),
+        data_seconds=round(t_data, 1),
+        total_seconds=round(time.perf_counter() - t0, 1),
+        final_displacement=float(rows[-1]["displacement"]),
+        final_direction=float(rows[-1]["direction"]),
+        steps_per_source=counts,
+        episodes=dict(scans=len(scan_eps), streets=len(street_eps)),
+        data=(
+            "simulated HDL-64E scans of procedural streets (replay.simulate), labels from the meshes"
+            if cfg.scenes
+            else ""
+        )
+        + ("; " if cfg.scenes and cfg.scans else "")
+        + ("full-resolution scans of --scans, labels from their own zipper surface" if cfg.scans else ""),
+    )
     ScanProjector(net, device="cpu").save(out / "model.pt", meta)
-    plot_losses(csv_path, out / "loss.png",
-                {"displacement": "displacement + confidence (MSE, units of s)", "direction": "direction (weighted MSE)"},
-                log_scale=("displacement", "direction"))
+    plot_losses(
+        csv_path,
+        out / "loss.png",
+        {"displacement": "displacement + confidence (MSE, units of s)", "direction": "direction (weighted MSE)"},
+        log_scale=("displacement", "direction"),
+    )
     (out / "config.json").write_text(json.dumps(meta, indent=1, default=str))
-    log(f"wrote {out / 'model.pt'} ({meta['total_seconds']:.0f} s; steps on scans {counts['scans']}, "
-        f"on streets {counts['streets']})")
+    log(
+        f"wrote {out / 'model.pt'} ({meta['total_seconds']:.0f} s; steps on scans {counts['scans']}, "
+        f"on streets {counts['streets']})"
+    )
     return out / "model.pt"
 
 
@@ -440,21 +513,48 @@ def add_train_scan_options(p) -> None:
     p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
     p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets (0 = train on --scans only)")
     p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
-    p.add_argument("--scans", nargs="*", default=[], metavar="PATH",
-                   help="full-resolution scans that label their own decimations (no mesh needed): KITTI .bin files, "
-                        ".bin folders, KITTI raw drive (<date>_drive_<id>_sync) or odometry (sequences/<seq>) folders, bags")
-    p.add_argument("--scan-frames", type=int, default=d.scan_frames,
-                   help="frames read per dataset of --scans, evenly spaced (0 = all; default %(default)s)")
-    p.add_argument("--scan-repeats", type=int, default=d.scan_repeats,
-                   help="decimations of each kind per --scans source, spread over its frames (default %(default)s)")
-    p.add_argument("--mix", type=float, default=None, metavar="W",
-                   help="share of steps drawn from --scans, the rest from the streets (0..1; default: every episode "
-                        "equally likely)")
-    p.add_argument("--decimations", nargs="+", default=list(d.decimations), metavar="KIND:M",
-                   help="pretext decimations: beams:M (1 ring in M), random:M (1/M of the points), range:M (dropout "
-                        "rising with range, 1/M kept); default: %(default)s")
-    p.add_argument("--init", default=None, metavar="MODEL", help="start from this scan model (fine-tune), e.g. "
-                                                               "pipeline/models/sapcu_scan.pt")
+    p.add_argument(
+        "--scans",
+        nargs="*",
+        default=[],
+        metavar="PATH",
+        help="full-resolution scans that label their own decimations (no mesh needed): KITTI .bin files, "
+        ".bin folders, KITTI raw drive (<date>_drive_<id>_sync) or odometry (sequences/<seq>) folders, bags",
+    )
+    p.add_argument(
+        "--scan-frames",
+        type=int,
+        default=d.scan_frames,
+        help="frames read per dataset of --scans, evenly spaced (0 = all; default %(default)s)",
+    )
+    p.add_argument(
+        "--scan-repeats",
+        type=int,
+        default=d.scan_repeats,
+        help="decimations of each kind per --scans source, spread over its frames (default %(default)s)",
+    )
+    p.add_argument(
+        "--mix",
+        type=float,
+        default=None,
+        metavar="W",
+        help="share of steps drawn from --scans, the rest from the streets (0..1; default: every episode "
+        "equally likely)",
+    )
+    p.add_argument(
+        "--decimations",
+        nargs="+",
+        default=list(d.decimations),
+        metavar="KIND:M",
+        help="pretext decimations: beams:M (1 ring in M), random:M (1/M of the points), range:M (dropout "
+        "rising with range, 1/M kept); default: %(default)s",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="MODEL",
+        help="start from this scan model (fine-tune), e.g. pipeline/models/sapcu_scan.pt",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run of OUT/train.pt (same options)")
     p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between OUT/train.pt checkpoints")
     p.add_argument("--steps", type=int, default=d.steps)
@@ -466,18 +566,31 @@ def add_train_scan_options(p) -> None:
 
 def cmd_train_scan(args) -> int:
     """`sapcu train-scan`: bad options and unreadable --scans are one InputError line (exit 2)."""
-    cfg = ScanTrainConfig(out=args.out, scenes=args.scenes, frames=args.frames, steps=args.steps, batch=args.batch,
-                          lr=args.lr, seed=args.seed, threads=args.threads, scans=tuple(args.scans),
-                          scan_frames=args.scan_frames, scan_repeats=args.scan_repeats, mix=args.mix,
-                          decimations=tuple(args.decimations), init=args.init, ckpt_every=args.ckpt_every)
+    cfg = ScanTrainConfig(
+        out=args.out,
+        scenes=args.scenes,
+        frames=args.frames,
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        scans=tuple(args.scans),
+        scan_frames=args.scan_frames,
+        scan_repeats=args.scan_repeats,
+        mix=args.mix,
+        decimations=tuple(args.decimations),
+        init=args.init,
+        ckpt_every=args.ckpt_every,
+    )
     check_config(cfg)
     if cfg.init:
         from pipeline.scan_net import load_scan_projector
 
-        load_scan_projector(cfg.init, device="cpu", backend="torch")   # a bad model fails before the data is built
+        load_scan_projector(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
     from pipeline.scan_sources import open_sources
 
-    for path in cfg.scans:                   # a bad path fails before the data is built
+    for path in cfg.scans:  # a bad path fails before the data is built
         open_sources(path)
     train_scan(cfg, resume=args.resume, progress=sys.stderr.isatty())
     return 0

@@ -19,8 +19,9 @@ _BITS = 21  # per-axis bits of a packed voxel key
 _BIAS = 1 << (_BITS - 1)
 
 
-def approximate_distance(centres: np.ndarray, cloud: np.ndarray, tree: cKDTree, m: int,
-                         below: float = 0.0) -> np.ndarray:
+def approximate_distance(
+    centres: np.ndarray, cloud: np.ndarray, tree: cKDTree, m: int, below: float = 0.0
+) -> np.ndarray:
     """Approximate distance to the surface (Q,) of centres (Q, 3), from the M nearest inputs.
 
     Every triangle has the nearest input p1 as a vertex, so the distance is at most |c - p1|:
@@ -32,7 +33,7 @@ def approximate_distance(centres: np.ndarray, cloud: np.ndarray, tree: cKDTree, 
     todo = out >= below
     # float32 is exact enough (errors ~1e-7 of the unit cube) and 4x faster than float64 here.
     p = centres[todo].astype(np.float32)[:, None, :]
-    tri = cloud.astype(np.float32)[idx[todo]]          # (Q, M, 3), near to far
+    tri = cloud.astype(np.float32)[idx[todo]]  # (Q, M, 3), near to far
     a, b, c = tri[:, :1], tri[:, 1:2], tri[:, 2:]
     out[todo] = point_triangle_distance(p, a, b, c).min(axis=1)
     return out
@@ -76,8 +77,14 @@ _STEPS = np.array([1 << (2 * _BITS), -(1 << (2 * _BITS)), 1 << _BITS, -(1 << _BI
 
 
 def sample_seeds(
-    cloud: np.ndarray, tree: cKDTree, voxel: float, band: tuple[float, float], m: int,
-    jitter: float = 0.0, salt: int = 0, region=None,
+    cloud: np.ndarray,
+    tree: cKDTree,
+    voxel: float,
+    band: tuple[float, float],
+    m: int,
+    jitter: float = 0.0,
+    salt: int = 0,
+    region=None,
 ) -> np.ndarray:
     """Seeds (S, 3) float32: centres of voxels of side `voxel` with distance in `band`.
 

@@ -13,9 +13,9 @@ Every random choice goes through a numpy Generator: the same seed gives identica
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -36,6 +36,7 @@ SdfFn = Callable[[np.ndarray], np.ndarray]
 # SDF algebra
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Shape:
     """A signed distance function sdf((N, 3) -> (N,)) with a bounding box lo, hi (3,) enclosing
@@ -46,31 +47,37 @@ class Shape:
     lo: np.ndarray
     hi: np.ndarray
 
-    def __or__(self, other: "Shape") -> "Shape":
-        return Shape(lambda p: np.minimum(self.sdf(p), other.sdf(p)),
-                     np.minimum(self.lo, other.lo), np.maximum(self.hi, other.hi))
+    def __or__(self, other: Shape) -> Shape:
+        return Shape(
+            lambda p: np.minimum(self.sdf(p), other.sdf(p)),
+            np.minimum(self.lo, other.lo),
+            np.maximum(self.hi, other.hi),
+        )
 
-    def __and__(self, other: "Shape") -> "Shape":
-        return Shape(lambda p: np.maximum(self.sdf(p), other.sdf(p)),
-                     np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi))
+    def __and__(self, other: Shape) -> Shape:
+        return Shape(
+            lambda p: np.maximum(self.sdf(p), other.sdf(p)),
+            np.maximum(self.lo, other.lo),
+            np.minimum(self.hi, other.hi),
+        )
 
-    def __sub__(self, other: "Shape") -> "Shape":
+    def __sub__(self, other: Shape) -> Shape:
         return Shape(lambda p: np.maximum(self.sdf(p), -other.sdf(p)), self.lo, self.hi)
 
-    def translate(self, t) -> "Shape":
+    def translate(self, t) -> Shape:
         t = np.asarray(t, np.float64)
         return Shape(lambda p: self.sdf(p - t), self.lo + t, self.hi + t)
 
-    def rotate(self, rot: np.ndarray) -> "Shape":
+    def rotate(self, rot: np.ndarray) -> Shape:
         """Rotate by the 3x3 matrix rot (x -> rot @ x)."""
         rot = np.asarray(rot, np.float64)
         corners = _box_corners(self.lo, self.hi) @ rot.T
         return Shape(lambda p: self.sdf(p @ rot), corners.min(0), corners.max(0))
 
-    def scale(self, s: float) -> "Shape":
+    def scale(self, s: float) -> Shape:
         return Shape(lambda p: self.sdf(p / s) * s, self.lo * s, self.hi * s)
 
-    def displace(self, field: SdfFn, amplitude: float) -> "Shape":
+    def displace(self, field: SdfFn, amplitude: float) -> Shape:
         """Add a displacement field bounded by |field| <= amplitude (bumps, bark, foliage)."""
         pad = abs(amplitude)
         return Shape(lambda p: self.sdf(p) + field(p), self.lo - pad, self.hi + pad)
@@ -85,6 +92,7 @@ def union(*shapes: Shape) -> Shape:
 
 def smooth_union(shapes: list[Shape], k: float) -> Shape:
     """Polynomial smooth-min union (blend radius k): blobs without creases."""
+
     def sdf(p):
         d = shapes[0].sdf(p)
         for s in shapes[1:]:
@@ -92,6 +100,7 @@ def smooth_union(shapes: list[Shape], k: float) -> Shape:
             h = np.clip(0.5 + 0.5 * (e - d) / k, 0.0, 1.0)
             d = e * (1 - h) + d * h - k * h * (1 - h)
         return d
+
     lo = np.min([s.lo for s in shapes], 0) - k
     hi = np.max([s.hi for s in shapes], 0) + k
     return Shape(sdf, lo, hi)
@@ -109,6 +118,7 @@ def _norm(x: np.ndarray) -> np.ndarray:
 
 # Primitives, centred at the origin (exact SDFs after Quilez unless noted). Lengths are halves.
 
+
 def sphere(r: float) -> Shape:
     return Shape(lambda p: _norm(p) - r, np.full(3, -r), np.full(3, r))
 
@@ -119,6 +129,7 @@ def box(half) -> Shape:
     def sdf(p):
         q = np.abs(p) - h
         return _norm(np.maximum(q, 0.0)) + np.minimum(q.max(1), 0.0)
+
     return Shape(sdf, -h, h)
 
 
@@ -130,9 +141,11 @@ def rounded_box(half, r: float) -> Shape:
 
 def cylinder(r: float, half_h: float) -> Shape:
     """Capped cylinder along z."""
+
     def sdf(p):
         d = np.stack([np.hypot(p[:, 0], p[:, 1]) - r, np.abs(p[:, 2]) - half_h], 1)
         return np.minimum(d.max(1), 0.0) + _norm(np.maximum(d, 0.0))
+
     return Shape(sdf, np.array([-r, -r, -half_h]), np.array([r, r, half_h]))
 
 
@@ -144,6 +157,7 @@ def capsule(a, b, r: float) -> Shape:
         pa = p - a
         h = np.clip(pa @ ba / max(ba @ ba, 1e-12), 0.0, 1.0)
         return _norm(pa - h[:, None] * ba) - r
+
     return Shape(sdf, np.minimum(a, b) - r, np.maximum(a, b) + r)
 
 
@@ -160,6 +174,7 @@ def cone(r_bottom: float, r_top: float, half_h: float) -> Shape:
         cbx, cby = qx - k1[0] + k2[0] * t, qy - k1[1] + k2[1] * t
         s = np.where((cbx < 0) & (cay < 0), -1.0, 1.0)
         return s * np.sqrt(np.minimum(cax**2 + cay**2, cbx**2 + cby**2))
+
     r = max(r_bottom, r_top)
     return Shape(sdf, np.array([-r, -r, -half_h]), np.array([r, r, half_h]))
 
@@ -172,13 +187,16 @@ def ellipsoid(radii) -> Shape:
         k0 = _norm(p / r)
         k1 = np.maximum(_norm(p / r**2), 1e-12)
         return k0 * (k0 - 1.0) / k1
+
     return Shape(sdf, -r, r)
 
 
 def torus(big_r: float, small_r: float) -> Shape:
     """Torus in the xy plane."""
+
     def sdf(p):
         return np.hypot(np.hypot(p[:, 0], p[:, 1]) - big_r, p[:, 2]) - small_r
+
     e = big_r + small_r
     return Shape(sdf, np.array([-e, -e, -small_r]), np.array([e, e, small_r]))
 
@@ -198,10 +216,11 @@ def boxes_shape(boxes: np.ndarray) -> Shape:
 
     def sdf(p):
         out = np.full(len(p), np.inf)
-        for c, h in zip(centre, half):   # per box, vectorised over points
+        for c, h in zip(centre, half):  # per box, vectorised over points
             q = np.abs(p - c) - h
             out = np.minimum(out, _norm(np.maximum(q, 0.0)) + np.minimum(q.max(1), 0.0))
         return out
+
     return Shape(sdf, boxes[:, 0].min(0), boxes[:, 1].max(0))
 
 
@@ -219,11 +238,13 @@ def bumps(rng: np.random.Generator, amplitude: float, frequency: float, waves: i
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniform random rotation (3, 3) from a normalised Gaussian quaternion."""
     w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rot_axis(axis: str, angle: float) -> np.ndarray:
@@ -239,8 +260,10 @@ def rot_axis(axis: str, angle: float) -> np.ndarray:
 # Meshing
 # ---------------------------------------------------------------------------------------------
 
-def mesh_shape(shape: Shape, resolution: int = 96, voxel: float | None = None,
-               chunk: int = 1 << 20) -> o3d.geometry.TriangleMesh:
+
+def mesh_shape(
+    shape: Shape, resolution: int = 96, voxel: float | None = None, chunk: int = 1 << 20
+) -> o3d.geometry.TriangleMesh:
     """Marching-cubes mesh of shape's zero set in the shape's own units, cleaned.
 
     The grid has `resolution` cells along the longest bbox side (or side `voxel`), padded by
@@ -254,7 +277,7 @@ def mesh_shape(shape: Shape, resolution: int = 96, voxel: float | None = None,
     axes = [origin[i] + v * np.arange(counts[i]) for i in range(3)]
     # float32 halves the cost of the SDF arithmetic; marching cubes interpolates in float32 anyway.
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
-    values = np.concatenate([shape.sdf(grid[i:i + chunk]) for i in range(0, len(grid), chunk)])
+    values = np.concatenate([shape.sdf(grid[i : i + chunk]) for i in range(0, len(grid), chunk)])
     vol = values.reshape(counts)
     if not (vol.min() < 0 < vol.max()):
         raise ValueError("shape has no surface at this resolution")
@@ -265,8 +288,10 @@ def mesh_shape(shape: Shape, resolution: int = 96, voxel: float | None = None,
 
 def clean_mesh(vertices: np.ndarray, triangles: np.ndarray) -> o3d.geometry.TriangleMesh:
     """TriangleMesh without duplicated vertices/triangles, degenerate or unreferenced parts."""
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)),
+    )
     mesh.remove_duplicated_vertices()
     mesh.remove_degenerate_triangles()
     mesh.remove_duplicated_triangles()
@@ -295,8 +320,10 @@ def boxes_mesh(boxes: np.ndarray) -> o3d.geometry.TriangleMesh:
     tv, tt = np.asarray(unit.vertices), np.asarray(unit.triangles)
     verts = boxes[:, None, 0] + tv[None] * (boxes[:, None, 1] - boxes[:, None, 0])
     tris = tt[None] + (8 * np.arange(len(boxes)))[:, None, None]
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts.reshape(-1, 3)),
-                                     o3d.utility.Vector3iVector(tris.reshape(-1, 3).astype(np.int32)))
+    return o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(verts.reshape(-1, 3)),
+        o3d.utility.Vector3iVector(tris.reshape(-1, 3).astype(np.int32)),
+    )
 
 
 def merge_meshes(meshes: list[o3d.geometry.TriangleMesh]) -> o3d.geometry.TriangleMesh:
@@ -306,12 +333,15 @@ def merge_meshes(meshes: list[o3d.geometry.TriangleMesh]) -> o3d.geometry.Triang
         verts.append(v)
         tris.append(t + offset)
         offset += len(v)
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.concatenate(verts)),
-                                     o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)))
+    return o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.concatenate(verts)),
+        o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32)),
+    )
 
 
-def transform_mesh(mesh: o3d.geometry.TriangleMesh, rot: np.ndarray | None = None,
-                   shift=None) -> o3d.geometry.TriangleMesh:
+def transform_mesh(
+    mesh: o3d.geometry.TriangleMesh, rot: np.ndarray | None = None, shift=None
+) -> o3d.geometry.TriangleMesh:
     """In place: x -> rot @ x + shift."""
     v = np.asarray(mesh.vertices)
     if rot is not None:
@@ -326,9 +356,19 @@ def transform_mesh(mesh: o3d.geometry.TriangleMesh, rot: np.ndarray | None = Non
 # Things shared by the library and the street (metres, base at z = 0, centred in x, y)
 # ---------------------------------------------------------------------------------------------
 
-def ground_boxes(x0: float, x1: float, road_y: tuple[float, float], sidewalk: float,
-                 curb_h: float, z_road: float, curb_w: float = 0.2, left: bool = True,
-                 right: bool = True, slab: float = 0.3) -> np.ndarray:
+
+def ground_boxes(
+    x0: float,
+    x1: float,
+    road_y: tuple[float, float],
+    sidewalk: float,
+    curb_h: float,
+    z_road: float,
+    curb_w: float = 0.2,
+    left: bool = True,
+    right: bool = True,
+    slab: float = 0.3,
+) -> np.ndarray:
     """Road slab (top at z_road) between road_y, with a raised curb stone and a sidewalk of
     width `sidewalk` (top z_road + curb_h) on each chosen side. Boxes (B, 2, 3) in metres."""
     y0, y1 = road_y
@@ -336,16 +376,15 @@ def ground_boxes(x0: float, x1: float, road_y: tuple[float, float], sidewalk: fl
     out = [[[x0, y0, zb], [x1, y1, z_road]]]
     zs = z_road + curb_h
     if left:
-        out += [[[x0, y1, zb], [x1, y1 + sidewalk, zs]],
-                [[x0, y1, zb], [x1, y1 + curb_w, zs + 0.02]]]
+        out += [[[x0, y1, zb], [x1, y1 + sidewalk, zs]], [[x0, y1, zb], [x1, y1 + curb_w, zs + 0.02]]]
     if right:
-        out += [[[x0, y0 - sidewalk, zb], [x1, y0, zs]],
-                [[x0, y0 - curb_w, zb], [x1, y0, zs + 0.02]]]
+        out += [[[x0, y0 - sidewalk, zb], [x1, y0, zs]], [[x0, y0 - curb_w, zb], [x1, y0, zs + 0.02]]]
     return np.asarray(out, np.float64)
 
 
-def facade_boxes(rng: np.random.Generator, length: float, height: float, depth: float,
-                 recess: float | None = None) -> np.ndarray:
+def facade_boxes(
+    rng: np.random.Generator, length: float, height: float, depth: float, recess: float | None = None
+) -> np.ndarray:
     """A building block whose facade (plane y = 0, facing -y, x in [0, length], z in [0, height])
     has a grid of windows recessed by `recess` metres; the block extends to y = depth.
 
@@ -441,6 +480,7 @@ def tree_shape(rng: np.random.Generator) -> Shape:
 # Families (unit-ish sizes; the mesh is normalised afterwards)
 # ---------------------------------------------------------------------------------------------
 
+
 def _primitive(rng: np.random.Generator) -> Shape:
     u = lambda a, b, n=None: rng.uniform(a, b, n)
     kind = rng.integers(8)
@@ -482,15 +522,18 @@ def fam_blob(rng):
     n = int(rng.integers(3, 9))
     parts = []
     for _ in range(n):
-        p = ellipsoid(rng.uniform(0.1, 0.3, 3)).rotate(random_rotation(rng)) if rng.random() < 0.5 \
+        p = (
+            ellipsoid(rng.uniform(0.1, 0.3, 3)).rotate(random_rotation(rng))
+            if rng.random() < 0.5
             else sphere(rng.uniform(0.1, 0.3))
+        )
         parts.append(p.translate(rng.normal(0, 0.2, 3)))
     return smooth_union(parts, rng.uniform(0.05, 0.15))
 
 
 def fam_genus(rng):
     kind = rng.integers(3)
-    if kind == 0:        # plate with holes
+    if kind == 0:  # plate with holes
         half = np.array([rng.uniform(0.3, 0.5), rng.uniform(0.2, 0.5), rng.uniform(0.04, 0.1)])
         plate = rounded_box(half, 0.02)
         n = int(rng.integers(2, 7))
@@ -502,30 +545,32 @@ def fam_genus(rng):
             xy = c * (half[:2] - r - 0.05) * 0.8
             plate = plate - cylinder(r, 1.0).translate([xy[0], xy[1], 0])
         return plate
-    if kind == 1:        # chain of tori, alternately rotated by 90 degrees
+    if kind == 1:  # chain of tori, alternately rotated by 90 degrees
         n = int(rng.integers(2, 5))
         big, small = 0.3, rng.uniform(0.05, 0.09)
-        links = [torus(big, small).rotate(rot_axis("x", np.pi / 2 * (i % 2))).translate([i * 1.3 * big, 0, 0])
-                 for i in range(n)]
+        links = [
+            torus(big, small).rotate(rot_axis("x", np.pi / 2 * (i % 2))).translate([i * 1.3 * big, 0, 0])
+            for i in range(n)
+        ]
         return union(*links)
-    n = int(rng.integers(2, 4))      # pretzel: overlapping tori in one plane (genus n)
+    n = int(rng.integers(2, 4))  # pretzel: overlapping tori in one plane (genus n)
     big, small = 0.3, rng.uniform(0.06, 0.11)
     return union(*[torus(big, small).translate([i * 1.6 * big, 0, 0]) for i in range(n)])
 
 
 def fam_thin(rng):
     kind = rng.integers(3)
-    if kind == 0:        # thin plate, maybe cut by a slot
+    if kind == 0:  # thin plate, maybe cut by a slot
         half = np.array([rng.uniform(0.3, 0.5), rng.uniform(0.15, 0.5), rng.uniform(0.02, 0.04)])
         plate = box(half)
         if rng.random() < 0.5:
             plate = plate - box([half[0] * 0.5, 0.04, 1.0]).translate([0, rng.uniform(-0.1, 0.1), 0])
         return plate
-    if kind == 1:        # rods: a random stick frame of capsules
+    if kind == 1:  # rods: a random stick frame of capsules
         pts = rng.uniform(-0.45, 0.45, (int(rng.integers(3, 6)), 3))
         r = rng.uniform(0.02, 0.045)
         return union(*[capsule(pts[i], pts[i + 1], r) for i in range(len(pts) - 1)])
-    r = rng.uniform(0.2, 0.45)          # thin-walled tube / cup
+    r = rng.uniform(0.2, 0.45)  # thin-walled tube / cup
     h = rng.uniform(0.2, 0.5)
     t = rng.uniform(0.025, 0.05)
     outer = cylinder(r, h)
@@ -535,7 +580,7 @@ def fam_thin(rng):
 
 def fam_cad(rng):
     kind = rng.integers(5)
-    if kind == 0:        # block with drilled holes along random axes
+    if kind == 0:  # block with drilled holes along random axes
         half = rng.uniform(0.2, 0.5, 3)
         part = box(half)
         for _ in range(int(rng.integers(1, 5))):
@@ -545,7 +590,7 @@ def fam_cad(rng):
             c = rng.uniform(-0.6, 0.6, 3) * half
             part = part - cylinder(r, 2.0).rotate(rot).translate(c)
         return part
-    if kind == 1:        # L-bracket with holes
+    if kind == 1:  # L-bracket with holes
         t = rng.uniform(0.06, 0.12)
         a, b, w = rng.uniform(0.3, 0.5), rng.uniform(0.3, 0.5), rng.uniform(0.15, 0.4)
         part = box([a, w, t]).translate([a, 0, t]) | box([t, w, b]).translate([t, 0, b])
@@ -553,7 +598,7 @@ def fam_cad(rng):
             part = part - cylinder(min(w, a) * 0.3, 1.0).translate([a * 1.2, 0, 0])
             part = part - cylinder(min(w, b) * 0.3, 1.0).rotate(rot_axis("y", np.pi / 2)).translate([0, 0, b * 1.2])
         return part
-    if kind == 2:        # stepped block
+    if kind == 2:  # stepped block
         n = int(rng.integers(2, 5))
         part, z = None, 0.0
         for i in range(n):
@@ -563,13 +608,15 @@ def fam_cad(rng):
             part = s if part is None else part | s
             z += h
         return part
-    if kind == 3:        # chamfered box: cut the edges by a box rotated 45 degrees
+    if kind == 3:  # chamfered box: cut the edges by a box rotated 45 degrees
         half = rng.uniform(0.2, 0.5, 3)
         c = rng.uniform(0.7, 0.9)
         cut = box([c * np.hypot(half[0], half[1])] * 2 + [1.0]).rotate(rot_axis("z", np.pi / 4))
         part = box(half) & cut
         if rng.random() < 0.5:
-            cut2 = box([c * np.hypot(half[1], half[2])] * 2 + [1.0]).rotate(rot_axis("y", np.pi / 2) @ rot_axis("z", np.pi / 4))
+            cut2 = box([c * np.hypot(half[1], half[2])] * 2 + [1.0]).rotate(
+                rot_axis("y", np.pi / 2) @ rot_axis("z", np.pi / 4)
+            )
             part = part & cut2
         return part
     # hex nut / bolt head: hexagonal prism (three slabs) minus a bore
@@ -585,8 +632,11 @@ def fam_lidar(rng):
     kind = rng.integers(6)
     if kind == 0:
         length = rng.uniform(3, 6)
-        return boxes_shape(ground_boxes(0, length, (-rng.uniform(1.5, 3), 0.0), rng.uniform(1, 2.5),
-                                        rng.uniform(0.1, 0.2), 0.0, right=False))
+        return boxes_shape(
+            ground_boxes(
+                0, length, (-rng.uniform(1.5, 3), 0.0), rng.uniform(1, 2.5), rng.uniform(0.1, 0.2), 0.0, right=False
+            )
+        )
     if kind == 1:
         return boxes_shape(facade_boxes(rng, rng.uniform(4, 9), rng.uniform(3.5, 7), rng.uniform(0.4, 1.0)))
     if kind == 2:
@@ -603,13 +653,19 @@ def fam_lidar(rng):
 
 
 FAMILIES: dict[str, Callable[[np.random.Generator], Shape]] = {
-    "primitive": fam_primitive, "csg": fam_csg, "blob": fam_blob, "genus": fam_genus,
-    "thin": fam_thin, "cad": fam_cad, "lidar": fam_lidar,
+    "primitive": fam_primitive,
+    "csg": fam_csg,
+    "blob": fam_blob,
+    "genus": fam_genus,
+    "thin": fam_thin,
+    "cad": fam_cad,
+    "lidar": fam_lidar,
 }
 
 
-def family_mesh(name: str, rng: np.random.Generator, resolution: int = 96, rotate: bool = True,
-                tries: int = 8) -> o3d.geometry.TriangleMesh:
+def family_mesh(
+    name: str, rng: np.random.Generator, resolution: int = 96, rotate: bool = True, tries: int = 8
+) -> o3d.geometry.TriangleMesh:
     """A normalised mesh of family `name` with parameters drawn from rng (redrawn if empty)."""
     for _ in range(tries):
         shape = FAMILIES[name](rng)
@@ -631,8 +687,9 @@ def random_shape(rng: np.random.Generator, resolution: int = 96, rotate: bool = 
     return family_mesh(names[int(rng.integers(len(names)))], rng, resolution, rotate)
 
 
-def shape_library(n: int, seed: int = 0, resolution: int = 96,
-                  cache_dir: str | Path | None = None) -> list[o3d.geometry.TriangleMesh]:
+def shape_library(
+    n: int, seed: int = 0, resolution: int = 96, cache_dir: str | Path | None = None
+) -> list[o3d.geometry.TriangleMesh]:
     """n normalised random shapes; shape i depends only on (seed, i), so it is identical for a
     seed whatever n. With cache_dir, the meshes are kept in an .npz keyed by version, seed,
     count and resolution and reloaded instead of re-meshed."""
@@ -652,17 +709,23 @@ def _save_cache(path: Path, meshes) -> None:
     verts = [np.asarray(m.vertices) for m in meshes]
     tris = [np.asarray(m.triangles) for m in meshes]
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, vertices=np.concatenate(verts), triangles=np.concatenate(tris),
-             v_count=np.array([len(v) for v in verts]), t_count=np.array([len(t) for t in tris]))
-    tmp.replace(path)     # atomic: a killed run never leaves half a cache
+    np.savez(
+        tmp,
+        vertices=np.concatenate(verts),
+        triangles=np.concatenate(tris),
+        v_count=np.array([len(v) for v in verts]),
+        t_count=np.array([len(t) for t in tris]),
+    )
+    tmp.replace(path)  # atomic: a killed run never leaves half a cache
 
 
 def _load_cache(path: Path) -> list[o3d.geometry.TriangleMesh]:
     with np.load(path) as z:
         vs = np.split(z["vertices"], np.cumsum(z["v_count"])[:-1])
         ts = np.split(z["triangles"], np.cumsum(z["t_count"])[:-1])
-    return [o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(t))
-            for v, t in zip(vs, ts)]
+    return [
+        o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(t)) for v, t in zip(vs, ts)
+    ]
 
 
 def load_mesh_folder(path: str | Path) -> list[o3d.geometry.TriangleMesh]:
@@ -722,13 +785,13 @@ def street_scene(seed: int, half_length: float = 60.0, voxel: float = 0.06) -> o
     rng = np.random.default_rng(seed)
     x0, x1 = -half_length, half_length
     z_road = -SENSOR_HEIGHT
-    centre = rng.uniform(-0.5, 0.5)                 # sensor's lateral offset in its lane
+    centre = rng.uniform(-0.5, 0.5)  # sensor's lateral offset in its lane
     half_w = rng.uniform(4.0, 6.0)
     road = (centre - half_w, centre + half_w)
     sidewalk = rng.uniform(2.0, 4.0)
     curb_h = rng.uniform(0.1, 0.2)
     z_walk = z_road + curb_h
-    boxes = [ground_boxes(x0, x1, road, sidewalk + 1.0, curb_h, z_road)]   # +1 m runs under the facades
+    boxes = [ground_boxes(x0, x1, road, sidewalk + 1.0, curb_h, z_road)]  # +1 m runs under the facades
     objects: list[o3d.geometry.TriangleMesh] = []
 
     for side in (1, -1):
@@ -743,7 +806,7 @@ def street_scene(seed: int, half_length: float = 60.0, voxel: float = 0.06) -> o
             b[:, :, 2] += z_walk
             b[:, 0, 2] = np.where(b[:, 0, 2] <= z_walk + 1e-9, z_road - 0.3, b[:, 0, 2])  # seal to the slab
             b[:, :, 0] += x
-            if side < 0:                             # mirror: facade faces +y
+            if side < 0:  # mirror: facade faces +y
                 b[:, :, 1] = -b[:, ::-1, 1].copy()
             b[:, :, 1] += facade_y
             boxes.append(b)

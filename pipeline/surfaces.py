@@ -157,7 +157,7 @@ class Union(Surface):
 
     def closest_point(self, q):
         q = np.asarray(q, np.float64)
-        cands = np.stack([p.closest_point(q) for p in self.parts], 0)    # (P, Q, 3); P is tiny
+        cands = np.stack([p.closest_point(q) for p in self.parts], 0)  # (P, Q, 3); P is tiny
         best = np.linalg.norm(cands - q[None], axis=2).argmin(axis=0)
         return cands[best, np.arange(len(q))]
 

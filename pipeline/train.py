@@ -38,19 +38,19 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     out: str = "runs/train"
     steps: int = 20000
-    batch: int = 1024                    # seeds per step
-    lr: float = 1e-4                     # Adam (paper); cosine-decayed to lr/20 when cosine=True
+    batch: int = 1024  # seeds per step
+    lr: float = 1e-4  # Adam (paper); cosine-decayed to lr/20 when cosine=True
     cosine: bool = True
     k_range: tuple[int, int] = (20, 40)  # neighbourhood sizes drawn per step (inference k=32)
     k_max: int = 48
-    k_infer: int = 32                    # neighbourhood size written into the model (paper: 100)
-    shapes: int = 200                    # procedural library size
-    mesh_dir: str | None = None          # extra user meshes
-    clouds: int = 4000                   # pretext draws in the pool
+    k_infer: int = 32  # neighbourhood size written into the model (paper: 100)
+    shapes: int = 200  # procedural library size
+    mesh_dir: str | None = None  # extra user meshes
+    clouds: int = 4000  # pretext draws in the pool
     seeds_per_cloud: int = 64
-    cloud_points: tuple[int, int] = (1024, 4096)   # sparse cloud sizes (paper: 2048)
-    eps: float = 0.005                   # band margin epsilon of paper 3.2
-    direction_jitter_deg: float = 3.0    # noise on W_r's direction while training f_d
+    cloud_points: tuple[int, int] = (1024, 4096)  # sparse cloud sizes (paper: 2048)
+    eps: float = 0.005  # band margin epsilon of paper 3.2
+    direction_jitter_deg: float = 3.0  # noise on W_r's direction while training f_d
     spec: dict = field(default_factory=lambda: NetSpec().to_dict())
     seed: int = 0
     device: str = "auto"
@@ -61,9 +61,9 @@ class TrainConfig:
 
 @dataclass
 class Pool:
-    offsets: np.ndarray      # (S, k_max, 3) float32: neighbours minus seed, nearest first
-    direction: np.ndarray    # (S, 3) unit label
-    distance: np.ndarray     # (S,) label, cloud units
+    offsets: np.ndarray  # (S, k_max, 3) float32: neighbours minus seed, nearest first
+    direction: np.ndarray  # (S, 3) unit label
+    distance: np.ndarray  # (S,) label, cloud units
 
     def save(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp.npz")
@@ -71,7 +71,7 @@ class Pool:
         tmp.replace(path)
 
     @staticmethod
-    def load(path: Path) -> "Pool":
+    def load(path: Path) -> Pool:
         with np.load(path) as z:
             return Pool(z["offsets"], z["direction"], z["distance"])
 
@@ -81,8 +81,10 @@ def build_pool(cfg: TrainConfig, cache: Path | None = None) -> Pool:
     from pipeline import pretext, shapes
     from pipeline.neighbours import build_tree, knn
 
-    key = (f"pool_v{shapes.LIBRARY_VERSION}_s{cfg.seed}_n{cfg.shapes}_c{cfg.clouds}x{cfg.seeds_per_cloud}_p{cfg.cloud_points[0]}-{cfg.cloud_points[1]}"
-           f"_k{cfg.k_max}_e{cfg.eps}_{'user' if cfg.mesh_dir else 'proc'}.npz")
+    key = (
+        f"pool_v{shapes.LIBRARY_VERSION}_s{cfg.seed}_n{cfg.shapes}_c{cfg.clouds}x{cfg.seeds_per_cloud}_p{cfg.cloud_points[0]}-{cfg.cloud_points[1]}"
+        f"_k{cfg.k_max}_e{cfg.eps}_{'user' if cfg.mesh_dir else 'proc'}.npz"
+    )
     if cache is not None and (cache / key).exists():
         return Pool.load(cache / key)
     meshes = shapes.shape_library(cfg.shapes, seed=cfg.seed, cache_dir=cache)
@@ -93,7 +95,7 @@ def build_pool(cfg: TrainConfig, cache: Path | None = None) -> Pool:
     offs, dirs, dists = [], [], []
     from tqdm import tqdm
 
-    group = 16                                   # clouds per draw call (one point count each)
+    group = 16  # clouds per draw call (one point count each)
     for _ in tqdm(range(0, cfg.clouds, group), desc="pretext draws", unit=f"x{group} clouds"):
         b = sampler.batch(rng, group, cfg.seeds_per_cloud, n_points=cfg.cloud_points)
         for cloud, seeds in zip(b.clouds, b.seeds):
@@ -151,7 +153,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     step = 0
     if resume and state_path.exists():
         state = torch.load(state_path, map_location="cpu", weights_only=False)
-        f_n.load_state_dict(state["f_n"]); f_d.load_state_dict(state["f_d"]); opt.load_state_dict(state["opt"])
+        f_n.load_state_dict(state["f_n"])
+        f_d.load_state_dict(state["f_d"])
+        opt.load_state_dict(state["opt"])
         step = state["step"]
         log.info("resumed at step %d", step)
     elif csv_path.exists():
@@ -164,7 +168,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     offsets = torch.from_numpy(pool.offsets)
     direction = torch.from_numpy(pool.direction)
     distance = torch.from_numpy(pool.distance)
-    gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)   # resume continues a fresh stream
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)  # resume continues a fresh stream
     jitter = math.radians(cfg.direction_jitter_deg)
 
     new_file = not csv_path.exists()
@@ -172,7 +176,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     writer = csv.writer(fh)
     if new_file:
         writer.writerow(["step", "loss_n", "loss_d", "angle_deg", "dist_rel_err", "lr", "seconds"])
-    f_n.train(); f_d.train()
+    f_n.train()
+    f_d.train()
     from tqdm import tqdm
 
     bar = tqdm(total=cfg.steps, initial=step, desc="training", unit="step", disable=not progress)
@@ -198,7 +203,17 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             m = acc / max(1, (step - 1) % cfg.log_every + 1)
-            writer.writerow([step, f"{m[0]:.6f}", f"{m[1]:.6f}", f"{m[2]:.3f}", f"{m[3]:.4f}", f"{lr:.2e}", f"{time.perf_counter() - t0:.1f}"])
+            writer.writerow(
+                [
+                    step,
+                    f"{m[0]:.6f}",
+                    f"{m[1]:.6f}",
+                    f"{m[2]:.3f}",
+                    f"{m[3]:.4f}",
+                    f"{lr:.2e}",
+                    f"{time.perf_counter() - t0:.1f}",
+                ]
+            )
             fh.flush()
             bar.set_postfix(loss_n=f"{m[0]:.4f}", loss_d=f"{m[1]:.4f}", deg=f"{m[2]:.1f}")
             acc[:] = 0
@@ -226,7 +241,11 @@ def plot_losses(csv_path: Path, png: Path, columns: dict[str, str] | None = None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    columns = columns or {"loss_n": "f_n loss (MSE)", "loss_d": "f_d loss (MSE of d/s)", "angle_deg": "direction error (deg)"}
+    columns = columns or {
+        "loss_n": "f_n loss (MSE)",
+        "loss_d": "f_d loss (MSE of d/s)",
+        "angle_deg": "direction error (deg)",
+    }
     data = np.genfromtxt(csv_path, delimiter=",", names=True)
     if data.size < 2:
         return

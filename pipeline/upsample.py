@@ -29,10 +29,10 @@ MAX_TRIES = 5
 
 @dataclass
 class UpsampleResult:
-    points: np.ndarray                      # (N, 3) float32, input frame
-    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
-    seeds: int = 0                          # seeds projected in the last try
-    voxel: float = 0.0                      # voxel side used (unit-cube frame)
+    points: np.ndarray  # (N, 3) float32, input frame
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    seeds: int = 0  # seeds projected in the last try
+    voxel: float = 0.0  # voxel side used (unit-cube frame)
     tries: int = 1
 
 
@@ -90,11 +90,11 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         frame = UnitCube.fit(points)
         cloud = frame.to_unit(points)
         tree = build_tree(cloud)
-        area = estimate_area(cloud, tree=tree)                         # unit-cube frame
+        area = estimate_area(cloud, tree=tree)  # unit-cube frame
         voxel, band = choose_grid(area, target, cfg)
         spacing = math.sqrt(area / len(cloud))
 
-    for attempt in range(1, MAX_TRIES + 1):
+    for attempt in range(1, MAX_TRIES + 1):  # noqa: B007  (the try count is reported)
         with timer.stage("seeds"):
             seeds = sample_seeds(cloud, tree, voxel, band, cfg.tri_neighbours, cfg.jitter, cfg.seed)
         proj_times: dict[str, float] = {}

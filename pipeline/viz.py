@@ -111,16 +111,26 @@ def save_scan_views(path, panels: list[tuple[str, np.ndarray]], color: str = "he
         vmin, vmax = (0.0, 1.0) if c_idx == 3 else (-2.0, 3.0)
         ax = axes[0, col]
         size = float(np.clip(15_000 / max(len(pts), 1), 0.05, 1.5))  # sparse inputs stay visible
-        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, c_idx], s=size, cmap="viridis", vmin=vmin, vmax=vmax,
-                   linewidths=0, rasterized=True)
+        ax.scatter(
+            pts[:, 0],
+            pts[:, 1],
+            c=pts[:, c_idx],
+            s=size,
+            cmap="viridis",
+            vmin=vmin,
+            vmax=vmax,
+            linewidths=0,
+            rasterized=True,
+        )
         ax.set_xlim(-40, 40)
         ax.set_ylim(-40, 40)
         ax.set_aspect("equal")
         ax.set_title(f"{name} (bird's-eye, m)")
         u, v, idx = _perspective(pts)
         ax = axes[1, col]
-        ax.scatter(u, v, c=pts[idx, c_idx], s=2 * size, cmap="viridis", vmin=vmin, vmax=vmax, linewidths=0,
-                   rasterized=True)
+        ax.scatter(
+            u, v, c=pts[idx, c_idx], s=2 * size, cmap="viridis", vmin=vmin, vmax=vmax, linewidths=0, rasterized=True
+        )
         ax.set_xlim(0, 800)
         ax.set_ylim(450, 0)
         ax.set_aspect("equal")

@@ -24,8 +24,9 @@ RINGS16_METHODS = ("sapcu", "interp", "nearest", "linear", "midpoint")
 
 
 def register(subparsers) -> None:
-    bench = subparsers.add_parser("bench", help="run the object / LiDAR benchmarks (BENCHMARK.md)",
-                                  description=__doc__.splitlines()[0])
+    bench = subparsers.add_parser(
+        "bench", help="run the object / LiDAR benchmarks (BENCHMARK.md)", description=__doc__.splitlines()[0]
+    )
     sub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
     sub.required = True
 
@@ -40,33 +41,68 @@ def register(subparsers) -> None:
     li = sub.add_parser("lidar", help="KITTI HDL-64E, 8x: F@tau, accuracy, completeness, new-point accuracy")
     li.add_argument("--protocols", nargs="+", default=["beams", "random"], choices=["beams", "random"])
     li.add_argument("--scans", nargs="+", default=None, help="e.g. full/000000 or full_000000 (default: all)")
-    li.add_argument("--methods", nargs="*", default=list(LIDAR_METHODS), choices=LIDAR_METHODS,
-                    help="methods run here (give none with --pred-dir to score outputs only)")
-    li.add_argument("--pred-dir", action="append", default=[], metavar="NAME=DIR",
-                    help="also score DIR/<scan>_<protocol>.bin|.npy under the name NAME")
-    li.add_argument("--emit-inputs", default=None, metavar="DIR",
-                    help="write the sparse inputs DIR/<scan>_<protocol>.bin + manifest.json, then exit")
+    li.add_argument(
+        "--methods",
+        nargs="*",
+        default=list(LIDAR_METHODS),
+        choices=LIDAR_METHODS,
+        help="methods run here (give none with --pred-dir to score outputs only)",
+    )
+    li.add_argument(
+        "--pred-dir",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="also score DIR/<scan>_<protocol>.bin|.npy under the name NAME",
+    )
+    li.add_argument(
+        "--emit-inputs",
+        default=None,
+        metavar="DIR",
+        help="write the sparse inputs DIR/<scan>_<protocol>.bin + manifest.json, then exit",
+    )
     li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
     _common(li)
     _add_seeding(li)
     li.set_defaults(func=cmd_lidar)
 
-    r16 = sub.add_parser("rings16", help="KITTI 4x range-image protocol, 16 -> 64 beams: MAE, CD, voxel IoU/P/R/F1 (TULIP)")
-    r16.add_argument("--scans", nargs="+", default=None,
-                     help="KITTI .bin files or names full/000000 (default: every scan of DATA/kitti/full)")
-    r16.add_argument("--methods", nargs="*", default=list(RINGS16_METHODS), choices=RINGS16_METHODS,
-                     help="methods run here (give none with --pred-dir to score outputs only)")
-    r16.add_argument("--pred-dir", action="append", default=[], metavar="NAME=DIR",
-                     help="also score DIR/<frame>_rings16.bin|.npy (e.g. full_000000_rings16.bin) under NAME")
-    r16.add_argument("--emit-inputs", default=None, metavar="DIR",
-                     help="write the 16-beam inputs DIR/<frame>_rings16.bin, then exit")
+    r16 = sub.add_parser(
+        "rings16", help="KITTI 4x range-image protocol, 16 -> 64 beams: MAE, CD, voxel IoU/P/R/F1 (TULIP)"
+    )
+    r16.add_argument(
+        "--scans",
+        nargs="+",
+        default=None,
+        help="KITTI .bin files or names full/000000 (default: every scan of DATA/kitti/full)",
+    )
+    r16.add_argument(
+        "--methods",
+        nargs="*",
+        default=list(RINGS16_METHODS),
+        choices=RINGS16_METHODS,
+        help="methods run here (give none with --pred-dir to score outputs only)",
+    )
+    r16.add_argument(
+        "--pred-dir",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="also score DIR/<frame>_rings16.bin|.npy (e.g. full_000000_rings16.bin) under NAME",
+    )
+    r16.add_argument(
+        "--emit-inputs", default=None, metavar="DIR", help="write the 16-beam inputs DIR/<frame>_rings16.bin, then exit"
+    )
     _common(r16)
     _add_seeding(r16)
     r16.set_defaults(func=cmd_rings16)
 
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
-    sp.add_argument("--scans", nargs="+", default=None,
-                    help="KITTI .bin files (default: the dev scans of --data, or a simulated HDL-64E scan without them)")
+    sp.add_argument(
+        "--scans",
+        nargs="+",
+        default=None,
+        help="KITTI .bin files (default: the dev scans of --data, or a simulated HDL-64E scan without them)",
+    )
     sp.add_argument("--rate", type=float, default=8.0)
     sp.add_argument("--repeat", type=int, default=3, help="timed runs per scan after one warm-up (mean reported)")
     sp.add_argument("--no-midpoint", action="store_true", help="skip the baseline")
@@ -127,9 +163,10 @@ def cmd_objects(args) -> int:
             upsample, projector = _sapcu_parts("pipeline.upsample", "upsample", args)
             cfg = UpsampleConfig(device=args.device)
 
-            def run_sapcu(x, r, projector=projector, cfg=cfg):
+            def run_sapcu(x, r, upsample=upsample, projector=projector, cfg=cfg):
                 res = upsample(np.asarray(x, np.float32), r, projector, cfg)
                 return res.points, res.timings
+
             methods[m] = run_sapcu
         else:
             methods[m] = (lambda fn: lambda x, r: (fn(x, r), {}))(baselines.OBJECT_BASELINES[m])
@@ -165,7 +202,8 @@ def cmd_lidar(args) -> int:
             methods[m] = _scan_method(m, lidar.UP, args)
         else:
             methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
-                baselines.LIDAR_BASELINES[m])
+                baselines.LIDAR_BASELINES[m]
+            )
     res = lidar.run_lidar(args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out)
     print()
     print(lidar.format_table(res))
@@ -204,6 +242,7 @@ def _scan_method(name: str, rate: float, args):
         st = dict(res.timings)
         st.setdefault("total", time.perf_counter() - t0)
         return np.asarray(res.points[:, :3], np.float64), st
+
     return run
 
 
@@ -241,8 +280,16 @@ def cmd_speed(args) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    res = speed.run_speed(args.scans, args.data, args.rate, args.repeat, args.seeding, args.model, args.device,
-                          midpoint=not args.no_midpoint)
+    res = speed.run_speed(
+        args.scans,
+        args.data,
+        args.rate,
+        args.repeat,
+        args.seeding,
+        args.model,
+        args.device,
+        midpoint=not args.no_midpoint,
+    )
     print()
     print(speed.format_table(res))
     if args.json:

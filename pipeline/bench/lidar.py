@@ -23,16 +23,16 @@ from pipeline.errors import InputError
 from pipeline.metrics import NEW_EPS, SURF_TAUS, MeshDistance, lidar_scores
 from pipeline.rangeimage import candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
 
-R_MIN, R_MAX = 2.0, 50.0        # m, 3-D distance from the sensor
+R_MIN, R_MAX = 2.0, 50.0  # m, 3-D distance from the sensor
 PROTOCOLS = ("beams", "random")
 UP = 8
-SCAN_DIRS = ("full", "fov")     # listing order of the dev split (360 deg scans, then FOV crops)
+SCAN_DIRS = ("full", "fov")  # listing order of the dev split (360 deg scans, then FOV crops)
 
-MESH_MAX_ANG = 0.04             # rad: an edge subtends at most max(0.04 rad, 0.3 m / range)
-MESH_MIN_LAT = 0.3              # m
-MESH_MIN_GRAZE = 1.5            # deg between the triangle plane and the ray to each vertex
-MESH_GROUND_H = 1.73            # m: KITTI Velodyne height above the road
-MESH_JUMP_FACTOR = 2.0          # allowed range jump = this x the flat-ground jump
+MESH_MAX_ANG = 0.04  # rad: an edge subtends at most max(0.04 rad, 0.3 m / range)
+MESH_MIN_LAT = 0.3  # m
+MESH_MIN_GRAZE = 1.5  # deg between the triangle plane and the ray to each vertex
+MESH_GROUND_H = 1.73  # m: KITTI Velodyne height above the road
+MESH_JUMP_FACTOR = 2.0  # allowed range jump = this x the flat-ground jump
 MESH_VERSION = "zipper-v2"
 
 
@@ -79,7 +79,7 @@ def triangle_tests(P: np.ndarray, T: np.ndarray, ring: np.ndarray) -> tuple[np.n
     n = np.cross(B - A, C - A)
     nl = np.linalg.norm(n, axis=1)
     n = n / np.maximum(nl, 1e-300)[:, None]
-    uT = u[T]                                            # (T,3,3)
+    uT = u[T]  # (T,3,3)
     cosang = np.stack([np.einsum("ni,ni->n", uT[:, a], uT[:, b]) for a, b in ((0, 1), (1, 2), (2, 0))], 1)
     ang = np.arccos(np.clip(cosang, -1, 1)).max(1)
     gap_ok = ang <= np.maximum(MESH_MAX_ANG, MESH_MIN_LAT / r[T].mean(1))
@@ -88,7 +88,7 @@ def triangle_tests(P: np.ndarray, T: np.ndarray, ring: np.ndarray) -> tuple[np.n
         ra, rb = r[T[:, a]], r[T[:, b]]
         re = 0.5 * (ra + rb)
         dth = np.abs(med_el[ring[T[:, a]]] - med_el[ring[T[:, b]]])
-        lim = np.maximum(np.maximum(MESH_MIN_LAT, MESH_MAX_ANG * re), MESH_JUMP_FACTOR * re ** 2 * dth / MESH_GROUND_H)
+        lim = np.maximum(np.maximum(MESH_MIN_LAT, MESH_MAX_ANG * re), MESH_JUMP_FACTOR * re**2 * dth / MESH_GROUND_H)
         jump_ok &= np.abs(ra - rb) <= lim
     graze = np.degrees(np.arcsin(np.clip(np.abs(np.einsum("ni,nki->nk", n, uT)), 0, 1))).min(1)
     graze_ok = (graze >= MESH_MIN_GRAZE) & (nl > 0)
@@ -116,8 +116,10 @@ def kitti_dir(data: str | os.PathLike) -> Path:
 
 def dev_scans(root: Path) -> list[str]:
     """Scan names 'full/000000', ... (KITTI .bin files one folder down)."""
-    subs = sorted((d for d in os.listdir(root) if (root / d).is_dir()),
-                  key=lambda d: (SCAN_DIRS.index(d) if d in SCAN_DIRS else len(SCAN_DIRS), d))
+    subs = sorted(
+        (d for d in os.listdir(root) if (root / d).is_dir()),
+        key=lambda d: (SCAN_DIRS.index(d) if d in SCAN_DIRS else len(SCAN_DIRS), d),
+    )
     return [f"{d}/{f[:-4]}" for d in subs for f in sorted(os.listdir(root / d)) if f.endswith(".bin")]
 
 
@@ -160,11 +162,27 @@ def emit_inputs(data: str | os.PathLike, out_dir: str | os.PathLike, protocols, 
             rows = scan[sparse_rows(scan[:, :3].astype(np.float64), proto)]
             f = fname(name, proto) + ".bin"
             rows.astype("<f4").tofile(out / f)
-            man.append(dict(file=f, scan=name, protocol=proto, n_points=len(rows), n_target=UP * len(rows),
-                            expected_output=fname(name, proto) + ".bin|.npy"))
+            man.append(
+                dict(
+                    file=f,
+                    scan=name,
+                    protocol=proto,
+                    n_points=len(rows),
+                    n_target=UP * len(rows),
+                    expected_output=fname(name, proto) + ".bin|.npy",
+                )
+            )
     with open(out / "manifest.json", "w") as fh:
-        json.dump(dict(format="KITTI velodyne: little-endian float32, rows x y z reflectance, firing order",
-                       range_m=[R_MIN, R_MAX], up=UP, inputs=man), fh, indent=1)
+        json.dump(
+            dict(
+                format="KITTI velodyne: little-endian float32, rows x y z reflectance, firing order",
+                range_m=[R_MIN, R_MAX],
+                up=UP,
+                inputs=man,
+            ),
+            fh,
+            indent=1,
+        )
     return man
 
 
@@ -177,9 +195,15 @@ def _peak_rss_mib() -> float:
 Method = Callable[[np.ndarray], tuple[np.ndarray, dict]]
 
 
-def run_lidar(data: str | os.PathLike, protocols, methods: dict[str, Method], pred_dirs: dict[str, str] | None = None,
-              scans: list[str] | None = None, out_dir: str | os.PathLike | None = None,
-              log: Callable[[str], None] = print) -> dict:
+def run_lidar(
+    data: str | os.PathLike,
+    protocols,
+    methods: dict[str, Method],
+    pred_dirs: dict[str, str] | None = None,
+    scans: list[str] | None = None,
+    out_dir: str | os.PathLike | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Score every (scan, protocol, method); returns {"per_scan": [...], "summary": [...], "meta": {...}}.
 
     out_dir: when given, each method's output is also written as out_dir/<method>/<scan>_<protocol>.npy
@@ -198,7 +222,7 @@ def run_lidar(data: str | os.PathLike, protocols, methods: dict[str, Method], pr
     clash = sorted(set(pred_dirs) & set(methods))
     if clash:
         raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods")
-    for name, d in pred_dirs.items():  # fail before the long run, not half-way through it
+    for d in pred_dirs.values():  # fail before the long run, not half-way through it
         for s in names:
             for p in protocols:
                 load_pred(d, s, p)
@@ -227,18 +251,41 @@ def run_lidar(data: str | os.PathLike, protocols, methods: dict[str, Method], pr
                 else:
                     pred, dt = load_pred(pred_dirs[meth], name, proto), float("nan")
                 m = lidar_scores(pred, gt, sp, mesh)
-                row = dict(scan=name, protocol=proto, method=meth, n_raw=len(scan), n_rings=int(ring.max()) + 1,
-                           n_gt=len(gt), n_sparse=len(sp), n_mesh_tri=len(T), seconds=dt,
-                           stage_seconds={k: float(v) for k, v in (stages or {}).items()}, **rss, **m)
+                row = dict(
+                    scan=name,
+                    protocol=proto,
+                    method=meth,
+                    n_raw=len(scan),
+                    n_rings=int(ring.max()) + 1,
+                    n_gt=len(gt),
+                    n_sparse=len(sp),
+                    n_mesh_tri=len(T),
+                    seconds=dt,
+                    stage_seconds={k: float(v) for k, v in (stages or {}).items()},
+                    **rss,
+                    **m,
+                )
                 rows.append(row)
-                log(f"{name:12s} {proto:6s} {meth:8s} gt={len(gt):6d} sparse={len(sp):5d} pred={len(pred):6d} "
-                    f"acc={m['acc_mean']:.4f} comp={m['comp_mean']:.4f} F.1={m['sf@0.1']:.4f} t={dt:.2f}s")
+                log(
+                    f"{name:12s} {proto:6s} {meth:8s} gt={len(gt):6d} sparse={len(sp):5d} pred={len(pred):6d} "
+                    f"acc={m['acc_mean']:.4f} comp={m['comp_mean']:.4f} F.1={m['sf@0.1']:.4f} t={dt:.2f}s"
+                )
     return dict(meta=_meta(), per_scan=rows, summary=summarise(rows))
 
 
-SUMMARY_COLS = (["acc_mean", "acc_median", "acc_p95", "comp_mean", "new_frac", "new_acc_mean",
-                 "new_acc_median", "new_acc_p95", "ratio", "seconds", "cd"]
-                + [f"{p}@{t}" for p in ("acc_prec", "comp_rec", "sf", "new_acc_prec") for t in SURF_TAUS])
+SUMMARY_COLS = [
+    "acc_mean",
+    "acc_median",
+    "acc_p95",
+    "comp_mean",
+    "new_frac",
+    "new_acc_mean",
+    "new_acc_median",
+    "new_acc_p95",
+    "ratio",
+    "seconds",
+    "cd",
+] + [f"{p}@{t}" for p in ("acc_prec", "comp_rec", "sf", "new_acc_prec") for t in SURF_TAUS]
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -246,8 +293,12 @@ def summarise(rows: list[dict]) -> list[dict]:
     out = []
     for key in dict.fromkeys((r["protocol"], r["method"]) for r in rows):
         rs = [r for r in rows if (r["protocol"], r["method"]) == key]
-        s = dict(protocol=key[0], method=key[1], n_scans=len(rs),
-                 **{c: float(np.mean([r[c] for r in rs])) for c in SUMMARY_COLS})
+        s = dict(
+            protocol=key[0],
+            method=key[1],
+            n_scans=len(rs),
+            **{c: float(np.mean([r[c] for r in rs])) for c in SUMMARY_COLS},
+        )
         stages = sorted({k for r in rs for k in r["stage_seconds"]})
         s["stage_seconds"] = {k: float(np.mean([r["stage_seconds"].get(k, 0.0) for r in rs])) for k in stages}
         if "peak_rss_mib" in rs[0]:
@@ -258,15 +309,26 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def _meta() -> dict:
-    return dict(range_m=[R_MIN, R_MAX], up=UP, protocols=list(PROTOCOLS),
-                mesh=dict(version=MESH_VERSION, max_ang_rad=MESH_MAX_ANG, min_lat_m=MESH_MIN_LAT,
-                          min_graze_deg=MESH_MIN_GRAZE, ground_h_m=MESH_GROUND_H, jump_factor=MESH_JUMP_FACTOR),
-                acc="min(dist to GT mesh [open3d RaycastingScene], NN dist to GT points), pred->GT",
-                comp="NN dist GT point -> pred", sf="2PR/(P+R), P=acc_prec@tau, R=comp_rec@tau",
-                new_points=f"pred points with NN dist to sparse input > {NEW_EPS} m",
-                memory="peak_rss_mib: process RSS high-water (getrusage ru_maxrss) after the call; "
-                       "peak_rss_growth_mib: how much the call raised that high-water mark",
-                means="per protocol/method: plain mean over scans; NaN entries propagate")
+    return dict(
+        range_m=[R_MIN, R_MAX],
+        up=UP,
+        protocols=list(PROTOCOLS),
+        mesh=dict(
+            version=MESH_VERSION,
+            max_ang_rad=MESH_MAX_ANG,
+            min_lat_m=MESH_MIN_LAT,
+            min_graze_deg=MESH_MIN_GRAZE,
+            ground_h_m=MESH_GROUND_H,
+            jump_factor=MESH_JUMP_FACTOR,
+        ),
+        acc="min(dist to GT mesh [open3d RaycastingScene], NN dist to GT points), pred->GT",
+        comp="NN dist GT point -> pred",
+        sf="2PR/(P+R), P=acc_prec@tau, R=comp_rec@tau",
+        new_points=f"pred points with NN dist to sparse input > {NEW_EPS} m",
+        memory="peak_rss_mib: process RSS high-water (getrusage ru_maxrss) after the call; "
+        "peak_rss_growth_mib: how much the call raised that high-water mark",
+        means="per protocol/method: plain mean over scans; NaN entries propagate",
+    )
 
 
 def _f(v, d=4) -> str:
@@ -275,20 +337,35 @@ def _f(v, d=4) -> str:
 
 def format_table(res: dict) -> str:
     """Markdown: the headline table, then per-stage timings / peak memory of methods reporting stages."""
-    L = ["LiDAR 8x, mean over scans (metres; s/scan = the method call only)", "",
-         "| protocol | method | F@0.05 | F@0.1 | F@0.2 | P@0.1 | R@0.1 | compl mean | acc mean | new pts "
-         "| new acc mean | new P@0.1 | pred/sparse | s/scan |", "|---|" + "---|" * 13]
+    L = [
+        "LiDAR 8x, mean over scans (metres; s/scan = the method call only)",
+        "",
+        "| protocol | method | F@0.05 | F@0.1 | F@0.2 | P@0.1 | R@0.1 | compl mean | acc mean | new pts "
+        "| new acc mean | new P@0.1 | pred/sparse | s/scan |",
+        "|---|" + "---|" * 13,
+    ]
     for s in res["summary"]:
-        L.append(f"| {s['protocol']} | {s['method']} | " + " | ".join(_f(s[c]) for c in (
-            "sf@0.05", "sf@0.1", "sf@0.2", "acc_prec@0.1", "comp_rec@0.1", "comp_mean", "acc_mean"))
+        L.append(
+            f"| {s['protocol']} | {s['method']} | "
+            + " | ".join(
+                _f(s[c])
+                for c in ("sf@0.05", "sf@0.1", "sf@0.2", "acc_prec@0.1", "comp_rec@0.1", "comp_mean", "acc_mean")
+            )
             + f" | {s['new_frac'] * 100:.0f} % | {_f(s['new_acc_mean'])} | {_f(s['new_acc_prec@0.1'])} | "
-            f"{s['ratio']:.2f} | {_f(s['seconds'], 2)} |")
+            f"{s['ratio']:.2f} | {_f(s['seconds'], 2)} |"
+        )
     staged = [s for s in res["summary"] if s["stage_seconds"]]
     if staged:
-        L += ["", "Per-stage seconds per scan (ScanResult.timings) and memory "
-                  "(process peak RSS after the call / the call's rise of that peak, MiB)", ""]
+        L += [
+            "",
+            "Per-stage seconds per scan (ScanResult.timings) and memory "
+            "(process peak RSS after the call / the call's rise of that peak, MiB)",
+            "",
+        ]
         for s in staged:
             st = ", ".join(f"{k} {v:.2f}" for k, v in s["stage_seconds"].items())
-            L.append(f"- {s['protocol']} / {s['method']}: {st}; peak RSS {s.get('peak_rss_mib', float('nan')):.0f} MiB "
-                     f"(+{s.get('peak_rss_growth_mib', float('nan')):.0f} MiB)")
+            L.append(
+                f"- {s['protocol']} / {s['method']}: {st}; peak RSS {s.get('peak_rss_mib', float('nan')):.0f} MiB "
+                f"(+{s.get('peak_rss_growth_mib', float('nan')):.0f} MiB)"
+            )
     return "\n".join(L)

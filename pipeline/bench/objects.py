@@ -25,8 +25,10 @@ XYZ_FMT = "%.6f"
 
 # Grad-PU (pretrained PU-GAN checkpoint, CPU port): BENCHMARK.md's dev-split figures, x1e-3.
 # Fixed reference rows: Grad-PU is not run by this command.
-GRADPU_ROWS = {4: dict(CD=0.258, HD=2.568, P2F=1.864, seconds=4.8),
-               16: dict(CD=0.119, HD=2.545, P2F=2.086, seconds=29.9)}
+GRADPU_ROWS = {
+    4: dict(CD=0.258, HD=2.568, P2F=1.864, seconds=4.8),
+    16: dict(CD=0.119, HD=2.545, P2F=2.086, seconds=29.9),
+}
 GRADPU_LABEL = "Grad-PU, pretrained, 14 dev shapes (BENCHMARK.md, not run here)"
 
 Method = Callable[[np.ndarray, int], tuple[np.ndarray, dict]]
@@ -37,8 +39,9 @@ def pugan_dir(data: str | os.PathLike) -> Path:
     root = Path(data) / "pugan"
     missing = [d for d in ("meshes", "input_2048", *GT_DIRS.values()) if not (root / d).is_dir()]
     if missing:
-        raise InputError(f"data dir {data} has no PU-GAN split: {root} lacks {', '.join(missing)} "
-                         f"(give --data DIR holding pugan/)")
+        raise InputError(
+            f"data dir {data} has no PU-GAN split: {root} lacks {', '.join(missing)} (give --data DIR holding pugan/)"
+        )
     return root
 
 
@@ -57,8 +60,14 @@ def load_xyz(path: str | os.PathLike) -> np.ndarray:
     return a[:, :3]
 
 
-def run_objects(data: str | os.PathLike, rates: list[int], methods: dict[str, Method], out_dir: Path,
-                shapes: list[str] | None = None, log: Callable[[str], None] = print) -> dict:
+def run_objects(
+    data: str | os.PathLike,
+    rates: list[int],
+    methods: dict[str, Method],
+    out_dir: Path,
+    shapes: list[str] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Run and score every (rate, method) on the chosen shapes.
 
     methods: name -> f(points (2048,3) float64, rate) -> (points (M,3), stage timings dict).
@@ -99,40 +108,63 @@ def run_objects(data: str | os.PathLike, rates: list[int], methods: dict[str, Me
                 pooled.append(p2f)
                 for k, v in (timings or {}).items():
                     stages[k] = stages.get(k, 0.0) + float(v) / len(names)
-                log(f"{key:18s} {s:10s} CD={r['CD'] * 1e3:7.3f} HD={r['HD'] * 1e3:7.3f} "
-                    f"P2F={r['P2F'] * 1e3:7.3f} n={r['n_pred']}{'' if r['count_ok'] else ' !'} {dt:6.2f}s")
+                log(
+                    f"{key:18s} {s:10s} CD={r['CD'] * 1e3:7.3f} HD={r['HD'] * 1e3:7.3f} "
+                    f"P2F={r['P2F'] * 1e3:7.3f} n={r['n_pred']}{'' if r['count_ok'] else ' !'} {dt:6.2f}s"
+                )
             mean = object_split_mean(per, pooled)
-            mean.update(all_counts_ok=all(r["count_ok"] for r in per.values()),
-                        seconds_per_shape=float(np.mean([r["seconds"] for r in per.values()])))
-            runs[key] = dict(method=meth, rate=rate, out_dir=str(run_dir.resolve()),
-                             expected_points=rate * N_INPUT, per_shape=per, mean=mean,
-                             stage_seconds_per_shape=stages)
-    return dict(data=str(root.resolve()), shapes=names, runs=runs,
-                convention="CD/HD: squared NN distances, pred and gt each in their own unit sphere; "
-                           "P2F: Euclidean point-to-mesh distance in the mesh frame; CD/HD averaged over "
-                           "shapes, P2F pooled over all points; raw values (tables x1e-3)",
-                reference_rows={f"gradpu_{r}x": dict(label=GRADPU_LABEL, rate=r, x1e3=v)
-                                for r, v in GRADPU_ROWS.items()})
+            mean.update(
+                all_counts_ok=all(r["count_ok"] for r in per.values()),
+                seconds_per_shape=float(np.mean([r["seconds"] for r in per.values()])),
+            )
+            runs[key] = dict(
+                method=meth,
+                rate=rate,
+                out_dir=str(run_dir.resolve()),
+                expected_points=rate * N_INPUT,
+                per_shape=per,
+                mean=mean,
+                stage_seconds_per_shape=stages,
+            )
+    return dict(
+        data=str(root.resolve()),
+        shapes=names,
+        runs=runs,
+        convention="CD/HD: squared NN distances, pred and gt each in their own unit sphere; "
+        "P2F: Euclidean point-to-mesh distance in the mesh frame; CD/HD averaged over "
+        "shapes, P2F pooled over all points; raw values (tables x1e-3)",
+        reference_rows={f"gradpu_{r}x": dict(label=GRADPU_LABEL, rate=r, x1e3=v) for r, v in GRADPU_ROWS.items()},
+    )
 
 
 def format_table(res: dict) -> str:
     """Markdown table, one row per rate and method, values x1e-3."""
-    L = [f"Objects, {len(res['shapes'])} shapes (x1e-3; s/shape = the method call only)", "",
-         "| rate | method | CD | HD | P2F | s/shape | counts |", "|---|---|---|---|---|---|---|"]
+    L = [
+        f"Objects, {len(res['shapes'])} shapes (x1e-3; s/shape = the method call only)",
+        "",
+        "| rate | method | CD | HD | P2F | s/shape | counts |",
+        "|---|---|---|---|---|---|---|",
+    ]
     rates = sorted({r["rate"] for r in res["runs"].values()})
     for rate in rates:
         for run in (r for r in res["runs"].values() if r["rate"] == rate):
             m = run["mean"]
-            L.append(f"| {rate}x | {run['method']} | {m['CD'] * 1e3:.3f} | {m['HD'] * 1e3:.3f} | "
-                     f"{m['P2F'] * 1e3:.3f} | {m['seconds_per_shape']:.2f} | "
-                     f"{'ok' if m['all_counts_ok'] else 'WRONG'} |")
+            L.append(
+                f"| {rate}x | {run['method']} | {m['CD'] * 1e3:.3f} | {m['HD'] * 1e3:.3f} | "
+                f"{m['P2F'] * 1e3:.3f} | {m['seconds_per_shape']:.2f} | "
+                f"{'ok' if m['all_counts_ok'] else 'WRONG'} |"
+            )
         if rate in GRADPU_ROWS:
             g = GRADPU_ROWS[rate]
-            L.append(f"| {rate}x | {GRADPU_LABEL} | {g['CD']:.3f} | {g['HD']:.3f} | {g['P2F']:.3f} | "
-                     f"{g['seconds']:.1f} | – |")
+            L.append(
+                f"| {rate}x | {GRADPU_LABEL} | {g['CD']:.3f} | {g['HD']:.3f} | {g['P2F']:.3f} | "
+                f"{g['seconds']:.1f} | – |"
+            )
     for run in res["runs"].values():
         bad = [s for s, r in run["per_shape"].items() if not r["count_ok"]]
         if bad:
-            L.append(f"\nWRONG POINT COUNT in {run['method']} {run['rate']}x "
-                     f"(expected {run['expected_points']}): {' '.join(bad)}")
+            L.append(
+                f"\nWRONG POINT COUNT in {run['method']} {run['rate']}x "
+                f"(expected {run['expected_points']}): {' '.join(bad)}"
+            )
     return "\n".join(L)

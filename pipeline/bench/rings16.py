@@ -26,13 +26,13 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
 
-H, W = 64, 1024                              # rows (beams), columns (azimuth bins)
-VSTEP, HSTEP, FOV_DOWN = 26.8 / 63, 360.0 / 1024, -24.8   # degrees
-KEEP_EVERY = 4                               # input rows 0, 4, ..., 60
-UP = 4                                       # target: 4 x the input's points
-GT_MAX_RANGE, PRED_MAX_RANGE = 120.0, 80.0   # metres
-VOXEL = 0.1                                  # metres, IoU / P / R / F1 voxels
-MISSING = np.arange(H) % KEEP_EVERY != 0     # (H,) bool: the rows a method must fill
+H, W = 64, 1024  # rows (beams), columns (azimuth bins)
+VSTEP, HSTEP, FOV_DOWN = 26.8 / 63, 360.0 / 1024, -24.8  # degrees
+KEEP_EVERY = 4  # input rows 0, 4, ..., 60
+UP = 4  # target: 4 x the input's points
+GT_MAX_RANGE, PRED_MAX_RANGE = 120.0, 80.0  # metres
+VOXEL = 0.1  # metres, IoU / P / R / F1 voxels
+MISSING = np.arange(H) % KEEP_EVERY != 0  # (H,) bool: the rows a method must fill
 
 
 def pixels(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -53,7 +53,7 @@ def gt_image(xyz: np.ndarray) -> np.ndarray:
     wins, ranges > 120 m are 0, as are pixels without a point."""
     row, col, r, v = pixels(xyz)
     img = np.zeros((H, W))
-    img[row[v], col[v]] = np.where(r[v] > GT_MAX_RANGE, 0, r[v])   # numpy assignment: the last one wins
+    img[row[v], col[v]] = np.where(r[v] > GT_MAX_RANGE, 0, r[v])  # numpy assignment: the last one wins
     return img
 
 
@@ -95,14 +95,17 @@ def score(pred_img: np.ndarray, gt_img: np.ndarray) -> dict:
     mae_empty = the MAE those pixels cost (their whole range, / H*W)."""
     out = {"MAE": float(np.abs(pred_img - gt_img).mean())}
     P, G = back_project(pred_img), back_project(gt_img)
-    out["CD"] = float((cKDTree(G).query(P, workers=-1)[0] ** 2).mean() + (cKDTree(P).query(G, workers=-1)[0] ** 2).mean())
+    out["CD"] = float(
+        (cKDTree(G).query(P, workers=-1)[0] ** 2).mean() + (cKDTree(P).query(G, workers=-1)[0] ** 2).mean()
+    )
     lo = np.minimum(P.min(0), G.min(0))
     dims = np.floor((np.maximum(P.max(0), G.max(0)) - lo) / VOXEL).astype(np.int64) + 1
     vp, vg = _voxel_keys(P, lo, dims), _voxel_keys(G, lo, dims)
     inter = len(np.intersect1d(vp, vg, assume_unique=True))
     prec, rec = inter / len(vp), inter / len(vg)
-    out.update(IoU=inter / (len(vp) + len(vg) - inter), P=prec, R=rec,
-               F1=2 * prec * rec / (prec + rec) if prec + rec else 0.0)
+    out.update(
+        IoU=inter / (len(vp) + len(vg) - inter), P=prec, R=rec, F1=2 * prec * rec / (prec + rec) if prec + rec else 0.0
+    )
     hole = (pred_img[MISSING] == 0) & (gt_img[MISSING] > 0)
     out["empty_frac"] = float(hole.sum() / max((gt_img[MISSING] > 0).sum(), 1))
     out["mae_empty"] = float(gt_img[MISSING][hole].sum() / gt_img.size)
@@ -129,7 +132,7 @@ def linear_image(sparse_xyz: np.ndarray) -> np.ndarray:
     ra, rb = inp[a], inp[b]
     near = np.where(t <= 0.5, ra, rb)
     img = np.where((ra > 0) & (rb > 0), (1 - t) * ra + t * rb, near)
-    top = a + KEEP_EVERY > 60                     # no kept row above: copy the one below
+    top = a + KEEP_EVERY > 60  # no kept row above: copy the one below
     img[top] = inp[a[top]]
     img[::KEEP_EVERY] = inp[::KEEP_EVERY]
     return img
@@ -160,7 +163,9 @@ def resolve_scans(data: str | os.PathLike, scans: list[str] | None) -> list[Path
     root = Path(data) / "kitti"
     if not scans:
         if not (root / "full").is_dir():
-            raise InputError(f"data dir {data} has no {root / 'full'} (give --data DIR holding kitti/full/, or --scans FILE ...)")
+            raise InputError(
+                f"data dir {data} has no {root / 'full'} (give --data DIR holding kitti/full/, or --scans FILE ...)"
+            )
         files = sorted((root / "full").glob("*.bin"))
         if not files:
             raise InputError(f"{root / 'full'} holds no .bin scans")
@@ -198,8 +203,12 @@ def emit_inputs(files: list[Path], out_dir: str | os.PathLike) -> list[dict]:
     return man
 
 
-def run_rings16(files: list[Path], methods: dict[str, PointMethod | str], pred_dirs: dict[str, str] | None = None,
-                log: Callable[[str], None] = print) -> dict:
+def run_rings16(
+    files: list[Path],
+    methods: dict[str, PointMethod | str],
+    pred_dirs: dict[str, str] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Score every (frame, method). methods: name -> a PointMethod, or the name of an image
     baseline ('nearest', 'linear'). Returns {"rows": [...], "summary": [...]} as the reference's JSON."""
     import time
@@ -210,7 +219,7 @@ def run_rings16(files: list[Path], methods: dict[str, PointMethod | str], pred_d
     clash = sorted(set(pred_dirs) & set(methods))
     if clash:
         raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods")
-    for name, d in pred_dirs.items():          # fail before the long run
+    for d in pred_dirs.values():  # fail before the long run
         for f in files:
             load_pred(d, frame_name(f))
     rows = []
@@ -236,8 +245,10 @@ def run_rings16(files: list[Path], methods: dict[str, PointMethod | str], pred_d
             dt = time.perf_counter() - t0
             s = score(img, gt)
             rows.append(dict(scan=stem, method=meth, n_sparse=len(sp), **extra, seconds=dt, **s))
-            log(f"{stem:12s} {meth:9s} sparse={len(sp):6d} MAE={s['MAE']:.3f} CD={s['CD']:.3f} IoU={s['IoU']:.3f} "
-                f"F1={s['F1']:.3f} empty={100 * s['empty_frac']:.1f}% t={dt:.2f}s")
+            log(
+                f"{stem:12s} {meth:9s} sparse={len(sp):6d} MAE={s['MAE']:.3f} CD={s['CD']:.3f} IoU={s['IoU']:.3f} "
+                f"F1={s['F1']:.3f} empty={100 * s['empty_frac']:.1f}% t={dt:.2f}s"
+            )
     return dict(rows=rows, summary=summarise(rows))
 
 
@@ -256,10 +267,15 @@ def summarise(rows: list[dict]) -> list[dict]:
 def format_table(res: dict) -> str:
     """Markdown table of the summary (BENCHMARK.md's columns + the empty-pixel diagnostics)."""
     n = max((s["n_frames"] for s in res["summary"]), default=0)
-    L = [f"LiDAR 4x range-image protocol (16 -> 64 beams), mean over {n} frames", "",
-         "| method | MAE m | CD m² | IoU | P | R | F1 | empty missing px | MAE of empty px | s/frame |",
-         "|---|" + "---|" * 9]
+    L = [
+        f"LiDAR 4x range-image protocol (16 -> 64 beams), mean over {n} frames",
+        "",
+        "| method | MAE m | CD m² | IoU | P | R | F1 | empty missing px | MAE of empty px | s/frame |",
+        "|---|" + "---|" * 9,
+    ]
     for s in res["summary"]:
-        L.append(f"| {s['method']} | {s['MAE']:.3f} | {s['CD']:.3f} | {s['IoU']:.3f} | {s['P']:.3f} | {s['R']:.3f} | "
-                 f"{s['F1']:.3f} | {100 * s['empty_frac']:.1f} % | {s['mae_empty']:.3f} | {s['seconds']:.2f} |")
+        L.append(
+            f"| {s['method']} | {s['MAE']:.3f} | {s['CD']:.3f} | {s['IoU']:.3f} | {s['P']:.3f} | {s['R']:.3f} | "
+            f"{s['F1']:.3f} | {100 * s['empty_frac']:.1f} % | {s['mae_empty']:.3f} | {s['seconds']:.2f} |"
+        )
     return "\n".join(L)

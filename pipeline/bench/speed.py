@@ -34,8 +34,17 @@ def default_scans(data: str) -> list[tuple[str, np.ndarray]]:
     return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0))]
 
 
-def run_speed(scans, data: str, rate: float, repeat: int, seeding: str, model: str | None, device: str,
-              midpoint: bool = True, log=print) -> dict:
+def run_speed(
+    scans,
+    data: str,
+    rate: float,
+    repeat: int,
+    seeding: str,
+    model: str | None,
+    device: str,
+    midpoint: bool = True,
+    log=print,
+) -> dict:
     from pipeline.baselines import lidar_midpoint
     from pipeline.config import ScanConfig
     from pipeline.lidar import load_scan_projector, upsample_scan
@@ -46,18 +55,25 @@ def run_speed(scans, data: str, rate: float, repeat: int, seeding: str, model: s
     projector = load_scan_projector(cfg, model)
     rows = []
     for name, scan in items:
-        upsample_scan(scan, cfg, projector)                     # warm-up
+        upsample_scan(scan, cfg, projector)  # warm-up
         runs = []
         for _ in range(repeat):
             res = upsample_scan(scan, cfg, projector)
             runs.append(res.timings)
         stages = {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
-        row = dict(scan=name, n_in=res.kept_input, n_out=len(res.points), seeds=res.seeds, seconds=stages["total"],
-                   stages=stages, peak_rss_mib=_rss_mib())
+        row = dict(
+            scan=name,
+            n_in=res.kept_input,
+            n_out=len(res.points),
+            seeds=res.seeds,
+            seconds=stages["total"],
+            stages=stages,
+            peak_rss_mib=_rss_mib(),
+        )
         # Where the new points land: distance to the scan's own surface (its full-resolution
         # zipper mesh, BENCHMARK.md's "GT mesh"), metres.
         V, T = build_gt_mesh(scan[:, :3].astype(np.float64))
-        dist = MeshDistance(V, T)(res.points[res.kept_input:, :3])
+        dist = MeshDistance(V, T)(res.points[res.kept_input :, :3])
         row.update(surface_mean=float(dist.mean()), surface_p95=float(np.percentile(dist, 95)))
         if midpoint and float(rate).is_integer():
             r = np.linalg.norm(scan[:, :3], axis=1)
@@ -67,21 +83,30 @@ def run_speed(scans, data: str, rate: float, repeat: int, seeding: str, model: s
             row["midpoint_seconds"] = time.perf_counter() - t0
             row["ratio"] = row["seconds"] / row["midpoint_seconds"]
         rows.append(row)
-        log(f"{name}: {row['n_in']} -> {row['n_out']} in {row['seconds']:.3f} s"
-            + (f" (midpoint {row['midpoint_seconds']:.3f} s)" if "midpoint_seconds" in row else ""))
+        log(
+            f"{name}: {row['n_in']} -> {row['n_out']} in {row['seconds']:.3f} s"
+            + (f" (midpoint {row['midpoint_seconds']:.3f} s)" if "midpoint_seconds" in row else "")
+        )
     return dict(rate=rate, seeding=seeding, repeat=repeat, device=str(getattr(projector, "device", device)), rows=rows)
 
 
 def format_table(res: dict) -> str:
     stages = [k for k in res["rows"][0]["stages"] if k != "total"]
-    head = (["scan", "in", "out", "sapcu s"] + stages
-            + ["midpoint s", "sapcu / midpoint", "peak RSS MiB", "new pts to surface, mean m", "p95 m"])
+    head = (
+        ["scan", "in", "out", "sapcu s"]
+        + stages
+        + ["midpoint s", "sapcu / midpoint", "peak RSS MiB", "new pts to surface, mean m", "p95 m"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in res["rows"]:
         vals = [r["scan"], str(r["n_in"]), str(r["n_out"]), f"{r['seconds']:.3f}"]
         vals += [f"{r['stages'][k]:.3f}" for k in stages]
-        vals += [f"{r['midpoint_seconds']:.3f}" if "midpoint_seconds" in r else "-",
-                 f"{r['ratio']:.2f}" if "ratio" in r else "-", f"{r['peak_rss_mib']:.0f}",
-                 f"{r['surface_mean']:.4f}", f"{r['surface_p95']:.4f}"]
+        vals += [
+            f"{r['midpoint_seconds']:.3f}" if "midpoint_seconds" in r else "-",
+            f"{r['ratio']:.2f}" if "ratio" in r else "-",
+            f"{r['peak_rss_mib']:.0f}",
+            f"{r['surface_mean']:.4f}",
+            f"{r['surface_p95']:.4f}",
+        ]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
