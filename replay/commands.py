@@ -31,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--credit", default="tcp://127.0.0.1:5559", help="flow-control endpoint bound with --pull")
     p.add_argument("--loop", action="store_true")
     p.add_argument("--start", type=int, default=0, help="first frame index")
-    p.add_argument("--stop", type=int, default=None, help="frame index to stop before")
+    p.add_argument("--stop", type=int, default=None, help="frame index to stop before (0: the end of the source)")
     p.add_argument("--wait-subscribers", type=int, default=None,
                    help="subscribers to wait for before the first frame (default 1 with --pull, else 0)")
     p.add_argument("--wait-timeout", type=float, default=0.0,
@@ -88,7 +88,7 @@ def run_replay(args) -> int:
     opts = ReplayOptions(
         endpoint=args.bind, topic=args.topic, frame_id=args.frame_id,
         pace="pull" if args.pull else ("fixed" if args.rate else "recorded"), rate_hz=args.rate or 10.0,
-        credit_endpoint=args.credit, loop=args.loop, start=args.start, stop=args.stop,
+        credit_endpoint=args.credit, loop=args.loop, start=args.start, stop=args.stop or None,
         wait_subscribers=wait, wait_timeout_s=args.wait_timeout, end_timeout_s=args.end_timeout,
         socket=socket_options(args),
     )

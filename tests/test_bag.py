@@ -44,7 +44,7 @@ def test_record_then_replay_is_byte_identical(tmp_path):
         t.join(30)
     assert not any(t.is_alive() for t in (cap, rec, rep)), "timed out"
     assert cap.error is None and rec.error is None and rep.error is None, (cap.error, rec.error, rep.error)
-    assert rec.result == {"recorded": 3, "rejected": 0}
+    assert (rec.result["recorded"], rec.result["rejected"]) == (3, 0)
     original = cap.result
 
     # A real rosbag2 bag: MCAP file, PointCloud2 type, the stamps in the headers.
@@ -99,13 +99,16 @@ def test_bad_messages_are_rejected_and_counted_not_recorded(tmp_path):
     try:
         assert pub.wait_for_subscribers("/x", 1, timeout_s=10)
         pub.send([b"/x", b"garbage", b""])
-        pub.send([b"/x_other", b"ignored: another topic sharing the prefix", b""])
+        pub.send([b"/x_other", b"another topic sharing the prefix: rejected, not ignored", b""])
         pub.send(wire.encode("/x", np.zeros((4, 4), np.float32), seq=0, stamp_ns=0))
         rec.join(20)
     finally:
         stop.set()
         pub.close()
-    assert rec.error is None and rec.result == {"recorded": 1, "rejected": 1}
+    assert rec.error is None
+    r = rec.result
+    assert (r["received"], r["recorded"], r["rejected"]) == (3, 1, 2)
+    assert r["rejected_by_reason"] == {"header": 1, "topic": 1}
 
 
 def test_existing_bag_path_is_an_input_error(tmp_path):
