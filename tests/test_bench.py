@@ -104,7 +104,7 @@ def test_p2f_is_euclidean_distance_to_the_mesh_in_the_mesh_frame():
     r, d = object_scores(above, above, mesh)
     assert np.allclose(d, 0.1, atol=1e-6) and r["P2F"] == pytest.approx(0.1, abs=1e-6)
     _, d = object_scores(np.array([[2.0, 0.5, 0.0], [0.5, 0.5, -0.3]]), above, mesh)
-    assert np.allclose(d, [1.0, 0.3], atol=1e-6)   # off the edge: to the edge; below: straight up
+    assert np.allclose(d, [1.0, 0.3], atol=1e-6)  # off the edge: to the edge; below: straight up
 
 
 # ------------------------------------------------------------------------------ LiDAR metrics
@@ -139,12 +139,12 @@ def test_ring_estimation_full_scan_and_fov_crop():
 def test_ring_estimation_is_not_fooled_by_first_point_jitter():
     scan, _ = ground_scan(n_rings=5, jitter=True)
     ring = lidar.estimate_rings(scan[:, :3].astype(np.float64))
-    assert ring.max() + 1 == 5     # naive "every backwards jump" would give 10
+    assert ring.max() + 1 == 5  # naive "every backwards jump" would give 10
 
 
 def test_beams_keeps_every_eighth_ring_and_random_an_eighth_in_range():
     scan, per_ring = ground_scan(n_rings=64)
-    scan[:5, :3] *= 100.0          # out of range (> 50 m): never sparse, never GT
+    scan[:5, :3] *= 100.0  # out of range (> 50 m): never sparse, never GT
     xyz = scan[:, :3].astype(np.float64)
     ring = lidar.estimate_rings(xyz)
     rows = lidar.sparse_rows(xyz, "beams", ring)
@@ -161,7 +161,7 @@ def test_gt_mesh_keeps_flat_ground_and_drops_a_depth_jump():
     ring = lidar.estimate_rings(xyz)
     T = lidar.candidate_triangles(xyz, ring)
     keep, parts = lidar.triangle_tests(xyz, T, ring)
-    assert keep.all()                                   # flat ground: every triangle kept
+    assert keep.all()  # flat ground: every triangle kept
     # Push a run of ring-3 points 1.6x further along their rays (an occlusion edge).
     moved = np.nonzero(ring == 3)[0][90:100]
     xyz2 = xyz.copy()
@@ -169,7 +169,7 @@ def test_gt_mesh_keeps_flat_ground_and_drops_a_depth_jump():
     keep2, parts2 = lidar.triangle_tests(xyz2, T, ring)
     touches = np.isin(T, moved).any(1) & ~np.isin(T, moved).all(1)
     assert touches.any() and not keep2[touches].any() and not parts2["jump_ok"][touches].any()
-    assert keep2[~np.isin(T, moved).any(1)].all()       # the rest of the ground stays
+    assert keep2[~np.isin(T, moved).any(1)].all()  # the rest of the ground stays
     V, Tk = lidar.build_gt_mesh(xyz2, ring)
     assert len(V) == len(xyz2) and len(Tk) == (~touches).sum() and not np.isin(Tk, moved).any()
 
@@ -186,8 +186,22 @@ def test_cli_missing_data_dir_is_one_line_and_exit_2(tmp_path, capsys):
 
 def test_bench_objects_midpoint_on_a_fake_split(fake_pugan, tmp_path, capsys):
     out, js = tmp_path / "out", tmp_path / "res.json"
-    code = cli.main(["bench", "objects", "--data", str(fake_pugan), "--rates", "4", "--methods", "midpoint",
-                     "--out", str(out), "--json", str(js)])
+    code = cli.main(
+        [
+            "bench",
+            "objects",
+            "--data",
+            str(fake_pugan),
+            "--rates",
+            "4",
+            "--methods",
+            "midpoint",
+            "--out",
+            str(out),
+            "--json",
+            str(js),
+        ]
+    )
     assert code == 0
     table = capsys.readouterr().out
     assert "| 4x | midpoint |" in table and "(BENCHMARK.md, not run here)" in table
@@ -200,8 +214,11 @@ def test_bench_objects_midpoint_on_a_fake_split(fake_pugan, tmp_path, capsys):
     # lowers CD against the GT below that of the sparse input itself
     assert 0 < shape["P2F"] < 0.02
     p = fake_pugan / "pugan"
-    sparse, _ = object_scores(np.loadtxt(p / "input_2048" / "ball.xyz"), np.loadtxt(p / "gt_4x" / "ball.xyz"),
-                              MeshDistance.from_file(p / "meshes" / "ball.off"))
+    sparse, _ = object_scores(
+        np.loadtxt(p / "input_2048" / "ball.xyz"),
+        np.loadtxt(p / "gt_4x" / "ball.xyz"),
+        MeshDistance.from_file(p / "meshes" / "ball.off"),
+    )
     assert 0 < shape["CD"] < 0.9 * sparse["CD"]
 
 
@@ -216,17 +233,45 @@ def test_wrong_point_count_is_flagged(fake_pugan, tmp_path):
 
 def test_bench_lidar_baselines_pred_dir_and_emit_inputs(fake_kitti, tmp_path, capsys):
     out, js = tmp_path / "out", tmp_path / "res.json"
-    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "sparse", "midpoint",
-                     "--protocols", "beams", "--out", str(out), "--json", str(js)])
+    code = cli.main(
+        [
+            "bench",
+            "lidar",
+            "--data",
+            str(fake_kitti),
+            "--methods",
+            "sparse",
+            "midpoint",
+            "--protocols",
+            "beams",
+            "--out",
+            str(out),
+            "--json",
+            str(js),
+        ]
+    )
     assert code == 0
     summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
     assert summ["sparse"]["acc_mean"] == 0 and summ["sparse"]["new_frac"] == 0
     assert summ["midpoint"]["ratio"] == 8.0
-    assert summ["midpoint"]["new_acc_mean"] < 0.01     # midpoints of ground points lie on the ground
+    assert summ["midpoint"]["new_acc_mean"] < 0.01  # midpoints of ground points lie on the ground
     assert summ["midpoint"]["comp_rec@0.1"] > summ["sparse"]["comp_rec@0.1"]
     # The written outputs, scored as external predictions, give the same figures.
-    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "--protocols", "beams",
-                     "--pred-dir", f"mid={out / 'midpoint'}", "--json", str(js)])
+    code = cli.main(
+        [
+            "bench",
+            "lidar",
+            "--data",
+            str(fake_kitti),
+            "--methods",
+            "--protocols",
+            "beams",
+            "--pred-dir",
+            f"mid={out / 'midpoint'}",
+            "--json",
+            str(js),
+        ]
+    )
     assert code == 0
     again = json.loads(js.read_text())["summary"][0]
     assert again["method"] == "mid" and again["sf@0.1"] == summ["midpoint"]["sf@0.1"]
@@ -245,7 +290,7 @@ def test_object_metrics_match_the_reference_scorer():
     ref = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ref)
     root = SHARED / "data" / "pugan"
-    pred = ref.load_points(str(root / "gt_16x" / "m32.xyz"))[::3]   # any cloud near the surface
+    pred = ref.load_points(str(root / "gt_16x" / "m32.xyz"))[::3]  # any cloud near the surface
     gt = ref.load_points(str(root / "gt_4x" / "m32.xyz"))
     mesh_path = str(root / "meshes" / "m32.off")
     want, want_p2f = ref.evaluate(pred, gt, mesh_path)
@@ -290,8 +335,21 @@ def test_bench_lidar_interp_is_the_range_image_baseline(fake_kitti, tmp_path):
     """`interp`: the product's seeds left on the input's triangles. On flat ground the chords are
     the surface, so its new points are exact and, unlike midpoint's, fill between the rings."""
     js = tmp_path / "res.json"
-    code = cli.main(["bench", "lidar", "--data", str(fake_kitti), "--methods", "interp", "midpoint",
-                     "--protocols", "beams", "--json", str(js)])
+    code = cli.main(
+        [
+            "bench",
+            "lidar",
+            "--data",
+            str(fake_kitti),
+            "--methods",
+            "interp",
+            "midpoint",
+            "--protocols",
+            "beams",
+            "--json",
+            str(js),
+        ]
+    )
     assert code == 0
     summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
     assert summ["interp"]["ratio"] == 8.0 and summ["interp"]["new_acc_mean"] < 1e-3

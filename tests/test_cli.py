@@ -11,8 +11,9 @@ from pipeline.surfaces import Sphere
 
 
 def sapcu(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +75,20 @@ def _bad_inputs(tmp_path):
     }
 
 
-@pytest.mark.parametrize("case", [
-    "missing file", "unknown format", "empty cloud", "NaN rows", "fewer than M points",
-    "garbage ply", "truncated bin", "text not numbers", "rate below 1"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing file",
+        "unknown format",
+        "empty cloud",
+        "NaN rows",
+        "fewer than M points",
+        "garbage ply",
+        "truncated bin",
+        "text not numbers",
+        "rate below 1",
+    ],
+)
 def test_bad_input_one_line_nonzero_exit(tmp_path, case):
     args, needle = _bad_inputs(tmp_path)[case]
     extra = [] if "-r" in map(str, args) else ["-r", "4"]

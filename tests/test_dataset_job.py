@@ -18,16 +18,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from stream_helpers import small_sensor
 
 from replay.simulate import Drive, write_drive
-from stream_helpers import small_sensor
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
 
 
 def sapcu(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def outputs(folder: Path) -> dict[str, bytes]:
@@ -99,11 +100,11 @@ def test_manifest_and_resume(tmp_path, sim_folder, reference):
     r = sapcu("upsample-scan", sim_folder, "-o", out)
     assert r.returncode == 0, r.stderr
     assert "1 upsampled, 2 already done, 0 failed" in r.stdout
-    assert (out / "000000.bin").stat().st_mtime_ns == kept_mtime        # not redone
+    assert (out / "000000.bin").stat().st_mtime_ns == kept_mtime  # not redone
     assert not list(out.glob(".*.part.bin"))
     assert outputs(out) == reference
     rows = list(csv.DictReader(open(out / "manifest.csv")))
-    assert sorted(r_["name"] for r_ in rows) == sorted(reference)           # one row each, torn line dropped
+    assert sorted(r_["name"] for r_ in rows) == sorted(reference)  # one row each, torn line dropped
 
     # Resuming with other options would mix two rates in one folder: refused, nothing touched.
     (out / "000002.bin").unlink()
@@ -118,13 +119,16 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     src = tmp_path / "many"
     src.mkdir()
     names = []
-    for k in range(24):                      # 24 scans: 8 copies of each simulated scan
+    for k in range(24):  # 24 scans: 8 copies of each simulated scan
         name = f"{k:06d}.bin"
         shutil.copy(sim_folder / f"{k % 3:06d}.bin", src / name)
         names.append(name)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "upsample-scan", str(src), "-o", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "upsample-scan", str(src), "-o", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None and len(outputs(out) if out.is_dir() else {}) < 3:
         time.sleep(0.02)
@@ -139,7 +143,7 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     assert f"{len(names) - len(left)} upsampled, {len(left)} already done" in r.stdout
     for name in names:
         assert (out / name).read_bytes() == reference[f"{int(name[:6]) % 3:06d}.bin"], name
-    assert not list(out.glob(".*.part.bin"))                                 # a killed run's temporary is gone
+    assert not list(out.glob(".*.part.bin"))  # a killed run's temporary is gone
     rows = list(csv.DictReader(open(out / "manifest.csv")))
     assert sorted(r_["name"] for r_ in rows) == names
 
@@ -148,8 +152,8 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
     src = tmp_path / "mixed"
     src.mkdir()
     shutil.copy(sim_folder / "000000.bin", src / "a.bin")
-    (src / "b.bin").write_bytes(b"")                      # empty scan
-    (src / "c.bin").write_bytes(b"\x00" * 18)             # not whole points
+    (src / "b.bin").write_bytes(b"")  # empty scan
+    (src / "c.bin").write_bytes(b"\x00" * 18)  # not whole points
     nan = np.fromfile(sim_folder / "000002.bin", np.float32).reshape(-1, 4).copy()
     nan[5, 0] = np.nan
     nan.tofile(src / "d.bin")
@@ -159,13 +163,24 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
     assert len(err.splitlines()) == 3
     assert "b.bin" in err and "c.bin" in err and "d.bin" in err
     assert (out / "a.bin").read_bytes() == reference["000000.bin"]
-    assert sorted(outputs(out)) == ["a.bin"]       # failed scans are not "done"
+    assert sorted(outputs(out)) == ["a.bin"]  # failed scans are not "done"
     m = json.loads((out / "manifest.json").read_text())
     assert m["done"] == 1 and sorted(f["name"] for f in m["failed"]) == ["b.bin", "c.bin", "d.bin"]
 
 
-@pytest.mark.parametrize("case", ["missing", "missing_auto", "empty_folder", "output_is_file", "output_is_input", "raw_without_date", "ray_single_file",
-                                  "ray_no_cluster"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing",
+        "missing_auto",
+        "empty_folder",
+        "output_is_file",
+        "output_is_input",
+        "raw_without_date",
+        "ray_single_file",
+        "ray_no_cluster",
+    ],
+)
 def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
     out = tmp_path / "out"
     args = {
@@ -192,7 +207,7 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     r = sapcu("upsample-scan", root, "-o", out, "--source", "raw", "--date", "2011_09_30", "--drive", "0001")
     assert r.returncode == 0, r.stderr
     assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
-    out = tmp_path / "out_raw_auto"                 # the drive folder alone: recognised as a KITTI raw drive
+    out = tmp_path / "out_raw_auto"  # the drive folder alone: recognised as a KITTI raw drive
     r = sapcu("upsample-scan", root / "2011_09_30" / "2011_09_30_drive_0001_sync", "-o", out)
     assert r.returncode == 0, r.stderr
     assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
@@ -201,11 +216,13 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     with BagRecorder(bag) as rec:
         for i in range(3):
             pts = np.fromfile(sim_folder / f"{i:06d}.bin", np.float32).reshape(-1, 4)
-            rec.write_frames([bytes(f) for f in wire.encode(wire.TOPIC_POINTS, pts, seq=40 + i, stamp_ns=i)], log_time_ns=i + 1)
+            rec.write_frames(
+                [bytes(f) for f in wire.encode(wire.TOPIC_POINTS, pts, seq=40 + i, stamp_ns=i)], log_time_ns=i + 1
+            )
     out = tmp_path / "out_bag"
     r = sapcu("upsample-scan", bag, "-o", out)
     assert r.returncode == 0, r.stderr
-    assert outputs(out) == reference      # bags: 000000.bin... in log order
+    assert outputs(out) == reference  # bags: 000000.bin... in log order
 
 
 def test_plan_workers():
@@ -214,8 +231,8 @@ def test_plan_workers():
     assert plan_workers({"CPU": 2.0}, 10, 0, 1.0, -1) == (2, 0.0)
     assert plan_workers({"CPU": 16.0, "GPU": 2.0}, 10, 0, 1.0, -1) == (2, 1.0)
     assert plan_workers({"CPU": 16.0, "GPU": 1.0}, 10, 4, 1.0, -1) == (4, 0.25)
-    assert plan_workers({"CPU": 8.0}, 3, 0, 1.0, -1) == (3, 0.0)           # never more actors than scans
-    assert plan_workers({"CPU": 8.0, "GPU": 1.0}, 3, 2, 1.0, 0) == (2, 0)   # GPUs declined
+    assert plan_workers({"CPU": 8.0}, 3, 0, 1.0, -1) == (3, 0.0)  # never more actors than scans
+    assert plan_workers({"CPU": 8.0, "GPU": 1.0}, 3, 2, 1.0, 0) == (2, 0)  # GPUs declined
 
 
 def test_ray_engine_is_bit_identical(tmp_path, sim_folder, reference):
@@ -227,7 +244,7 @@ def test_ray_engine_is_bit_identical(tmp_path, sim_folder, reference):
     m = json.loads((out / "manifest.json").read_text())
     assert (m["engine"], m["workers"], m["done"]) == ("ray", 2, 3)
     rows = list(csv.DictReader(open(out / "manifest.csv")))
-    assert len({r_["worker"] for r_ in rows}) == 2                          # both actors worked
+    assert len({r_["worker"] for r_ in rows}) == 2  # both actors worked
     assert all(r_["worker"].split(":")[1] != str(os.getpid()) for r_ in rows)
 
 

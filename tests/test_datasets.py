@@ -59,20 +59,33 @@ def layouts(tmp_path_factory):
             pts = np.fromfile(f, dtype="<f4").reshape(-1, 4)
             rec.write_frames(wire.encode(wire.TOPIC_POINTS, pts, seq=i, stamp_ns=i), log_time_ns=i + 1)
     mcap = next(bag.glob("*.mcap"))
-    return dict(root=root, scans=scans, folder=folder, file=folder / "000001.bin", raw=ddir, raw_date=ddir.parent,
-                sequence=root / "odometry" / "sequences" / "07", odometry=root / "odometry", bag=bag, mcap=mcap)
+    return dict(
+        root=root,
+        scans=scans,
+        folder=folder,
+        file=folder / "000001.bin",
+        raw=ddir,
+        raw_date=ddir.parent,
+        sequence=root / "odometry" / "sequences" / "07",
+        odometry=root / "odometry",
+        bag=bag,
+        mcap=mcap,
+    )
 
 
-@pytest.mark.parametrize("key, kinds, names", [
-    ("folder", ["BinFolder"], ["folder {folder}"]),
-    ("file", ["BinFile"], ["{file}"]),
-    ("bag", ["Bag"], ["bag {bag}"]),
-    ("mcap", ["Bag"], ["bag {mcap}"]),
-    ("raw", ["KittiRaw"], ["KITTI raw 2011_09_26 drive 0001"]),
-    ("raw_date", ["KittiRaw", "KittiRaw"], ["KITTI raw 2011_09_26 drive 0001", "KITTI raw 2011_09_26 drive 0002"]),
-    ("sequence", ["KittiOdometry"], ["KITTI odometry sequence 07"]),
-    ("odometry", ["KittiOdometry", "KittiOdometry"], ["KITTI odometry sequence 00", "KITTI odometry sequence 07"]),
-])
+@pytest.mark.parametrize(
+    "key, kinds, names",
+    [
+        ("folder", ["BinFolder"], ["folder {folder}"]),
+        ("file", ["BinFile"], ["{file}"]),
+        ("bag", ["Bag"], ["bag {bag}"]),
+        ("mcap", ["Bag"], ["bag {mcap}"]),
+        ("raw", ["KittiRaw"], ["KITTI raw 2011_09_26 drive 0001"]),
+        ("raw_date", ["KittiRaw", "KittiRaw"], ["KITTI raw 2011_09_26 drive 0001", "KITTI raw 2011_09_26 drive 0002"]),
+        ("sequence", ["KittiOdometry"], ["KITTI odometry sequence 07"]),
+        ("odometry", ["KittiOdometry", "KittiOdometry"], ["KITTI odometry sequence 00", "KITTI odometry sequence 07"]),
+    ],
+)
 def test_auto_detects_each_layout(layouts, key, kinds, names):
     found = open_path(layouts[key])
     assert [type(ds).__name__ for _, ds in found] == kinds
@@ -93,26 +106,33 @@ def test_explicit_sources_and_their_options(layouts):
 
     raw_root, odo_root = layouts["raw_date"].parent, layouts["odometry"]
     for raw, odometry in (("raw", "odometry"), ("auto", "auto")):
-        (name, ds), = open_path(raw_root, raw, date="2011_09_26", drive="0002")
+        ((name, ds),) = open_path(raw_root, raw, date="2011_09_26", drive="0002")
         assert isinstance(ds, KittiRaw) and name == "KITTI raw 2011_09_26 drive 0002"
-        (name, ds), = open_path(odo_root, odometry, sequence="00")
+        ((name, ds),) = open_path(odo_root, odometry, sequence="00")
         assert isinstance(ds, KittiOdometry) and name == "KITTI odometry sequence 00"
     assert isinstance(open_one(layouts["folder"], "folder", rate_hz=5.0), BinFolder)
     assert open_one(layouts["folder"], "folder", rate_hz=5.0).frame(1).stamp_ns == 200_000_000
     assert isinstance(open_one(layouts["bag"], "bag", bag_topics=[wire.TOPIC_POINTS]), Bag)
 
 
-@pytest.mark.parametrize("args, kw, message", [
-    (["{root}/nope"], {}, "{root}/nope: no such file or folder"),
-    (["{root}/nope"], {"label": "--scans"}, "--scans {root}/nope: no such file or folder"),
-    (["{root}/raw/2011_09_26/calib_cam_to_cam.txt"], {}, "not a KITTI .bin scan nor a bag (.mcap/.db3)"),
-    (["{root}/empty"], {}, "{root}/empty: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence"),
-    (["{root}/odo_empty"], {}, "odo_empty/sequences holds no <seq>/velodyne folder"),
-    (["{root}", "raw"], {"date": "2011_09_26"}, "--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)"),
-    (["{root}", "odometry"], {}, "--source odometry needs --sequence (e.g. 00)"),
-    (["{root}/nope", "folder"], {}, "{root}/nope is not a folder of .bin scans"),
-    (["{root}", "sim"], {}, "unknown --source 'sim'"),
-])
+@pytest.mark.parametrize(
+    "args, kw, message",
+    [
+        (["{root}/nope"], {}, "{root}/nope: no such file or folder"),
+        (["{root}/nope"], {"label": "--scans"}, "--scans {root}/nope: no such file or folder"),
+        (["{root}/raw/2011_09_26/calib_cam_to_cam.txt"], {}, "not a KITTI .bin scan nor a bag (.mcap/.db3)"),
+        (["{root}/empty"], {}, "{root}/empty: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence"),
+        (["{root}/odo_empty"], {}, "odo_empty/sequences holds no <seq>/velodyne folder"),
+        (
+            ["{root}", "raw"],
+            {"date": "2011_09_26"},
+            "--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)",
+        ),
+        (["{root}", "odometry"], {}, "--source odometry needs --sequence (e.g. 00)"),
+        (["{root}/nope", "folder"], {}, "{root}/nope is not a folder of .bin scans"),
+        (["{root}", "sim"], {}, "unknown --source 'sim'"),
+    ],
+)
 def test_errors_are_one_line_input_errors(layouts, args, kw, message):
     root = layouts["root"]
     (root / "empty").mkdir(exist_ok=True)
@@ -124,8 +144,11 @@ def test_errors_are_one_line_input_errors(layouts, args, kw, message):
 
 def test_open_one_refuses_a_path_of_several_datasets(layouts):
     assert isinstance(open_one(layouts["raw"]), KittiRaw)
-    with pytest.raises(InputError, match=r"holds 2 datasets \(KITTI raw 2011_09_26 drive 0001, KITTI raw "
-                                         r"2011_09_26 drive 0002\); give one of their folders"):
+    with pytest.raises(
+        InputError,
+        match=r"holds 2 datasets \(KITTI raw 2011_09_26 drive 0001, KITTI raw "
+        r"2011_09_26 drive 0002\); give one of their folders",
+    ):
         open_one(layouts["raw_date"])
 
 
@@ -138,10 +161,17 @@ def test_the_three_commands_resolve_through_open_path(layouts, monkeypatch):
     from pipeline.scan_sources import open_sources
     from replay.datasets import open_dataset
 
-    args = Namespace(source="raw", path=str(layouts["raw_date"].parent), date="2011_09_26", drive="0001",
-                     sequence="", bag_topics=None, rate=0.0)
+    args = Namespace(
+        source="raw",
+        path=str(layouts["raw_date"].parent),
+        date="2011_09_26",
+        drive="0001",
+        sequence="",
+        bag_topics=None,
+        rate=0.0,
+    )
     a, b = open_dataset(args), open_scan_dataset(str(layouts["raw"]))
-    (_, c), = open_sources(str(layouts["raw"]))
+    ((_, c),) = open_sources(str(layouts["raw"]))
     assert a.raw.velo_files == b.raw.velo_files == c.raw.velo_files
     with pytest.raises(InputError, match="--source folder needs --path"):
         open_dataset(Namespace(source="folder", path="", rate=0.0))
@@ -152,7 +182,7 @@ def test_bin_folder_ignores_hidden_temporaries(tmp_path, layouts):
     temporaries: they are neither scans of a BinFolder nor what makes a folder a .bin folder."""
     folder = tmp_path / "out"
     folder.mkdir()
-    (folder / ".000001.part.bin").write_bytes(b"\0" * 20)         # torn: not a whole KITTI point
+    (folder / ".000001.part.bin").write_bytes(b"\0" * 20)  # torn: not a whole KITTI point
     with pytest.raises(InputError, match="holds no .bin files"):
         BinFolder(str(folder))
     with pytest.raises(InputError, match="a folder with no .bin scans"):
@@ -161,7 +191,7 @@ def test_bin_folder_ignores_hidden_temporaries(tmp_path, layouts):
     ds = BinFolder(str(folder))
     assert ds.files == [str(folder / "000000.bin")] == bin_files(folder)
     assert [len(f.points) for f in ds] == [len(np.fromfile(layouts["scans"][0], "<f4")) // 4]
-    (_, auto), = open_path(folder)
+    ((_, auto),) = open_path(folder)
     assert auto.files == ds.files
 
 

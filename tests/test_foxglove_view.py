@@ -16,17 +16,22 @@ import time
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from stream_helpers import REPO, endpoint, free_port
 from websockets.sync.client import connect
 
 from node import sockets, wire
-from stream_helpers import REPO, endpoint, free_port
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
 def start_view(*args):
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "view", "--foxglove", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "view", "--foxglove", *map(str, args)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def ws_connect(port: int, proc, timeout_s: float = 120.0):
@@ -36,7 +41,9 @@ def ws_connect(port: int, proc, timeout_s: float = 120.0):
             return connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=5, max_size=None)
         except OSError:
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"viewer not serving: {proc.communicate(timeout=10)[0] if proc.poll() is not None else 'timeout'}")
+                raise AssertionError(
+                    f"viewer not serving: {proc.communicate(timeout=10)[0] if proc.poll() is not None else 'timeout'}"
+                ) from None
             time.sleep(0.2)
 
 
@@ -51,7 +58,7 @@ def decoder(channel: dict):
 
 def cloud_points(msg) -> np.ndarray:
     """foxglove.PointCloud -> (N, C) float32, checking the field layout is packed float32."""
-    assert [f.type for f in msg.fields] == [7] * len(msg.fields)          # FLOAT32
+    assert [f.type for f in msg.fields] == [7] * len(msg.fields)  # FLOAT32
     assert [f.offset for f in msg.fields] == [4 * i for i in range(len(msg.fields))]
     assert msg.point_stride == 4 * len(msg.fields)
     return np.frombuffer(msg.data, "<f4").reshape(-1, len(msg.fields))
@@ -63,8 +70,9 @@ def test_foxglove_client_receives_input_output_and_stats():
     upsampled = rng.normal(size=(8000, 4)).astype(np.float32)
     out_pub, in_pub = sockets.make_pub(endpoint(free_port())), sockets.make_pub(endpoint(free_port()))
     port = free_port()
-    proc = start_view("--connect", out_pub.endpoint, "--input-connect", in_pub.endpoint, "--foxglove-port", port,
-                      "--timeout", 120)
+    proc = start_view(
+        "--connect", out_pub.endpoint, "--input-connect", in_pub.endpoint, "--foxglove-port", port, "--timeout", 120
+    )
     try:
         with ws_connect(port, proc) as ws:
             _exchange(ws, proc, out_pub, in_pub, scan, upsampled)
@@ -89,8 +97,12 @@ def _exchange(ws, proc, out_pub, in_pub, scan, upsampled):
     assert channels[wire.TOPIC_UPSAMPLED]["encoding"] == "protobuf"
     assert channels[wire.TOPIC_STATS]["encoding"] == "json"
     subs = {i: c for i, c in enumerate(channels.values(), start=1)}
-    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
-    assert in_pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, 60) and out_pub.wait_for_subscribers(wire.TOPIC_UPSAMPLED, 1, 60)
+    ws.send(
+        json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": c["id"]} for i, c in subs.items()]})
+    )
+    assert in_pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, 60) and out_pub.wait_for_subscribers(
+        wire.TOPIC_UPSAMPLED, 1, 60
+    )
 
     got: dict[str, object] = {}
     seq = 0
@@ -99,8 +111,12 @@ def _exchange(ws, proc, out_pub, in_pub, scan, upsampled):
         # The Foxglove subscription arrives asynchronously: send input, output and stats
         # until one of each came through.
         in_pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=seq, stamp_ns=1_500_000_000 + seq, frame_id="velodyne"))
-        out_pub.send(wire.encode(wire.TOPIC_UPSAMPLED, upsampled, seq=seq, stamp_ns=1_500_000_000 + seq, frame_id="velodyne"))
-        out_pub.send(wire.encode_stats(wire.TOPIC_STATS, {"node": "upsampler", "frames_in": seq + 1, "frames_out": seq + 1}))
+        out_pub.send(
+            wire.encode(wire.TOPIC_UPSAMPLED, upsampled, seq=seq, stamp_ns=1_500_000_000 + seq, frame_id="velodyne")
+        )
+        out_pub.send(
+            wire.encode_stats(wire.TOPIC_STATS, {"node": "upsampler", "frames_in": seq + 1, "frames_out": seq + 1})
+        )
         seq += 1
         try:
             m = ws.recv(timeout=0.2)
@@ -108,24 +124,26 @@ def _exchange(ws, proc, out_pub, in_pub, scan, upsampled):
             continue
         if isinstance(m, bytes):
             op, sub_id, _log_time = struct.unpack_from("<BIQ", m)
-            assert op == 1                                            # MessageData
+            assert op == 1  # MessageData
             topic = subs[sub_id]["topic"]
             payload = m[13:]
-            got[topic] = (json.loads(payload) if topic == wire.TOPIC_STATS
-                          else decoder(subs[sub_id]).FromString(payload))
+            got[topic] = json.loads(payload) if topic == wire.TOPIC_STATS else decoder(subs[sub_id]).FromString(payload)
     assert set(got) == {wire.TOPIC_UPSAMPLED, wire.TOPIC_POINTS, wire.TOPIC_STATS}, got.keys()
     out_msg, in_msg = got[wire.TOPIC_UPSAMPLED], got[wire.TOPIC_POINTS]
-    np.testing.assert_array_equal(cloud_points(out_msg), upsampled)   # bit for bit
+    np.testing.assert_array_equal(cloud_points(out_msg), upsampled)  # bit for bit
     np.testing.assert_array_equal(cloud_points(in_msg), scan)
     assert [f.name for f in out_msg.fields] == list(wire.DEFAULT_FIELDS)
     assert out_msg.frame_id == "velodyne" and out_msg.timestamp.seconds == 1
     assert out_msg.timestamp.nanos in (500_000_000, 500_000_001)
     assert got[wire.TOPIC_STATS]["node"] == "upsampler"
 
-    proc.send_signal(signal.SIGINT)                                  # Ctrl-C: a clean stop
+    proc.send_signal(signal.SIGINT)  # Ctrl-C: a clean stop
     out_text = proc.communicate(timeout=60)[0]
     assert proc.returncode == 0, out_text
-    assert re.search(r"foxglove view: [1-9]\d* output cloud\(s\), [1-9]\d* input cloud\(s\), [1-9]\d* stats", out_text), out_text
+    assert re.search(
+        r"foxglove view: [1-9]\d* output cloud\(s\), [1-9]\d* input cloud\(s\), [1-9]\d* stats", out_text
+    ), out_text
+
 
 def test_port_in_use_is_one_line():
     with socket.socket() as s:

@@ -16,12 +16,14 @@ from pipeline.scan_net import OracleScanProjector
 from pipeline.surfaces import Box, Cylinder, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
-SCENE = Union((
-    Plane(-1.73, (-40, 40), (-40, 40)),                 # ground
-    Box((1.0, 2.0, 0.8), (8.0, 3.0, -0.93)),            # a car-sized box
-    Cylinder(0.3, -5.0, 4.0, (-1.73, 3.0)),             # a pole
-    Box((0.5, 10.0, 3.0), (-15.0, 0.0, 1.27)),          # a wall
-))
+SCENE = Union(
+    (
+        Plane(-1.73, (-40, 40), (-40, 40)),  # ground
+        Box((1.0, 2.0, 0.8), (8.0, 3.0, -0.93)),  # a car-sized box
+        Cylinder(0.3, -5.0, 4.0, (-1.73, 3.0)),  # a pole
+        Box((0.5, 10.0, 3.0), (-15.0, 0.0, 1.27)),  # a wall
+    )
+)
 
 
 def synthetic_scan(rings: int = 12, step_deg: float = 0.5) -> np.ndarray:
@@ -30,7 +32,7 @@ def synthetic_scan(rings: int = 12, step_deg: float = 0.5) -> np.ndarray:
     dirs = sensor.directions()
     t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
     ok = np.isfinite(t) & (t < 30)
-    pts = SCENE.closest_point(dirs[ok] * t[ok, None])        # exactly on the analytic surfaces
+    pts = SCENE.closest_point(dirs[ok] * t[ok, None])  # exactly on the analytic surfaces
     refl = np.clip(0.1 + 0.2 * (pts[:, 2] + 1.73), 0, 1)
     return np.hstack([pts, refl[:, None]]).astype(np.float32)
 
@@ -69,14 +71,14 @@ def test_output_on_surfaces_exact_count(scan, result):
     assert result.points.shape == (8 * len(scan), 4) and result.points.dtype == np.float32
     dist = SCENE.distance(result.points[:, :3])
     assert dist.mean() < 1e-3 and np.percentile(dist, 99) < 1e-2
-    np.testing.assert_array_equal(result.points[: len(scan)], scan)   # the input is kept
+    np.testing.assert_array_equal(result.points[: len(scan)], scan)  # the input is kept
 
 
 def test_no_duplicates(result, seeding):
     d = cKDTree(result.points[:, :3]).query(result.points[:, :3], 2)[0][:, 1]
-    if seeding == "voxel":     # overlapping patches: de-duplicated at DEDUP_EPS
+    if seeding == "voxel":  # overlapping patches: de-duplicated at DEDUP_EPS
         assert d.min() >= DEDUP_EPS * 0.999
-    else:                      # triangles partition the surface: no copies, few chance near-pairs
+    else:  # triangles partition the surface: no copies, few chance near-pairs
         assert d.min() > 1e-6 and np.mean(d < DEDUP_EPS) < 1e-3
 
 
@@ -94,19 +96,19 @@ def test_gaps_between_rings_are_filled(scan, result):
     baseline, which only thickens the rings (its neighbours are all on the same ring)."""
     from pipeline.baselines import LIDAR_BASELINES
 
-    ground_share, off_ring = _off_ring_share(scan, result.points[len(scan):, :3])
+    ground_share, off_ring = _off_ring_share(scan, result.points[len(scan) :, :3])
     mid = LIDAR_BASELINES["midpoint"](scan[:, :3].astype(np.float64))
-    _, mid_off_ring = _off_ring_share(scan, mid[len(scan):])
+    _, mid_off_ring = _off_ring_share(scan, mid[len(scan) :])
     assert ground_share > 0.3
     assert off_ring > 0.2 and off_ring > 5 * mid_off_ring
 
 
 def test_reflectance_in_range(scan, result):
-    r = result.points[len(scan):, 3]
+    r = result.points[len(scan) :, 3]
     assert r.min() >= scan[:, 3].min() - 1e-6 and r.max() <= scan[:, 3].max() + 1e-6
     # interpolated from neighbours: new points near the wall get the wall's reflectance
     tree = cKDTree(scan[:, :3])
-    _, nearest = tree.query(result.points[len(scan):, :3])
+    _, nearest = tree.query(result.points[len(scan) :, :3])
     assert np.corrcoef(r, scan[nearest, 3])[0, 1] > 0.9
 
 
@@ -125,8 +127,9 @@ def test_region_of_interest(scan, seeding):
     assert rng.min() >= 3.0 and rng.max() <= 20.0
 
 
-@pytest.mark.parametrize("bad", [np.zeros((0, 4), np.float32), np.full((100, 4), np.nan, np.float32),
-                                 np.ones((100, 2), np.float32)])
+@pytest.mark.parametrize(
+    "bad", [np.zeros((0, 4), np.float32), np.full((100, 4), np.nan, np.float32), np.ones((100, 2), np.float32)]
+)
 def test_bad_scans_are_rejected(bad, seeding):
     with pytest.raises(InputError):
         upsample_scan(bad, ScanConfig(seeding=seeding), oracle(seeding))
@@ -148,7 +151,7 @@ def test_shuffled_scan_with_clean_beams_gets_its_rings_from_elevation(scan):
     shuffled = scan[np.random.default_rng(0).permutation(len(scan))]
     res = upsample_scan(shuffled, ScanConfig(rate=4), OracleScanProjector(SCENE))
     assert len(res.points) == 4 * len(scan)
-    assert np.abs(SCENE.distance(res.points[len(scan):, :3].astype(np.float64))).max() < 1e-3
+    assert np.abs(SCENE.distance(res.points[len(scan) :, :3].astype(np.float64))).max() < 1e-3
 
 
 class UnsureBeyond(OracleScanProjector):
@@ -169,8 +172,8 @@ def test_outlier_test_drops_seeds_expected_further_than_max_error_metres(scan):
     n = len(scan)
     res = upsample_scan(scan, ScanConfig(rate=4, max_error=0.5), UnsureBeyond(SCENE, radius=12.0))
     new = res.points[n:, :3]
-    assert len(res.points) == 4 * n                           # the retry loop made up the count
-    assert np.linalg.norm(new, axis=1).max() < 12.5           # seeds dropped: none beyond 12 m
+    assert len(res.points) == 4 * n  # the retry loop made up the count
+    assert np.linalg.norm(new, axis=1).max() < 12.5  # seeds dropped: none beyond 12 m
     # a looser test keeps them: the 1 m claims pass a 2 m limit
     loose = upsample_scan(scan, ScanConfig(rate=4, max_error=2.0), UnsureBeyond(SCENE, radius=12.0))
     assert np.linalg.norm(loose.points[n:, :3], axis=1).max() > 15.0

@@ -6,12 +6,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipeline.pretext import (MODES, MeshScene, PretextSampler, ring_scan, sample_cloud,
-                              sample_seeds, seed_labels)
+from pipeline.pretext import MODES, MeshScene, PretextSampler, ring_scan, sample_cloud, sample_seeds, seed_labels
 from pipeline.shapes import family_mesh
 
 BAND, EPS = (0.011, 0.015), 0.005
-HALF = np.array([0.3, 0.2, 0.25])          # test box half extents, centred at the origin
+HALF = np.array([0.3, 0.2, 0.25])  # test box half extents, centred at the origin
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +69,7 @@ def test_sphere_labels_match_the_analytic_answer(sphere_scene):
     seeds = sample_seeds(sphere_scene, 3000, BAND, EPS, rng)
     directions, distances = seed_labels(sphere_scene, seeds, radius=0.002)
     r = np.linalg.norm(seeds, axis=1)
-    truth = -seeds / r[:, None] * np.sign(r - 0.5)[:, None]    # towards the sphere
+    truth = -seeds / r[:, None] * np.sign(r - 0.5)[:, None]  # towards the sphere
     assert np.abs(distances - np.abs(r - 0.5)).max() < 1e-4
     assert angle_deg(directions, truth).max() < 1.0
     assert np.allclose(np.linalg.norm(directions, axis=1), 1.0, atol=1e-6)
@@ -93,7 +92,7 @@ def test_cloud_counts_are_exact(sphere_scene, mode, n):
     cloud = sample_cloud(sphere_scene, n, np.random.default_rng(n), mode)
     assert cloud.shape == (n, 3) and cloud.dtype == np.float32 and np.isfinite(cloud).all()
     r = np.linalg.norm(cloud, axis=1)
-    tol = 0.02 if mode in ("noise", "mix") else 1e-3      # noise sigma <= 0.5 % of the extent
+    tol = 0.02 if mode in ("noise", "mix") else 1e-3  # noise sigma <= 0.5 % of the extent
     assert np.abs(r - 0.5).max() < tol
 
 
@@ -101,6 +100,7 @@ def _nn_direction_anisotropy(cloud):
     """Smallest eigenvalue of the mean outer product of unit nearest-neighbour vectors.
     About 1/3 for an isotropic cloud; near 0 when neighbours line up along rings."""
     from scipy.spatial import cKDTree
+
     _, idx = cKDTree(cloud).query(cloud, k=2)
     v = cloud[idx[:, 1]] - cloud
     v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -124,8 +124,10 @@ def test_ring_mode_is_anisotropic_with_ring_structure(sphere_scene):
 
 @pytest.fixture(scope="module")
 def sampler():
-    meshes = [family_mesh(name, np.random.default_rng([9, i]), resolution=48)
-              for i, name in enumerate(["blob", "cad", "lidar"])]
+    meshes = [
+        family_mesh(name, np.random.default_rng([9, i]), resolution=48)
+        for i, name in enumerate(["blob", "cad", "lidar"])
+    ]
     return PretextSampler(meshes), meshes
 
 
@@ -140,13 +142,15 @@ def test_batch_shapes_frames_and_labels_agree_with_the_mesh(sampler):
     for i in range(6):
         cloud = b.clouds[i].astype(np.float64)
         lo, hi = cloud.min(0), cloud.max(0)
-        assert (hi - lo).max() == pytest.approx(1.0, abs=1e-5)       # the inference's unit cube
+        assert (hi - lo).max() == pytest.approx(1.0, abs=1e-5)  # the inference's unit cube
         # Put the mesh into the batch's frame and check the labels there from scratch.
         v = np.asarray(meshes[b.mesh_index[i]].vertices)
         v = (v @ b.rotations[i].T - b.centres[i]) / b.scales[i]
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
-                            o3d.core.Tensor(np.asarray(meshes[b.mesh_index[i]].triangles).astype(np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(v.astype(np.float32)),
+            o3d.core.Tensor(np.asarray(meshes[b.mesh_index[i]].triangles).astype(np.uint32)),
+        )
         seeds = o3d.core.Tensor(b.seeds[i])
         d = scene.compute_distance(seeds).numpy()
         assert np.abs(d - b.distances[i]).max() < 1e-4
@@ -164,6 +168,7 @@ def test_batches_are_reproducible_and_seeds_sit_near_the_cloud(sampler):
     b = smp.batch(np.random.default_rng(7), 3, mode="ring")
     assert np.array_equal(a.clouds, b.clouds) and np.array_equal(a.directions, b.directions)
     from scipy.spatial import cKDTree
+
     for cloud, seeds in zip(a.clouds, a.seeds):
         gap = cKDTree(cloud).query(seeds)[0]
         # A ring scan sees one side: seeds must come from the seen part, near the points.

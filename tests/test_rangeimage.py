@@ -8,15 +8,23 @@ import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.rangeimage import (RangeImage, candidate_triangles, elevation_rings, estimate_rings, range_neighbours,
-                                 ring_impurity, rings_look_valid, scan_rings)
+from pipeline.rangeimage import (
+    RangeImage,
+    candidate_triangles,
+    elevation_rings,
+    estimate_rings,
+    range_neighbours,
+    ring_impurity,
+    rings_look_valid,
+    scan_rings,
+)
 from pipeline.scan_net import ScanNet, ScanProjector, load_scan_projector, normal_frame
 from pipeline.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
 from pipeline.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
-WALL = Box((0.5, 30.0, 6.0), (15.0, 0.0, 1.27))          # a wall 15 m ahead
-CRATE = Box((1.0, 1.0, 1.0), (7.0, 0.0, -1.23))          # a box in front of it
+WALL = Box((0.5, 30.0, 6.0), (15.0, 0.0, 1.27))  # a wall 15 m ahead
+CRATE = Box((1.0, 1.0, 1.0), (7.0, 0.0, -1.23))  # a box in front of it
 SCENE = Union((Plane(-1.73, (-40, 40), (-40, 40)), WALL, CRATE))
 
 
@@ -44,8 +52,14 @@ def test_rings_are_the_lasers(scan):
 
 
 # --- rings when the firing order does not give them: elevation beams ----------------------------
-ROOM = Union((SCENE, Box((0.5, 30.0, 6.0), (-20.0, 0.0, 1.27)),
-              Box((40.0, 0.5, 6.0), (0.0, 18.0, 1.27)), Box((40.0, 0.5, 6.0), (0.0, -12.0, 1.27))))
+ROOM = Union(
+    (
+        SCENE,
+        Box((0.5, 30.0, 6.0), (-20.0, 0.0, 1.27)),
+        Box((40.0, 0.5, 6.0), (0.0, 18.0, 1.27)),
+        Box((40.0, 0.5, 6.0), (0.0, -12.0, 1.27)),
+    )
+)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +86,7 @@ def test_scans_in_firing_order_keep_their_order_rings(scan, hdl64):
     for X in (scan[0], xyz, pitched):
         np.testing.assert_array_equal(scan_rings(X), estimate_rings(X))
     np.testing.assert_array_equal(elevation_rings(xyz), np.unique(laser, return_inverse=True)[1])
-    assert elevation_rings(pitched) is None           # per-laser scatter > laser spacing: no beams
+    assert elevation_rings(pitched) is None  # per-laser scatter > laser spacing: no beams
 
 
 def test_an_elevation_cut_scan_gets_its_rows_as_rings(hdl64):
@@ -84,10 +98,10 @@ def test_an_elevation_cut_scan_gets_its_rows_as_rings(hdl64):
 
     X = hdl64[2][sparse_rows(hdl64[2])]
     row = pixels(X)[0]
-    rows = np.unique(-row, return_inverse=True)[1]    # 0 = top row present
+    rows = np.unique(-row, return_inverse=True)[1]  # 0 = top row present
     assert rows.max() + 1 == 16
     order = estimate_rings(X)
-    assert ring_impurity(order, rows) > 0.2           # fragments straddle rows
+    assert ring_impurity(order, rows) > 0.2  # fragments straddle rows
     np.testing.assert_array_equal(scan_rings(X), rows)
     assert rings_look_valid(scan_rings(X), len(X))
     kept = [len(surface_triangles(RangeImage.from_points(X, r), TriangleTests())) for r in (order, None)]
@@ -120,8 +134,9 @@ def test_a_shuffled_scan_is_read_by_its_beams(hdl64):
     for bad in (pitched[perm], noise):
         assert not rings_look_valid(scan_rings(bad), len(bad))
         with pytest.raises(InputError, match="rings found"):
-            upsample_scan(np.hstack([bad, np.zeros((len(bad), 1))]).astype(np.float32), ScanConfig(rate=2.0),
-                          RangeInterpolation())
+            upsample_scan(
+                np.hstack([bad, np.zeros((len(bad), 1))]).astype(np.float32), ScanConfig(rate=2.0), RangeInterpolation()
+            )
 
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"
@@ -155,7 +170,7 @@ def test_elevation_beams_ignore_stray_points(scan):
     stray = 10.0 * np.stack([np.cos(between), np.zeros(3), np.sin(between)], 1)
     beam = elevation_rings(np.vstack([xyz, stray]))
     np.testing.assert_array_equal(beam[: len(xyz)], np.unique(laser, return_inverse=True)[1])
-    assert set(beam[len(xyz):]) <= {3, 4}
+    assert set(beam[len(xyz) :]) <= {3, 4}
 
 
 def test_range_neighbours_follow_the_rings(scan):
@@ -164,7 +179,7 @@ def test_range_neighbours_follow_the_rings(scan):
     nb = range_neighbours(img)
     assert nb.shape == (len(xyz), 8)
     dr = img.ring[nb] - img.ring[:, None]
-    assert (dr[:, :4] == 0).all()                             # along its own ring
+    assert (dr[:, :4] == 0).all()  # along its own ring
     inner = (img.ring > 0) & (img.ring < img.ring.max())
     assert (dr[inner, 4:6] == -1).all() and (dr[inner, 6:] == 1).all()
     # along-ring neighbours are the azimuth-adjacent points (0.4 deg here), not far ones
@@ -213,11 +228,13 @@ def test_normal_frame_is_a_rotation_to_x():
     n = torch.nn.functional.normalize(torch.randn(1000, 3), dim=1)
     n[0] = torch.tensor([0.0, 0.0, -1.0])
     n[1] = torch.tensor([0.0, 0.0, 1.0])
-    R = torch.stack(normal_frame(n), 1)                       # rows
+    R = torch.stack(normal_frame(n), 1)  # rows
     eye = torch.eye(3).expand(len(n), 3, 3)
     torch.testing.assert_close(R @ R.transpose(1, 2), eye, atol=1e-5, rtol=0)
     torch.testing.assert_close(torch.linalg.det(R), torch.ones(len(n)), atol=1e-5, rtol=0)
-    torch.testing.assert_close((R @ n[:, :, None])[:, :, 0], torch.tensor([1.0, 0, 0]).expand(len(n), 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        (R @ n[:, :, None])[:, :, 0], torch.tensor([1.0, 0, 0]).expand(len(n), 3), atol=1e-5, rtol=0
+    )
 
 
 def test_scan_projector_round_trips_and_projects(scan, tmp_path):

@@ -37,8 +37,8 @@ def test_pixels_rows_and_the_16_beam_input():
     # (phi' = -90 deg exactly) never gets a point.
     assert np.array_equal(np.unique(col), np.setdiff1d(np.arange(R.W), [256]))
     sp = R.sparse_rows(scan)
-    assert np.all(np.diff(sp) > 0)                               # scan order kept
-    assert set(np.unique(row[sp])) == set(range(0, 61, 4))       # rows 0, 4, ..., 60: 16 beams
+    assert np.all(np.diff(sp) > 0)  # scan order kept
+    assert set(np.unique(row[sp])) == set(range(0, 61, 4))  # rows 0, 4, ..., 60: 16 beams
     assert len(sp) == 16 * 2048
 
 
@@ -53,13 +53,19 @@ def test_baselines_and_the_cost_of_an_empty_pixel():
     sx = scan[R.sparse_rows(scan), :3].astype(np.float64)
     for img in (R.linear_image(sx), R.nearest_image(sx)):
         s = R.score(img, gt)
-        assert s["MAE"] == pytest.approx(0.0, abs=1e-5) and s["IoU"] == pytest.approx(1.0, abs=1e-3) and s["empty_frac"] == 0
-    s = R.score(R.pred_image(sx, sx), gt)                        # the input alone
-    assert s["MAE"] == pytest.approx(empty_cost) and s["empty_frac"] == 1.0 and s["mae_empty"] == pytest.approx(empty_cost)
-    assert s["P"] == pytest.approx(1.0, abs=1e-3) and s["R"] < 0.5        # the origin voxel aside, every pred voxel is in GT
-    far = sx * 9.0                                               # 90 m: beyond 80 m, a prediction pixel is dropped
+        assert (
+            s["MAE"] == pytest.approx(0.0, abs=1e-5)
+            and s["IoU"] == pytest.approx(1.0, abs=1e-3)
+            and s["empty_frac"] == 0
+        )
+    s = R.score(R.pred_image(sx, sx), gt)  # the input alone
+    assert (
+        s["MAE"] == pytest.approx(empty_cost) and s["empty_frac"] == 1.0 and s["mae_empty"] == pytest.approx(empty_cost)
+    )
+    assert s["P"] == pytest.approx(1.0, abs=1e-3) and s["R"] < 0.5  # the origin voxel aside, every pred voxel is in GT
+    far = sx * 9.0  # 90 m: beyond 80 m, a prediction pixel is dropped
     assert R.score(R.pred_image(far, sx), gt)["MAE"] == pytest.approx(empty_cost)
-    assert R.score(R.pred_image(np.vstack([far, sx * 1.1]), sx), gt)["MAE"] < empty_cost   # 11 m: kept
+    assert R.score(R.pred_image(np.vstack([far, sx * 1.1]), sx), gt)["MAE"] < empty_cost  # 11 m: kept
 
 
 @needs_shared
@@ -82,13 +88,28 @@ def test_same_figures_as_the_reference_scorer():
 def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(tmp_path):
     """The 16-beam input written by --emit-inputs, scored back as a prediction, is the
     input-only image; a missing scan is one line, exit 2."""
+
     def sapcu(*a):
-        return subprocess.run([sys.executable, "-m", "pipeline.cli", "bench", "rings16", *map(str, a)],
-                              capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+        return subprocess.run(
+            [sys.executable, "-m", "pipeline.cli", "bench", "rings16", *map(str, a)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=Path(__file__).resolve().parents[1],
+        )
+
     p = sapcu("--scans", "full/000000", "--emit-inputs", tmp_path / "in")
     assert p.returncode == 0 and (tmp_path / "in" / "full_000000_rings16.bin").is_file(), p.stderr
-    p = sapcu("--scans", "full/000000", "--methods", "linear", "--pred-dir", f"input={tmp_path / 'in'}",
-              "--json", tmp_path / "r.json")
+    p = sapcu(
+        "--scans",
+        "full/000000",
+        "--methods",
+        "linear",
+        "--pred-dir",
+        f"input={tmp_path / 'in'}",
+        "--json",
+        tmp_path / "r.json",
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads((tmp_path / "r.json").read_text())
     inp = next(r for r in res["rows"] if r["method"] == "input")

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from pipeline.bench.lidar import build_gt_mesh
+from pipeline.metrics import MeshDistance
 from pipeline.rangeimage import estimate_rings
 from pipeline.scan_net import load_scan_projector
 from pipeline.scan_seeds import TriangleTests
-from pipeline.metrics import MeshDistance
 from pipeline.scan_train import ScanTrainConfig, decimate, make_episode, train_scan
 from pipeline.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
@@ -31,10 +31,10 @@ def full_scan():
 def test_decimation_pretexts(full_scan, how, share):
     ring = estimate_rings(full_scan)
     keep = decimate(full_scan, how, np.random.default_rng(0), ring)
-    assert np.all(np.diff(keep) > 0)                        # scan order kept
+    assert np.all(np.diff(keep) > 0)  # scan order kept
     assert len(keep) == pytest.approx(share * len(full_scan), rel=0.15)
     if how.startswith("beams"):
-        assert len(np.unique(ring[keep] % 4)) == 1          # whole rings, one phase
+        assert len(np.unique(ring[keep] % 4)) == 1  # whole rings, one phase
 
 
 def test_the_scan_labels_itself(full_scan):
@@ -43,17 +43,24 @@ def test_the_scan_labels_itself(full_scan):
     V, T = build_gt_mesh(full_scan)
     ep = make_episode(V, np.zeros(3), MeshDistance(V, T), "beams:4", np.random.default_rng(1), 5000, TriangleTests())
     assert ep is not None and len(ep.verts) == 5000
-    move = np.linalg.norm(ep.target, axis=1)                # in units of each seed's spacing
+    move = np.linalg.norm(ep.target, axis=1)  # in units of each seed's spacing
     assert np.median(move) < 0.01
     assert ep.point_off.shape[1:] == (8, 3) and np.isfinite(ep.off).all()
 
 
 def test_short_run_lowers_losses_and_writes_a_model(tmp_path):
-    cfg = ScanTrainConfig(out=str(tmp_path / "run"), scenes=1, frames=1, decimations=("beams:4", "random:4"),
-                          seeds_per_episode=8000, steps=400, batch=1024)
+    cfg = ScanTrainConfig(
+        out=str(tmp_path / "run"),
+        scenes=1,
+        frames=1,
+        decimations=("beams:4", "random:4"),
+        seeds_per_episode=8000,
+        steps=400,
+        batch=1024,
+    )
     model = train_scan(cfg, log=lambda s: None)
     rows = list(csv.DictReader(open(tmp_path / "run" / "loss.csv")))
-    assert rows[0]["step"] == "1"                           # the untrained networks' losses
+    assert rows[0]["step"] == "1"  # the untrained networks' losses
     for key in ("displacement", "direction"):
         end = np.mean([float(r[key]) for r in rows[-2:]])
         assert end < 0.9 * float(rows[0][key])

@@ -27,8 +27,9 @@ def signed_volume(mesh) -> float:
 
 
 def same_mesh(a, b) -> bool:
-    return (np.array_equal(np.asarray(a.vertices), np.asarray(b.vertices))
-            and np.array_equal(np.asarray(a.triangles), np.asarray(b.triangles)))
+    return np.array_equal(np.asarray(a.vertices), np.asarray(b.vertices)) and np.array_equal(
+        np.asarray(a.triangles), np.asarray(b.triangles)
+    )
 
 
 def test_library_is_deterministic_per_seed():
@@ -52,7 +53,7 @@ def test_every_family_gives_a_closed_normalised_mesh(name):
         assert (hi - lo).max() == pytest.approx(1.0, abs=1e-9)
         assert np.allclose((lo + hi) / 2, 0.0, atol=1e-9)
         assert edges_shared_by_two(mesh) > 0.999
-        assert signed_volume(mesh) > 0          # outward-facing triangles
+        assert signed_volume(mesh) > 0  # outward-facing triangles
 
 
 def test_library_cache_round_trips(tmp_path):
@@ -68,7 +69,7 @@ def _write_user_meshes(folder):
     box = o3d.geometry.TriangleMesh.create_box(3.0, 1.0, 0.5)
     torus = o3d.geometry.TriangleMesh.create_torus(1.0, 0.3)
     cone = o3d.geometry.TriangleMesh.create_cone(0.5, 2.0)
-    cone.compute_triangle_normals()                     # STL stores face normals
+    cone.compute_triangle_normals()  # STL stores face normals
     for name, mesh in [("a.off", sphere), ("b.obj", box), ("c.ply", torus), ("d.stl", cone)]:
         assert o3d.io.write_triangle_mesh(str(folder / name), mesh)
 
@@ -118,7 +119,9 @@ def test_street_scene_is_a_metric_street_around_the_sensor():
     assert np.isfinite(left).mean() > 0.5 and np.nanmax(np.where(np.isfinite(left), left, np.nan)) < 20
     assert np.isfinite(right).mean() > 0.5
     # The sensor is not inside anything: the mesh is closed shells, so inside would be odd crossings.
-    assert scene.count_intersections(o3d.core.Tensor(np.array([[0, 0, 0, 0.3, 0.2, 0.9]], np.float32))).numpy()[0] % 2 == 0
+    assert (
+        scene.count_intersections(o3d.core.Tensor(np.array([[0, 0, 0, 0.3, 0.2, 0.9]], np.float32))).numpy()[0] % 2 == 0
+    )
     # Things stand on the ground: points above the road exist beside it (cars, poles, trees).
     above_road = v[(np.abs(v[:, 1]) < 8) & (v[:, 2] > -1.0)]
     assert len(above_road) > 1000

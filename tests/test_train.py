@@ -13,8 +13,19 @@ from pipeline.train import TrainConfig, train
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
-    cfg = TrainConfig(out=str(out), steps=80, batch=256, lr=2e-3, shapes=4, clouds=48, seeds_per_cloud=32,
-                      log_every=10, ckpt_every=40, threads=1, device="cpu")
+    cfg = TrainConfig(
+        out=str(out),
+        steps=80,
+        batch=256,
+        lr=2e-3,
+        shapes=4,
+        clouds=48,
+        seeds_per_cloud=32,
+        log_every=10,
+        ckpt_every=40,
+        threads=1,
+        device="cpu",
+    )
     model = train(cfg, progress=False)
     return cfg, out, model
 
@@ -55,7 +66,7 @@ def test_resume_continues_from_the_checkpoint(run):
     more = TrainConfig(**{**cfg.__dict__, "steps": 100})
     train(more, resume=True, progress=False)
     rows = _rows(out / "loss.csv")
-    assert rows[-1]["step"] == 100 and rows[-3]["step"] == 80      # appended, not restarted
+    assert rows[-1]["step"] == 100 and rows[-3]["step"] == 80  # appended, not restarted
     assert load_projector(out / "model.pt", device="cpu").meta["step"] == 100
 
 
@@ -64,6 +75,6 @@ def test_pool_is_cached_and_deterministic(run):
     from pipeline.train import build_pool
 
     a = build_pool(cfg, cache=None)
-    b = build_pool(cfg, cache=out / "cache")      # written by the run, same seed
+    b = build_pool(cfg, cache=out / "cache")  # written by the run, same seed
     np.testing.assert_array_equal(a.offsets, b.offsets)
     np.testing.assert_array_equal(a.distance, b.distance)

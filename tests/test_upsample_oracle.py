@@ -9,9 +9,9 @@ from scipy.spatial import cKDTree
 from pipeline.config import UpsampleConfig
 from pipeline.neighbours import build_tree
 from pipeline.projector import OracleProjector, UnitCube
+from pipeline.sampling import estimate_area
 from pipeline.seeds import approximate_distance, sample_seeds
 from pipeline.surfaces import Box, Sphere, Torus
-from pipeline.sampling import estimate_area
 from pipeline.upsample import choose_grid, target_count, upsample
 
 SURFACES = {"sphere": Sphere(), "torus": Torus(), "box": Box()}
@@ -67,7 +67,8 @@ def test_output_on_surface_exact_count_and_uniform(inputs, name):
     assert nn_cv(res.points) < 1.5 * nn_cv(reference)
     # Coverage: no part of the surface is left without output nearby.
     assert cKDTree(res.points).query(reference)[0].max() < 4 * np.sqrt(
-        surface.mesh().get_surface_area() / len(res.points))
+        surface.mesh().get_surface_area() / len(res.points)
+    )
 
 
 @pytest.mark.parametrize("rate", [1, 1.5, 2, 5.5, 8])
@@ -91,7 +92,7 @@ def test_too_few_seeds_refines_the_grid():
     """A coarse grid that cannot give N points is refined until it can, never short."""
     surface = Sphere()
     x = surface.sample_poisson(256, seed=4)
-    cfg = UpsampleConfig(seed_ratio=0, voxel=0.02)       # ~15k seeds for 16384 points
+    cfg = UpsampleConfig(seed_ratio=0, voxel=0.02)  # ~15k seeds for 16384 points
     res = upsample(x, 64, OracleProjector(surface), cfg)
     assert res.tries > 1 and res.voxel < 0.02
     assert len(res.points) == 64 * 256
