@@ -85,7 +85,7 @@ def register(subparsers) -> None:
     add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
 
-    v = subparsers.add_parser("view", help="view upsampled clouds: PNG frames headless, an open3d window with --window")
+    v = subparsers.add_parser("view", help="view upsampled clouds: PNG frames headless, or live in the Foxglove app with --foxglove")
     v.add_argument("--params", help="TOML file of these parameters (same names)")
     v.add_argument("--connect", default="tcp://127.0.0.1:5556", help="node output endpoint")
     v.add_argument("--input-connect", default="", help="replay endpoint, to show the input beside the output")
@@ -98,7 +98,6 @@ def register(subparsers) -> None:
     v.add_argument("--max-frames", type=int, default=0, help="exit after this many output frames (0 = until stopped)")
     v.add_argument("--timeout", type=float, default=0.0,
                    help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)")
-    v.add_argument("--window", action="store_true", help="open3d window (needs a display)")
     from node.foxglove_view import add_foxglove_options
 
     add_foxglove_options(v)  # issue 12: --foxglove live view (node/foxglove_view.py)
@@ -229,7 +228,7 @@ def run_view(args) -> int:
     params = ViewerParams(
         connect=args.connect, input_connect=args.input_connect, topic=args.topic, input_topic=args.input_topic,
         stats_topic=args.stats_topic, out=args.out, every=args.every, color=args.color,
-        max_frames=args.max_frames, timeout_s=args.timeout, window=args.window, socket=socket_options(args),
+        max_frames=args.max_frames, timeout_s=args.timeout, socket=socket_options(args),
     )
     viewer = Viewer(params)
     try:

@@ -3,14 +3,14 @@
 Headless (the default, and the only mode without a DISPLAY): every Nth output frame becomes a PNG
 (bird's-eye and perspective views, input beside output, coloured by height or reflectance) in the
 output folder, a stats line is logged per stats message, and summary.json is written on exit.
-With --window and a display: an open3d window showing the latest output cloud.
+For a live view, `sapcu view --foxglove` (node/foxglove_view.py) feeds the Foxglove app; the
+open3d window this viewer once had was never testable without a display and is gone (issue 12).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 from collections import OrderedDict
@@ -21,7 +21,6 @@ import numpy as np
 
 from node import sockets, wire
 from node.lifecycle import StreamTimeout
-from pipeline.errors import InputError
 from pipeline.viz import save_scan_views
 
 log = logging.getLogger("sapcu.view")
@@ -41,7 +40,6 @@ class ViewerParams:
     max_frames: int = 0
     timeout_s: float = 0.0            # s without a frame before giving up (0 = wait)
     draw_timeout_s: float = 60.0      # s the last pending PNG may take to draw at exit
-    window: bool = False
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -124,15 +122,12 @@ class Viewer:
         self.end: wire.End | None = None
         self.connections_dropped = 0
         self._last_seq: int | None = None
-        self._vis = None
         self._logged: tuple = (None, 0.0)
 
     def run(self, stop) -> int:
         """Show frames until the end of the node's stream (its end-of-stream message), max_frames,
         or stop; raises StreamTimeout when nothing arrives for timeout_s. Returns the exit code."""
         p = self.p
-        if p.window and not os.environ.get("DISPLAY"):
-            raise InputError("--window needs a display (DISPLAY is not set); run headless without it")
         out = Path(p.out)
         out.mkdir(parents=True, exist_ok=True)
         topics = [p.topic, p.stats_topic] + ([p.input_topic] if p.input_connect else [])
@@ -160,8 +155,6 @@ class Viewer:
             if not self.renderer.finish(p.draw_timeout_s):
                 log.error("the last PNG took longer than %g s to draw; not waiting for it", p.draw_timeout_s)
             self._write_summary(out, time.monotonic() - t_start)
-            if self._vis is not None:
-                self._vis.destroy_window()
         return 0
 
     def _handle(self, frames, out: Path, sub, stop) -> bool:
@@ -226,8 +219,6 @@ class Viewer:
     def _on_output(self, cloud: wire.Cloud, out: Path) -> None:
         self.frames += 1
         self.points.append(cloud.n_points)
-        if self.p.window:
-            self._show(cloud)
         if (self.frames - 1) % self.p.every == 0:
             self.renderer.submit(out / f"frame_{cloud.seq:06d}.png", cloud, self.inputs.pop(cloud.seq, None))
 
@@ -235,21 +226,6 @@ class Viewer:
     def pngs(self) -> list[str]:
         """PNG files written so far, in the order they were drawn."""
         return [] if self.renderer is None else list(self.renderer.done)
-
-    def _show(self, cloud: wire.Cloud) -> None:
-        import open3d as o3d
-
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(cloud.points[:, :3], dtype=np.float64)))
-        if self._vis is None:
-            self._vis = o3d.visualization.Visualizer()
-            self._vis.create_window("sapcu view")
-            self._pcd = pcd
-            self._vis.add_geometry(self._pcd)
-        else:
-            self._pcd.points = pcd.points
-            self._vis.update_geometry(self._pcd)
-        self._vis.poll_events()
-        self._vis.update_renderer()
 
     def _write_summary(self, out: Path, wall_s: float) -> None:
         summary = {
