@@ -231,50 +231,107 @@ def _rss_mb(pid: int) -> float:
 
 
 def soak(args) -> dict:
-    """The node at full rate (pulled: every scan it can take) for --minutes: counts must balance,
-    memory must stay flat; one line of progress a minute."""
+    """The node at full rate (pulled: every scan it can take) for --minutes: counts must balance
+    exactly, memory must stay flat. Samples the node's RSS every --sample-s seconds and each
+    frame's end-to-end latency; writes a PNG of both over time (--plot); one progress line a minute."""
     ds = Mem(args)
     inp, out, credit = _port(), _port(), _port()
     node = _spawn(*_node_argv(args, inp, out, "--credit", credit))
     sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, sent = threading.Event(), {}
     rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit,
-                                                                 loop=True, wait_subscribers=1, wait_timeout_s=120), stop),
+                                                                 loop=True, wait_subscribers=1, wait_timeout_s=300), stop),
                            kwargs={"on_sent": lambda s, m: sent.__setitem__(s, time.monotonic())}, daemon=True)
     rep.start()
-    t_end = time.monotonic() + args.minutes * 60
-    lat, rss, stats, next_report = [], [], None, time.monotonic() + 60
+    t0 = time.monotonic()
+    t_end = t0 + args.minutes * 60
+    lat, rss, stats, received = [], [], None, 0  # lat: (t s, ms); rss: (t s, MiB)
+    next_sample, next_report = t0, t0 + 60
+    log = ""
     try:
         while time.monotonic() < t_end:
             frames = sockets.recv_frames(sub, 100)
+            now = time.monotonic()
             if frames is not None and wire.topic_of(frames) == wire.TOPIC_UPSAMPLED:
                 seq = wire.decode(frames).seq
-                lat.append((time.monotonic() - sent[seq]) * 1e3)
+                received += 1
+                lat.append((now - t0, (now - sent[seq]) * 1e3))
             elif frames is not None:
                 stats = wire.decode_stats(frames)[1]
-            if time.monotonic() > next_report:
-                rss.append(_rss_mb(node.pid))
-                print(f"soak: {len(sent)} sent, {len(lat)} received, node RSS {rss[-1]:.0f} MiB", flush=True)
+            if now >= next_sample:
+                rss.append((now - t0, _rss_mb(node.pid)))
+                next_sample += args.sample_s
+            if now > next_report:
+                print(f"soak: {len(sent)} sent, {received} received, node RSS {rss[-1][1]:.0f} MiB", flush=True)
                 next_report += 60
-        stop.set()
-        rep.join(10)
-        time.sleep(2.0)
-        while (frames := sockets.recv_frames(sub, 200)) is not None:
+        stop.set()  # the replay stops (a looping replay: no end of stream); the node finishes its work
+        rep.join(30)
+        published = len(sent)
+
+        def balanced(s):
+            return s is not None and s["frames_in"] + s["seq_gaps"] == published and \
+                s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == published
+
+        deadline = time.monotonic() + 120
+        while not balanced(stats) and time.monotonic() < deadline:  # the last scan asked for is still in work
+            frames = sockets.recv_frames(sub, 100)
+            if frames is None:
+                continue
             if wire.topic_of(frames) == wire.TOPIC_STATS:
                 stats = wire.decode_stats(frames)[1]
+            else:
+                received += 1
     finally:
         stop.set()
-        _stop([node])
+        log = _stop([node])[0]
         sub.close(0)
-    s = stats or {}
-    lat = np.array(lat)
-    return {"minutes": args.minutes, "method": args.method, "published": len(sent), "received": int(len(lat)),
-            "node": {k: s.get(k) for k in ("frames_in", "frames_out", "dropped", "rejected", "failed", "seq_gaps",
-                                           "send_dropped", "connections_dropped")},
-            "balanced": len(sent) == sum(s.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps")),
-            "e2e_latency_ms": {"p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
-            if len(lat) else None,
-            "node_rss_mb_per_minute": [round(r, 1) for r in rss]}
+    final = _final_counts(log) or stats or {}
+    published = len(sent)
+    ms = np.array([v for _, v in lat])
+    r = np.array(rss)
+    half = r[len(r) // 2:] if len(r) >= 4 else r
+    slope = float(np.polyfit(half[:, 0] / 60, half[:, 1], 1)[0]) if len(half) >= 2 else None
+    res = {"minutes": args.minutes, "method": args.method, "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
+           "published": published, "received": received,
+           "node": {k: final.get(k) for k in ("frames_in", "frames_out", "dropped", "rejected", "failed", "seq_gaps",
+                                             "send_dropped", "connections_dropped", "duplicates", "retries", "queue_peak")},
+           "balanced": published == sum(final.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps"))
+           and final.get("frames_out") == received,
+           "fps": round(received / (args.minutes * 60), 3),
+           "e2e_latency_ms": {"p50": round(float(np.median(ms)), 1), "p99": round(float(np.percentile(ms, 99)), 1),
+                              "max": round(float(ms.max()), 1)} if len(ms) else None,
+           "node_rss_mb": {"first": round(float(r[0, 1]), 1), "after_1_min": round(float(r[r[:, 0] >= 60][0, 1]), 1)
+                           if (r[:, 0] >= 60).any() else None, "last": round(float(r[-1, 1]), 1),
+                           "max": round(float(r[:, 1].max()), 1),
+                           "slope_second_half_mb_per_min": None if slope is None else round(slope, 3)} if len(r) else None,
+           "samples": len(r)}
+    if args.plot and len(r) and len(lat):
+        res["plot"] = _plot(args.plot, r, np.array(lat), res)
+    return res
+
+
+def _plot(path: str, rss: np.ndarray, lat: np.ndarray, res: dict) -> str:
+    """PNG: node RSS (MiB) and end-to-end latency (ms) over the soak's minutes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    a.plot(rss[:, 0] / 60, rss[:, 1], ".-")
+    a.set_ylabel("node RSS (MiB)")
+    a.set_title(f"soak: {res['minutes']:g} min, --method {res['method']}, {res['points_per_scan']} points a scan, "
+                f"{res['published']} published, balanced={res['balanced']}")
+    a.grid(True, alpha=0.3)
+    b.plot(lat[:, 0] / 60, lat[:, 1], ".", markersize=3)
+    b.set_ylabel("end-to-end latency (ms)")
+    b.set_xlabel("minutes")
+    b.grid(True, alpha=0.3)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return str(path)
 
 
 def main() -> int:
@@ -292,6 +349,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--overdrive", type=float, default=4.0, help="scale-out replay rate / 1-worker capacity")
     ap.add_argument("--warmup", type=float, default=6.0, help="seconds for the processes to start")
+    ap.add_argument("--sample-s", type=float, default=10.0, help="soak: seconds between RSS samples")
+    ap.add_argument("--plot", default="", help="soak: PNG of RSS and latency over time")
     args = ap.parse_args()
     res = {"load": bench_load, "scaleout": bench_scaleout, "soak": soak}[args.what](args)
     print(json.dumps(res, indent=1))
