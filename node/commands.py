@@ -14,13 +14,27 @@ def add_socket_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sndhwm", type=int, default=d.sndhwm, help="send high-water mark, messages")
     p.add_argument("--rcvhwm", type=int, default=d.rcvhwm, help="receive high-water mark, messages")
     p.add_argument("--linger-ms", type=int, default=d.linger_ms, help="ms queued output may take on close")
-    p.add_argument("--maxmsgsize", type=int, default=d.maxmsgsize,
-                   help="largest accepted message, bytes (-1: any); a peer sending more is disconnected")
-    p.add_argument("--reconnect-ivl-max-ms", type=int, default=d.reconnect_ivl_max_ms,
-                   help="longest wait between reconnection attempts, ms (ZeroMQ retries for ever)")
-    p.add_argument("--heartbeat-timeout-ms", type=int, default=d.heartbeat_timeout_ms,
-                   help="drop a connection whose peer answers no heartbeat for this long, ms")
-    p.add_argument("--curve-secret", default="", help="CURVE: this process's key file (NAME.key_secret from `sapcu keys`)")
+    p.add_argument(
+        "--maxmsgsize",
+        type=int,
+        default=d.maxmsgsize,
+        help="largest accepted message, bytes (-1: any); a peer sending more is disconnected",
+    )
+    p.add_argument(
+        "--reconnect-ivl-max-ms",
+        type=int,
+        default=d.reconnect_ivl_max_ms,
+        help="longest wait between reconnection attempts, ms (ZeroMQ retries for ever)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout-ms",
+        type=int,
+        default=d.heartbeat_timeout_ms,
+        help="drop a connection whose peer answers no heartbeat for this long, ms",
+    )
+    p.add_argument(
+        "--curve-secret", default="", help="CURVE: this process's key file (NAME.key_secret from `sapcu keys`)"
+    )
     p.add_argument("--curve-server", default="", help="CURVE: public key file of the servers this process connects to")
     p.add_argument("--curve-allow", default="", help="CURVE: folder of client public keys the bound sockets admit")
 
@@ -32,10 +46,16 @@ def socket_options(args) -> sockets.SocketOptions:
     if args.maxmsgsize == 0 or args.maxmsgsize < -1:
         raise InputError(f"--maxmsgsize must be > 0 bytes or -1 (no limit), got {args.maxmsgsize}")
     return sockets.SocketOptions(
-        args.sndhwm, args.rcvhwm, args.linger_ms, args.maxmsgsize,
-        reconnect_ivl_max_ms=args.reconnect_ivl_max_ms, heartbeat_timeout_ms=args.heartbeat_timeout_ms,
+        args.sndhwm,
+        args.rcvhwm,
+        args.linger_ms,
+        args.maxmsgsize,
+        reconnect_ivl_max_ms=args.reconnect_ivl_max_ms,
+        heartbeat_timeout_ms=args.heartbeat_timeout_ms,
         heartbeat_ivl_ms=max(1, min(1000, args.heartbeat_timeout_ms // 3)),
-        curve_secret=args.curve_secret, curve_server=args.curve_server, curve_allow=args.curve_allow,
+        curve_secret=args.curve_secret,
+        curve_server=args.curve_server,
+        curve_allow=args.curve_allow,
     )
 
 
@@ -46,8 +66,12 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-range", type=float, default=0.0, help="metres; 0 = no limit")
     p.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees (atan2(y, x))")
     p.add_argument("--model", default="", help="projector file (default: the shipped model)")
-    p.add_argument("--method", choices=["sapcu", "midpoint"], default="sapcu",
-                   help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)")
+    p.add_argument(
+        "--method",
+        choices=["sapcu", "midpoint"],
+        default="sapcu",
+        help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)",
+    )
     p.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
     from pipeline.commands import add_seeding_option
 
@@ -65,19 +89,42 @@ def register(subparsers) -> None:
     p.add_argument("--input-topic", default=wire.TOPIC_POINTS)
     p.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
     p.add_argument("--stats-topic", default=wire.TOPIC_STATS)
-    p.add_argument("--credit", default="", help="replay's flow-control endpoint: pull scans as fast as the node takes them")
-    p.add_argument("--credit-timeout", type=float, default=2.0,
-                   help="seconds without a scan after a credit before the node sends another (a lost credit)")
-    p.add_argument("--wait-subscribers", type=int, default=0, help="output subscribers to wait for before pulling scans")
-    p.add_argument("--wait-timeout", type=float, default=0.0,
-                   help="seconds to wait for them; then exit 1 with one line (0 = as long as it takes)")
-    p.add_argument("--input-timeout", type=float, default=0.0,
-                   help="exit 1 with one line after this many seconds without any input message (0 = never)")
-    p.add_argument("--keep-running", action="store_true",
-                   help="after forwarding an end of stream, wait for the next stream instead of exiting")
-    p.add_argument("--end-timeout", type=float, default=30.0,
-                   help="seconds to wait for frames an end of stream names but that never came, and for "
-                        "room at every subscriber to deliver the end")
+    p.add_argument(
+        "--credit", default="", help="replay's flow-control endpoint: pull scans as fast as the node takes them"
+    )
+    p.add_argument(
+        "--credit-timeout",
+        type=float,
+        default=2.0,
+        help="seconds without a scan after a credit before the node sends another (a lost credit)",
+    )
+    p.add_argument(
+        "--wait-subscribers", type=int, default=0, help="output subscribers to wait for before pulling scans"
+    )
+    p.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=0.0,
+        help="seconds to wait for them; then exit 1 with one line (0 = as long as it takes)",
+    )
+    p.add_argument(
+        "--input-timeout",
+        type=float,
+        default=0.0,
+        help="exit 1 with one line after this many seconds without any input message (0 = never)",
+    )
+    p.add_argument(
+        "--keep-running",
+        action="store_true",
+        help="after forwarding an end of stream, wait for the next stream instead of exiting",
+    )
+    p.add_argument(
+        "--end-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait for frames an end of stream names but that never came, and for "
+        "room at every subscriber to deliver the end",
+    )
     p.add_argument("--stats-period", type=float, default=1.0, help="seconds between stats messages")
     p.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = run until stopped)")
     p.add_argument("--name", default="upsampler")
@@ -85,7 +132,9 @@ def register(subparsers) -> None:
     add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
 
-    v = subparsers.add_parser("view", help="view upsampled clouds: PNG frames headless, or live in the Foxglove app with --foxglove")
+    v = subparsers.add_parser(
+        "view", help="view upsampled clouds: PNG frames headless, or live in the Foxglove app with --foxglove"
+    )
     v.add_argument("--params", help="TOML file of these parameters (same names)")
     v.add_argument("--connect", default="tcp://127.0.0.1:5556", help="node output endpoint")
     v.add_argument("--input-connect", default="", help="replay endpoint, to show the input beside the output")
@@ -96,15 +145,21 @@ def register(subparsers) -> None:
     v.add_argument("--every", type=int, default=1, help="write a PNG every Nth output frame")
     v.add_argument("--color", choices=["height", "reflectance"], default="height")
     v.add_argument("--max-frames", type=int, default=0, help="exit after this many output frames (0 = until stopped)")
-    v.add_argument("--timeout", type=float, default=0.0,
-                   help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)")
+    v.add_argument(
+        "--timeout",
+        type=float,
+        default=0.0,
+        help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)",
+    )
     from node.foxglove_view import add_foxglove_options
 
     add_foxglove_options(v)  # issue 12: --foxglove live view (node/foxglove_view.py)
     add_socket_args(v)
     v.set_defaults(func=run_view, _parser=v)
 
-    k = subparsers.add_parser("keys", help="write a CURVE keypair (NAME.key public, NAME.key_secret) for encrypted links")
+    k = subparsers.add_parser(
+        "keys", help="write a CURVE keypair (NAME.key public, NAME.key_secret) for encrypted links"
+    )
     k.add_argument("folder", help="folder for the key files (created)")
     k.add_argument("--name", default="sapcu", help="file name stem, e.g. the machine or process name")
     k.set_defaults(func=run_keys)
@@ -120,7 +175,9 @@ def register(subparsers) -> None:
     add_socket_args(d)
     d.set_defaults(func=run_distributor, _parser=d)
 
-    w = subparsers.add_parser("worker", help="scale-out: an upsampler worker (jobs from a distributor, results to a merger)")
+    w = subparsers.add_parser(
+        "worker", help="scale-out: an upsampler worker (jobs from a distributor, results to a merger)"
+    )
     w.add_argument("--params", help="TOML file of these parameters (same names)")
     w.add_argument("--work", default="tcp://127.0.0.1:5560", help="the distributor's endpoint")
     w.add_argument("--results", default="tcp://127.0.0.1:5561", help="the merger's results endpoint")
@@ -151,8 +208,12 @@ def register(subparsers) -> None:
     la.add_argument("file", help="launch file, e.g. launch/default.toml")
     la.add_argument("overrides", nargs="*", metavar="NAME:=VALUE", help="launch arguments, ROS 2 style")
     la.add_argument("--grace", type=float, default=15.0, help="seconds a process gets to stop before it is killed")
-    la.add_argument("--finish-timeout", type=float, default=30.0,
-                    help="seconds the others may take to finish after a required process did (the stream ended)")
+    la.add_argument(
+        "--finish-timeout",
+        type=float,
+        default=30.0,
+        help="seconds the others may take to finish after a required process did (the stream ended)",
+    )
     la.add_argument("--timeout", type=float, default=0.0, help="seconds the whole launch may take (0 = no limit)")
     la.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     la.set_defaults(func=run_launch)
@@ -175,15 +236,35 @@ def node_params(args):
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
     up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size, threads=args.threads)
-    scan = ScanConfig(rate=args.rate, min_range=args.min_range, max_range=args.max_range,
-                      fov_deg=tuple(args.fov) if args.fov else None, upsample=up, seeding=args.seeding)
+    scan = ScanConfig(
+        rate=args.rate,
+        min_range=args.min_range,
+        max_range=args.max_range,
+        fov_deg=tuple(args.fov) if args.fov else None,
+        upsample=up,
+        seeding=args.seeding,
+    )
     return NodeParams(
-        input=args.input, output=args.output, input_topic=args.input_topic, output_topic=args.output_topic,
-        stats_topic=args.stats_topic, credit=args.credit, wait_subscribers=args.wait_subscribers,
-        stats_period=args.stats_period, max_frames=args.max_frames, name=args.name, scan=scan,
-        model=args.model, method=args.method, max_points=args.max_points, credit_timeout=args.credit_timeout,
-        wait_timeout=args.wait_timeout, input_timeout=args.input_timeout, exit_on_end=not args.keep_running,
-        end_timeout=args.end_timeout, socket=socket_options(args),
+        input=args.input,
+        output=args.output,
+        input_topic=args.input_topic,
+        output_topic=args.output_topic,
+        stats_topic=args.stats_topic,
+        credit=args.credit,
+        wait_subscribers=args.wait_subscribers,
+        stats_period=args.stats_period,
+        max_frames=args.max_frames,
+        name=args.name,
+        scan=scan,
+        model=args.model,
+        method=args.method,
+        max_points=args.max_points,
+        credit_timeout=args.credit_timeout,
+        wait_timeout=args.wait_timeout,
+        input_timeout=args.input_timeout,
+        exit_on_end=not args.keep_running,
+        end_timeout=args.end_timeout,
+        socket=socket_options(args),
     )
 
 
@@ -206,9 +287,16 @@ def run_node(args) -> int:
         return timed_out("node", exc)
     finally:
         t = node.counters.total
-        print_summary(params.name, frames_in=t["frames_in"], frames_out=t["frames_out"], dropped=t["dropped"],
-                      rejected=t["rejected"], failed=t["failed"], lost_before=t["seq_gaps"],
-                      ended=node.ended)
+        print_summary(
+            params.name,
+            frames_in=t["frames_in"],
+            frames_out=t["frames_out"],
+            dropped=t["dropped"],
+            rejected=t["rejected"],
+            failed=t["failed"],
+            lost_before=t["seq_gaps"],
+            ended=node.ended,
+        )
     return 0
 
 
@@ -226,9 +314,17 @@ def run_view(args) -> int:
 
         return run_foxglove_view(args, stop)
     params = ViewerParams(
-        connect=args.connect, input_connect=args.input_connect, topic=args.topic, input_topic=args.input_topic,
-        stats_topic=args.stats_topic, out=args.out, every=args.every, color=args.color,
-        max_frames=args.max_frames, timeout_s=args.timeout, socket=socket_options(args),
+        connect=args.connect,
+        input_connect=args.input_connect,
+        topic=args.topic,
+        input_topic=args.input_topic,
+        stats_topic=args.stats_topic,
+        out=args.out,
+        every=args.every,
+        color=args.color,
+        max_frames=args.max_frames,
+        timeout_s=args.timeout,
+        socket=socket_options(args),
     )
     viewer = Viewer(params)
     try:
@@ -236,8 +332,14 @@ def run_view(args) -> int:
     except StreamTimeout as exc:
         return timed_out("view", exc)
     finally:
-        print_summary("viewer", frames_in=viewer.frames, frames_out=len(viewer.pngs), dropped=viewer.missed,
-                      rejected=viewer.rejected, ended=viewer.end is not None)
+        print_summary(
+            "viewer",
+            frames_in=viewer.frames,
+            frames_out=len(viewer.pngs),
+            dropped=viewer.missed,
+            rejected=viewer.rejected,
+            ended=viewer.end is not None,
+        )
 
 
 def _positive(**vals) -> None:
@@ -250,14 +352,25 @@ def run_distributor(args) -> int:
     from node.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
-    from node.scaleout import DistributorParams, run_distributor as run
+    from node.scaleout import DistributorParams
+    from node.scaleout import run_distributor as run
 
     args = parse_with_params(args._parser, args, "distributor")
     _positive(stats_period=args.stats_period)
     if args.max_points < 0:
         raise InputError("--max-points must be >= 0")
-    run(DistributorParams(input=args.input, input_topic=args.input_topic, work=args.work, results=args.results,
-                          max_points=args.max_points, stats_period=args.stats_period, socket=socket_options(args)), stop)
+    run(
+        DistributorParams(
+            input=args.input,
+            input_topic=args.input_topic,
+            work=args.work,
+            results=args.results,
+            max_points=args.max_points,
+            stats_period=args.stats_period,
+            socket=socket_options(args),
+        ),
+        stop,
+    )
     return 0
 
 
@@ -265,13 +378,25 @@ def run_worker(args) -> int:
     from node.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
-    from node.scaleout import WorkerParams, run_worker as run
+    from node.scaleout import WorkerParams
+    from node.scaleout import run_worker as run
 
     args = parse_with_params(args._parser, args, "worker")
     # node_params needs the node-only options; a worker has no input/output sockets of its own.
-    for k, v in dict(input="", output="", stats_topic=wire.TOPIC_STATS, credit="", wait_subscribers=0,
-                     stats_period=1.0, max_frames=0, credit_timeout=1.0, wait_timeout=0.0, input_timeout=0.0,
-                     keep_running=True, end_timeout=30.0).items():
+    for k, v in dict(
+        input="",
+        output="",
+        stats_topic=wire.TOPIC_STATS,
+        credit="",
+        wait_subscribers=0,
+        stats_period=1.0,
+        max_frames=0,
+        credit_timeout=1.0,
+        wait_timeout=0.0,
+        input_timeout=0.0,
+        keep_running=True,
+        end_timeout=30.0,
+    ).items():
         setattr(args, k, v)
     if args.max_jobs < 0:
         raise InputError("--max-jobs must be >= 0")
@@ -287,16 +412,29 @@ def run_merger(args) -> int:
     from node.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
-    from node.scaleout import MergerParams, run_merger as run
+    from node.scaleout import MergerParams
+    from node.scaleout import run_merger as run
 
     args = parse_with_params(args._parser, args, "merger")
     _positive(window=args.window, timeout=args.timeout, stats_period=args.stats_period)
     if args.max_frames < 0 or args.wait_subscribers < 0:
         raise InputError("--max-frames and --wait-subscribers must be >= 0")
-    run(MergerParams(results=args.results, output=args.output, output_topic=args.output_topic,
-                     stats_topic=args.stats_topic, window=args.window, timeout_s=args.timeout,
-                     stats_period=args.stats_period, wait_subscribers=args.wait_subscribers,
-                     max_frames=args.max_frames, name=args.name, socket=socket_options(args)), stop)
+    run(
+        MergerParams(
+            results=args.results,
+            output=args.output,
+            output_topic=args.output_topic,
+            stats_topic=args.stats_topic,
+            window=args.window,
+            timeout_s=args.timeout,
+            stats_period=args.stats_period,
+            wait_subscribers=args.wait_subscribers,
+            max_frames=args.max_frames,
+            name=args.name,
+            socket=socket_options(args),
+        ),
+        stop,
+    )
     return 0
 
 
@@ -312,5 +450,11 @@ def run_launch(args) -> int:
 
     if args.grace < 0 or not args.finish_timeout > 0 or args.timeout < 0:
         raise InputError("--grace >= 0, --finish-timeout > 0 and --timeout >= 0 are required")
-    return launch(args.file, args.overrides, grace_s=args.grace, dry_run=args.dry_run,
-                  finish_timeout_s=args.finish_timeout, timeout_s=args.timeout)
+    return launch(
+        args.file,
+        args.overrides,
+        grace_s=args.grace,
+        dry_run=args.dry_run,
+        finish_timeout_s=args.finish_timeout,
+        timeout_s=args.timeout,
+    )

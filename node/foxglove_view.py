@@ -53,11 +53,11 @@ class FoxgloveParams:
     topic: str = wire.TOPIC_UPSAMPLED
     input_topic: str = wire.TOPIC_POINTS
     stats_topic: str = wire.TOPIC_STATS
-    host: str = "127.0.0.1"          # address the Foxglove WebSocket server binds
-    port: int = 8765                 # its port (0 = any free one, logged)
-    backlog: int = 8                 # messages queued per Foxglove client before the oldest is dropped
-    max_frames: int = 0              # output clouds to forward before exiting (0 = until stopped)
-    timeout_s: float = 0.0           # s without an output cloud before exit 1 (0 = wait)
+    host: str = "127.0.0.1"  # address the Foxglove WebSocket server binds
+    port: int = 8765  # its port (0 = any free one, logged)
+    backlog: int = 8  # messages queued per Foxglove client before the oldest is dropped
+    max_frames: int = 0  # output clouds to forward before exiting (0 = until stopped)
+    timeout_s: float = 0.0  # s without an output cloud before exit 1 (0 = wait)
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -95,21 +95,26 @@ class FoxgloveBridge:
         from foxglove.channels import PointCloudChannel
 
         p = self.p
-        ctx = foxglove.Context()                       # our own channels, not the process-global ones
+        ctx = foxglove.Context()  # our own channels, not the process-global ones
         try:
-            server = foxglove.start_server(name="sapcu", host=p.host, port=p.port, context=ctx,
-                                           message_backlog_size=p.backlog)
+            server = foxglove.start_server(
+                name="sapcu", host=p.host, port=p.port, context=ctx, message_backlog_size=p.backlog
+            )
         except RuntimeError as exc:
             raise InputError(f"cannot serve Foxglove on {p.host}:{p.port}: {str(exc).split(': ', 1)[-1]}") from None
         self.port = server.port
         out_ch = PointCloudChannel(p.topic, context=ctx)
         in_ch = PointCloudChannel(p.input_topic, context=ctx) if p.input_connect else None
         stats_ch = foxglove.Channel(p.stats_topic, schema=STATS_SCHEMA, context=ctx)
-        log.info("Foxglove WebSocket on ws://%s:%d (Foxglove app: Open connection -> Foxglove WebSocket); "
-                 "channels %s", p.host, self.port, ", ".join(t for t in (p.topic, p.input_topic if in_ch else None, p.stats_topic) if t))
+        log.info(
+            "Foxglove WebSocket on ws://%s:%d (Foxglove app: Open connection -> Foxglove WebSocket); channels %s",
+            p.host,
+            self.port,
+            ", ".join(t for t in (p.topic, p.input_topic if in_ch else None, p.stats_topic) if t),
+        )
         topics = [p.topic, p.stats_topic] + ([p.input_topic] if p.input_connect else [])
         sub = sockets.make_sub([p.connect] + ([p.input_connect] if p.input_connect else []), topics, opts=p.socket)
-        is_end = getattr(wire, "is_end", None)        # the node's end-of-stream message (docs/wire_format.md)
+        is_end = getattr(wire, "is_end", None)  # the node's end-of-stream message (docs/wire_format.md)
         last = time.monotonic()
         code = 0
         try:
@@ -141,7 +146,7 @@ class FoxgloveBridge:
                     elif topic == p.input_topic and in_ch is not None:
                         in_ch.log(point_cloud_message(wire.decode(frames)))
                         self.inputs += 1
-                    else:                               # a longer topic sharing a subscribed prefix
+                    else:  # a longer topic sharing a subscribed prefix
                         raise wire.WireError(f"unexpected topic {topic[:80]!r}", "topic")
                 except wire.WireError as exc:
                     self.rejected += 1
@@ -149,19 +154,29 @@ class FoxgloveBridge:
         finally:
             sub.close(0)
             server.stop()
-            log.info("foxglove view: %d output cloud(s), %d input cloud(s), %d stats message(s), %d rejected",
-                     self.frames, self.inputs, self.stats, self.rejected)
+            log.info(
+                "foxglove view: %d output cloud(s), %d input cloud(s), %d stats message(s), %d rejected",
+                self.frames,
+                self.inputs,
+                self.stats,
+                self.rejected,
+            )
         return code
 
 
 def add_foxglove_options(v) -> None:
     """`sapcu view` options of the Foxglove live view."""
     g = v.add_argument_group("Foxglove live view (instead of PNGs)")
-    g.add_argument("--foxglove", action="store_true",
-                   help="serve the clouds and stats over the Foxglove WebSocket protocol (the Foxglove app connects live)")
+    g.add_argument(
+        "--foxglove",
+        action="store_true",
+        help="serve the clouds and stats over the Foxglove WebSocket protocol (the Foxglove app connects live)",
+    )
     g.add_argument("--foxglove-host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
     g.add_argument("--foxglove-port", type=int, default=8765, help="port (0 = any free one)")
-    g.add_argument("--foxglove-backlog", type=int, default=8, help="messages queued per Foxglove client; the oldest is dropped")
+    g.add_argument(
+        "--foxglove-backlog", type=int, default=8, help="messages queued per Foxglove client; the oldest is dropped"
+    )
 
 
 def run_foxglove_view(args, stop) -> int:
@@ -171,9 +186,16 @@ def run_foxglove_view(args, stop) -> int:
     from node.commands import socket_options
 
     params = FoxgloveParams(
-        connect=args.connect, input_connect=args.input_connect, topic=args.topic, input_topic=args.input_topic,
-        stats_topic=args.stats_topic, host=args.foxglove_host, port=args.foxglove_port,
-        backlog=args.foxglove_backlog, max_frames=args.max_frames, timeout_s=args.timeout,
+        connect=args.connect,
+        input_connect=args.input_connect,
+        topic=args.topic,
+        input_topic=args.input_topic,
+        stats_topic=args.stats_topic,
+        host=args.foxglove_host,
+        port=args.foxglove_port,
+        backlog=args.foxglove_backlog,
+        max_frames=args.max_frames,
+        timeout_s=args.timeout,
         socket=socket_options(args),
     )
     return FoxgloveBridge(params).run(stop)

@@ -63,11 +63,12 @@ class Running:
     code: int | None = None
     stopping: bool = False
     lines: list[str] = field(default_factory=list)
-    summary: dict | None = None      # its `sapcu.summary` line, once printed
+    summary: dict | None = None  # its `sapcu.summary` line, once printed
 
 
 def _substitute(value, env: dict[str, str], where: str):
     if isinstance(value, str):
+
         def repl(m):
             if m.group(1) not in env:
                 raise InputError(f"{where}: unknown launch argument ${{{m.group(1)}}}")
@@ -124,15 +125,24 @@ def load_launch(path: str, overrides: list[str] = ()) -> list[ProcessSpec]:
         where = f"{path}: process {i}"
         bad = set(entry) - {"name", "command", "args", "params", "required", "stop_at_end"}
         if bad or "name" not in entry or "command" not in entry:
-            raise InputError(f"{where}: needs name and command (and optional args, params, required, stop_at_end), "
-                             f"got {sorted(entry)}")
+            raise InputError(
+                f"{where}: needs name and command (and optional args, params, required, stop_at_end), "
+                f"got {sorted(entry)}"
+            )
         if entry["name"] in names:
             raise InputError(f"{where}: duplicate name {entry['name']!r}")
         names.add(entry["name"])
         args = [str(a) for a in _substitute(list(entry.get("args", [])), env, where)]
         argv = [entry["command"], *args, *_to_argv(entry.get("params", {}), env, where)]
-        specs.append(ProcessSpec(entry["name"], entry["command"], argv, bool(entry.get("required", False)),
-                                 bool(entry.get("stop_at_end", False))))
+        specs.append(
+            ProcessSpec(
+                entry["name"],
+                entry["command"],
+                argv,
+                bool(entry.get("required", False)),
+                bool(entry.get("stop_at_end", False)),
+            )
+        )
     return specs
 
 
@@ -142,7 +152,7 @@ def _pump(run: Running, lock: threading.Lock) -> None:
     for line in run.proc.stdout:
         if line.startswith(SUMMARY + " "):
             try:
-                run.summary = json.loads(line[len(SUMMARY) + 1:])
+                run.summary = json.loads(line[len(SUMMARY) + 1 :])
                 continue
             except ValueError:
                 pass  # not ours after all: print it
@@ -151,8 +161,15 @@ def _pump(run: Running, lock: threading.Lock) -> None:
             sys.stdout.flush()
 
 
-def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_run: bool = False,
-           finish_timeout_s: float = 30.0, timeout_s: float = 0.0) -> int:
+def launch(
+    path: str,
+    overrides: list[str] = (),
+    *,
+    grace_s: float = 15.0,
+    dry_run: bool = False,
+    finish_timeout_s: float = 30.0,
+    timeout_s: float = 0.0,
+) -> int:
     """Run a launch file to its end (docs above); returns the exit code. finish_timeout_s: how
     long the others may take to finish after a required process did; timeout_s: the whole
     launch (0 = no limit); grace_s: SIGINT to SIGKILL."""
@@ -163,8 +180,11 @@ def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_r
             print(f"[{s.name}] sapcu " + " ".join(s.argv))
         return 0
     stop = threading.Event()
-    prev = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)} \
-        if threading.current_thread() is threading.main_thread() else {}
+    prev = (
+        {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        if threading.current_thread() is threading.main_thread()
+        else {}
+    )
     lock = threading.Lock()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     running: list[Running] = []
@@ -176,8 +196,15 @@ def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_r
             # pending until node.lifecycle unblocks them (instead of killing a half-started child).
             mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             try:
-                proc = subprocess.Popen(base + s.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                        bufsize=1, env=env, start_new_session=True)
+                proc = subprocess.Popen(
+                    base + s.argv,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                    bufsize=1,
+                    env=env,
+                    start_new_session=True,
+                )
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             run = Running(s, proc, threading.Thread(target=lambda: None))
@@ -196,8 +223,9 @@ def launch(path: str, overrides: list[str] = (), *, grace_s: float = 15.0, dry_r
     return 1 if failed else 0
 
 
-def _supervise(running: list[Running], stop: threading.Event, grace_s: float, finish_timeout_s: float,
-               timeout_s: float, t0: float) -> bool:
+def _supervise(
+    running: list[Running], stop: threading.Event, grace_s: float, finish_timeout_s: float, timeout_s: float, t0: float
+) -> bool:
     """Watch the processes until all have exited (or a stop / limit); True if the launch failed."""
     failed = False
     t_end = None  # when a required process finished: the stream has ended
@@ -224,8 +252,11 @@ def _supervise(running: list[Running], stop: threading.Event, grace_s: float, fi
             late = [r for r in alive if not r.spec.stop_at_end]
             if late and now - t_end > finish_timeout_s:
                 names = ", ".join(r.spec.name for r in late)
-                print(f"[launch] error: {names} still running {finish_timeout_s:g} s after the stream ended "
-                      f"(--finish-timeout): stopping", flush=True)
+                print(
+                    f"[launch] error: {names} still running {finish_timeout_s:g} s after the stream ended "
+                    f"(--finish-timeout): stopping",
+                    flush=True,
+                )
                 return True
         if timeout_s and now - t0 > timeout_s:
             names = ", ".join(r.spec.name for r in alive)
@@ -255,8 +286,10 @@ def _stop_all(running: list[Running], grace_s: float) -> bool:
         try:
             r.proc.wait(max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            print(f"[launch] error: {r.spec.name} did not stop within {grace_s:g} s of SIGINT (--grace): killing it",
-                  flush=True)
+            print(
+                f"[launch] error: {r.spec.name} did not stop within {grace_s:g} s of SIGINT (--grace): killing it",
+                flush=True,
+            )
             r.proc.kill()
             r.proc.wait()
             failed = True
@@ -273,12 +306,23 @@ def _print_summary(running: list[Running], wall_s: float) -> None:
     rows = [("process", "exit", "in", "out", "dropped", "rejected", "end")]
     for r in running:
         s = r.summary or {}
-        get = lambda k: "-" if k not in s else str(s[k])
+        get = lambda k, s=s: "-" if k not in s else str(s[k])
         code = "-" if r.code is None else ("stopped" if r.stopping and r.code == 0 else str(r.code))
-        rows.append((r.spec.name, code, get("frames_in"), get("frames_out"), get("dropped"), get("rejected"),
-                     "-" if "ended" not in s else ("yes" if s["ended"] else "no")))
+        rows.append(
+            (
+                r.spec.name,
+                code,
+                get("frames_in"),
+                get("frames_out"),
+                get("dropped"),
+                get("rejected"),
+                "-" if "ended" not in s else ("yes" if s["ended"] else "no"),
+            )
+        )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     print(f"[launch] summary after {wall_s:.1f} s:", flush=True)
     for row in rows:
-        print("[launch]   " + "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths))),
-              flush=True)
+        print(
+            "[launch]   " + "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths))),
+            flush=True,
+        )

@@ -16,7 +16,7 @@ import threading
 
 _pending = False  # a stop signal arrived before stop_on_signals() was called
 
-SUMMARY = "sapcu.summary"   # prefix of the one stdout line each streaming command prints at exit
+SUMMARY = "sapcu.summary"  # prefix of the one stdout line each streaming command prints at exit
 
 
 class StreamTimeout(Exception):

@@ -21,8 +21,8 @@ import numpy as np
 from node import wire
 
 TOPIC = wire.TOPIC_POINTS.encode()
-MAX_POINTS = 400           # the --max-points the receivers run with
-N_POINTS = 64              # points of the template cloud
+MAX_POINTS = 400  # the --max-points the receivers run with
+N_POINTS = 64  # points of the template cloud
 
 NODE_ONLY = ("empty", "too_many_points", "fields")
 
@@ -40,8 +40,20 @@ def _msg(head, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
 
 _NOT_UINT = [-1, -(2**40), 1.0, 2.5, "1", None, True, False, [], {}]
 _HEADER_INT_KEYS = ("seq", "stamp_ns", "height", "width", "point_step", "row_step")
-_HEADER_KEYS = ("schema", "version", "seq", "stamp_ns", "frame_id", "height", "width", "fields",
-                "point_step", "row_step", "is_bigendian", "is_dense")
+_HEADER_KEYS = (
+    "schema",
+    "version",
+    "seq",
+    "stamp_ns",
+    "frame_id",
+    "height",
+    "width",
+    "fields",
+    "point_step",
+    "row_step",
+    "is_bigendian",
+    "is_dense",
+)
 
 
 def _frames(r: random.Random):
@@ -70,7 +82,7 @@ def _header(r: random.Random):
     if what == 0:
         return _msg(r.randbytes(r.randint(0, 200)) + b"\xff", data)  # not UTF-8 (0xff never is)
     if what == 1:
-        return _msg(r.choice([b"{not json", b"", b"{", b'{"a":}', b"nul", b"[1,2", b"\"x"]), data)
+        return _msg(r.choice([b"{not json", b"", b"{", b'{"a":}', b"nul", b"[1,2", b'"x']), data)
     if what == 2:
         return _msg(json.dumps(r.choice([[1, 2], "s", 3, None, 1.5, [head]])).encode(), data)  # not an object
     if what == 3:  # over the limit: valid JSON padded with a long unknown key
@@ -78,7 +90,7 @@ def _header(r: random.Random):
     if what == 4:  # NaN / Infinity are not JSON
         text = json.dumps({**head, "extra": 0}, separators=(",", ":"))
         text = text.replace('"extra":0', '"extra":' + r.choice(["NaN", "Infinity", "-Infinity"]))
-        assert "extra\":0" not in text
+        assert 'extra":0' not in text
         return _msg(text.encode(), data)
     if what == 5:  # a required key missing (not schema/version: those have their own reasons)
         del head[r.choice(_HEADER_KEYS[2:])]
@@ -99,8 +111,9 @@ def _schema(r: random.Random):
     if r.random() < 0.2:
         del head["schema"]
     else:
-        head["schema"] = r.choice(["sapcu.pointcloud", "ros.pointcloud2", "", 1, None, "SAPCU.POINTCLOUD2", [],
-                                   wire.STATS_SCHEMA])
+        head["schema"] = r.choice(
+            ["sapcu.pointcloud", "ros.pointcloud2", "", 1, None, "SAPCU.POINTCLOUD2", [], wire.STATS_SCHEMA]
+        )
     return _msg(head, data)
 
 
@@ -170,8 +183,17 @@ def _too_many(r: random.Random):
 
 def _fields(r: random.Random):
     if r.random() < 0.5:
-        names = r.choice([("a", "b", "c", "d"), ("y", "x", "z", "i"), ("x", "y", "i", "z"), ("x", "y"),
-                          ("x",), ("x", "y", "z", "intensity", "ring"), ("intensity", "x", "y", "z")])
+        names = r.choice(
+            [
+                ("a", "b", "c", "d"),
+                ("y", "x", "z", "i"),
+                ("x", "y", "i", "z"),
+                ("x", "y"),
+                ("x",),
+                ("x", "y", "z", "intensity", "ring"),
+                ("intensity", "x", "y", "z"),
+            ]
+        )
     else:
         names = tuple(f"f{j}" for j in range(r.randint(1, 6)))
     head, data = _template(fields=names)
@@ -219,7 +241,7 @@ CATEGORIES = {
     "empty": ("empty", _empty),
     "too_many_points": ("too_many_points", _too_many),
     "fields": ("fields", _fields),
-    "end": (None, _end),       # reason given per message
+    "end": (None, _end),  # reason given per message
     "random": (None, _random),
 }
 

@@ -34,30 +34,30 @@ log = logging.getLogger("sapcu.node")
 class NodeParams:
     """Every node parameter; the CLI and the launch/config files use the same names."""
 
-    input: str = "tcp://127.0.0.1:5555"           # endpoint to connect the SUB to
-    output: str = "tcp://127.0.0.1:5556"          # endpoint to bind the XPUB on
+    input: str = "tcp://127.0.0.1:5555"  # endpoint to connect the SUB to
+    output: str = "tcp://127.0.0.1:5556"  # endpoint to bind the XPUB on
     input_topic: str = wire.TOPIC_POINTS
     output_topic: str = wire.TOPIC_UPSAMPLED
     stats_topic: str = wire.TOPIC_STATS
-    credit: str = ""                              # flow-control endpoint of the replay ("" = none)
-    wait_subscribers: int = 0                     # output subscribers to wait for before the first credit
-    stats_period: float = 1.0                     # seconds
-    max_frames: int = 0                           # stop after this many outputs (0 = run until stopped)
+    credit: str = ""  # flow-control endpoint of the replay ("" = none)
+    wait_subscribers: int = 0  # output subscribers to wait for before the first credit
+    stats_period: float = 1.0  # seconds
+    max_frames: int = 0  # stop after this many outputs (0 = run until stopped)
     name: str = "upsampler"
     scan: ScanConfig = field(default_factory=ScanConfig)
-    model: str = ""                               # projector file ("" = the shipped model)
-    method: str = "sapcu"                         # node.methods.METHODS: sapcu | midpoint (baseline, no model)
-    max_points: int = 2_000_000                   # larger clouds are rejected (0 = no limit)
-    credit_timeout: float = 2.0                   # s without a scan after a credit: send a retry (lost credit)
-    wait_timeout: float = 0.0                     # s to wait for wait_subscribers (0 = as long as it takes)
-    input_timeout: float = 0.0                    # s without any input message before giving up (0 = never)
-    exit_on_end: bool = True                      # finish after forwarding the end of stream
-    end_timeout: float = 30.0                     # s to wait for frames an end names but that never came, and
-                                                  # for room at every subscriber to deliver the end
+    model: str = ""  # projector file ("" = the shipped model)
+    method: str = "sapcu"  # node.methods.METHODS: sapcu | midpoint (baseline, no model)
+    max_points: int = 2_000_000  # larger clouds are rejected (0 = no limit)
+    credit_timeout: float = 2.0  # s without a scan after a credit: send a retry (lost credit)
+    wait_timeout: float = 0.0  # s to wait for wait_subscribers (0 = as long as it takes)
+    input_timeout: float = 0.0  # s without any input message before giving up (0 = never)
+    exit_on_end: bool = True  # finish after forwarding the end of stream
+    end_timeout: float = 30.0  # s to wait for frames an end names but that never came, and
+    # for room at every subscriber to deliver the end
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
-PULL_QUEUE = 4      # scans the node keeps queued in pull mode (each one was asked for by a credit)
+PULL_QUEUE = 4  # scans the node keeps queued in pull mode (each one was asked for by a credit)
 
 
 class LatestSlot:
@@ -71,7 +71,7 @@ class LatestSlot:
         self.items: collections.deque = collections.deque()
         self.capacity = capacity
         self.refunds = 0  # credits to give back for messages that never reached the slot
-        self.peak = 0     # the most items it ever held (pull mode: 1 = never a frame more than asked)
+        self.peak = 0  # the most items it ever held (pull mode: 1 = never a frame more than asked)
 
     def put(self, item) -> bool:
         """Store item; True when that dropped an older one."""
@@ -113,9 +113,21 @@ class Counters:
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.total = dict(frames_in=0, frames_out=0, dropped=0, rejected=0, failed=0, points_in=0, points_out=0,
-                          send_dropped=0, seq_gaps=0, connections_dropped=0, duplicates=0, retries=0,
-                          queue_peak=0)
+        self.total = dict(
+            frames_in=0,
+            frames_out=0,
+            dropped=0,
+            rejected=0,
+            failed=0,
+            points_in=0,
+            points_out=0,
+            send_dropped=0,
+            seq_gaps=0,
+            connections_dropped=0,
+            duplicates=0,
+            retries=0,
+            queue_peak=0,
+        )
         self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
@@ -169,7 +181,7 @@ class Counters:
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
             "points_per_s_out": period["points_out"] / dt,
-            "latency_ms": mean,        # per stage; "end_to_end" = receive -> publish in this node
+            "latency_ms": mean,  # per stage; "end_to_end" = receive -> publish in this node
             "latency_ms_max": peak,
             "latency_ms_last": dict(self.last),  # the latest output frame, whatever the period
         }
@@ -214,7 +226,9 @@ class RateLimitedLog:
             now = int(time.monotonic())
             if now != self.window:
                 if self.suppressed:
-                    self.logger.warning("... %d more rejection(s) not logged (see rejected_by_reason in stats)", self.suppressed)
+                    self.logger.warning(
+                        "... %d more rejection(s) not logged (see rejected_by_reason in stats)", self.suppressed
+                    )
                 self.window, self.lines, self.suppressed = now, 0, 0
             if self.lines >= self.per_s:
                 self.suppressed += 1
@@ -234,12 +248,12 @@ class UpsamplerNode:
         self.subscribed = threading.Event()
         self.error: BaseException | None = None
         self.rejects = RateLimitedLog(log)
-        self.last_seq: int | None = None     # seq of the latest scan received (the receiver's)
+        self.last_seq: int | None = None  # seq of the latest scan received (the receiver's)
         self.last_stamp: int | None = None
-        self.t_input = time.monotonic()      # when the latest input message arrived
-        self.end: wire.End | None = None     # the input stream's end, once announced
-        self.ended = False                   # the end was forwarded downstream
-        self.last_out: int | None = None     # seq of the latest output published
+        self.t_input = time.monotonic()  # when the latest input message arrived
+        self.end: wire.End | None = None  # the input stream's end, once announced
+        self.ended = False  # the end was forwarded downstream
+        self.last_out: int | None = None  # seq of the latest output published
 
     # -- threads -----------------------------------------------------------------------------
 
@@ -262,8 +276,12 @@ class UpsamplerNode:
             if wire.is_end(frames) and wire.topic_of(frames) == self.p.input_topic:
                 end = wire.decode_end(frames)
                 if self.end is None:
-                    log.info("end of stream on %s after seq %s (%d frames published)",
-                             self.p.input_topic, end.last_seq, end.frames)
+                    log.info(
+                        "end of stream on %s after seq %s (%d frames published)",
+                        self.p.input_topic,
+                        end.last_seq,
+                        end.frames,
+                    )
                 self.end = end
                 self.slot.refund(0)  # wake the worker
                 return
@@ -327,15 +345,22 @@ class UpsamplerNode:
         reads slowly), so this one waits, up to end_timeout, until every queue has room
         (XPUB_NODROP), then goes out lossy with a warning."""
         t = dict(self.counters.total)
-        end = wire.encode_end(self.p.output_topic, self.last_out, t["frames_out"],
-                              {"node": self.p.name, **t, "input_last_seq": end.last_seq, "input_frames": end.frames})
+        end = wire.encode_end(
+            self.p.output_topic,
+            self.last_out,
+            t["frames_out"],
+            {"node": self.p.name, **t, "input_last_seq": end.last_seq, "input_frames": end.frames},
+        )
         pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
         deadline = time.monotonic() + self.p.end_timeout
         try:
             while not pub.send(end):
                 if time.monotonic() > deadline:
-                    log.warning("a subscriber of %s took nothing for %g s: the end of stream may not reach it",
-                                self.p.output_topic, self.p.end_timeout)
+                    log.warning(
+                        "a subscriber of %s took nothing for %g s: the end of stream may not reach it",
+                        self.p.output_topic,
+                        self.p.end_timeout,
+                    )
                     pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
                     pub.send(end)
                     break
@@ -364,8 +389,14 @@ class UpsamplerNode:
         lat["upsample"] = (t1 - t0) * 1e3
         fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
         try:
-            msg = wire.encode(self.p.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
-                              frame_id=cloud.frame_id, fields=fields)
+            msg = wire.encode(
+                self.p.output_topic,
+                points,
+                seq=cloud.seq,
+                stamp_ns=cloud.stamp_ns,
+                frame_id=cloud.frame_id,
+                fields=fields,
+            )
         except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
             self.counters.add(failed=1)
             log.error("output of seq %d not publishable: %s", cloud.seq, exc)
@@ -433,14 +464,18 @@ class UpsamplerNode:
             t_wait = time.monotonic()
             while not stop.is_set() and not self.subscribed.wait(0.05):
                 if p.wait_timeout and time.monotonic() - t_wait > p.wait_timeout:
-                    timeout = (f"{p.name}: fewer than {p.wait_subscribers} subscriber(s) of {p.output_topic} on "
-                               f"{p.output} within {p.wait_timeout:g} s (--wait-timeout)")
+                    timeout = (
+                        f"{p.name}: fewer than {p.wait_subscribers} subscriber(s) of {p.output_topic} on "
+                        f"{p.output} within {p.wait_timeout:g} s (--wait-timeout)"
+                    )
                     raise StreamTimeout(timeout)
             if credit is not None and not stop.is_set():
                 sockets.send_credit(credit)
             t_credit = self.t_input = time.monotonic()
             end_state: dict = {}
-            log.info("%s: %s -> %s (%s), %s rate %.3g", p.name, p.input, p.output, p.output_topic, p.method, p.scan.rate)
+            log.info(
+                "%s: %s -> %s (%s), %s rate %.3g", p.name, p.input, p.output, p.output_topic, p.method, p.scan.rate
+            )
             while not stop.is_set():
                 self._ack_end(credit, end_state)
                 item, refunds = self.slot.take(0.1)
@@ -493,8 +528,11 @@ class UpsamplerNode:
             if not tx.is_alive():
                 pub.close()
             if rx.is_alive() or tx.is_alive():
-                log.error("%s: a %s thread did not stop within 10 s; its socket is left open",
-                          p.name, "receiver" if rx.is_alive() else "publisher")
+                log.error(
+                    "%s: a %s thread did not stop within 10 s; its socket is left open",
+                    p.name,
+                    "receiver" if rx.is_alive() else "publisher",
+                )
             if credit is not None:
                 credit.close(0)
         totals = dict(self.counters.total)

@@ -47,8 +47,8 @@ from node.node import NodeParams, RateLimitedLog, check_input, scan_array
 log = logging.getLogger("sapcu.scaleout")
 
 READY, DONE, SKIP, SENT, DSTATS = b"ready", b"done", b"skip", b"sent", b"dstats"
-WORK = "tcp://127.0.0.1:5560"      # distributor's ROUTER (bound)
-RESULTS = "tcp://127.0.0.1:5561"   # merger's PULL (bound)
+WORK = "tcp://127.0.0.1:5560"  # distributor's ROUTER (bound)
+RESULTS = "tcp://127.0.0.1:5561"  # merger's PULL (bound)
 
 
 def _job(n: int) -> bytes:
@@ -68,8 +68,8 @@ def _bad(msg) -> bool:
 class DistributorParams:
     input: str = "tcp://127.0.0.1:5555"
     input_topic: str = wire.TOPIC_POINTS
-    work: str = WORK                   # bound ROUTER the workers connect to
-    results: str = RESULTS             # the merger's PULL (connected)
+    work: str = WORK  # bound ROUTER the workers connect to
+    results: str = RESULTS  # the merger's PULL (connected)
     max_points: int = 2_000_000
     stats_period: float = 1.0
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
@@ -85,12 +85,13 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
     sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
     router = sockets.make_socket(zmq.ROUTER, p.work, bind=True, opts=p.socket)
     router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a job for a worker that left fails loudly: try the next
-    to_merger = sockets.make_socket(zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(
-        **{**p.socket.__dict__, "sndhwm": 10000}))  # small control messages: never drop a skip
-    ready: list[bytes] = []       # workers waiting for a job, oldest first
-    seen: set[bytes] = set()      # the same, as a set (a worker repeats "ready" when idle)
-    known: set[bytes] = set()     # every worker identity ever seen (the "workers" count)
-    pending = None                # (job id, frames): the 1-slot newest-wins queue
+    to_merger = sockets.make_socket(
+        zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(**{**p.socket.__dict__, "sndhwm": 10000})
+    )  # small control messages: never drop a skip
+    ready: list[bytes] = []  # workers waiting for a job, oldest first
+    seen: set[bytes] = set()  # the same, as a set (a worker repeats "ready" when idle)
+    known: set[bytes] = set()  # every worker identity ever seen (the "workers" count)
+    pending = None  # (job id, frames): the 1-slot newest-wins queue
     next_job = 0
     poller = zmq.Poller()
     poller.register(sub, zmq.POLLIN)
@@ -172,8 +173,8 @@ class WorkerParams:
     work: str = WORK
     results: str = RESULTS
     node: NodeParams = field(default_factory=NodeParams)  # output_topic, scan, method, model, name, socket
-    ready_timeout: float = 2.0        # s idle before saying "ready" again (the distributor restarted)
-    max_jobs: int = 0                 # stop after this many (0 = until stopped)
+    ready_timeout: float = 2.0  # s idle before saying "ready" again (the distributor restarted)
+    max_jobs: int = 0  # stop after this many (0 = until stopped)
 
 
 def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
@@ -184,8 +185,9 @@ def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
     upsample = make_upsampler(n.method, n.scan, projector, n.model)
     counts = dict(jobs=0, done=0, rejected=0, failed=0)
     dealer = sockets.make_socket(zmq.DEALER, p.work, bind=False, opts=n.socket)
-    push = sockets.make_socket(zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(
-        **{**n.socket.__dict__, "sndhwm": 1000}))
+    push = sockets.make_socket(
+        zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(**{**n.socket.__dict__, "sndhwm": 1000})
+    )
     rejects = RateLimitedLog(log)
     log.info("%s: jobs from %s, results to %s, %s rate %.3g", n.name, p.work, p.results, n.method, n.scan.rate)
     try:
@@ -236,8 +238,9 @@ def _work(frames, n: NodeParams, upsample, rejects):
         return b"failed"
     fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
     try:
-        return wire.encode(n.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
-                           frame_id=cloud.frame_id, fields=fields)
+        return wire.encode(
+            n.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, fields=fields
+        )
     except wire.WireError as exc:
         log.error("output of seq %d not publishable: %s", cloud.seq, exc)
         return b"failed"
@@ -245,13 +248,13 @@ def _work(frames, n: NodeParams, upsample, rejects):
 
 @dataclass
 class MergerParams:
-    results: str = RESULTS             # bound PULL
+    results: str = RESULTS  # bound PULL
     output: str = "tcp://127.0.0.1:5556"
     stats_topic: str = wire.TOPIC_STATS
-    window: int = 8                    # later jobs waiting before a missing one is given up
-    timeout_s: float = 5.0             # or the oldest waiting job waited this long
+    window: int = 8  # later jobs waiting before a missing one is given up
+    timeout_s: float = 5.0  # or the oldest waiting job waited this long
     stats_period: float = 1.0
-    wait_subscribers: int = 0          # output subscribers to wait for before taking results
+    wait_subscribers: int = 0  # output subscribers to wait for before taking results
     output_topic: str = wire.TOPIC_UPSAMPLED
     max_frames: int = 0
     name: str = "merger"
@@ -266,7 +269,7 @@ class Reorder:
     def __init__(self, window: int, timeout_s: float):
         self.window, self.timeout = window, timeout_s
         self.next: int | None = None
-        self.held: dict[int, tuple[float, object]] = {}   # job -> (arrival, frames or None for a skip)
+        self.held: dict[int, tuple[float, object]] = {}  # job -> (arrival, frames or None for a skip)
         self.gave_up = self.late = 0
 
     def reset(self) -> list:
@@ -318,8 +321,9 @@ class Reorder:
 
 def run_merger(p: MergerParams, stop: threading.Event) -> dict:
     """Publish results in seq order until stop (or max_frames); returns the final counts."""
-    pull = sockets.make_socket(zmq.PULL, p.results, bind=True, opts=sockets.SocketOptions(
-        **{**p.socket.__dict__, "rcvhwm": 1000}))
+    pull = sockets.make_socket(
+        zmq.PULL, p.results, bind=True, opts=sockets.SocketOptions(**{**p.socket.__dict__, "rcvhwm": 1000})
+    )
     try:
         pub = sockets.make_pub(p.output, opts=p.socket)
     except Exception:
@@ -334,10 +338,20 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
 
     def stats() -> list[bytes]:
         d_rej = dist.get("rejected", 0)
-        body = {"node": p.name, "time_ns": time.time_ns(), "uptime_s": round(time.monotonic() - t_start, 3),
-                **counts, "rejected": counts["rejected"] + d_rej, "rejected_by_workers": counts["rejected"],
-                "dropped": dist.get("dropped", 0), "gave_up": reorder.gave_up, "late": reorder.late,
-                "frames_in": dist.get("frames_in", 0), "workers": dist.get("workers", 0), "distributor": dist}
+        body = {
+            "node": p.name,
+            "time_ns": time.time_ns(),
+            "uptime_s": round(time.monotonic() - t_start, 3),
+            **counts,
+            "rejected": counts["rejected"] + d_rej,
+            "rejected_by_workers": counts["rejected"],
+            "dropped": dist.get("dropped", 0),
+            "gave_up": reorder.gave_up,
+            "late": reorder.late,
+            "frames_in": dist.get("frames_in", 0),
+            "workers": dist.get("workers", 0),
+            "distributor": dist,
+        }
         return wire.encode_stats(p.stats_topic, body)
 
     log.info("merger: results on %s -> %s, window %d, timeout %.3g s", p.results, p.output, p.window, p.timeout_s)
@@ -365,8 +379,10 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
                         reorder.expect(_num(msg[2].bytes))
                     elif kind == SKIP:
                         reason = msg[3].bytes if len(msg) > 3 else b""
-                        if reorder.add(_num(msg[2].bytes), None, now, ordered=reason == b"dropped") \
-                                and reason in (b"rejected", b"failed"):
+                        if reorder.add(_num(msg[2].bytes), None, now, ordered=reason == b"dropped") and reason in (
+                            b"rejected",
+                            b"failed",
+                        ):
                             counts[reason.decode()] += 1
             out += reorder.release(now)
             for frames in out:
@@ -388,5 +404,7 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
         pull.close(0)
         pub.close()
     final = json.loads(stats()[1])
-    log.info("%s stopped: frames_out=%d gave_up=%d late=%d", p.name, counts["frames_out"], reorder.gave_up, reorder.late)
+    log.info(
+        "%s stopped: frames_out=%d gave_up=%d late=%d", p.name, counts["frames_out"], reorder.gave_up, reorder.late
+    )
     return final

@@ -18,9 +18,9 @@ import zmq
 
 from pipeline.errors import InputError
 
-CREDIT = b"credit"      # one more frame, please
-RETRY = b"retry"        # "retry SEQ": nothing came since my last credit; SEQ = last seq I received
-END_ACK = b"end"        # the end of stream reached me: the replay may exit
+CREDIT = b"credit"  # one more frame, please
+RETRY = b"retry"  # "retry SEQ": nothing came since my last credit; SEQ = last seq I received
+END_ACK = b"end"  # the end of stream reached me: the replay may exit
 log = logging.getLogger("sapcu.sockets")
 
 
@@ -39,17 +39,17 @@ class SocketOptions:
     curve_server. Empty strings: plain TCP.
     """
 
-    sndhwm: int = 4            # a few full scans; beyond that newest-wins happens at the receiver
+    sndhwm: int = 4  # a few full scans; beyond that newest-wins happens at the receiver
     rcvhwm: int = 4
-    linger_ms: int = 200       # let queued output leave on close, but never hang shutdown
+    linger_ms: int = 200  # let queued output leave on close, but never hang shutdown
     maxmsgsize: int = 256 << 20  # 256 MiB: a 2M-point x 8-float cloud fits, a garbage length does not
     reconnect_ivl_ms: int = 100
     reconnect_ivl_max_ms: int = 2000
     heartbeat_ivl_ms: int = 1000
     heartbeat_timeout_ms: int = 5000
-    curve_secret: str = ""     # own key file (NAME.key_secret)
-    curve_server: str = ""     # connecting sockets: the server's public key file (NAME.key)
-    curve_allow: str = ""      # binding sockets: folder of allowed clients' public key files
+    curve_secret: str = ""  # own key file (NAME.key_secret)
+    curve_server: str = ""  # connecting sockets: the server's public key file (NAME.key)
+    curve_allow: str = ""  # binding sockets: folder of allowed clients' public key files
 
 
 _context: zmq.Context | None = None
@@ -126,8 +126,11 @@ def _attach(sock: zmq.Socket, endpoint: str, bind: bool, opts: SocketOptions | N
         if bind:
             host = urlparse(endpoint).hostname if endpoint.startswith("tcp://") else "127.0.0.1"
             if host not in LOOPBACK:  # the user asked for it explicitly: allowed, but said aloud
-                log.warning("binding %s: reachable from other machines%s", endpoint,
-                            "" if opts is not None and opts.curve_secret else " WITHOUT encryption (see --curve-secret)")
+                log.warning(
+                    "binding %s: reachable from other machines%s",
+                    endpoint,
+                    "" if opts is not None and opts.curve_secret else " WITHOUT encryption (see --curve-secret)",
+                )
         if bind:
             _bind(sock, endpoint)
         else:
@@ -140,7 +143,7 @@ def _attach(sock: zmq.Socket, endpoint: str, bind: bool, opts: SocketOptions | N
         raise
 
 
-BIND_RETRY_S = 5.0    # a port a process (or an earlier socket of ours) just closed may take a moment
+BIND_RETRY_S = 5.0  # a port a process (or an earlier socket of ours) just closed may take a moment
 
 
 def _bind(sock: zmq.Socket, endpoint: str) -> None:
@@ -233,7 +236,7 @@ def make_sub(
 
 def make_guarded_sub(
     endpoints: str | list[str], topics: list[str], *, opts: SocketOptions | None = None
-) -> tuple[zmq.Socket, "ConnectionGuard"]:
+) -> tuple[zmq.Socket, ConnectionGuard]:
     """A connecting SUB socket and its ConnectionGuard, the guard watching the socket *before*
     it connects: a connection ZeroMQ cuts at once (a message over --maxmsgsize sent as soon as
     the subscription arrived) is then seen and made again. A guard made after connect() can
@@ -378,8 +381,12 @@ class ConnectionGuard:
                     pass  # not connected any more
                 self.sock.connect(target)
             redone += 1
-            log.info("connection to %s dropped and not made again by ZeroMQ within %g s (the peer left, sent a "
-                     "message over --maxmsgsize, or broke the protocol): connecting again", ep, self.grace)
+            log.info(
+                "connection to %s dropped and not made again by ZeroMQ within %g s (the peer left, sent a "
+                "message over --maxmsgsize, or broke the protocol): connecting again",
+                ep,
+                self.grace,
+            )
         self.drops += redone
         return redone
 

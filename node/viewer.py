@@ -26,7 +26,6 @@ from pipeline.viz import save_scan_views
 log = logging.getLogger("sapcu.view")
 
 
-
 @dataclass
 class ViewerParams:
     connect: str = "tcp://127.0.0.1:5556"
@@ -38,8 +37,8 @@ class ViewerParams:
     every: int = 1
     color: str = "height"
     max_frames: int = 0
-    timeout_s: float = 0.0            # s without a frame before giving up (0 = wait)
-    draw_timeout_s: float = 60.0      # s the last pending PNG may take to draw at exit
+    timeout_s: float = 0.0  # s without a frame before giving up (0 = wait)
+    draw_timeout_s: float = 60.0  # s the last pending PNG may take to draw at exit
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -48,16 +47,19 @@ def stats_line(s: dict) -> str:
     e2e = lat.get("end_to_end")
     up = lat.get("upsample")
     fmt = lambda v: "-" if v is None else f"{v:.0f} ms"
-    return (f"{s.get('node', '?')}: in {s.get('frames_in', 0)} out {s.get('frames_out', 0)} "
-            f"dropped {s.get('dropped', 0)} rejected {s.get('rejected', 0)} | upsample {fmt(up)} "
-            f"end-to-end {fmt(e2e)} | {s.get('points_per_s_out', 0) / 1e6:.2f} Mpts/s out")
+    return (
+        f"{s.get('node', '?')}: in {s.get('frames_in', 0)} out {s.get('frames_out', 0)} "
+        f"dropped {s.get('dropped', 0)} rejected {s.get('rejected', 0)} | upsample {fmt(up)} "
+        f"end-to-end {fmt(e2e)} | {s.get('points_per_s_out', 0) / 1e6:.2f} Mpts/s out"
+    )
 
 
 def render_png(path: str, output: wire.Cloud, input_cloud: wire.Cloud | None, color: str = "height") -> None:
     """Write a PNG: bird's-eye (top) and perspective (bottom), input left of output when given."""
     clouds = [("input", input_cloud), ("output", output)] if input_cloud is not None else [("output", output)]
-    save_scan_views(path, [(f"{name}: {c.n_points} points, seq {c.seq}", np.asarray(c.points)) for name, c in clouds],
-                    color)
+    save_scan_views(
+        path, [(f"{name}: {c.n_points} points, seq {c.seq}", np.asarray(c.points)) for name, c in clouds], color
+    )
 
 
 class Renderer(threading.Thread):
@@ -118,7 +120,7 @@ class Viewer:
         self.last_stats: dict | None = None
         self.points: list[int] = []
         self.rejected = 0
-        self.missed = 0               # frames the node published that never reached us (seq gaps, end count)
+        self.missed = 0  # frames the node published that never reached us (seq gaps, end count)
         self.end: wire.End | None = None
         self.connections_dropped = 0
         self._last_seq: int | None = None
@@ -176,8 +178,13 @@ class Viewer:
                 if len(frames) == 2 and wire.is_end(frames):
                     self.end = wire.decode_end(frames)
                     self.missed = max(self.missed, self.end.frames - self.frames)
-                    log.info("end of stream after seq %s: %d frame(s) received, %d published by %s",
-                             self.end.last_seq, self.frames, self.end.frames, self.end.counts.get("node", "the node"))
+                    log.info(
+                        "end of stream after seq %s: %d frame(s) received, %d published by %s",
+                        self.end.last_seq,
+                        self.frames,
+                        self.end.frames,
+                        self.end.counts.get("node", "the node"),
+                    )
                     return True
                 cloud = wire.decode(frames)
                 if self._last_seq is not None and cloud.seq > self._last_seq + 1:

@@ -41,16 +41,38 @@ TOPIC_UPSAMPLED = "/sapcu/points_upsampled"
 TOPIC_STATS = "/sapcu/stats"
 
 _HEADER_KEYS = (
-    "schema", "version", "seq", "stamp_ns", "frame_id", "height", "width", "fields",
-    "point_step", "row_step", "is_bigendian", "is_dense",
+    "schema",
+    "version",
+    "seq",
+    "stamp_ns",
+    "frame_id",
+    "height",
+    "width",
+    "fields",
+    "point_step",
+    "row_step",
+    "is_bigendian",
+    "is_dense",
 )
 _FIELD_KEYS = ("name", "offset", "datatype", "count")
 MAX_HEADER_BYTES = 65536
 
 
 # Rejection reasons: the keys of the node's per-reason counters (stats "rejected_by_reason").
-REASONS = ("frames", "topic", "header", "schema", "version", "layout", "size", "non_finite",
-           "empty", "too_many_points", "fields", "upsampler")
+REASONS = (
+    "frames",
+    "topic",
+    "header",
+    "schema",
+    "version",
+    "layout",
+    "size",
+    "non_finite",
+    "empty",
+    "too_many_points",
+    "fields",
+    "upsampler",
+)
 
 
 class WireError(InputError):
@@ -140,7 +162,11 @@ def _json(buf, what: str, reason: str = "header"):
     """Strict UTF-8 JSON of a frame: WireError(reason) for anything else."""
     try:
         return json.loads(bytes(buf).decode("utf-8"), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # RecursionError: "[[[[..."; JSONDecodeError is a ValueError
+    except (
+        UnicodeDecodeError,
+        ValueError,
+        RecursionError,
+    ) as exc:  # RecursionError: "[[[[..."; JSONDecodeError is a ValueError
         raise WireError(f"{what} is not utf-8 JSON ({exc.__class__.__name__})", reason) from None
 
 
@@ -220,7 +246,9 @@ def _check_fields(fields, point_step) -> tuple[str, ...]:
         if not _is_uint(f["count"]) or f["count"] != 1:
             raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported", "layout")
         if not _is_uint(f["offset"]) or f["offset"] != 4 * i:
-            raise WireError(f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index", "layout")
+            raise WireError(
+                f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index", "layout"
+            )
         names.append(f["name"])
     if len(set(names)) != len(names):
         raise WireError(f"duplicate field names {names}", "layout")
@@ -271,8 +299,13 @@ class End:
 
 def encode_end(topic: str, last_seq: int | None, frames: int, counts: dict | None = None) -> list[bytes]:
     """The 2-frame end-of-stream message for the stream on topic."""
-    body = {"schema": END_SCHEMA, "version": VERSION, "last_seq": last_seq, "frames": int(frames),
-            "counts": _finite(counts or {})}
+    body = {
+        "schema": END_SCHEMA,
+        "version": VERSION,
+        "last_seq": last_seq,
+        "frames": int(frames),
+        "counts": _finite(counts or {}),
+    }
     return [topic.encode("utf-8"), json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")]
 
 
@@ -297,11 +330,14 @@ def decode_end(frames) -> End:
     if not isinstance(body, dict) or body.get("schema") != END_SCHEMA:
         raise WireError("not a sapcu.end message", "schema")
     if not _is_uint(body.get("version")) or body["version"] != VERSION:
-        raise WireError(f"unsupported end-of-stream version {body.get('version')!r} (this build reads {VERSION})", "version")
+        raise WireError(
+            f"unsupported end-of-stream version {body.get('version')!r} (this build reads {VERSION})", "version"
+        )
     last, n, counts = body.get("last_seq", ...), body.get("frames"), body.get("counts", ...)
     if not (last is None or _is_uint(last)) or not _is_uint(n) or not isinstance(counts, dict):
-        raise WireError("end-of-stream message needs last_seq (integer >= 0 or null), frames (integer >= 0) "
-                        "and counts (object)")
+        raise WireError(
+            "end-of-stream message needs last_seq (integer >= 0 or null), frames (integer >= 0) and counts (object)"
+        )
     return End(topic, last, n, counts)
 
 

@@ -82,7 +82,7 @@ class BagRecorder:
             raise InputError(f"{path} exists already; rosbag2 bags are never overwritten")
         self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self.connections: dict[tuple[str, str], object] = {}
-        self.kinds: dict[str, str] = {}   # topic -> "cloud" | "stats": one kind of message per topic
+        self.kinds: dict[str, str] = {}  # topic -> "cloud" | "stats": one kind of message per topic
         self.seqs: dict[str, list[int]] = {}
         self.count = 0
         self.path = Path(path)
@@ -125,7 +125,9 @@ class BagRecorder:
             topic, body = wire.decode_stats(frames)
             self._kind(topic, "stats")
             msg = self.T[STRING_TYPE](data=bytes(wire._frame_bytes(frames[1])).decode("utf-8"))
-            self.writer.write(self._connection(topic, STRING_TYPE), log_time_ns, self.ts.serialize_cdr(msg, STRING_TYPE))
+            self.writer.write(
+                self._connection(topic, STRING_TYPE), log_time_ns, self.ts.serialize_cdr(msg, STRING_TYPE)
+            )
             self._flush()
             self.count += 1
             return
@@ -142,14 +144,25 @@ class BagRecorder:
     def _pc2_cdr(self, cloud: wire.Cloud) -> bytes:
         T = self.T
         sec, nsec = divmod(cloud.stamp_ns, 1_000_000_000)
-        header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=cloud.frame_id)
-        fields = [T["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=wire.FLOAT32, count=1)
-                  for i, n in enumerate(cloud.fields)]
+        header = T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=cloud.frame_id
+        )
+        fields = [
+            T["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=wire.FLOAT32, count=1)
+            for i, n in enumerate(cloud.fields)
+        ]
         step = 4 * len(cloud.fields)
         width = cloud.n_points // cloud.height
         msg = T[PC2_TYPE](
-            header=header, height=cloud.height, width=width, fields=fields, is_bigendian=False,
-            point_step=step, row_step=step * width, data=cloud.points.view(np.uint8).reshape(-1), is_dense=True,
+            header=header,
+            height=cloud.height,
+            width=width,
+            fields=fields,
+            is_bigendian=False,
+            point_step=step,
+            row_step=step * width,
+            data=cloud.points.view(np.uint8).reshape(-1),
+            is_dense=True,
         )
         return self.ts.serialize_cdr(msg, PC2_TYPE)
 
@@ -218,20 +231,37 @@ def recover(path: str | Path) -> int:
     start = meta.start_time if count else 0
     duration = max(0, meta.duration - 1) if count else 0
     info = {
-        "version": 9, "storage_identifier": "mcap", "relative_file_paths": [f.name],
-        "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+        "version": 9,
+        "storage_identifier": "mcap",
+        "relative_file_paths": [f.name],
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start},
         "message_count": count,
         "topics_with_message_count": [
-            {"topic_metadata": {"name": c.topic, "type": c.msgtype, "serialization_format": c.ext.serialization_format,
-                                "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
-                                "type_description_hash": c.digest},
-             "message_count": c.msgcount}
+            {
+                "topic_metadata": {
+                    "name": c.topic,
+                    "type": c.msgtype,
+                    "serialization_format": c.ext.serialization_format,
+                    "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                    "type_description_hash": c.digest,
+                },
+                "message_count": c.msgcount,
+            }
             for c in conns
         ],
-        "compression_format": "", "compression_mode": "",
-        "files": [{"path": f.name, "starting_time": {"nanoseconds_since_epoch": start},
-                   "duration": {"nanoseconds": duration}, "message_count": count}],
-        "custom_data": custom or None, "ros_distro": "rosbags",
+        "compression_format": "",
+        "compression_mode": "",
+        "files": [
+            {
+                "path": f.name,
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": duration},
+                "message_count": count,
+            }
+        ],
+        "custom_data": custom or None,
+        "ros_distro": "rosbags",
     }
     from ruamel.yaml import YAML
 
@@ -341,7 +371,7 @@ def _pc2_points(msg, path) -> tuple[tuple[str, ...], np.ndarray]:
         if f is None or f.datatype not in _NP:
             continue
         width = np.dtype(_NP[f.datatype]).itemsize
-        out[:, j] = rec[:, f.offset:f.offset + width].copy().view(_NP[f.datatype])[:, 0]
+        out[:, j] = rec[:, f.offset : f.offset + width].copy().view(_NP[f.datatype])[:, 0]
     keep = np.isfinite(out).all(1)  # drivers mark missing returns with NaN
     return wire.DEFAULT_FIELDS, out[keep]
 
@@ -375,8 +405,15 @@ def record(
         raise InputError("record needs at least one --topic")
     wanted = set(topics)
     sub, guard = sockets.make_guarded_sub(endpoints, topics, opts=opts)  # reconnects after a message over --maxmsgsize
-    counts = {"received": 0, "recorded": 0, "rejected": 0, "rejected_by_reason": {}, "ended": False,
-              "end_timed_out": False, "connections_dropped": 0}
+    counts = {
+        "received": 0,
+        "recorded": 0,
+        "rejected": 0,
+        "rejected_by_reason": {},
+        "ended": False,
+        "end_timed_out": False,
+        "connections_dropped": 0,
+    }
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
     ends: dict[str, wire.End] = {}
     end_deadline = None
@@ -399,12 +436,18 @@ def record(
                     missing = sorted(t for t, k in rec.kinds.items() if k == "cloud" and t not in ends)
                     silent = sorted(wanted - set(rec.kinds) - set(ends))
                     if missing:
-                        log.error("no end of stream on %s within %g s of the first one (--end-timeout)",
-                                  ", ".join(missing), end_timeout_s)
+                        log.error(
+                            "no end of stream on %s within %g s of the first one (--end-timeout)",
+                            ", ".join(missing),
+                            end_timeout_s,
+                        )
                         counts["end_timed_out"] = True
                     else:
-                        log.warning("nothing ever arrived on %s; stopping %g s after the end of stream",
-                                    ", ".join(silent), end_timeout_s)
+                        log.warning(
+                            "nothing ever arrived on %s; stopping %g s after the end of stream",
+                            ", ".join(silent),
+                            end_timeout_s,
+                        )
                     break
                 frames = sockets.recv_frames(sub, 100)
                 counts["connections_dropped"] += guard.check()

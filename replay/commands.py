@@ -13,7 +13,9 @@ log = logging.getLogger("sapcu.replay")
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("replay", help="publish scans: simulated drive (default), KITTI raw/odometry/.bin folder, rosbag2")
+    p = subparsers.add_parser(
+        "replay", help="publish scans: simulated drive (default), KITTI raw/odometry/.bin folder, rosbag2"
+    )
     p.add_argument("--params", help="TOML file of these parameters (same names); the command line wins")
     p.add_argument("--source", choices=["sim", "raw", "odometry", "folder", "bag"], default="sim")
     p.add_argument("--path", default="", help="dataset root (raw/odometry), .bin folder, or bag")
@@ -24,20 +26,38 @@ def register(subparsers) -> None:
     p.add_argument("--bind", default="tcp://127.0.0.1:5555", help="endpoint to publish on")
     p.add_argument("--topic", default=wire.TOPIC_POINTS)
     p.add_argument("--frame-id", default="velodyne")
-    p.add_argument("--rate", type=float, default=0.0,
-                   help="replay clock, Hz: stamps of a .bin folder (default 10) and the publish pace unless --pull; "
-                        "default: the recorded timestamps")
-    p.add_argument("--pull", action="store_true", help="publish one frame per consumer credit (as fast as it takes them)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=0.0,
+        help="replay clock, Hz: stamps of a .bin folder (default 10) and the publish pace unless --pull; "
+        "default: the recorded timestamps",
+    )
+    p.add_argument(
+        "--pull", action="store_true", help="publish one frame per consumer credit (as fast as it takes them)"
+    )
     p.add_argument("--credit", default="tcp://127.0.0.1:5559", help="flow-control endpoint bound with --pull")
     p.add_argument("--loop", action="store_true")
     p.add_argument("--start", type=int, default=0, help="first frame index")
     p.add_argument("--stop", type=int, default=None, help="frame index to stop before (0: the end of the source)")
-    p.add_argument("--wait-subscribers", type=int, default=None,
-                   help="subscribers to wait for before the first frame (default 1 with --pull, else 0)")
-    p.add_argument("--wait-timeout", type=float, default=0.0,
-                   help="seconds to wait for them; then exit 1 with one line (0 = forever)")
-    p.add_argument("--end-timeout", type=float, default=30.0,
-                   help="--pull: seconds to wait, after the end of stream, for the consumer's acknowledgement")
+    p.add_argument(
+        "--wait-subscribers",
+        type=int,
+        default=None,
+        help="subscribers to wait for before the first frame (default 1 with --pull, else 0)",
+    )
+    p.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=0.0,
+        help="seconds to wait for them; then exit 1 with one line (0 = forever)",
+    )
+    p.add_argument(
+        "--end-timeout",
+        type=float,
+        default=30.0,
+        help="--pull: seconds to wait, after the end of stream, for the consumer's acknowledgement",
+    )
     g = p.add_argument_group("simulated drive (--source sim)")
     g.add_argument("--frames", type=int, default=20, help="frames in the drive")
     g.add_argument("--seed", type=int, default=0, help="street and noise seed")
@@ -45,8 +65,12 @@ def register(subparsers) -> None:
     g.add_argument("--azimuth-step", type=float, default=0.1728, help="degrees between firings")
     g.add_argument("--sim-fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees")
     g.add_argument("--sim-max-range", type=float, default=120.0, help="metres")
-    g.add_argument("--write-drive", default="", metavar="ROOT",
-                   help="write the drive in KITTI raw layout under ROOT (date 2011_09_30, drive 0001) and exit")
+    g.add_argument(
+        "--write-drive",
+        default="",
+        metavar="ROOT",
+        help="write the drive in KITTI raw layout under ROOT (date 2011_09_30, drive 0001) and exit",
+    )
     add_socket_args(p)
     p.set_defaults(func=run_replay, _parser=p)
 
@@ -56,8 +80,12 @@ def register(subparsers) -> None:
     r.add_argument("--topics", nargs="+", default=[wire.TOPIC_POINTS], help="exact topics to record")
     r.add_argument("--max-messages", type=int, default=0, help="stop after this many (0 = until stopped)")
     r.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until stopped)")
-    r.add_argument("--end-timeout", type=float, default=30.0,
-                   help="after a first end of stream, seconds to wait for the other recorded streams' ends")
+    r.add_argument(
+        "--end-timeout",
+        type=float,
+        default=30.0,
+        help="after a first end of stream, seconds to wait for the other recorded streams' ends",
+    )
     r.add_argument("--ignore-end", action="store_true", help="keep recording past the end of stream")
     add_socket_args(r)
     r.set_defaults(func=run_record)
@@ -86,10 +114,18 @@ def run_replay(args) -> int:
     ds = open_dataset(args)
     wait = args.wait_subscribers if args.wait_subscribers is not None else (1 if args.pull else 0)
     opts = ReplayOptions(
-        endpoint=args.bind, topic=args.topic, frame_id=args.frame_id,
-        pace="pull" if args.pull else ("fixed" if args.rate else "recorded"), rate_hz=args.rate or 10.0,
-        credit_endpoint=args.credit, loop=args.loop, start=args.start, stop=args.stop or None,
-        wait_subscribers=wait, wait_timeout_s=args.wait_timeout, end_timeout_s=args.end_timeout,
+        endpoint=args.bind,
+        topic=args.topic,
+        frame_id=args.frame_id,
+        pace="pull" if args.pull else ("fixed" if args.rate else "recorded"),
+        rate_hz=args.rate or 10.0,
+        credit_endpoint=args.credit,
+        loop=args.loop,
+        start=args.start,
+        stop=args.stop or None,
+        wait_subscribers=wait,
+        wait_timeout_s=args.wait_timeout,
+        end_timeout_s=args.end_timeout,
         socket=socket_options(args),
     )
     stats = ReplayStats()
@@ -98,8 +134,15 @@ def run_replay(args) -> int:
     except StreamTimeout as exc:
         return timed_out("replay", exc)
     finally:
-        print_summary("replay", frames_in=stats.read, frames_out=stats.sent, dropped=0, rejected=0,
-                      resent=stats.resent, ended=stats.ended)
+        print_summary(
+            "replay",
+            frames_in=stats.read,
+            frames_out=stats.sent,
+            dropped=0,
+            rejected=0,
+            resent=stats.resent,
+            ended=stats.ended,
+        )
     return 0
 
 
@@ -111,10 +154,24 @@ def run_record(args) -> int:
 
     if args.max_messages < 0 or args.duration < 0 or not args.end_timeout > 0:
         raise InputError("--max-messages >= 0, --duration >= 0 and --end-timeout > 0 are required")
-    counts = record(args.output, args.connect, args.topics, stop=stop, max_messages=args.max_messages,
-                    duration_s=args.duration, opts=socket_options(args), stop_at_end=not args.ignore_end,
-                    end_timeout_s=args.end_timeout)
+    counts = record(
+        args.output,
+        args.connect,
+        args.topics,
+        stop=stop,
+        max_messages=args.max_messages,
+        duration_s=args.duration,
+        opts=socket_options(args),
+        stop_at_end=not args.ignore_end,
+        end_timeout_s=args.end_timeout,
+    )
     log.info("recorded %d message(s) to %s, %d rejected", counts["recorded"], args.output, counts["rejected"])
-    print_summary("recorder", frames_in=counts["received"], frames_out=counts["recorded"], dropped=0,
-                  rejected=counts["rejected"], ended=counts["ended"])
+    print_summary(
+        "recorder",
+        frames_in=counts["received"],
+        frames_out=counts["recorded"],
+        dropped=0,
+        rejected=counts["rejected"],
+        ended=counts["ended"],
+    )
     return 1 if counts.get("end_timed_out") else 0

@@ -24,7 +24,7 @@ from pipeline.errors import InputError
 
 _EPOCH = dt.datetime(1970, 1, 1)
 
-SOURCES = ("auto", "folder", "raw", "odometry", "bag")      # what open_path reads ("sim" is not a path)
+SOURCES = ("auto", "folder", "raw", "odometry", "bag")  # what open_path reads ("sim" is not a path)
 BAG_SUFFIXES = (".mcap", ".db3")
 RAW_DRIVE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_(sync|extract)$")
 
@@ -124,7 +124,7 @@ def _parse_kitti_time(line: str) -> int:
     """'2011-09-26 13:02:25.964389445' -> int ns since the epoch (UTC), nanoseconds kept."""
     try:
         day, frac = line.strip().split(".")
-        secs = dt.datetime.strptime(day, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.timezone.utc).timestamp()
+        secs = dt.datetime.strptime(day, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.UTC).timestamp()
         return int(secs) * 1_000_000_000 + int(frac.ljust(9, "0")[:9])
     except ValueError:
         raise InputError(f"bad KITTI timestamp {line.strip()!r}") from None
@@ -225,8 +225,16 @@ def is_bag(path: str | os.PathLike) -> bool:
     return (p / "metadata.yaml").is_file() or any(p.glob("*.mcap")) or any(p.glob("*.db3"))
 
 
-def open_path(path: str | os.PathLike, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
-              bag_topics: list[str] | None = None, rate_hz: float = 10.0, label: str = "") -> list[tuple[str, Dataset]]:
+def open_path(
+    path: str | os.PathLike,
+    source: str = "auto",
+    date: str = "",
+    drive: str = "",
+    sequence: str = "",
+    bag_topics: list[str] | None = None,
+    rate_hz: float = 10.0,
+    label: str = "",
+) -> list[tuple[str, Dataset]]:
     """[(a name for messages, a Dataset)] that `path` names: one entry, or one per drive / sequence
     when the path is a KITTI raw date folder or an odometry root.
 
@@ -293,8 +301,16 @@ def open_path(path: str | os.PathLike, source: str = "auto", date: str = "", dri
     raise InputError(f"{where}: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence")
 
 
-def open_one(path: str | os.PathLike, source: str = "auto", date: str = "", drive: str = "", sequence: str = "",
-             bag_topics: list[str] | None = None, rate_hz: float = 10.0, label: str = "") -> Dataset:
+def open_one(
+    path: str | os.PathLike,
+    source: str = "auto",
+    date: str = "",
+    drive: str = "",
+    sequence: str = "",
+    bag_topics: list[str] | None = None,
+    rate_hz: float = 10.0,
+    label: str = "",
+) -> Dataset:
     """open_path for commands that take one dataset: a path naming several (a KITTI raw date
     folder with several drives, an odometry root with several sequences) is a one-line InputError
     naming them."""

@@ -31,28 +31,28 @@ class ReplayOptions:
     endpoint: str = "tcp://127.0.0.1:5555"
     topic: str = wire.TOPIC_POINTS
     frame_id: str = "velodyne"
-    pace: str = "recorded"            # recorded | fixed | pull
-    rate_hz: float = 10.0             # for pace "fixed"
+    pace: str = "recorded"  # recorded | fixed | pull
+    rate_hz: float = 10.0  # for pace "fixed"
     credit_endpoint: str = "tcp://127.0.0.1:5559"  # for pace "pull"
     loop: bool = False
     start: int = 0
-    stop: int | None = None           # exclusive frame index
-    wait_subscribers: int = 0         # subscribers on topic to wait for before the first frame
-    wait_timeout_s: float = 0.0       # 0 = wait as long as it takes
-    end_timeout_s: float = 30.0       # pull: s to wait for the consumer's "end" acknowledgement
+    stop: int | None = None  # exclusive frame index
+    wait_subscribers: int = 0  # subscribers on topic to wait for before the first frame
+    wait_timeout_s: float = 0.0  # 0 = wait as long as it takes
+    end_timeout_s: float = 30.0  # pull: s to wait for the consumer's "end" acknowledgement
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
 @dataclass
 class ReplayStats:
-    read: int = 0                     # frames read from the source
-    sent: int = 0                     # frames published (each once; re-sends are counted apart)
-    resent: int = 0                   # retries answered by publishing a frame again (pull)
-    retry_granted: int = 0            # retries answered as a lost credit: a new frame
-    retry_ignored: int = 0            # retries answered by nothing: a credit was still unspent
+    read: int = 0  # frames read from the source
+    sent: int = 0  # frames published (each once; re-sends are counted apart)
+    resent: int = 0  # retries answered by publishing a frame again (pull)
+    retry_granted: int = 0  # retries answered as a lost credit: a new frame
+    retry_ignored: int = 0  # retries answered by nothing: a credit was still unspent
     loops: int = 0
-    ended: bool = False               # the end of stream was announced (the source ran out)
-    end_acked: bool = False           # pull: the consumer acknowledged it
+    ended: bool = False  # the end of stream was announced (the source ran out)
+    end_acked: bool = False  # pull: the consumer acknowledged it
     last_seq: int | None = None
     send_times_ns: dict = field(default_factory=dict)  # seq -> time.time_ns() at send (benchmarks)
 
@@ -74,7 +74,7 @@ class _Credits:
         self.sock, self.pub, self.stats = sock, pub, stats
         self.have = 0
         self.cache: collections.deque = collections.deque(maxlen=self.CACHE)  # (seq, frames)
-        self.end_msg = None   # the end-of-stream message, once sent
+        self.end_msg = None  # the end-of-stream message, once sent
         self.acked = False
 
     def sent(self, seq: int, msg) -> None:
@@ -104,15 +104,15 @@ class _Credits:
                 log.warning("ignored a malformed retry %r", msg[:40])
                 return
             missing = [m for seq, m in self.cache if seq > last]
-            if missing:                       # sent, never received: send that one again
+            if missing:  # sent, never received: send that one again
                 self.pub.send(missing[0])
                 self.stats.resent += 1
-            elif self.end_msg is not None:    # everything arrived but the end: announce it again
+            elif self.end_msg is not None:  # everything arrived but the end: announce it again
                 self.pub.send(self.end_msg)
-            elif self.have <= 0:              # the credit it repeats never reached us
+            elif self.have <= 0:  # the credit it repeats never reached us
                 self.have += 1
                 self.stats.retry_granted += 1
-            else:                             # its frame is on the way (the source is slow)
+            else:  # its frame is on the way (the source is slow)
                 self.stats.retry_ignored += 1
         else:
             log.warning("ignored an unknown flow-control message %r", msg[:40])
@@ -127,8 +127,9 @@ class _Credits:
         return True
 
 
-def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None,
-           stats: ReplayStats | None = None) -> ReplayStats:
+def replay(
+    ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None, stats: ReplayStats | None = None
+) -> ReplayStats:
     """Publish ds[start:stop] (looping if asked) until done or stop is set; returns counts.
 
     When the source runs out (not when stopped) the end of stream is announced on the topic
@@ -155,7 +156,9 @@ def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None
             ok = pub.wait_for_subscribers(opts.topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
             if not ok:
                 if not stop.is_set():
-                    raise StreamTimeout(f"no subscriber on {opts.topic} at {opts.endpoint} within {opts.wait_timeout_s:g} s")
+                    raise StreamTimeout(
+                        f"no subscriber on {opts.topic} at {opts.endpoint} within {opts.wait_timeout_s:g} s"
+                    )
                 return stats
         seq = 0
         clock = _Clock(opts.pace, opts.rate_hz)
@@ -171,9 +174,15 @@ def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None
                 else:
                     clock.wait(frame.pace_ns, stop)
                 frame_seq = seq if frame.seq is None else frame.seq
-                msg = wire.encode(frame.topic or opts.topic, frame.points, seq=frame_seq, stamp_ns=frame.stamp_ns,
-                                  frame_id=frame.frame_id if frame.topic else opts.frame_id,
-                                  fields=frame.fields, height=frame.height)
+                msg = wire.encode(
+                    frame.topic or opts.topic,
+                    frame.points,
+                    seq=frame_seq,
+                    stamp_ns=frame.stamp_ns,
+                    frame_id=frame.frame_id if frame.topic else opts.frame_id,
+                    fields=frame.fields,
+                    height=frame.height,
+                )
                 pub.send(msg)
                 if credits is not None:
                     credits.sent(frame_seq, msg)
@@ -190,8 +199,13 @@ def replay(ds: Dataset, opts: ReplayOptions, stop: threading.Event, on_sent=None
                     continue
                 _announce_end(pub, credits, opts, stats, stop)
             break
-        log.info("replay done: %d frames sent (%d sent again on retries), %d loop(s)%s",
-                 stats.sent, stats.resent, stats.loops, ", end of stream announced" if stats.ended else "")
+        log.info(
+            "replay done: %d frames sent (%d sent again on retries), %d loop(s)%s",
+            stats.sent,
+            stats.resent,
+            stats.loops,
+            ", end of stream announced" if stats.ended else "",
+        )
         return stats
     finally:
         pub.close()
@@ -211,8 +225,10 @@ def _announce_end(pub, credits, opts: ReplayOptions, stats: ReplayStats, stop: t
     deadline = time.monotonic() + opts.end_timeout_s
     while not credits.acked and not stop.is_set():
         if time.monotonic() > deadline:
-            raise StreamTimeout(f"no consumer acknowledged the end of stream on {opts.credit_endpoint} "
-                                f"within {opts.end_timeout_s:g} s (--end-timeout)")
+            raise StreamTimeout(
+                f"no consumer acknowledged the end of stream on {opts.credit_endpoint} "
+                f"within {opts.end_timeout_s:g} s (--end-timeout)"
+            )
         credits.drain(100)
     stats.end_acked = credits.acked
 

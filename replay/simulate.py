@@ -25,6 +25,7 @@ import open3d as o3d
 from pipeline.errors import InputError
 from pipeline.shapes import street_scene
 
+
 def _hdl64_elevations() -> list[float]:
     # Two blocks of 32 lasers like the HDL-64E: upper +2 .. -8.33 deg, lower -8.83 .. -24.9 deg.
     return list(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]).round(4))
@@ -35,14 +36,14 @@ class Sensor:
     """Spinning multi-beam LiDAR model; angles in degrees, lengths in metres."""
 
     elevations_deg: list[float] = field(default_factory=_hdl64_elevations)
-    azimuth_step_deg: float = 0.1728   # HDL-64E at 10 Hz (0.08 deg at 5 Hz)
+    azimuth_step_deg: float = 0.1728  # HDL-64E at 10 Hz (0.08 deg at 5 Hz)
     fov_deg: tuple[float, float] = (-180.0, 180.0)  # azimuth window, atan2(y, x)
     rate_hz: float = 10.0
     min_range: float = 0.9
     max_range: float = 120.0
-    range_noise: float = 0.02          # 1-sigma, metres
-    dropout: float = 0.01              # probability a return is lost
-    speed: float = 8.0                 # car speed, m/s
+    range_noise: float = 0.02  # 1-sigma, metres
+    dropout: float = 0.01  # probability a return is lost
+    speed: float = 8.0  # car speed, m/s
 
     def directions(self) -> np.ndarray:
         """(B*A, 3) float32 unit ray directions, laser by laser (top laser first), like KITTI."""
@@ -77,8 +78,9 @@ def street_mesh(seed: int, length: float = 100.0) -> o3d.geometry.TriangleMesh:
     if path is not None and path.is_file():
         try:
             with np.load(path) as z:
-                mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(z["vertices"]),
-                                                 o3d.utility.Vector3iVector(z["triangles"]))
+                mesh = o3d.geometry.TriangleMesh(
+                    o3d.utility.Vector3dVector(z["vertices"]), o3d.utility.Vector3iVector(z["triangles"])
+                )
             return mesh
         except (OSError, ValueError, KeyError):
             pass  # a broken cache file: rebuild it
@@ -138,7 +140,7 @@ class Drive:
     seed: int = 0
     sensor: Sensor = field(default_factory=Sensor)
     start_ns: int = 1_317_376_800_000_000_000  # 2011-09-30 10:00:00 UTC, KITTI-era clock
-    lane_y: float = 0.0                        # the scene puts the sensor's lane at y = 0
+    lane_y: float = 0.0  # the scene puts the sensor's lane at y = 0
 
     def __post_init__(self):
         if self.n_frames < 1:
@@ -196,18 +198,15 @@ class Drive:
 def drive_from_meta(meta: dict) -> Drive:
     """Rebuild the Drive (and so its scene) from a sim.json dict."""
     sensor = Sensor(**{**meta["sensor"], "fov_deg": tuple(meta["sensor"]["fov_deg"])})
-    return Drive(n_frames=meta["n_frames"], seed=meta["seed"], sensor=sensor,
-                 start_ns=meta["start_ns"], lane_y=meta["lane_y"])
+    return Drive(
+        n_frames=meta["n_frames"], seed=meta["seed"], sensor=sensor, start_ns=meta["start_ns"], lane_y=meta["lane_y"]
+    )
 
 
 # --- KITTI raw layout -----------------------------------------------------------------------
 
 # Identity-like calibration in KITTI's file format: enough for pykitti.raw to load.
-_CALIB_VELO_TO_CAM = (
-    "calib_time: 01-Jan-2011 00:00:00\n"
-    "R: 0 -1 0 0 0 -1 1 0 0\n"
-    "T: 0 -0.08 -0.27\n"
-)
+_CALIB_VELO_TO_CAM = "calib_time: 01-Jan-2011 00:00:00\nR: 0 -1 0 0 0 -1 1 0 0\nT: 0 -0.08 -0.27\n"
 _CALIB_IMU_TO_VELO = "calib_time: 01-Jan-2011 00:00:00\nR: 1 0 0 0 1 0 0 0 1\nT: -0.81 0.32 -0.8\n"
 _P = "7.215e+02 0 6.095e+02 {tx} 0 7.215e+02 1.728e+02 0 0 0 1 0"
 
@@ -216,16 +215,20 @@ def _calib_cam_to_cam() -> str:
     lines = ["calib_time: 01-Jan-2011 00:00:00", "corner_dist: 9.950000e-02"]
     for c, tx in zip(range(4), (0.0, -3.875e02, 4.485e01, -3.395e02)):
         lines += [
-            f"S_0{c}: 1.392e+03 5.12e+02", "K_0{0}: 9.8e+02 0 6.9e+02 0 9.7e+02 2.4e+02 0 0 1".format(c),
-            f"D_0{c}: 0 0 0 0 0", f"R_0{c}: 1 0 0 0 1 0 0 0 1", f"T_0{c}: {tx / 721.5:.6f} 0 0",
-            f"S_rect_0{c}: 1.242e+03 3.75e+02", f"R_rect_0{c}: 1 0 0 0 1 0 0 0 1",
+            f"S_0{c}: 1.392e+03 5.12e+02",
+            f"K_0{c}: 9.8e+02 0 6.9e+02 0 9.7e+02 2.4e+02 0 0 1",
+            f"D_0{c}: 0 0 0 0 0",
+            f"R_0{c}: 1 0 0 0 1 0 0 0 1",
+            f"T_0{c}: {tx / 721.5:.6f} 0 0",
+            f"S_rect_0{c}: 1.242e+03 3.75e+02",
+            f"R_rect_0{c}: 1 0 0 0 1 0 0 0 1",
             f"P_rect_0{c}: " + _P.format(tx=f"{tx:.4e}"),
         ]
     return "\n".join(lines) + "\n"
 
 
 def _kitti_time(ns: int) -> str:
-    t = dt.datetime.fromtimestamp(ns // 1_000_000_000, dt.timezone.utc)
+    t = dt.datetime.fromtimestamp(ns // 1_000_000_000, dt.UTC)
     return t.strftime("%Y-%m-%d %H:%M:%S") + f".{ns % 1_000_000_000:09d}"
 
 
@@ -253,7 +256,7 @@ def write_drive(drive: Drive, root: str | os.PathLike, date: str | None = None, 
     <root>/<date>/<date>_drive_<id>_sync/oxts/{data/%010d.txt, timestamps.txt}   (pykitti needs it)
     plus sim.json (seed, sensor, exact poses) and scene.ply (the ray-cast mesh) in the drive folder.
     """
-    date = date or dt.datetime.fromtimestamp(drive.start_ns // 10**9, dt.timezone.utc).strftime("%Y_%m_%d")
+    date = date or dt.datetime.fromtimestamp(drive.start_ns // 10**9, dt.UTC).strftime("%Y_%m_%d")
     ddir = drive_dir(root, date, drive_id)
     if ddir.exists() and any(ddir.iterdir()):
         raise InputError(f"{ddir} already holds a drive; choose another --write-drive folder")
@@ -284,7 +287,9 @@ def load_meta(drive_folder: str | os.PathLike) -> dict:
     return json.loads(p.read_text())
 
 
-def surface_distance(drive_folder: str | os.PathLike, i: int, points: np.ndarray, caster: Raycaster | None = None) -> np.ndarray:
+def surface_distance(
+    drive_folder: str | os.PathLike, i: int, points: np.ndarray, caster: Raycaster | None = None
+) -> np.ndarray:
     """(N,) metres from sensor-frame points (N, >=3) of frame i to the scene's true surface."""
     meta = load_meta(drive_folder)
     if caster is None:

@@ -62,8 +62,9 @@ class _Watch:
     """Reads the node's and the merger's outputs: published clouds, latest stats, ends."""
 
     def __init__(self, endpoints: list[str]):
-        self.sub = sockets.make_sub(endpoints, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS],
-                                    opts=sockets.SocketOptions(rcvhwm=HWM))
+        self.sub = sockets.make_sub(
+            endpoints, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS], opts=sockets.SocketOptions(rcvhwm=HWM)
+        )
         self.published = collections.Counter()
         self.stats: dict[str, dict] = {}
         self.ends: list[wire.End] = []
@@ -107,41 +108,85 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
     eps = {k: _port() for k in ("node_out", "work", "results", "merged")}
     opts = sockets.SocketOptions(rcvhwm=HWM, sndhwm=HWM)
     stop, node_stop, rec_stop = threading.Event(), threading.Event(), threading.Event()  # node.run sets its own
-    node = UpsamplerNode(NodeParams(input=[pub_all.endpoint, pub_node.endpoint], output=eps["node_out"],
-                                    stats_period=0.1, scan=ScanConfig(rate=4.0), method="midpoint",
-                                    max_points=malformed.MAX_POINTS, socket=opts, end_timeout=10.0))
+    node = UpsamplerNode(
+        NodeParams(
+            input=[pub_all.endpoint, pub_node.endpoint],
+            output=eps["node_out"],
+            stats_period=0.1,
+            scan=ScanConfig(rate=4.0),
+            method="midpoint",
+            max_points=malformed.MAX_POINTS,
+            socket=opts,
+            end_timeout=10.0,
+        )
+    )
     watch = _Watch([eps["node_out"], eps["merged"]])
     threads = {
         "node": _Thread(node.run, node_stop),
-        "merger": _Thread(run_merger, MergerParams(results=eps["results"], output=eps["merged"], stats_period=0.1,
-                                                   socket=opts), stop),
-        "distributor": _Thread(run_distributor, DistributorParams(
-            input=[pub_all.endpoint, pub_node.endpoint], work=eps["work"], results=eps["results"],
-            max_points=malformed.MAX_POINTS, stats_period=0.1, socket=opts), stop),
-        "worker": _Thread(run_worker, WorkerParams(work=eps["work"], results=eps["results"],
-                                                   node=NodeParams(scan=ScanConfig(rate=4.0), method="midpoint")), stop),
+        "merger": _Thread(
+            run_merger, MergerParams(results=eps["results"], output=eps["merged"], stats_period=0.1, socket=opts), stop
+        ),
+        "distributor": _Thread(
+            run_distributor,
+            DistributorParams(
+                input=[pub_all.endpoint, pub_node.endpoint],
+                work=eps["work"],
+                results=eps["results"],
+                max_points=malformed.MAX_POINTS,
+                stats_period=0.1,
+                socket=opts,
+            ),
+            stop,
+        ),
+        "worker": _Thread(
+            run_worker,
+            WorkerParams(
+                work=eps["work"], results=eps["results"], node=NodeParams(scan=ScanConfig(rate=4.0), method="midpoint")
+            ),
+            stop,
+        ),
     }
     bag = Path(tempfile.mkdtemp(prefix="sapcu_fuzz_")) / "bag"
-    threads["recorder"] = _Thread(record, str(bag), [pub_all.endpoint], [wire.TOPIC_POINTS], stop=rec_stop,
-                                  opts=opts, stop_at_end=True, end_timeout_s=10.0)
+    threads["recorder"] = _Thread(
+        record,
+        str(bag),
+        [pub_all.endpoint],
+        [wire.TOPIC_POINTS],
+        stop=rec_stop,
+        opts=opts,
+        stop_at_end=True,
+        end_timeout_s=10.0,
+    )
     t0 = time.monotonic()
     try:
         for pub, k in ((pub_all, 3), (pub_node, 2)):  # node + distributor (+ recorder)
             if not pub.wait_for_subscribers(wire.TOPIC_POINTS, k, timeout_s=60):
                 raise TimeoutError(f"{k} subscribers on {pub.endpoint}: not within 60 s")
-        watch.until(lambda: watch.get("merger", "workers") >= 1 and "upsampler" in watch.stats, 60,
-                    "the worker's ready and the node's first stats", threads)
+        watch.until(
+            lambda: watch.get("merger", "workers") >= 1 and "upsampler" in watch.stats,
+            60,
+            "the worker's ready and the node's first stats",
+            threads,
+        )
         t_send = time.monotonic()
         for _, _, frames in node_only:
             pub_node.send(frames)
         nb = len(node_only)
-        watch.until(lambda: watch.get("upsampler", "rejected") >= nb and watch.get("merger", "rejected") >= nb,
-                    timeout_s, "the node-only messages counted", threads)
+        watch.until(
+            lambda: watch.get("upsampler", "rejected") >= nb and watch.get("merger", "rejected") >= nb,
+            timeout_s,
+            "the node-only messages counted",
+            threads,
+        )
         for _, _, frames in wire_rules:
             pub_all.send(frames)
         pub_all.send(wire.encode_end(wire.TOPIC_POINTS, None, 0))  # valid: node and recorder finish on it
-        watch.until(lambda: watch.ends and watch.get("merger", "rejected") >= n, timeout_s,
-                    "every message counted and the node's end", threads)
+        watch.until(
+            lambda: watch.ends and watch.get("merger", "rejected") >= n,
+            timeout_s,
+            "every message counted and the node's end",
+            threads,
+        )
         t_done = time.monotonic()
         threads["node"].join(30)
         threads["recorder"].join(30)
@@ -167,27 +212,49 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
         ok = sum(got.values()) == sent
         if fixed_reasons:
             ok = ok and all(got[k] >= v for k, v in expected.items()) and sum(got[k] - expected[k] for k in got) == free
-        return {"sent": sent, "rejected": rejected, "published": published,
-                "rejected_by_reason": dict(sorted(got.items())), "exact": rejected == sent and published == 0 and ok}
+        return {
+            "sent": sent,
+            "rejected": rejected,
+            "published": published,
+            "rejected_by_reason": dict(sorted(got.items())),
+            "exact": rejected == sent and published == 0 and ok,
+        }
 
     merged = watch.stats.get("merger", {})
     rows = {
         "node": row(n, nres.get("rejected"), nres.get("frames_out"), nres_reasons(watch), True),
-        "distributor": row(n, dist.get("rejected"), dist.get("dispatched", 0) + merged.get("frames_out", 0),
-                           dist.get("rejected_by_reason"), True),
-        "recorder": row(len(wire_rules), rec.get("rejected"), rec.get("recorded"), rec.get("rejected_by_reason"), False),
+        "distributor": row(
+            n,
+            dist.get("rejected"),
+            dist.get("dispatched", 0) + merged.get("frames_out", 0),
+            dist.get("rejected_by_reason"),
+            True,
+        ),
+        "recorder": row(
+            len(wire_rules), rec.get("rejected"), rec.get("recorded"), rec.get("rejected_by_reason"), False
+        ),
     }
     out = {
-        "messages": n, "seed": seed, "by_category": dict(sorted(collections.Counter(c for c, _, _ in msgs).items())),
-        "expected_by_reason": dict(sorted(expected.items())), "any_reason": free,
+        "messages": n,
+        "seed": seed,
+        "by_category": dict(sorted(collections.Counter(c for c, _, _ in msgs).items())),
+        "expected_by_reason": dict(sorted(expected.items())),
+        "any_reason": free,
         "clouds_published_downstream": sum(watch.published.values()),
-        "receivers": rows, "node_finished_on_end": bool(nres) and not threads["node"].is_alive(),
+        "receivers": rows,
+        "node_finished_on_end": bool(nres) and not threads["node"].is_alive(),
         "recorder_finished_on_end": bool(rec.get("ended")),
-        "send_and_count_s": round(t_done - t_send, 2), "wall_s": round(time.monotonic() - t0, 2),
+        "send_and_count_s": round(t_done - t_send, 2),
+        "wall_s": round(time.monotonic() - t0, 2),
         "errors": errors,
     }
-    out["exact"] = (all(r["exact"] for r in rows.values()) and not errors and out["clouds_published_downstream"] == 0
-                    and out["node_finished_on_end"] and out["recorder_finished_on_end"])
+    out["exact"] = (
+        all(r["exact"] for r in rows.values())
+        and not errors
+        and out["clouds_published_downstream"] == 0
+        and out["node_finished_on_end"]
+        and out["recorder_finished_on_end"]
+    )
     return out
 
 

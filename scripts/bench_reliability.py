@@ -38,7 +38,6 @@ from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor, _hdl64_elevations  # noqa: E402
 
 
-
 def _send_clock(sent: dict, stop, seconds: float):
     """The replay's on_sent callback: record each seq's send time in `sent` and set `stop`
     `seconds` after the first send."""
@@ -52,6 +51,7 @@ def _send_clock(sent: dict, stop, seconds: float):
             stop.set()
 
     return on_sent
+
 
 def _port() -> str:
     import socket
@@ -75,8 +75,14 @@ class Mem(Dataset):
 
 def _spawn(*argv) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "node.lifecycle", *argv], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "node.lifecycle", *argv],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _stop(procs) -> list[str]:
@@ -120,8 +126,24 @@ def _measure(sub, sent: dict, rep, seconds_after: float = 1.5):
 
 
 def _node_argv(args, inp, out, *extra):
-    return ["node", "--input", inp, "--output", out, "--method", args.method, "--rate", str(args.rate),
-            "--threads", "1", "--stats-period", "0.5", "--wait-subscribers", "1", *extra]
+    return [
+        "node",
+        "--input",
+        inp,
+        "--output",
+        out,
+        "--method",
+        args.method,
+        "--rate",
+        str(args.rate),
+        "--threads",
+        "1",
+        "--stats-period",
+        "0.5",
+        "--wait-subscribers",
+        "1",
+        *extra,
+    ]
 
 
 def capacity(args, ds) -> float:
@@ -131,10 +153,18 @@ def capacity(args, ds) -> float:
     sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, sent = threading.Event(), {}
     n = args.capacity_frames
-    rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit,
-                                                                 loop=True, wait_subscribers=1, wait_timeout_s=120), stop),
-                           kwargs={"on_sent": lambda s, m: (sent.__setitem__(s, time.monotonic()),
-                                                            len(sent) >= n + 2 and stop.set())}, daemon=True)
+    rep = threading.Thread(
+        target=replay,
+        args=(
+            ds,
+            ReplayOptions(
+                endpoint=inp, pace="pull", credit_endpoint=credit, loop=True, wait_subscribers=1, wait_timeout_s=120
+            ),
+            stop,
+        ),
+        kwargs={"on_sent": lambda s, m: (sent.__setitem__(s, time.monotonic()), len(sent) >= n + 2 and stop.set())},
+        daemon=True,
+    )
     rep.start()
     try:
         recv, _ = _measure(sub, sent, rep)
@@ -149,8 +179,12 @@ def capacity(args, ds) -> float:
 def bench_load(args) -> dict:
     ds = Mem(args)
     fps = capacity(args, ds)
-    out_rows = {"method": args.method, "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
-                "capacity_fps": round(fps, 2), "loads": []}
+    out_rows = {
+        "method": args.method,
+        "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
+        "capacity_fps": round(fps, 2),
+        "loads": [],
+    }
     for load in args.loads:
         inp, out = _port(), _port()
         node = _spawn(*_node_argv(args, inp, out))
@@ -158,10 +192,24 @@ def bench_load(args) -> dict:
         stop, sent = threading.Event(), {}
         on_sent = _send_clock(sent, stop, args.seconds)
 
-        rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="fixed", rate_hz=load * fps,
-                                                                     loop=True, wait_subscribers=1, wait_timeout_s=120,
-                                                                     socket=sockets.SocketOptions(sndhwm=1000, linger_ms=3000)), stop),
-                               kwargs={"on_sent": on_sent}, daemon=True)
+        rep = threading.Thread(
+            target=replay,
+            args=(
+                ds,
+                ReplayOptions(
+                    endpoint=inp,
+                    pace="fixed",
+                    rate_hz=load * fps,
+                    loop=True,
+                    wait_subscribers=1,
+                    wait_timeout_s=120,
+                    socket=sockets.SocketOptions(sndhwm=1000, linger_ms=3000),
+                ),
+                stop,
+            ),
+            kwargs={"on_sent": on_sent},
+            daemon=True,
+        )
         rep.start()
         try:
             recv, stats = _measure(sub, sent, rep, seconds_after=3.0)
@@ -171,39 +219,87 @@ def bench_load(args) -> dict:
             sub.close(0)
         lat = np.array([(recv[s] - sent[s]) * 1e3 for s in sorted(recv)])
         s = _final_counts(log) or stats or {}  # the node's own final totals
-        out_rows["loads"].append({
-            "load": load, "replay_hz": round(load * fps, 2), "published": len(sent), "processed": s.get("frames_out"),
-            "dropped": s.get("dropped"), "rejected": s.get("rejected"), "failed": s.get("failed"),
-            "lost_before_node": s.get("seq_gaps"), "frames_in": s.get("frames_in"),
-            "balanced": len(sent) == sum(s.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps")),
-            "e2e_latency_ms": {"p50": round(float(np.median(lat)), 1), "p95": round(float(np.percentile(lat, 95)), 1),
-                               "max": round(float(lat.max()), 1)},
-            "latency_first_half_max_ms": round(float(lat[: len(lat) // 2].max()), 1),
-            "latency_second_half_max_ms": round(float(lat[len(lat) // 2:].max()), 1),
-        })
+        out_rows["loads"].append(
+            {
+                "load": load,
+                "replay_hz": round(load * fps, 2),
+                "published": len(sent),
+                "processed": s.get("frames_out"),
+                "dropped": s.get("dropped"),
+                "rejected": s.get("rejected"),
+                "failed": s.get("failed"),
+                "lost_before_node": s.get("seq_gaps"),
+                "frames_in": s.get("frames_in"),
+                "balanced": len(sent)
+                == sum(s.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps")),
+                "e2e_latency_ms": {
+                    "p50": round(float(np.median(lat)), 1),
+                    "p95": round(float(np.percentile(lat, 95)), 1),
+                    "max": round(float(lat.max()), 1),
+                },
+                "latency_first_half_max_ms": round(float(lat[: len(lat) // 2].max()), 1),
+                "latency_second_half_max_ms": round(float(lat[len(lat) // 2 :].max()), 1),
+            }
+        )
     return out_rows
 
 
 def bench_scaleout(args) -> dict:
     ds = Mem(args)
     fps1 = capacity(args, ds)
-    rows = {"method": args.method, "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
-            "node_capacity_fps": round(fps1, 2), "replay_hz": round(args.overdrive * fps1, 2), "runs": []}
+    rows = {
+        "method": args.method,
+        "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
+        "node_capacity_fps": round(fps1, 2),
+        "replay_hz": round(args.overdrive * fps1, 2),
+        "runs": [],
+    }
     for n in args.workers:
         inp, work, results, out = _port(), _port(), _port(), _port()
-        procs = [_spawn("merger", "--results", results, "--output", out, "--wait-subscribers", "1", "--stats-period", "0.5"),
-                 _spawn("distributor", "--input", inp, "--work", work, "--results", results)]
-        procs += [_spawn("worker", "--work", work, "--results", results, "--method", args.method, "--rate", str(args.rate),
-                         "--threads", "1", "--name", f"worker{i}") for i in range(n)]
+        procs = [
+            _spawn("merger", "--results", results, "--output", out, "--wait-subscribers", "1", "--stats-period", "0.5"),
+            _spawn("distributor", "--input", inp, "--work", work, "--results", results),
+        ]
+        procs += [
+            _spawn(
+                "worker",
+                "--work",
+                work,
+                "--results",
+                results,
+                "--method",
+                args.method,
+                "--rate",
+                str(args.rate),
+                "--threads",
+                "1",
+                "--name",
+                f"worker{i}",
+            )
+            for i in range(n)
+        ]
         sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
         stop, sent = threading.Event(), {}
         time.sleep(args.warmup)  # the workers' imports (their "ready" comes after)
         on_sent = _send_clock(sent, stop, args.seconds)
 
-        rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="fixed",
-                                                                     rate_hz=args.overdrive * fps1, loop=True,
-                                                                     wait_subscribers=1, wait_timeout_s=120), stop),
-                               kwargs={"on_sent": on_sent}, daemon=True)
+        rep = threading.Thread(
+            target=replay,
+            args=(
+                ds,
+                ReplayOptions(
+                    endpoint=inp,
+                    pace="fixed",
+                    rate_hz=args.overdrive * fps1,
+                    loop=True,
+                    wait_subscribers=1,
+                    wait_timeout_s=120,
+                ),
+                stop,
+            ),
+            kwargs={"on_sent": on_sent},
+            daemon=True,
+        )
         rep.start()
         try:
             recv, stats = _measure(sub, sent, rep, seconds_after=3.0)
@@ -213,13 +309,20 @@ def bench_scaleout(args) -> dict:
             sub.close(0)
         t = sorted(recv.values())[2:]
         s = stats or {}
-        rows["runs"].append({
-            "workers": n, "published": len(sent), "frames_out": s.get("frames_out"), "dropped": s.get("dropped"),
-            "rejected": s.get("rejected"), "gave_up": s.get("gave_up"),
-            "balanced": len(sent) == sum(s.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "gave_up")),
-            "throughput_fps": round((len(t) - 1) / (t[-1] - t[0]), 2) if len(t) > 1 else None,
-            "in_seq_order": sorted(recv) == sorted(recv, key=recv.get),
-        })
+        rows["runs"].append(
+            {
+                "workers": n,
+                "published": len(sent),
+                "frames_out": s.get("frames_out"),
+                "dropped": s.get("dropped"),
+                "rejected": s.get("rejected"),
+                "gave_up": s.get("gave_up"),
+                "balanced": len(sent)
+                == sum(s.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "gave_up")),
+                "throughput_fps": round((len(t) - 1) / (t[-1] - t[0]), 2) if len(t) > 1 else None,
+                "in_seq_order": sorted(recv) == sorted(recv, key=recv.get),
+            }
+        )
     return rows
 
 
@@ -239,9 +342,18 @@ def soak(args) -> dict:
     node = _spawn(*_node_argv(args, inp, out, "--credit", credit))
     sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, sent = threading.Event(), {}
-    rep = threading.Thread(target=replay, args=(ds, ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit,
-                                                                 loop=True, wait_subscribers=1, wait_timeout_s=300), stop),
-                           kwargs={"on_sent": lambda s, m: sent.__setitem__(s, time.monotonic())}, daemon=True)
+    rep = threading.Thread(
+        target=replay,
+        args=(
+            ds,
+            ReplayOptions(
+                endpoint=inp, pace="pull", credit_endpoint=credit, loop=True, wait_subscribers=1, wait_timeout_s=300
+            ),
+            stop,
+        ),
+        kwargs={"on_sent": lambda s, m: sent.__setitem__(s, time.monotonic())},
+        daemon=True,
+    )
     rep.start()
     t0 = time.monotonic()
     t_end = t0 + args.minutes * 60
@@ -269,8 +381,11 @@ def soak(args) -> dict:
         published = len(sent)
 
         def balanced(s):
-            return s is not None and s["frames_in"] + s["seq_gaps"] == published and \
-                s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == published
+            return (
+                s is not None
+                and s["frames_in"] + s["seq_gaps"] == published
+                and s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == published
+            )
 
         deadline = time.monotonic() + 120
         while not balanced(stats) and time.monotonic() < deadline:  # the last scan asked for is still in work
@@ -289,22 +404,52 @@ def soak(args) -> dict:
     published = len(sent)
     ms = np.array([v for _, v in lat])
     r = np.array(rss)
-    half = r[len(r) // 2:] if len(r) >= 4 else r
+    half = r[len(r) // 2 :] if len(r) >= 4 else r
     slope = float(np.polyfit(half[:, 0] / 60, half[:, 1], 1)[0]) if len(half) >= 2 else None
-    res = {"minutes": args.minutes, "method": args.method, "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
-           "published": published, "received": received,
-           "node": {k: final.get(k) for k in ("frames_in", "frames_out", "dropped", "rejected", "failed", "seq_gaps",
-                                             "send_dropped", "connections_dropped", "duplicates", "retries", "queue_peak")},
-           "balanced": published == sum(final.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps"))
-           and final.get("frames_out") == received,
-           "fps": round(received / (args.minutes * 60), 3),
-           "e2e_latency_ms": {"p50": round(float(np.median(ms)), 1), "p99": round(float(np.percentile(ms, 99)), 1),
-                              "max": round(float(ms.max()), 1)} if len(ms) else None,
-           "node_rss_mb": {"first": round(float(r[0, 1]), 1), "after_1_min": round(float(r[r[:, 0] >= 60][0, 1]), 1)
-                           if (r[:, 0] >= 60).any() else None, "last": round(float(r[-1, 1]), 1),
-                           "max": round(float(r[:, 1].max()), 1),
-                           "slope_second_half_mb_per_min": None if slope is None else round(slope, 3)} if len(r) else None,
-           "samples": len(r)}
+    res = {
+        "minutes": args.minutes,
+        "method": args.method,
+        "points_per_scan": int(np.mean([len(f.points) for f in ds.frames])),
+        "published": published,
+        "received": received,
+        "node": {
+            k: final.get(k)
+            for k in (
+                "frames_in",
+                "frames_out",
+                "dropped",
+                "rejected",
+                "failed",
+                "seq_gaps",
+                "send_dropped",
+                "connections_dropped",
+                "duplicates",
+                "retries",
+                "queue_peak",
+            )
+        },
+        "balanced": published
+        == sum(final.get(k, 0) for k in ("frames_out", "dropped", "rejected", "failed", "seq_gaps"))
+        and final.get("frames_out") == received,
+        "fps": round(received / (args.minutes * 60), 3),
+        "e2e_latency_ms": {
+            "p50": round(float(np.median(ms)), 1),
+            "p99": round(float(np.percentile(ms, 99)), 1),
+            "max": round(float(ms.max()), 1),
+        }
+        if len(ms)
+        else None,
+        "node_rss_mb": {
+            "first": round(float(r[0, 1]), 1),
+            "after_1_min": round(float(r[r[:, 0] >= 60][0, 1]), 1) if (r[:, 0] >= 60).any() else None,
+            "last": round(float(r[-1, 1]), 1),
+            "max": round(float(r[:, 1].max()), 1),
+            "slope_second_half_mb_per_min": None if slope is None else round(slope, 3),
+        }
+        if len(r)
+        else None,
+        "samples": len(r),
+    }
     if args.plot and len(r) and len(lat):
         res["plot"] = _plot(args.plot, r, np.array(lat), res)
     return res
@@ -320,8 +465,10 @@ def _plot(path: str, rss: np.ndarray, lat: np.ndarray, res: dict) -> str:
     fig, (a, b) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
     a.plot(rss[:, 0] / 60, rss[:, 1], ".-")
     a.set_ylabel("node RSS (MiB)")
-    a.set_title(f"soak: {res['minutes']:g} min, --method {res['method']}, {res['points_per_scan']} points a scan, "
-                f"{res['published']} published, balanced={res['balanced']}")
+    a.set_title(
+        f"soak: {res['minutes']:g} min, --method {res['method']}, {res['points_per_scan']} points a scan, "
+        f"{res['published']} published, balanced={res['balanced']}"
+    )
     a.grid(True, alpha=0.3)
     b.plot(lat[:, 0] / 60, lat[:, 1], ".", markersize=3)
     b.set_ylabel("end-to-end latency (ms)")

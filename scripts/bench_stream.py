@@ -45,9 +45,30 @@ def _port() -> int:
 def run(ds, name: str, args) -> dict:
     ep_in, ep_out, ep_credit = (f"tcp://127.0.0.1:{_port()}" for _ in range(3))
     pull = args.pace == 0
-    node_cmd = [sys.executable, "-m", "pipeline.cli", "node", "--input", ep_in, "--output", ep_out,
-                "--rate", str(args.rate), "--max-range", str(args.max_range), "--threads", str(args.threads),
-                "--device", args.device, "--wait-subscribers", "1", "--stats-period", "0.5", "--model", args.model]
+    node_cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "node",
+        "--input",
+        ep_in,
+        "--output",
+        ep_out,
+        "--rate",
+        str(args.rate),
+        "--max-range",
+        str(args.max_range),
+        "--threads",
+        str(args.threads),
+        "--device",
+        args.device,
+        "--wait-subscribers",
+        "1",
+        "--stats-period",
+        "0.5",
+        "--model",
+        args.model,
+    ]
     if args.fov:
         node_cmd += ["--fov", *(str(v) for v in args.fov)]
     if pull:
@@ -57,9 +78,20 @@ def run(ds, name: str, args) -> dict:
     sub = sockets.make_sub(ep_out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()
     sent: dict[int, int] = {}
-    opts = ReplayOptions(endpoint=ep_in, pace="pull" if pull else "fixed", rate_hz=args.pace or 10.0,
-                         credit_endpoint=ep_credit, wait_subscribers=1, wait_timeout_s=300)
-    rep = threading.Thread(target=replay, args=(ds, opts, stop), kwargs={"on_sent": lambda s, m: sent.__setitem__(s, time.time_ns())}, daemon=True)
+    opts = ReplayOptions(
+        endpoint=ep_in,
+        pace="pull" if pull else "fixed",
+        rate_hz=args.pace or 10.0,
+        credit_endpoint=ep_credit,
+        wait_subscribers=1,
+        wait_timeout_s=300,
+    )
+    rep = threading.Thread(
+        target=replay,
+        args=(ds, opts, stop),
+        kwargs={"on_sent": lambda s, m: sent.__setitem__(s, time.time_ns())},
+        daemon=True,
+    )
     rep.start()
     recv, points, stats = {}, {}, None
     deadline = time.monotonic() + args.timeout
@@ -83,7 +115,7 @@ def run(ds, name: str, args) -> dict:
                 stats = wire.decode_stats(frames)[1]
     finally:
         stop.set()
-        node.terminate()           # SIGTERM: the node finishes the frame in progress, which can take long
+        node.terminate()  # SIGTERM: the node finishes the frame in progress, which can take long
         try:
             log = node.communicate(timeout=60)[0]
         except subprocess.TimeoutExpired:
@@ -102,8 +134,12 @@ def run(ds, name: str, args) -> dict:
         "frames_received": len(recv),
         "mean_points_in": float(np.mean(n_in)),
         "mean_points_out": float(np.mean([points[s] for s in seqs])),
-        "e2e_latency_ms": {"mean": float(lat.mean()), "p50": float(np.median(lat)), "max": float(lat.max()),
-                           "first": float(lat[0])},
+        "e2e_latency_ms": {
+            "mean": float(lat.mean()),
+            "p50": float(np.median(lat)),
+            "max": float(lat.max()),
+            "first": float(lat[0]),
+        },
         "throughput_fps": len(recv) / wall if wall > 0 else None,
         "throughput_points_out_per_s": sum(points.values()) / wall if wall > 0 else None,
         "node_dropped": (stats or {}).get("dropped"),
@@ -133,9 +169,13 @@ def transport(ds, name: str, scale: int, repeats: int = 20) -> dict:
         pub.close()
         sub.close(0)
     lat = np.array(lat)
-    return {"source": f"{name} transport x{scale}", "points_per_message": int(np.mean([len(s) for s in scans])),
-            "latency_ms": {"mean": float(lat.mean()), "p50": float(np.median(lat)), "max": float(lat.max())},
-            "messages_per_s": repeats / wall, "points_per_s": pts / wall}
+    return {
+        "source": f"{name} transport x{scale}",
+        "points_per_message": int(np.mean([len(s) for s in scans])),
+        "latency_ms": {"mean": float(lat.mean()), "p50": float(np.median(lat)), "max": float(lat.max())},
+        "messages_per_s": repeats / wall,
+        "points_per_s": pts / wall,
+    }
 
 
 def main() -> int:
@@ -148,18 +188,27 @@ def main() -> int:
     ap.add_argument("--max-range", type=float, default=0.0, help="node range limit, metres (0 = none)")
     ap.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="node azimuth window, degrees")
     ap.add_argument("--model", default="", help="projector file (default: the shipped model)")
-    ap.add_argument("--pace", type=float, default=0.0, help="publish at this many Hz (0 = pull: as fast as the node takes)")
+    ap.add_argument(
+        "--pace", type=float, default=0.0, help="publish at this many Hz (0 = pull: as fast as the node takes)"
+    )
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per source")
     ap.add_argument("--json", default="", help="also write the results here")
-    ap.add_argument("--transport-only", action="store_true",
-                    help="measure wire + ZeroMQ alone (scan and 8x-sized messages, no node)")
+    ap.add_argument(
+        "--transport-only",
+        action="store_true",
+        help="measure wire + ZeroMQ alone (scan and 8x-sized messages, no node)",
+    )
     args = ap.parse_args()
     sources = []
     if args.source in ("sim", "both"):
         el = np.linspace(2.0, -24.9, args.beams) if args.beams != 64 else None
-        sensor = Sensor(azimuth_step_deg=args.azimuth_step) if el is None else Sensor(elevations_deg=list(el), azimuth_step_deg=args.azimuth_step)
+        sensor = (
+            Sensor(azimuth_step_deg=args.azimuth_step)
+            if el is None
+            else Sensor(elevations_deg=list(el), azimuth_step_deg=args.azimuth_step)
+        )
         sources.append(("sim", SimDrive(Drive(n_frames=args.frames, seed=0, sensor=sensor))))
     if args.source in ("kitti", "both"):
         if KITTI.is_dir():

@@ -56,8 +56,15 @@ def require_model():
 def sapcu(*args: str, **kw) -> subprocess.Popen:
     """Start `python -m pipeline.cli ARGS` from the repo root, output captured."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
 
 
 class Background(threading.Thread):
@@ -98,8 +105,22 @@ class MemoryDrive:
 
 def node_cmd(inp: str, out: str, *extra: str) -> list[str]:
     """`sapcu node` arguments for a fast real node (midpoint method, 4x, fast stats)."""
-    return ["node", "--input", inp, "--output", out, "--method", "midpoint", "--rate", "4",
-            "--stats-period", "0.2", "--threads", "1", *extra]
+    return [
+        "node",
+        "--input",
+        inp,
+        "--output",
+        out,
+        "--method",
+        "midpoint",
+        "--rate",
+        "4",
+        "--stats-period",
+        "0.2",
+        "--threads",
+        "1",
+        *extra,
+    ]
 
 
 def recv_until(sub, until, timeout_s: float):

@@ -6,10 +6,10 @@ import threading
 
 import numpy as np
 import pytest
+from stream_helpers import Background, endpoint, free_port, small_sensor
 
 from node import sockets, wire
 from replay import bag
-from stream_helpers import Background, endpoint, free_port, small_sensor
 
 
 def capture(ep: str, topics: list[str], n: int, timeout_ms: int = 20000) -> list[list[bytes]]:
@@ -38,8 +38,9 @@ def test_record_then_replay_is_byte_identical(tmp_path):
     stop_rec, stop = threading.Event(), threading.Event()
     rec = Background(bag.record, str(bag_path), [ep], [wire.TOPIC_POINTS], stop=stop_rec, max_messages=3)
     cap = Background(capture, ep, [wire.TOPIC_POINTS], 3)
-    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="fixed", rate_hz=20.0, wait_subscribers=2,
-                                               wait_timeout_s=20), stop)
+    rep = Background(
+        replay, ds, ReplayOptions(endpoint=ep, pace="fixed", rate_hz=20.0, wait_subscribers=2, wait_timeout_s=20), stop
+    )
     for t in (cap, rec, rep):
         t.join(30)
     assert not any(t.is_alive() for t in (cap, rec, rep)), "timed out"
@@ -63,8 +64,12 @@ def test_record_then_replay_is_byte_identical(tmp_path):
     ep2 = endpoint(free_port())
     stop2 = threading.Event()
     cap2 = Background(capture, ep2, [wire.TOPIC_POINTS], 3)
-    rep2 = Background(replay, Bag(str(bag_path)), ReplayOptions(endpoint=ep2, pace="recorded", wait_subscribers=1,
-                                                                wait_timeout_s=20), stop2)
+    rep2 = Background(
+        replay,
+        Bag(str(bag_path)),
+        ReplayOptions(endpoint=ep2, pace="recorded", wait_subscribers=1, wait_timeout_s=20),
+        stop2,
+    )
     cap2.join(30)
     rep2.join(10)
     assert cap2.error is None and rep2.error is None, (cap2.error, rep2.error)
@@ -78,7 +83,9 @@ def test_seq_gaps_and_offsets_survive_the_bag(tmp_path):
     path = tmp_path / "gaps"
     pts = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
     msgs = [[bytes(f) for f in wire.encode("/a", pts + s, seq=s, stamp_ns=10 * s)] for s in (5, 6, 9, 10, 11)]
-    msgs.append([bytes(f) for f in wire.encode("/b", pts[:, :3], seq=100, stamp_ns=3, fields=("x", "y", "z"), frame_id="f")])
+    msgs.append(
+        [bytes(f) for f in wire.encode("/b", pts[:, :3], seq=100, stamp_ns=3, fields=("x", "y", "z"), frame_id="f")]
+    )
     with bag.BagRecorder(path) as rec:
         for i, m in enumerate(msgs):
             rec.write_frames(m, log_time_ns=1000 + i)

@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, sapcu
 
 from node import sockets, wire
 from node.lifecycle import SUMMARY
@@ -19,12 +20,17 @@ from node.node import NodeParams, UpsamplerNode
 from pipeline.config import ScanConfig
 from replay.datasets import Dataset
 from replay.replay import ReplayOptions, replay
-from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, sapcu
 
 
 def _node(**kw) -> NodeParams:
-    return NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
-                      scan=ScanConfig(rate=4.0), method="midpoint", **kw)
+    return NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        **kw,
+    )
 
 
 def _messages(sub, until, timeout_s):
@@ -50,7 +56,7 @@ def _ended(msgs) -> bool:
 
 
 def _summary(log: str) -> dict:
-    lines = [json.loads(l[len(SUMMARY) + 1:]) for l in log.splitlines() if l.startswith(SUMMARY + " ")]
+    lines = [json.loads(l[len(SUMMARY) + 1 :]) for l in log.splitlines() if l.startswith(SUMMARY + " ")]
     assert len(lines) == 1, log
     return lines[0]
 
@@ -74,9 +80,12 @@ def test_the_end_travels_replay_to_node_to_subscriber_and_each_finishes_by_itsel
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()  # never set: everything ends on the end of stream
     node = Background(UpsamplerNode(p).run, stop)
-    rep = Background(replay, MemoryDrive(n, seed=1), ReplayOptions(endpoint=p.input, pace="pull",
-                                                                   credit_endpoint=p.credit, wait_subscribers=1,
-                                                                   wait_timeout_s=60), stop)
+    rep = Background(
+        replay,
+        MemoryDrive(n, seed=1),
+        ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit, wait_subscribers=1, wait_timeout_s=60),
+        stop,
+    )
     try:
         msgs = _messages(sub, _ended, 60)
         node.join(30)
@@ -135,12 +144,19 @@ def test_pull_mode_drops_no_scan_beside_a_cpu_bound_process():
     n = 150
     inp, out, credit = (endpoint(free_port()) for _ in range(3))
     burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    node = sapcu(*node_cmd(inp, out, "--credit", credit, "--wait-subscribers", "1", "--input-timeout", "120",
-                           "--credit-timeout", "0.5"))
+    node = sapcu(
+        *node_cmd(
+            inp, out, "--credit", credit, "--wait-subscribers", "1", "--input-timeout", "120", "--credit-timeout", "0.5"
+        )
+    )
     sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()
-    rep = Background(replay, Cycle(n), ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit,
-                                                     wait_subscribers=1, wait_timeout_s=120), stop)
+    rep = Background(
+        replay,
+        Cycle(n),
+        ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit, wait_subscribers=1, wait_timeout_s=120),
+        stop,
+    )
     try:
         msgs = _messages(sub, _ended, 240)
         log, _ = node.communicate(timeout=60)
@@ -171,8 +187,11 @@ def test_the_recorder_finishes_on_the_end_of_stream(tmp_path):
     rec = sapcu("record", str(path), "--connect", ep, "--topics", wire.TOPIC_POINTS, wire.TOPIC_STATS)
     stop = threading.Event()
     try:
-        stats = replay(MemoryDrive(n, seed=3), ReplayOptions(endpoint=ep, pace="fixed", rate_hz=50.0,
-                                                             wait_subscribers=1, wait_timeout_s=90), stop)
+        stats = replay(
+            MemoryDrive(n, seed=3),
+            ReplayOptions(endpoint=ep, pace="fixed", rate_hz=50.0, wait_subscribers=1, wait_timeout_s=90),
+            stop,
+        )
         log, _ = rec.communicate(timeout=60)  # /sapcu/stats never carried anything: the end is enough
     finally:
         if rec.poll() is None:
@@ -187,12 +206,33 @@ def test_each_wait_limit_ends_in_one_line_and_exit_1():
     inp, out = endpoint(free_port()), endpoint(free_port())
     cases = [
         (node_cmd(inp, out, "--input-timeout", "1"), f"sapcu node: error: upsampler: no input on {inp} for 1 s"),
-        (node_cmd(inp, out, "--wait-subscribers", "1", "--wait-timeout", "1"),
-         "sapcu node: error: upsampler: fewer than 1 subscriber(s)"),
-        (["view", "--connect", out, "--timeout", "1", "--out", "/tmp/sapcu_view_timeout"],
-         f"sapcu view: error: no frame on /sapcu/points_upsampled from {out} for 1 s"),
-        (["replay", "--frames", "1", "--beams", "4", "--azimuth-step", "5", "--bind", inp, "--pull", "--credit",
-          endpoint(free_port()), "--wait-timeout", "1"], f"sapcu replay: error: no subscriber on /sapcu/points at {inp}"),
+        (
+            node_cmd(inp, out, "--wait-subscribers", "1", "--wait-timeout", "1"),
+            "sapcu node: error: upsampler: fewer than 1 subscriber(s)",
+        ),
+        (
+            ["view", "--connect", out, "--timeout", "1", "--out", "/tmp/sapcu_view_timeout"],
+            f"sapcu view: error: no frame on /sapcu/points_upsampled from {out} for 1 s",
+        ),
+        (
+            [
+                "replay",
+                "--frames",
+                "1",
+                "--beams",
+                "4",
+                "--azimuth-step",
+                "5",
+                "--bind",
+                inp,
+                "--pull",
+                "--credit",
+                endpoint(free_port()),
+                "--wait-timeout",
+                "1",
+            ],
+            f"sapcu replay: error: no subscriber on /sapcu/points at {inp}",
+        ),
     ]
     for argv, message in cases:
         proc = sapcu(*argv)
@@ -208,9 +248,15 @@ def test_the_viewer_reconnects_after_an_oversized_message(tmp_path):
     limit = 64 << 10
     out_ep = endpoint(free_port())
     pub = sockets.make_pub(out_ep, opts=sockets.SocketOptions(sndhwm=100))
-    viewer = Viewer(ViewerParams(connect=out_ep, out=str(tmp_path), every=100, timeout_s=60,
-                                 socket=sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50,
-                                                              reconnect_ivl_max_ms=100)))
+    viewer = Viewer(
+        ViewerParams(
+            connect=out_ep,
+            out=str(tmp_path),
+            every=100,
+            timeout_s=60,
+            socket=sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50, reconnect_ivl_max_ms=100),
+        )
+    )
     stop = threading.Event()
     run = Background(viewer.run, stop)
     pts = np.random.default_rng(0).normal(size=(100, 4)).astype(np.float32)

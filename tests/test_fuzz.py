@@ -12,11 +12,11 @@ import time
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from stream_helpers import Background, endpoint, free_port
 
 from node import sockets, wire
 from node.node import NodeParams, UpsamplerNode
 from pipeline.config import ScanConfig
-from stream_helpers import Background, endpoint, free_port
 
 TOPIC = wire.TOPIC_POINTS.encode()
 MAX_POINTS = 400
@@ -35,7 +35,9 @@ def _msg(head: dict, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False) | st.text(max_size=8),
-    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=5), c, max_size=3), max_leaves=6)
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=5), c, max_size=3),
+    max_leaves=6,
+)
 
 
 @st.composite
@@ -47,8 +49,11 @@ def wrong_frame_count(draw):
 
 @st.composite
 def unparsable_header(draw):
-    head = draw(st.binary(max_size=200) | st.text(max_size=100).map(str.encode)
-                | json_values.map(lambda v: json.dumps(v).encode()))
+    head = draw(
+        st.binary(max_size=200)
+        | st.text(max_size=100).map(str.encode)
+        | json_values.map(lambda v: json.dumps(v).encode())
+    )
     return [TOPIC, head, draw(st.binary(max_size=64))]
 
 
@@ -56,15 +61,32 @@ def unparsable_header(draw):
 def mutated_header(draw):
     """A valid header with one key set to a value that breaks the spec (or removed)."""
     head, data = _template()
-    key = draw(st.sampled_from(["schema", "version", "height", "width", "point_step", "row_step",
-                                "is_bigendian", "is_dense", "fields", "seq", "stamp_ns", "frame_id"]))
+    key = draw(
+        st.sampled_from(
+            [
+                "schema",
+                "version",
+                "height",
+                "width",
+                "point_step",
+                "row_step",
+                "is_bigendian",
+                "is_dense",
+                "fields",
+                "seq",
+                "stamp_ns",
+                "frame_id",
+            ]
+        )
+    )
     if draw(st.booleans()):
         del head[key]
     elif key == "schema":
         head[key] = draw(json_values.filter(lambda v: v != wire.SCHEMA))
     elif key == "version":  # unknown versions, and values that are not integers
-        head[key] = draw(st.integers(2, 2**40) | st.just(0) | st.just(True) | st.floats(allow_nan=False)
-                         | st.text(max_size=3))
+        head[key] = draw(
+            st.integers(2, 2**40) | st.just(0) | st.just(True) | st.floats(allow_nan=False) | st.text(max_size=3)
+        )
     elif key in ("height", "width", "point_step", "row_step"):
         head[key] = draw(json_values.filter(lambda v: v != head[key] or type(v) is not int))
     elif key == "is_bigendian":
@@ -127,16 +149,26 @@ def unexpected_topic_or_fields(draw):
     if choice == 0:  # same prefix, another topic (ZeroMQ delivers it: subscriptions are prefixes)
         return _msg(head, data, TOPIC + draw(st.binary(min_size=1, max_size=12)))
     if choice == 1:  # fields other than x, y, z[, intensity]
-        names = draw(st.lists(st.text(min_size=1, max_size=4), min_size=4, max_size=4, unique=True)
-                     .filter(lambda n: n[:3] != ["x", "y", "z"]))
+        names = draw(
+            st.lists(st.text(min_size=1, max_size=4), min_size=4, max_size=4, unique=True).filter(
+                lambda n: n[:3] != ["x", "y", "z"]
+            )
+        )
         head, data = _template(fields=tuple(names))
         return _msg(head, data)
     head, data = _template(fields=("x", "y", "z", "intensity", "ring"))  # 5 fields: not a scan layout
     return _msg(head, data)
 
 
-bad_messages = st.one_of(wrong_frame_count(), unparsable_header(), mutated_header(), bad_buffer(), non_finite(),
-                         empty_or_too_big(), unexpected_topic_or_fields())
+bad_messages = st.one_of(
+    wrong_frame_count(),
+    unparsable_header(),
+    mutated_header(),
+    bad_buffer(),
+    non_finite(),
+    empty_or_too_big(),
+    unexpected_topic_or_fields(),
+)
 
 
 def _stats(sub, until, timeout_s=5.0):
@@ -156,8 +188,14 @@ def _stats(sub, until, timeout_s=5.0):
 
 
 def test_fuzzed_messages_are_each_rejected_and_the_node_keeps_working():
-    p = NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.05,
-                   scan=ScanConfig(rate=4.0), method="midpoint", max_points=MAX_POINTS)
+    p = NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.05,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        max_points=MAX_POINTS,
+    )
     pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=1000))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()

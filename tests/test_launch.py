@@ -7,7 +7,6 @@ import signal
 import time
 
 import pytest
-
 from stream_helpers import REPO, SMALL_SENSOR_ARGS, free_port, require_model, sapcu
 
 
@@ -19,8 +18,16 @@ def test_default_launch_finishes_by_itself(tmp_path):
     pytest.importorskip("pipeline.lidar")
     model = require_model()
     out = tmp_path / "view"
-    proc = sapcu("launch", "launch/default.toml", "frames:=2", *SMALL_SENSOR_ARGS, "threads:=1", f"model:={model}",
-                 f"out:={out}", *_ports())
+    proc = sapcu(
+        "launch",
+        "launch/default.toml",
+        "frames:=2",
+        *SMALL_SENSOR_ARGS,
+        "threads:=1",
+        f"model:={model}",
+        f"out:={out}",
+        *_ports(),
+    )
     try:
         log, _ = proc.communicate(timeout=240)
     finally:
@@ -34,8 +41,11 @@ def test_default_launch_finishes_by_itself(tmp_path):
     assert "Traceback" not in log and "stopping" not in log and "error" not in log
     for name in ("replay", "upsampler", "viewer"):
         assert f"[launch] {name} exited with code 0" in log
-    rows = {line.split()[1]: line.split()[2:] for line in log.splitlines()
-            if line.startswith("[launch]   ") and line.split()[1] in ("replay", "upsampler", "viewer")}
+    rows = {
+        line.split()[1]: line.split()[2:]
+        for line in log.splitlines()
+        if line.startswith("[launch]   ") and line.split()[1] in ("replay", "upsampler", "viewer")
+    }
     # exit, frames in, out, dropped, rejected, end seen: nothing dropped or rejected anywhere
     assert rows["replay"] == ["0", "2", "2", "0", "0", "yes"], log
     assert rows["upsampler"] == ["0", "2", "2", "0", "0", "yes"], log
@@ -52,7 +62,9 @@ def test_every_wait_of_a_launch_has_a_limit_and_a_one_line_error(tmp_path):
     """A replay whose subscribers never come gives up after --wait-timeout (one line, exit 1)
     and fails the launch; a viewer still waiting after the required process finished is stopped
     after --finish-timeout, one line again."""
-    f = _write(tmp_path, """
+    f = _write(
+        tmp_path,
+        """
 [arguments]
 port = 1
 [[process]]
@@ -66,7 +78,8 @@ azimuth_step = 5.0
 bind = "tcp://127.0.0.1:${port}"
 wait_subscribers = 1
 wait_timeout = 2
-""")
+""",
+    )
     t0 = time.monotonic()
     proc = sapcu("launch", f, f"port:={free_port()}")
     log, _ = proc.communicate(timeout=120)
@@ -74,13 +87,17 @@ wait_timeout = 2
     assert "sapcu replay: error: no subscriber on /sapcu/points" in log and "within 2 s" in log, log
     assert "Traceback" not in log and time.monotonic() - t0 < 100
 
-    f = _write(tmp_path, VIEW_FOREVER + """
+    f = _write(
+        tmp_path,
+        VIEW_FOREVER
+        + """
 [[process]]
 name = "done"
 command = "keys"
 required = true
 args = ["${launch_dir}/keys"]
-""")
+""",
+    )
     proc = sapcu("launch", f, f"port:={free_port()}", "--finish-timeout", "2")
     log, _ = proc.communicate(timeout=120)
     assert proc.returncode == 1, log
@@ -107,14 +124,18 @@ out = "${launch_dir}/view"
 
 
 def test_a_failing_process_stops_the_others_and_fails_the_launch(tmp_path):
-    f = _write(tmp_path, VIEW_FOREVER + """
+    f = _write(
+        tmp_path,
+        VIEW_FOREVER
+        + """
 [[process]]
 name = "broken"
 command = "replay"
 [process.params]
 source = "folder"
 path = "/nonexistent/folder"
-""")
+""",
+    )
     t0 = time.monotonic()
     proc = sapcu("launch", f, f"port:={free_port()}")
     log, _ = proc.communicate(timeout=120)
@@ -126,7 +147,9 @@ path = "/nonexistent/folder"
 
 @pytest.mark.parametrize("delay", [0.0, 3.0])  # 0: the Ctrl-C lands while the processes still import
 def test_ctrl_c_stops_all_cleanly(tmp_path, delay):
-    f = _write(tmp_path, """
+    f = _write(
+        tmp_path,
+        """
 [arguments]
 port = 1
 credit = 1
@@ -147,7 +170,8 @@ azimuth_step = 5.0
 pull = true
 credit = "tcp://127.0.0.1:${credit}"
 bind = "tcp://127.0.0.1:${port}"
-""")
+""",
+    )
     proc = sapcu("launch", f, f"port:={free_port()}", f"credit:={free_port()}")
     try:
         deadline = time.monotonic() + 60
@@ -205,16 +229,25 @@ def test_viewer_writes_pngs_and_summary_headless(tmp_path):
     import threading
 
     import numpy as np
+    from stream_helpers import Background, endpoint
 
     from node import sockets, wire
     from node.viewer import Viewer, ViewerParams
-    from stream_helpers import Background, endpoint
 
     out_ep, in_ep = endpoint(free_port()), endpoint(free_port())
     pub_out, pub_in = sockets.make_pub(out_ep), sockets.make_pub(in_ep)
     stop = threading.Event()
-    viewer = Viewer(ViewerParams(connect=out_ep, input_connect=in_ep, out=str(tmp_path), every=2, max_frames=3,
-                                 color="reflectance", timeout_s=60))
+    viewer = Viewer(
+        ViewerParams(
+            connect=out_ep,
+            input_connect=in_ep,
+            out=str(tmp_path),
+            every=2,
+            max_frames=3,
+            color="reflectance",
+            timeout_s=60,
+        )
+    )
     run = Background(viewer.run, stop)
     rng = np.random.default_rng(0)
     try:

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from stream_helpers import Background, endpoint, free_port, require_model, sapcu, small_sensor
 
 from node import sockets, wire
 from node.node import NodeParams, UpsamplerNode
@@ -15,7 +16,6 @@ from pipeline.config import ScanConfig
 from replay.datasets import SimDrive
 from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive
-from stream_helpers import Background, endpoint, free_port, require_model, sapcu, small_sensor
 
 pytest.importorskip("pipeline.lidar")
 
@@ -54,8 +54,19 @@ def test_replay_node_subscriber_every_frame_in_order_8x(model):
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, stop_rep = threading.Event(), threading.Event()
     node = Background(UpsamplerNode(p).run, stop)  # the shipped projector (upsample_scan's default)
-    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=credit,
-                                               wait_subscribers=1, wait_timeout_s=60, frame_id="velo_top"), stop_rep)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=p.input,
+            pace="pull",
+            credit_endpoint=credit,
+            wait_subscribers=1,
+            wait_timeout_s=60,
+            frame_id="velo_top",
+        ),
+        stop_rep,
+    )
     try:
         # until every cloud and the node's final stats (sent as it exits) have arrived
         clouds, stats = _drain(sub, lambda c, s: len(c) >= n and s and s[-1]["frames_out"] >= n, timeout_s=120)
@@ -67,7 +78,7 @@ def test_replay_node_subscriber_every_frame_in_order_8x(model):
         sub.close(0)
     assert node.error is None and rep.error is None, (node.error, rep.error)
     assert [c[0] for c in clouds] == list(range(n))  # every frame, in order
-    for (seq, stamp, frame_id, m, pts), i in zip(clouds, range(n)):
+    for (_, stamp, frame_id, m, pts), i in zip(clouds, range(n)):
         scan = ds.frame(i).points
         assert stamp == ds.drive.stamp_ns(i) and frame_id == "velo_top"
         assert m == 8 * len(scan)
@@ -89,9 +100,9 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=60)
         good = [bytes(f) for f in wire.encode(wire.TOPIC_POINTS, scan, seq=0, stamp_ns=5)]
         bad = [
-            [good[0], b"{not json", b"\x00" * 16],                                     # malformed header
-            [good[0], good[1], good[2][:-4]],                                           # short buffer
-            [good[0], good[1]],                                                         # missing frame
+            [good[0], b"{not json", b"\x00" * 16],  # malformed header
+            [good[0], good[1], good[2][:-4]],  # short buffer
+            [good[0], good[1]],  # missing frame
             wire.encode(wire.TOPIC_POINTS, scan, seq=9, stamp_ns=6, fields=("a", "b", "c", "d")),  # not x,y,z
         ]
         for msg in bad:
@@ -101,8 +112,9 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
         # Then a burst of good scans far faster than the upsampler: stale ones are dropped.
         for s in range(5):
             pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=10 + s, stamp_ns=s))
-        clouds, stats = _drain(sub, lambda c, s: c and c[-1][0] == 14 and s and s[-1]["frames_out"] == len(c),
-                               timeout_s=120)
+        clouds, stats = _drain(
+            sub, lambda c, s: c and c[-1][0] == 14 and s and s[-1]["frames_out"] == len(c), timeout_s=120
+        )
     finally:
         stop.set()
         node.join(30)
@@ -152,7 +164,7 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
     from pipeline.cli import build_parser
 
     f = tmp_path / "p.toml"
-    f.write_text('rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\n')
+    f.write_text("rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\n")
     parser = build_parser()
     args = parser.parse_args(["node", "--params", str(f), "--rate", "4"])
     p = node_params(parse_with_params(args._parser, args, "node"))
@@ -179,7 +191,9 @@ def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
     pts, timings = make_upsampler("midpoint", p.scan)(scan)
     assert pts.shape == (4 * len(scan), 4) and pts.dtype == np.float32 and np.isfinite(pts).all()
     # New points lie between input points: inside the input's bounding box, reflectance in range.
-    assert (pts[:, :3].min(0) >= scan[:, :3].min(0) - 1e-4).all() and (pts[:, :3].max(0) <= scan[:, :3].max(0) + 1e-4).all()
+    assert (pts[:, :3].min(0) >= scan[:, :3].min(0) - 1e-4).all() and (
+        pts[:, :3].max(0) <= scan[:, :3].max(0) + 1e-4
+    ).all()
     assert pts[:, 3].min() >= scan[:, 3].min() - 1e-6 and pts[:, 3].max() <= scan[:, 3].max() + 1e-6
     with pytest.raises(wire.InputError, match="midpoint needs"):
         make_upsampler("midpoint", p.scan)(scan[:5])

@@ -13,17 +13,23 @@ import time
 
 import numpy as np
 import pytest
+from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, recv_until, sapcu
 
 from node import sockets, wire
 from node.node import NodeParams, UpsamplerNode
 from pipeline.config import ScanConfig
 from replay.replay import ReplayOptions, replay
-from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, recv_until, sapcu
 
 
 def _node(**kw) -> NodeParams:
-    return NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
-                      scan=ScanConfig(rate=4.0), method="midpoint", **kw)
+    return NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        **kw,
+    )
 
 
 def _good(seq=0, n=100, fields=wire.DEFAULT_FIELDS, topic=wire.TOPIC_POINTS):
@@ -81,8 +87,14 @@ def test_every_kind_of_bad_input_is_logged_once_and_counted_by_reason(caplog):
 
 
 def _replay_thread(ds, inp, credit, stop):
-    return Background(replay, ds, ReplayOptions(endpoint=inp, pace="pull", credit_endpoint=credit, loop=True,
-                                                wait_subscribers=1, wait_timeout_s=60), stop)
+    return Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=inp, pace="pull", credit_endpoint=credit, loop=True, wait_subscribers=1, wait_timeout_s=60
+        ),
+        stop,
+    )
 
 
 def _pull_node_and_replay(p: NodeParams, ds, loop: bool):
@@ -90,14 +102,21 @@ def _pull_node_and_replay(p: NodeParams, ds, loop: bool):
     stop_all), stop_all stopping and joining both."""
     stop, stop_rep = threading.Event(), threading.Event()
     node = Background(UpsamplerNode(p).run, stop)
-    rep = Background(replay, ds, ReplayOptions(endpoint=p.input, pace="pull", credit_endpoint=p.credit, loop=loop,
-                                               wait_subscribers=1, wait_timeout_s=30), stop_rep)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=p.input, pace="pull", credit_endpoint=p.credit, loop=loop, wait_subscribers=1, wait_timeout_s=30
+        ),
+        stop_rep,
+    )
 
     def stop_all():
         stop.set()
         stop_rep.set()
         node.join(10)
         rep.join(10)
+
     return node, rep, stop_all
 
 
@@ -113,6 +132,7 @@ def test_replay_node_and_subscriber_restarts_reconnect_by_themselves():
     rep = _replay_thread(ds, inp, credit, stop)
     survived = []
     try:
+
         def flowing(what, s=None):
             clouds, _ = recv_until(s or sub, lambda c, _: len(c) >= 3, 60)  # a node start can take long on a busy CPU
             assert len(clouds) >= 3, f"no frames after {what}"
@@ -185,7 +205,7 @@ def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeo
 
         def frame(self, i):
             if i == 0:
-                first.wait(2.0)          # the source is busy: several credit time-outs pass
+                first.wait(2.0)  # the source is busy: several credit time-outs pass
             return mem.frame(i)
 
     p = _node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
@@ -278,9 +298,17 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
     p.wait_subscribers = 1
     node = Background(UpsamplerNode(p).run, stop)
     sent_at: dict[int, float] = {}
-    opts = ReplayOptions(endpoint=p.input, pace="fixed", rate_hz=load / per_scan, loop=True, stop=None,
-                         wait_subscribers=1, wait_timeout_s=30,
-                         socket=sockets.SocketOptions(sndhwm=100, linger_ms=3000))  # every message leaves on close
+    opts = ReplayOptions(
+        endpoint=p.input,
+        pace="fixed",
+        rate_hz=load / per_scan,
+        loop=True,
+        stop=None,
+        wait_subscribers=1,
+        wait_timeout_s=30,
+        socket=sockets.SocketOptions(sndhwm=100, linger_ms=3000),
+    )  # every message leaves on close
+
     def on_sent(seq, msg):
         sent_at[seq] = time.monotonic()
         if len(sent_at) >= n:
@@ -300,8 +328,11 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
                 lag.append((max(sent_at) - c.seq, time.monotonic() - sent_at[c.seq]))
             elif wire.topic_of(frames) == wire.TOPIC_STATS:
                 s = wire.decode_stats(frames)[1]
-                done = not rep.is_alive() and s["frames_in"] + s["seq_gaps"] == n and \
-                    s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == n
+                done = (
+                    not rep.is_alive()
+                    and s["frames_in"] + s["seq_gaps"] == n
+                    and s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == n
+                )
     finally:
         stop.set()
         stop_rep.set()

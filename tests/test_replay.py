@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from stream_helpers import Background, endpoint, free_port, sapcu, small_sensor
 
 from node import sockets, wire
 from replay.datasets import BinFolder, KittiOdometry, KittiRaw, SimDrive
 from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive, surface_distance, write_drive
-from stream_helpers import Background, endpoint, free_port, sapcu, small_sensor
 
 KITTI_FULL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "full"
 
@@ -103,8 +103,14 @@ def test_start_stop_loop_and_fixed_rate():
     ds = SimDrive(Drive(n_frames=4, seed=4, sensor=small_sensor()))
     ep, stop = endpoint(free_port()), threading.Event()
     sub = Background(_collect, ep, 4)
-    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="fixed", rate_hz=20.0, start=1, stop=3, loop=True,
-                                               wait_subscribers=1, wait_timeout_s=20), stop)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=ep, pace="fixed", rate_hz=20.0, start=1, stop=3, loop=True, wait_subscribers=1, wait_timeout_s=20
+        ),
+        stop,
+    )
     sub.join(30)
     stop.set()
     rep.join(10)
@@ -119,8 +125,12 @@ def test_pull_mode_sends_one_frame_per_credit():
     ds = SimDrive(Drive(n_frames=5, seed=5, sensor=small_sensor()))
     ep, credit_ep, stop = endpoint(free_port()), endpoint(free_port()), threading.Event()
     sub = sockets.make_sub(ep, [wire.TOPIC_POINTS])
-    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="pull", credit_endpoint=credit_ep,
-                                               wait_subscribers=1, wait_timeout_s=20), stop)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(endpoint=ep, pace="pull", credit_endpoint=credit_ep, wait_subscribers=1, wait_timeout_s=20),
+        stop,
+    )
     push = sockets.make_credit_source(credit_ep)
     try:
         assert not sub.poll(1000)  # no credit, no frame
@@ -159,8 +169,12 @@ def test_a_retry_resends_the_lost_frame_never_an_extra_one():
     after a lost credit brings the next frame; after the end, a retry brings the end again."""
     ds = SimDrive(Drive(n_frames=4, seed=6, sensor=small_sensor()))
     ep, credit_ep, stop = endpoint(free_port()), endpoint(free_port()), threading.Event()
-    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="pull", credit_endpoint=credit_ep,
-                                               wait_subscribers=1, wait_timeout_s=20), stop)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(endpoint=ep, pace="pull", credit_endpoint=credit_ep, wait_subscribers=1, wait_timeout_s=20),
+        stop,
+    )
     push = sockets.make_credit_source(credit_ep)
     sub = None
 
@@ -178,15 +192,15 @@ def test_a_retry_resends_the_lost_frame_never_an_extra_one():
         sub = sockets.make_sub(ep, [wire.TOPIC_POINTS])
         assert _recv_seq(sub) == 0
         send(sockets.CREDIT)
-        assert _recv_seq(sub) == 1    # ... and is "lost" here: the consumer acts as if it never came
+        assert _recv_seq(sub) == 1  # ... and is "lost" here: the consumer acts as if it never came
         send(sockets.RETRY + b" 0")
-        assert _recv_seq(sub) == 1    # sent again: not frame 2
-        send(sockets.RETRY + b" 1")   # nothing missing, no credit unspent: the credit was lost
+        assert _recv_seq(sub) == 1  # sent again: not frame 2
+        send(sockets.RETRY + b" 1")  # nothing missing, no credit unspent: the credit was lost
         assert _recv_seq(sub) == 2
         send(sockets.CREDIT)
         assert _recv_seq(sub) == 3
         assert _recv_seq(sub) == ("end", 3)
-        send(sockets.RETRY + b" 3")   # the end did not arrive: announced again
+        send(sockets.RETRY + b" 3")  # the end did not arrive: announced again
         assert _recv_seq(sub) == ("end", 3)
         send(sockets.END_ACK)
         rep.join(10)

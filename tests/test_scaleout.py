@@ -9,13 +9,21 @@ import signal
 import threading
 import time
 
+from stream_helpers import REPO, Background, MemoryDrive, endpoint, free_port, sapcu
 
 from node import sockets, wire
 from node.node import NodeParams
-from node.scaleout import DistributorParams, MergerParams, Reorder, WorkerParams, run_distributor, run_merger, run_worker
+from node.scaleout import (
+    DistributorParams,
+    MergerParams,
+    Reorder,
+    WorkerParams,
+    run_distributor,
+    run_merger,
+    run_worker,
+)
 from pipeline.config import ScanConfig
 from replay.replay import ReplayOptions, replay
-from stream_helpers import REPO, Background, MemoryDrive, endpoint, free_port, sapcu
 
 
 def test_reorder_releases_in_order_and_gives_up_on_gaps():
@@ -44,16 +52,27 @@ def test_reorder_releases_in_order_and_gives_up_on_gaps():
 
 def _pipeline(n_workers, **merger_kw):
     eps = {k: endpoint(free_port()) for k in ("input", "work", "results", "output")}
-    sub = sockets.make_sub(eps["output"], [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS],
-                           opts=sockets.SocketOptions(rcvhwm=1000))  # the test reads slower than a burst
+    sub = sockets.make_sub(
+        eps["output"], [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS], opts=sockets.SocketOptions(rcvhwm=1000)
+    )  # the test reads slower than a burst
     stop = threading.Event()
-    merger = Background(run_merger, MergerParams(results=eps["results"], output=eps["output"], stats_period=0.1,
-                                                 wait_subscribers=1, **merger_kw), stop)
-    dist = Background(run_distributor, DistributorParams(input=eps["input"], work=eps["work"], results=eps["results"],
-                                                         stats_period=0.1, max_points=5000), stop)
+    merger = Background(
+        run_merger,
+        MergerParams(results=eps["results"], output=eps["output"], stats_period=0.1, wait_subscribers=1, **merger_kw),
+        stop,
+    )
+    dist = Background(
+        run_distributor,
+        DistributorParams(
+            input=eps["input"], work=eps["work"], results=eps["results"], stats_period=0.1, max_points=5000
+        ),
+        stop,
+    )
     node = NodeParams(scan=ScanConfig(rate=4.0), method="midpoint")
-    workers = [Background(run_worker, WorkerParams(work=eps["work"], results=eps["results"], node=node), stop)
-               for _ in range(n_workers)]
+    workers = [
+        Background(run_worker, WorkerParams(work=eps["work"], results=eps["results"], node=node), stop)
+        for _ in range(n_workers)
+    ]
     return eps, sub, stop, [merger, dist, *workers]
 
 
@@ -115,14 +134,31 @@ def test_two_workers_share_the_work_in_seq_order_and_every_scan_is_accounted_for
 
 def test_a_killed_worker_costs_at_most_its_job_and_the_stream_goes_on():
     eps, sub, stop, threads = _pipeline(1, window=4, timeout_s=1.0)
-    killed = sapcu("worker", "--work", eps["work"], "--results", eps["results"], "--method", "midpoint",
-                   "--rate", "4", "--threads", "1")
+    killed = sapcu(
+        "worker",
+        "--work",
+        eps["work"],
+        "--results",
+        eps["results"],
+        "--method",
+        "midpoint",
+        "--rate",
+        "4",
+        "--threads",
+        "1",
+    )
     ds = MemoryDrive(2, seed=5, sensor=None)
     rep_stop = threading.Event()
     sent = []
-    rep = Background(replay, ds, ReplayOptions(endpoint=eps["input"], pace="fixed", rate_hz=40, loop=True,
-                                               wait_subscribers=1, wait_timeout_s=30),
-                     rep_stop, on_sent=lambda s, m: sent.append(s))
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=eps["input"], pace="fixed", rate_hz=40, loop=True, wait_subscribers=1, wait_timeout_s=30
+        ),
+        rep_stop,
+        on_sent=lambda s, m: sent.append(s),
+    )
     try:
         clouds, stats = _collect(sub, lambda c, s: s["workers"] == 2 and len(c) >= 10, 40)
         assert stats and stats["workers"] == 2, "the worker process never joined"
@@ -164,8 +200,16 @@ def test_scaleout_launch_file_lists_distributor_workers_and_merger():
 def test_scaleout_launch_runs_to_completion_as_processes(tmp_path):
     out = tmp_path / "view"
     ports = [f"{k}_port:={free_port()}" for k in ("input", "output", "work", "results")]
-    proc = sapcu("launch", "launch/scaleout.toml", "method:=midpoint", "frames:=4", "beams:=8", "scan_rate:=20",
-                 f"out:={out}", *ports)
+    proc = sapcu(
+        "launch",
+        "launch/scaleout.toml",
+        "method:=midpoint",
+        "frames:=4",
+        "beams:=8",
+        "scan_rate:=20",
+        f"out:={out}",
+        *ports,
+    )
     try:
         log, _ = proc.communicate(timeout=120)
     finally:

@@ -10,12 +10,12 @@ import time
 
 import numpy as np
 import pytest
+from stream_helpers import Background, endpoint, free_port, recv_until
 
 from node import sockets, wire
 from node.node import NodeParams, UpsamplerNode
 from pipeline.config import ScanConfig
 from pipeline.errors import InputError
-from stream_helpers import Background, endpoint, free_port, recv_until
 
 
 def _scan(seq, n=200):
@@ -70,8 +70,10 @@ def test_a_default_bind_is_not_reachable_from_another_interface_and_an_explicit_
     caplog.set_level(logging.WARNING, logger="sapcu.sockets")
     wide = sockets.make_pub(f"tcp://0.0.0.0:{free_port()}")  # the user asked: allowed, and said aloud
     wide.close()
-    assert any("reachable from other machines" in r.getMessage() and "WITHOUT encryption" in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "reachable from other machines" in r.getMessage() and "WITHOUT encryption" in r.getMessage()
+        for r in caplog.records
+    )
 
 
 @pytest.fixture
@@ -98,10 +100,16 @@ def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
     k, allowed = keys
     secure = dict(curve_allow=str(allowed))
     replay_opts = sockets.SocketOptions(curve_secret=str(k / "replay.key_secret"), **secure)
-    p = NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
-                   scan=ScanConfig(rate=4.0), method="midpoint",
-                   socket=sockets.SocketOptions(curve_secret=str(k / "node.key_secret"),
-                                                curve_server=str(k / "replay.key"), **secure))
+    p = NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        socket=sockets.SocketOptions(
+            curve_secret=str(k / "node.key_secret"), curve_server=str(k / "replay.key"), **secure
+        ),
+    )
 
     def client(name, **kw):
         opts = sockets.SocketOptions(curve_secret=str(k / f"{name}.key_secret"), curve_server=str(k / "node.key"), **kw)
@@ -147,9 +155,14 @@ def test_curve_misconfiguration_is_one_clear_input_error(keys, tmp_path):
 
 def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
     limit = 64 << 10
-    p = NodeParams(input=endpoint(free_port()), output=endpoint(free_port()), stats_period=0.1,
-                   scan=ScanConfig(rate=4.0), method="midpoint",
-                   socket=sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50, reconnect_ivl_max_ms=100))
+    p = NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        socket=sockets.SocketOptions(maxmsgsize=limit, reconnect_ivl_ms=50, reconnect_ivl_max_ms=100),
+    )
     pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()
@@ -210,8 +223,11 @@ def test_a_connection_cut_before_its_guard_first_looks_is_made_again():
         assert _until(lambda: pub.subscribers(wire.TOPIC_POINTS) == 0, 20, lambda: pub.poll_subscriptions(10))
         late = sockets.ConnectionGuard(late_sub, ep)  # ... before either guard looked
         # The guard made before connect() saw the drop and connects again after its 1 s grace.
-        assert _until(lambda: pub.subscribers(wire.TOPIC_POINTS) >= 1, 20,
-                      lambda: (guard.check(), late.check(), pub.poll_subscriptions(10)))
+        assert _until(
+            lambda: pub.subscribers(wire.TOPIC_POINTS) >= 1,
+            20,
+            lambda: (guard.check(), late.check(), pub.poll_subscriptions(10)),
+        )
         assert guard.drops == 1
         # The late one saw nothing: two graces later its socket is still cut off.
         t_end = time.monotonic() + 2 * guard.grace

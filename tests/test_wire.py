@@ -8,9 +8,9 @@ import threading
 import numpy as np
 import pytest
 import zmq
+from stream_helpers import Background, small_sensor
 
 from node import wire
-from stream_helpers import Background, small_sensor
 
 
 def _cloud(n=100, c=4, seed=0):
@@ -26,8 +26,9 @@ def test_round_trip_is_exact_and_zero_copy():
     assert cloud.fields == wire.DEFAULT_FIELDS
     np.testing.assert_array_equal(cloud.points, pts)
     assert np.shares_memory(cloud.points, np.frombuffer(frames[2], np.uint8))  # a view, not a copy
-    again = wire.encode(cloud.topic, cloud.points, seq=cloud.seq, stamp_ns=cloud.stamp_ns,
-                        frame_id=cloud.frame_id, fields=cloud.fields)
+    again = wire.encode(
+        cloud.topic, cloud.points, seq=cloud.seq, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, fields=cloud.fields
+    )
     assert [bytes(f) for f in again] == frames  # deterministic: decode -> encode is byte-identical
 
 
@@ -130,25 +131,39 @@ def page_subscriber(endpoint: str, topic: str, n: int, timeout_ms: int = 20000) 
             n_pts = head["width"] * head["height"]
             assert len(frames[2]) == n_pts * head["point_step"]
             pts = np.frombuffer(frames[2], dtype="<f4").reshape(n_pts, len(fields))
-            out.append({"seq": head["seq"], "stamp_ns": head["stamp_ns"], "frame_id": head["frame_id"],
-                        "names": [f["name"] for f in fields], "points": pts.copy()})
+            out.append(
+                {
+                    "seq": head["seq"],
+                    "stamp_ns": head["stamp_ns"],
+                    "frame_id": head["frame_id"],
+                    "names": [f["name"] for f in fields],
+                    "points": pts.copy(),
+                }
+            )
     finally:
         sub.close(0)
     return out
 
 
 def test_page_subscriber_decodes_replayed_simulated_drive():
+    from stream_helpers import endpoint, free_port
+
     from replay.datasets import SimDrive
     from replay.replay import ReplayOptions, replay
     from replay.simulate import Drive
-    from stream_helpers import endpoint, free_port
 
     ds = SimDrive(Drive(n_frames=3, seed=1, sensor=small_sensor()))
     ep = endpoint(free_port())
     stop = threading.Event()
     sub = Background(page_subscriber, ep, wire.TOPIC_POINTS, 3)
-    rep = Background(replay, ds, ReplayOptions(endpoint=ep, pace="fixed", rate_hz=20.0, wait_subscribers=1,
-                                               wait_timeout_s=20, credit_endpoint=""), stop)
+    rep = Background(
+        replay,
+        ds,
+        ReplayOptions(
+            endpoint=ep, pace="fixed", rate_hz=20.0, wait_subscribers=1, wait_timeout_s=20, credit_endpoint=""
+        ),
+        stop,
+    )
     sub.join(30)
     stop.set()
     rep.join(10)
