@@ -40,20 +40,7 @@ def _msg(head, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
 
 _NOT_UINT = [-1, -(2**40), 1.0, 2.5, "1", None, True, False, [], {}]
 _HEADER_INT_KEYS = ("seq", "stamp_ns", "height", "width", "point_step", "row_step")
-_HEADER_KEYS = (
-    "schema",
-    "version",
-    "seq",
-    "stamp_ns",
-    "frame_id",
-    "height",
-    "width",
-    "fields",
-    "point_step",
-    "row_step",
-    "is_bigendian",
-    "is_dense",
-)
+_HEADER_KEYS = wire.HEADER_KEYS  # the page's header keys, in wire order
 
 
 def _frames(r: random.Random):

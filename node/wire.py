@@ -40,7 +40,7 @@ TOPIC_POINTS = "/sapcu/points"
 TOPIC_UPSAMPLED = "/sapcu/points_upsampled"
 TOPIC_STATS = "/sapcu/stats"
 
-_HEADER_KEYS = (
+HEADER_KEYS = (
     "schema",
     "version",
     "seq",
@@ -198,7 +198,7 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
         raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}", "schema")
     if not _is_uint(head.get("version")) or head["version"] != VERSION:  # true == 1 in Python
         raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})", "version")
-    missing = [k for k in _HEADER_KEYS if k not in head]
+    missing = [k for k in HEADER_KEYS if k not in head]
     if missing:
         raise WireError(f"header lacks {', '.join(missing)}")
     for key in ("seq", "stamp_ns", "height", "width", "point_step", "row_step"):
