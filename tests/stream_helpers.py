@@ -24,6 +24,22 @@ def endpoint(port: int) -> str:
     return f"tcp://127.0.0.1:{port}"
 
 
+def midpoint_node(**kw):
+    """NodeParams of an in-process node on fresh loopback ports: the midpoint method at 4x (no
+    model, fast on any CPU), stats every 0.1 s; kw override."""
+    from node.node import NodeParams
+    from pipeline.config import ScanConfig
+
+    return NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        **kw,
+    )
+
+
 def small_sensor():
     """A small simulated sensor: 8 beams over the HDL-64E's elevations, 2 deg steps (~1.4k points
     per scan), so a CPU upsamples a scan in seconds."""

@@ -12,25 +12,13 @@ import threading
 import time
 
 import numpy as np
-from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, sapcu
+from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoint_node, node_cmd, sapcu
 
 from node import sockets, wire
 from node.lifecycle import SUMMARY
-from node.node import NodeParams, UpsamplerNode
-from pipeline.config import ScanConfig
+from node.node import UpsamplerNode
 from replay.datasets import Dataset
 from replay.replay import ReplayOptions, replay
-
-
-def _node(**kw) -> NodeParams:
-    return NodeParams(
-        input=endpoint(free_port()),
-        output=endpoint(free_port()),
-        stats_period=0.1,
-        scan=ScanConfig(rate=4.0),
-        method="midpoint",
-        **kw,
-    )
 
 
 def _messages(sub, until, timeout_s):
@@ -76,7 +64,7 @@ class Cycle(Dataset):
 
 def test_the_end_travels_replay_to_node_to_subscriber_and_each_finishes_by_itself():
     n = 5
-    p = _node(credit=endpoint(free_port()), wait_subscribers=1)
+    p = midpoint_node(credit=endpoint(free_port()), wait_subscribers=1)
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()  # never set: everything ends on the end of stream
     node = Background(UpsamplerNode(p).run, stop)
@@ -110,7 +98,7 @@ def test_the_end_travels_replay_to_node_to_subscriber_and_each_finishes_by_itsel
 
 
 def test_push_mode_the_node_forwards_the_end_after_its_last_output():
-    p = _node()
+    p = midpoint_node()
     pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     p.wait_subscribers = 1

@@ -13,23 +13,12 @@ import time
 
 import numpy as np
 import pytest
-from stream_helpers import Background, MemoryDrive, endpoint, free_port, node_cmd, recv_until, sapcu
+from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoint_node, node_cmd, recv_until, sapcu
 
 from node import sockets, wire
 from node.node import NodeParams, UpsamplerNode
 from pipeline.config import ScanConfig
 from replay.replay import ReplayOptions, replay
-
-
-def _node(**kw) -> NodeParams:
-    return NodeParams(
-        input=endpoint(free_port()),
-        output=endpoint(free_port()),
-        stats_period=0.1,
-        scan=ScanConfig(rate=4.0),
-        method="midpoint",
-        **kw,
-    )
 
 
 def _good(seq=0, n=100, fields=wire.DEFAULT_FIELDS, topic=wire.TOPIC_POINTS):
@@ -38,7 +27,7 @@ def _good(seq=0, n=100, fields=wire.DEFAULT_FIELDS, topic=wire.TOPIC_POINTS):
 
 
 def test_every_kind_of_bad_input_is_logged_once_and_counted_by_reason(caplog):
-    p = _node(max_points=500)
+    p = midpoint_node(max_points=500)
     pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()
@@ -167,7 +156,7 @@ def test_replay_node_and_subscriber_restarts_reconnect_by_themselves():
 
 
 def test_a_subscriber_that_never_reads_does_not_slow_the_node():
-    p = _node(credit=endpoint(free_port()), max_frames=40)
+    p = midpoint_node(credit=endpoint(free_port()), max_frames=40)
     ds = MemoryDrive(3, seed=2)
     stuck = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED], opts=sockets.SocketOptions(rcvhwm=1))
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
@@ -208,7 +197,7 @@ def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeo
                 first.wait(2.0)  # the source is busy: several credit time-outs pass
             return mem.frame(i)
 
-    p = _node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
+    p = midpoint_node(credit=endpoint(free_port()), credit_timeout=0.2, max_frames=4)
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     p.wait_subscribers = 1
     node, rep, stop_all = _pull_node_and_replay(p, SlowStart(), loop=False)
@@ -292,7 +281,7 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
     ds = MemoryDrive(3, seed=3)
     per_scan = _capacity_s(ds)
     n = 60
-    p = _node(socket=sockets.SocketOptions(rcvhwm=64))  # room for bursts while the receiver waits for the GIL
+    p = midpoint_node(socket=sockets.SocketOptions(rcvhwm=64))  # room for bursts while the receiver waits for the GIL
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, stop_rep = threading.Event(), threading.Event()
     p.wait_subscribers = 1
