@@ -48,7 +48,7 @@ STATS_SCHEMA = {
 
 @dataclass
 class FoxgloveParams:
-    connect: str = "tcp://127.0.0.1:5556"
+    connect: str = wire.EP_UPSAMPLED
     input_connect: str = ""
     topic: str = wire.TOPIC_UPSAMPLED
     input_topic: str = wire.TOPIC_POINTS

@@ -34,8 +34,8 @@ log = logging.getLogger("sapcu.node")
 class NodeParams:
     """Every node parameter; the CLI and the launch/config files use the same names."""
 
-    input: str = "tcp://127.0.0.1:5555"  # endpoint to connect the SUB to
-    output: str = "tcp://127.0.0.1:5556"  # endpoint to bind the XPUB on
+    input: str = wire.EP_POINTS  # endpoint to connect the SUB to
+    output: str = wire.EP_UPSAMPLED  # endpoint to bind the XPUB on
     input_topic: str = wire.TOPIC_POINTS
     output_topic: str = wire.TOPIC_UPSAMPLED
     stats_topic: str = wire.TOPIC_STATS

@@ -47,8 +47,8 @@ from node.node import NodeParams, RateLimitedLog, check_input, scan_array
 log = logging.getLogger("sapcu.scaleout")
 
 READY, DONE, SKIP, SENT, DSTATS = b"ready", b"done", b"skip", b"sent", b"dstats"
-WORK = "tcp://127.0.0.1:5560"  # distributor's ROUTER (bound)
-RESULTS = "tcp://127.0.0.1:5561"  # merger's PULL (bound)
+WORK = wire.EP_WORK  # distributor's ROUTER (bound)
+RESULTS = wire.EP_RESULTS  # merger's PULL (bound)
 
 
 def _job(n: int) -> bytes:
@@ -66,7 +66,7 @@ def _bad(msg) -> bool:
 
 @dataclass
 class DistributorParams:
-    input: str = "tcp://127.0.0.1:5555"
+    input: str = wire.EP_POINTS
     input_topic: str = wire.TOPIC_POINTS
     work: str = WORK  # bound ROUTER the workers connect to
     results: str = RESULTS  # the merger's PULL (connected)
@@ -249,7 +249,7 @@ def _work(frames, n: NodeParams, upsample, rejects):
 @dataclass
 class MergerParams:
     results: str = RESULTS  # bound PULL
-    output: str = "tcp://127.0.0.1:5556"
+    output: str = wire.EP_UPSAMPLED
     stats_topic: str = wire.TOPIC_STATS
     window: int = 8  # later jobs waiting before a missing one is given up
     timeout_s: float = 5.0  # or the oldest waiting job waited this long

@@ -28,7 +28,7 @@ log = logging.getLogger("sapcu.view")
 
 @dataclass
 class ViewerParams:
-    connect: str = "tcp://127.0.0.1:5556"
+    connect: str = wire.EP_UPSAMPLED
     input_connect: str = ""
     topic: str = wire.TOPIC_UPSAMPLED
     input_topic: str = wire.TOPIC_POINTS

@@ -40,6 +40,13 @@ TOPIC_POINTS = "/sapcu/points"
 TOPIC_UPSAMPLED = "/sapcu/points_upsampled"
 TOPIC_STATS = "/sapcu/stats"
 
+# Default endpoints, loopback only: the one place every process takes its defaults from.
+EP_POINTS = "tcp://127.0.0.1:5555"  # replay publishes TOPIC_POINTS; node / distributor / viewer subscribe
+EP_UPSAMPLED = "tcp://127.0.0.1:5556"  # node (or merger) publishes TOPIC_UPSAMPLED and TOPIC_STATS
+EP_CREDIT = "tcp://127.0.0.1:5559"  # replay binds it in pull mode; the node sends credits
+EP_WORK = "tcp://127.0.0.1:5560"  # scale-out: distributor -> workers
+EP_RESULTS = "tcp://127.0.0.1:5561"  # scale-out: workers -> merger
+
 HEADER_KEYS = (
     "schema",
     "version",

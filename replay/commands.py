@@ -23,7 +23,7 @@ def register(subparsers) -> None:
     p.add_argument("--drive", default="", help="KITTI raw drive number, e.g. 0001")
     p.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
     p.add_argument("--bag-topics", nargs="*", default=None, help="bag topics to publish (default: all PointCloud2)")
-    p.add_argument("--bind", default="tcp://127.0.0.1:5555", help="endpoint to publish on")
+    p.add_argument("--bind", default=wire.EP_POINTS, help="endpoint to publish on")
     p.add_argument("--topic", default=wire.TOPIC_POINTS)
     p.add_argument("--frame-id", default="velodyne")
     p.add_argument(
@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--pull", action="store_true", help="publish one frame per consumer credit (as fast as it takes them)"
     )
-    p.add_argument("--credit", default="tcp://127.0.0.1:5559", help="flow-control endpoint bound with --pull")
+    p.add_argument("--credit", default=wire.EP_CREDIT, help="flow-control endpoint bound with --pull")
     p.add_argument("--loop", action="store_true")
     p.add_argument("--start", type=int, default=0, help="first frame index")
     p.add_argument("--stop", type=int, default=None, help="frame index to stop before (0: the end of the source)")
@@ -76,7 +76,7 @@ def register(subparsers) -> None:
 
     r = subparsers.add_parser("record", help="record topics to a rosbag2 bag (MCAP, sensor_msgs/msg/PointCloud2)")
     r.add_argument("output", help="bag folder to create")
-    r.add_argument("--connect", nargs="+", default=["tcp://127.0.0.1:5555"], help="publisher endpoints")
+    r.add_argument("--connect", nargs="+", default=[wire.EP_POINTS], help="publisher endpoints")
     r.add_argument("--topics", nargs="+", default=[wire.TOPIC_POINTS], help="exact topics to record")
     r.add_argument("--max-messages", type=int, default=0, help="stop after this many (0 = until stopped)")
     r.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until stopped)")

@@ -28,12 +28,12 @@ log = logging.getLogger("sapcu.replay")
 
 @dataclass
 class ReplayOptions:
-    endpoint: str = "tcp://127.0.0.1:5555"
+    endpoint: str = wire.EP_POINTS
     topic: str = wire.TOPIC_POINTS
     frame_id: str = "velodyne"
     pace: str = "recorded"  # recorded | fixed | pull
     rate_hz: float = 10.0  # for pace "fixed"
-    credit_endpoint: str = "tcp://127.0.0.1:5559"  # for pace "pull"
+    credit_endpoint: str = wire.EP_CREDIT  # for pace "pull"
     loop: bool = False
     start: int = 0
     stop: int | None = None  # exclusive frame index
