@@ -60,10 +60,14 @@ def socket_options(args) -> sockets.SocketOptions:
 
 
 def add_upsample_args(p: argparse.ArgumentParser) -> None:
-    """The processing options, shared by `sapcu node` and `sapcu worker`."""
-    p.add_argument("--rate", type=float, default=8.0, help="upsampling rate (output = rate x points in range)")
-    p.add_argument("--min-range", type=float, default=0.0, help="metres; 0 = no limit")
-    p.add_argument("--max-range", type=float, default=0.0, help="metres; 0 = no limit")
+    """The processing options, shared by `sapcu node` and `sapcu worker`; defaults from the config
+    dataclasses (pipeline.config), the one place they are defined."""
+    from pipeline.config import ScanConfig
+
+    scan = ScanConfig()
+    p.add_argument("--rate", type=float, default=scan.rate, help="upsampling rate (output = rate x points in range)")
+    p.add_argument("--min-range", type=float, default=scan.min_range, help="metres; 0 = no limit")
+    p.add_argument("--max-range", type=float, default=scan.max_range, help="metres; 0 = no limit")
     p.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees (atan2(y, x))")
     p.add_argument("--model", default="", help="projector file (default: the shipped model)")
     p.add_argument(
@@ -76,9 +80,9 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
     from pipeline.commands import add_seeding_option
 
     add_seeding_option(p)
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1")
-    p.add_argument("--batch-size", type=int, default=32768, help="seeds per network batch")
-    p.add_argument("--threads", type=int, default=0, help="torch / kNN threads (0 = all cores)")
+    p.add_argument("--device", default=scan.upsample.device, help="auto, cpu, cuda, cuda:1")
+    p.add_argument("--batch-size", type=int, default=scan.upsample.batch_size, help="seeds per network batch")
+    p.add_argument("--threads", type=int, default=scan.upsample.threads, help="torch / kNN threads (0 = all cores)")
 
 
 def register(subparsers) -> None:

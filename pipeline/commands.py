@@ -21,10 +21,12 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
         help="model file (default: the shipped one, pipeline/models/sapcu_default.pt for "
         "objects and --seeding voxel, sapcu_scan.pt for scans)",
     )
-    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--device", default=UpsampleConfig.device, help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
-    p.add_argument("--threads", type=int, default=0, help="CPU threads (0 = all cores)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (deterministic output for a seed)")
+    p.add_argument("--threads", type=int, default=UpsampleConfig.threads, help="CPU threads (0 = all cores)")
+    p.add_argument(
+        "--seed", type=int, default=UpsampleConfig.seed, help="random seed (deterministic output for a seed)"
+    )
     p.add_argument(
         "--seed-ratio",
         type=float,
@@ -79,10 +81,14 @@ def register(sub) -> None:
     p.add_argument(
         "input", help="KITTI .bin, .npy, .pcd or .ply; or a dataset: .bin folder, bag, KITTI root (--source)"
     )
-    p.add_argument("-r", "--rate", type=float, default=8.0)
+    p.add_argument("-r", "--rate", type=float, default=ScanConfig.rate)
     p.add_argument("-o", "--output", required=True, help="output file; for a dataset, the output folder")
-    p.add_argument("--min-range", type=float, default=0.0, help="metres; drop closer points (0 = no limit)")
-    p.add_argument("--max-range", type=float, default=0.0, help="metres; drop farther points (0 = no limit)")
+    p.add_argument(
+        "--min-range", type=float, default=ScanConfig.min_range, help="metres; drop closer points (0 = no limit)"
+    )
+    p.add_argument(
+        "--max-range", type=float, default=ScanConfig.max_range, help="metres; drop farther points (0 = no limit)"
+    )
     p.add_argument(
         "--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees"
     )
