@@ -18,8 +18,8 @@ log = logging.getLogger("sapcu")
 def _add_exec_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
-        help="model file (default: the shipped one, pipeline/models/sapcu_default.pt for "
-        "objects and --seeding voxel, sapcu_scan.pt for scans)",
+        help="model file (default: the shipped one, pipeline/models/sapcu_object.pt for objects, "
+        "sapcu_default.pt for objects with --method paper and scans with --seeding voxel, sapcu_scan.pt for scans)",
     )
     p.add_argument("--device", default=UpsampleConfig.device, help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
@@ -33,6 +33,17 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="seeds per output point (0 = the paper's fixed voxel l=0.004; "
         f"default {UpsampleConfig.seed_ratio:g} for objects, {ScanConfig().upsample.seed_ratio:g} for scans)",
+    )
+
+
+def _add_method_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--method",
+        choices=["graph", "paper"],
+        default=UpsampleConfig.method,
+        help="graph: seeds on the input's kNN graph, descriptors once per point, small f_n / f_d "
+        "heads per seed (models/sapcu_object.pt); paper: voxel-band seeds, per-seed networks over "
+        "k raw neighbours (models/sapcu_default.pt), the reference (default: %(default)s)",
     )
 
 
@@ -50,6 +61,7 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
         seed=args.seed,
         seed_ratio=base.seed_ratio if args.seed_ratio is None else args.seed_ratio,
         progress=sys.stderr.isatty(),
+        method=getattr(args, "method", base.method),
     )
 
 
@@ -70,6 +82,7 @@ def register(sub) -> None:
         choices=["sphere", "torus", "box"],
         help="project onto an analytic surface instead of the networks (testing)",
     )
+    _add_method_option(p)
     _add_exec_options(p)
     p.set_defaults(func=cmd_upsample)
 
@@ -100,22 +113,34 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
+    from pipeline.object_train import ObjectTrainConfig
     from pipeline.train import TrainConfig
 
-    d = TrainConfig()
-    p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png")
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
-    p.add_argument("--no-cosine", action="store_true", help="constant learning rate")
-    p.add_argument("--shapes", type=int, default=d.shapes, help="procedural shapes in the library")
-    p.add_argument("--clouds", type=int, default=d.clouds, help="pretext draws (sparse clouds) in the pool")
-    p.add_argument("--seeds-per-cloud", type=int, default=d.seeds_per_cloud)
+    d, o = TrainConfig(), ObjectTrainConfig()
+    p.add_argument(
+        "--method",
+        choices=["graph", "paper"],
+        default=UpsampleConfig.method,
+        help="graph: the encode-once networks of the default object method (pipeline/object_train.py); "
+        "paper: the per-seed networks of the paper's method (pipeline/train.py) (default: %(default)s)",
+    )
+    p.add_argument("--out", default=None, help=f"run folder: model.pt, loss.csv, loss.png (default {o.out} / {d.out})")
+    p.add_argument("--steps", type=int, default=None, help=f"default {o.steps} (graph) / {d.steps} (paper)")
+    p.add_argument("--batch", type=int, default=None, help=f"seeds per step (default {o.seeds_per_step} / {d.batch})")
+    p.add_argument("--lr", type=float, default=None, help=f"Adam learning rate (default {o.lr:g} / {d.lr:g})")
+    p.add_argument("--no-cosine", action="store_true", help="constant learning rate (paper)")
+    p.add_argument("--shapes", type=int, default=None, help=f"procedural shapes in the library (default {d.shapes})")
+    p.add_argument(
+        "--clouds", type=int, default=None, help=f"pretext draws (sparse clouds) (default {o.clouds} / {d.clouds})"
+    )
+    p.add_argument(
+        "--seeds-per-cloud", type=int, default=None, help=f"default {o.seeds_per_cloud} / {d.seeds_per_cloud}"
+    )
     p.add_argument("--mesh-dir", help="folder of extra meshes (.off/.obj/.ply/.stl)")
     p.add_argument(
-        "--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="dgcnn = the paper's architecture"
+        "--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="paper: dgcnn = the paper's architecture"
     )
-    p.add_argument("--resume", action="store_true", help="continue from OUT/train.pt")
+    p.add_argument("--resume", action="store_true", help="paper: continue from OUT/train.pt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--threads", type=int, default=0)
@@ -134,6 +159,7 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("-r", "--rate", type=float, default=4.0)
+    _add_method_option(p)
     _add_exec_options(p)
     p.set_defaults(func=cmd_demo)
 
@@ -153,16 +179,18 @@ def add_seeding_option(p: argparse.ArgumentParser) -> None:
 
 
 def _projector(args):
-    from pipeline.projector import load_projector
+    from pipeline.upsample import load_method_projector
 
-    return load_projector(args.model, device=args.device)
+    return load_method_projector(getattr(args, "method", "paper"), args.model, device=args.device)
 
 
-def _oracle(name: str):
+def _oracle(name: str, method: str = "paper"):
+    from pipeline.object_net import OracleGraphProjector
     from pipeline.projector import OracleProjector
     from pipeline.surfaces import Box, Sphere, Torus
 
-    return OracleProjector({"sphere": Sphere(), "torus": Torus(), "box": Box()}[name])
+    surface = {"sphere": Sphere(), "torus": Torus(), "box": Box()}[name]
+    return OracleGraphProjector(surface) if method == "graph" else OracleProjector(surface)
 
 
 def cmd_upsample(args) -> int:
@@ -172,13 +200,15 @@ def cmd_upsample(args) -> int:
     cfg = _upsample_config(args)
     _apply_threads(args.threads)
     pts = read_points(args.input)
-    projector = _oracle(args.oracle) if args.oracle else _projector(args)
+    projector = _oracle(args.oracle, args.method) if args.oracle else _projector(args)
     t0 = time.perf_counter()
     res = upsample(pts, args.rate, projector, cfg)
     res.timings["total"] = time.perf_counter() - t0
     write_points(args.output, res.points)
     print(
-        f"{args.input}: {len(pts)} -> {len(res.points)} points ({res.seeds} seeds, voxel {res.voxel:.4f}) -> {args.output}"
+        f"{args.input}: {len(pts)} -> {len(res.points)} points ({cfg.method}: {res.seeds} seeds"
+        + (f", voxel {res.voxel:.4f}" if cfg.method == "paper" else "")
+        + f") -> {args.output}"
     )
     print(format_timings(res.timings))
     return 0
@@ -215,27 +245,51 @@ def cmd_upsample_scan(args) -> int:
 
 def cmd_train(args) -> int:
     from pipeline.networks import NetSpec
+    from pipeline.object_train import ObjectTrainConfig, train_object
     from pipeline.train import TrainConfig, train
 
+    pick = lambda v, default: default if v is None else v  # noqa: E731
+    t0 = time.perf_counter()
+    if args.method == "graph":
+        if args.resume:
+            raise InputError("--resume is for --method paper")
+        o = ObjectTrainConfig()
+        cfg = ObjectTrainConfig(
+            out=pick(args.out, o.out),
+            steps=pick(args.steps, o.steps),
+            seeds_per_step=pick(args.batch, o.seeds_per_step),
+            lr=pick(args.lr, o.lr),
+            shapes=pick(args.shapes, o.shapes),
+            clouds=pick(args.clouds, o.clouds),
+            seeds_per_cloud=pick(args.seeds_per_cloud, o.seeds_per_cloud),
+            mesh_dir=args.mesh_dir,
+            seed=args.seed,
+            threads=args.threads,
+        )
+        if cfg.seeds_per_step < 1 or cfg.seeds_per_cloud < 1:
+            raise InputError("--batch and --seeds-per-cloud must be >= 1")
+        model = train_object(cfg)
+        print(f"trained in {time.perf_counter() - t0:.0f} s -> {model}")
+        return 0
+    d = TrainConfig()
     spec = NetSpec() if args.encoder == "pointnet" else NetSpec.paper()
-    if args.steps < 1 or args.batch < 1 or args.lr <= 0:
-        raise InputError("--steps and --batch must be >= 1 and --lr > 0")
     cfg = TrainConfig(
-        out=args.out,
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
+        out=pick(args.out, d.out),
+        steps=pick(args.steps, d.steps),
+        batch=pick(args.batch, d.batch),
+        lr=pick(args.lr, d.lr),
         cosine=not args.no_cosine,
-        shapes=args.shapes,
-        clouds=args.clouds,
-        seeds_per_cloud=args.seeds_per_cloud,
+        shapes=pick(args.shapes, d.shapes),
+        clouds=pick(args.clouds, d.clouds),
+        seeds_per_cloud=pick(args.seeds_per_cloud, d.seeds_per_cloud),
         mesh_dir=args.mesh_dir,
         spec=spec.to_dict(),
         seed=args.seed,
         device=args.device,
         threads=args.threads,
     )
-    t0 = time.perf_counter()
+    if cfg.steps < 1 or cfg.batch < 1 or cfg.lr <= 0:
+        raise InputError("--steps and --batch must be >= 1 and --lr > 0")
     model = train(cfg, resume=args.resume, progress=sys.stderr.isatty())
     print(
         f"trained in {time.perf_counter() - t0:.0f} s -> {model} (losses: {Path(cfg.out) / 'loss.csv'}, plot: {Path(cfg.out) / 'loss.png'})"

@@ -14,6 +14,15 @@ from pipeline.scan_seeds import TriangleTests
 
 @dataclass
 class UpsampleConfig:
+    # Object method: "graph" (issue 9, pipeline.object_net: seeds on the input's kNN graph,
+    # descriptors once per input point, small f_n / f_d heads per seed; models/sapcu_object.pt)
+    # or "paper" (the reference: voxel-band seeds, per-seed networks over k raw neighbours;
+    # models/sapcu_default.pt). Scans do not read it (ScanConfig.seeding).
+    method: str = "graph"
+    # graph: seeds per new point, and the outlier limit on f_d's expected error (units of the
+    # local input spacing h, the RMS distance to 16 neighbours).
+    oversample: float = 1.5
+    graph_max_error: float = 0.25
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

@@ -57,6 +57,8 @@ class UnitCube:
 class NeuralProjector:
     """f_n and f_d with their neighbourhood size k; runs on `device` in batches."""
 
+    method = "paper"  # the object method it serves (pipeline.upsample)
+
     def __init__(self, f_n: ImplicitNet, f_d: ImplicitNet, k: int, device: str = "auto", meta: dict | None = None):
         self.device = resolve_device(device)
         self.f_n = f_n.to(self.device).eval()
@@ -142,6 +144,8 @@ def load_projector(path: str | Path | None = None, device: str = "auto") -> Neur
 
 class OracleProjector:
     """Exact projection onto an analytic surface given in the cloud's original frame."""
+
+    method = "paper"
 
     def __init__(self, surface):
         self.surface = surface

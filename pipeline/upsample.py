@@ -1,10 +1,16 @@
-"""The object upsampling pipeline (paper section 2), composed from its stages:
+"""The object upsampling pipeline (paper section 2), composed from its stages.
 
-    normalise -> seeds (2.1) -> projection (2.2) -> outliers (2.3) -> denormalise + thin (2.4)
+`upsample(points, rate, projector, cfg)` returns exactly floor(rate * n) points (N, 3) float32
+for any real rate >= 1, by one of two methods (`cfg.method`):
 
-`upsample(points, rate, projector, cfg)` returns exactly floor(rate * n) points for any real
-rate >= 1. If too few projected points survive, the grid is refined and the stages re-run:
-it never returns fewer points silently.
+* "graph" (default, issue 9; `pipeline.object_net`): normalise -> kNN graph (once) -> seeds on
+  the graph's edges and fan triangles, ~1.5 per new point -> descriptors per input point (once)
+  -> f_n / f_d heads per seed -> outliers (f_d's expected error) -> thin (sample elimination).
+  `projector` is an `ObjectProjector` (or `OracleGraphProjector`).
+* "paper" (the reference): normalise -> voxel-band seeds (2.1) -> per-seed networks over k raw
+  neighbours (2.2) -> outliers (2.3) -> denormalise + thin (2.4). `projector` is a
+  `NeuralProjector` (or `OracleProjector`). If too few projected points survive, the grid is
+  refined and the stages re-run: it never returns fewer points silently.
 """
 
 from __future__ import annotations
@@ -20,11 +26,12 @@ from pipeline.io import validate_cloud
 from pipeline.neighbours import build_tree
 from pipeline.outliers import near_input_mask, outlier_mask
 from pipeline.projector import UnitCube
-from pipeline.sampling import estimate_area, fps, poisson_eliminate
+from pipeline.sampling import estimate_area, fps, point_areas, poisson_eliminate
 from pipeline.seeds import sample_seeds
 from pipeline.timing import StageTimer
 
 MAX_TRIES = 5
+METHODS = ("graph", "paper")
 
 
 @dataclass
@@ -73,16 +80,74 @@ def band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
     return (mid - half, mid + half)
 
 
-def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | None = None) -> UpsampleResult:
-    """Upsample (n, 3+) points to exactly floor(rate * n) points (N, 3) float32."""
-    cfg = cfg or UpsampleConfig()
+def load_method_projector(method: str, path=None, device: str = "auto"):
+    """The projector of an object method: "graph" -> object_net.ObjectProjector (CPU;
+    models/sapcu_object.pt), "paper" -> projector.NeuralProjector (models/sapcu_default.pt)."""
+    if method == "graph":
+        from pipeline.object_net import load_object_projector
+
+        return load_object_projector(path)
+    if method == "paper":
+        from pipeline.projector import load_projector
+
+        return load_projector(path, device=device)
+    raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+
+
+def _check(points: np.ndarray, rate: float, cfg: UpsampleConfig, min_points: int) -> np.ndarray:
+    """The validated (n, 3) input; InputError on a bad rate, method, thinning, NaN/inf or too few points."""
+    if cfg.method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {cfg.method!r}")
     if cfg.thinning not in ("poisson", "fps"):
         raise InputError(f"thinning must be 'poisson' or 'fps', got {cfg.thinning!r}")
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate >= 1):
         raise InputError(f"rate must be a number >= 1, got {rate!r}")
-    points = validate_cloud(points, min_points=cfg.tri_neighbours, what="input cloud")[:, :3]
-    if len(np.unique(points, axis=0)) < cfg.tri_neighbours:
-        raise InputError(f"input cloud: fewer than {cfg.tri_neighbours} distinct points")
+    points = validate_cloud(points, min_points=min_points, what="input cloud")[:, :3]
+    if len(np.unique(points, axis=0)) < min_points:
+        raise InputError(f"input cloud: fewer than {min_points} distinct points")
+    return points
+
+
+def eliminate(candidates: np.ndarray, target: int, area: float) -> np.ndarray:
+    """`target` of candidates (C, 3) float64 as (target, 3) float64 by weighted sample
+    elimination with open3d's parameters (alpha 8, r_max = 2 sqrt(A / (2 sqrt(3) N)), r_min =
+    r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (object_kernels): linear
+    time, ~3x faster than open3d's KD-tree version at 11k candidates, same figures on the oracle
+    shapes. `area` as for poisson_eliminate (pass an under-estimate)."""
+    from pipeline.object_kernels import eliminate_graph, radius_neighbours
+
+    pts = np.ascontiguousarray(candidates[:, :3], np.float64)
+    if target >= len(pts):
+        return pts
+    r = math.sqrt(area / (2 * math.sqrt(3) * target))  # Yuksel's r_max; open3d's is 2r
+    nb, dist = radius_neighbours(pts, 2 * r, 12)
+    r_min = r * (1 - (target / len(pts)) ** 1.5)
+    keep = eliminate_graph(nb, dist, target, r, r_min, 8.0)
+    return pts[keep]
+
+
+def thin(candidates: np.ndarray, target: int, cfg: UpsampleConfig, area: float, fast: bool = False) -> np.ndarray:
+    """Exactly `target` of candidates (C, 3) float64 (C >= target) as (target, 3) float32:
+    sample elimination (cfg.thinning "poisson"; `area` the input's surface area, of which 0.8 is
+    passed as a safe under-estimate, see poisson_eliminate; `fast`: the grid version, `eliminate`)
+    or FPS from a seeded random start."""
+    if cfg.thinning == "poisson" and fast:
+        return eliminate(candidates, target, 0.8 * area).astype(np.float32)
+    if cfg.thinning == "poisson":
+        return poisson_eliminate(candidates, target, 0.8 * area).astype(np.float32)
+    start = np.random.default_rng(cfg.seed).integers(len(candidates))
+    return candidates[fps(candidates, target, start=start)].astype(np.float32)
+
+
+def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | None = None) -> UpsampleResult:
+    """Upsample (n, 3+) points to exactly floor(rate * n) points (N, 3) float32 (input frame)."""
+    cfg = cfg or UpsampleConfig()
+    kind = getattr(projector, "method", cfg.method)
+    if kind != cfg.method and cfg.method in METHODS:
+        raise InputError(f"method {cfg.method!r} needs its own projector; got one of method {kind!r}")
+    if cfg.method == "graph":
+        return upsample_graph(points, rate, projector, cfg)
+    points = _check(points, rate, cfg, cfg.tri_neighbours)
     target = target_count(len(points), rate)
     timer = StageTimer()
 
@@ -120,10 +185,59 @@ def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | N
         world = frame.from_unit(kept)
         if cfg.with_input:
             world = np.vstack([points.astype(np.float64), world])
-        if cfg.thinning == "poisson":
-            # 0.8: a safe under-estimate of the area (see poisson_eliminate)
-            out = poisson_eliminate(world, target, 0.8 * estimate_area(points)).astype(np.float32)
-        else:
-            start = np.random.default_rng(cfg.seed).integers(len(world))
-            out = world[fps(world, target, start=start)].astype(np.float32)
+        out = thin(world, target, cfg, estimate_area(points))
     return UpsampleResult(out, timer.seconds, seeds=len(seeds), voxel=voxel, tries=attempt)
+
+
+def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig) -> UpsampleResult:
+    """The "graph" method (issue 9, `pipeline.object_net`): one kNN graph, seeds on its edges
+    and fan triangles, descriptors once per input point, f_n / f_d heads per seed.
+
+    Outliers: seeds f_d expects to stay more than cfg.graph_max_error input spacings (h of the
+    seed's nearest input) off
+    the surface are dropped; if fewer than the new points needed remain, the most confident
+    dropped ones are taken back, so the count is always exact. The input points are kept as
+    candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n)."""
+    from pipeline.object_net import build_graph, graph_seeds
+
+    points = _check(points, rate, cfg, cfg.tri_neighbours)
+    n = len(points)
+    target = target_count(n, rate)
+    timer = StageTimer()
+    with timer.stage("normalise+graph"):
+        frame = UnitCube.fit(points)
+        cloud = frame.to_unit(points).astype(np.float64)
+        g = build_graph(cloud)
+    with timer.stage("seeds"):
+        need = target - (n if cfg.with_input else 0)
+        rng = np.random.default_rng(cfg.seed)
+        # without the inputs as candidates, seed for one more rate step: (r + 1 - 1) n >= r n
+        seeds, anchors = graph_seeds(g, rate if cfg.with_input else rate + 1.0, max(cfg.oversample, 1.0), rng)
+    proj_times: dict[str, float] = {}
+    projected, err = projector.project(g, seeds, anchors, frame=frame, timings=proj_times)
+    timer.merge(proj_times)
+    with timer.stage("outliers"):
+        finite = np.isfinite(projected).all(1) & np.isfinite(err)
+        score = np.where(finite, err, np.inf)
+        keep = score <= cfg.graph_max_error
+        if keep.sum() < need:  # take back the most confident, never fewer than target
+            keep = np.zeros(len(seeds), bool)
+            keep[np.argsort(score, kind="stable")[:need]] = True
+        if keep.sum() < need or not finite[keep].all():
+            raise InputError(
+                f"{int(finite.sum())} usable projections of {len(seeds)} seeds, {need} needed: "
+                "the input is too degenerate for this rate"
+            )
+        kept = projected[keep]
+    with timer.stage("thin"):
+        world = frame.from_unit(kept)
+        if cfg.with_input:
+            world = np.vstack([points.astype(np.float64), world])
+        if len(world) == target:
+            out = world.astype(np.float32)
+        else:
+            # the input's area from the graph's own 10th-neighbour distances (estimate_area's k)
+            k = min(10, g.nb.shape[1])
+            kth = np.linalg.norm(g.points[g.nb[:, k - 1]] - g.points, axis=1)
+            out = thin(world, target, cfg, float(point_areas(kth, k).sum()) * frame.scale**2, fast=True)
+    return UpsampleResult(out, timer.seconds, seeds=len(seeds), voxel=0.0, tries=1)

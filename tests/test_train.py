@@ -78,3 +78,32 @@ def test_pool_is_cached_and_deterministic(run):
     b = build_pool(cfg, cache=out / "cache")  # written by the run, same seed
     np.testing.assert_array_equal(a.offsets, b.offsets)
     np.testing.assert_array_equal(a.distance, b.distance)
+
+
+# ------------------------------------------------------------------ the graph method's networks
+def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
+    """`sapcu train --method graph`: pretext clouds of procedural meshes, labelled by the meshes;
+    the model file loads, differs from a fresh network, and upsamples to the exact count."""
+    from pipeline import cli
+    from pipeline.object_net import ObjectNet, load_object_projector
+    from pipeline.surfaces import Sphere
+    from pipeline.upsample import upsample
+
+    out = tmp_path / "graph"
+    args = ["train", "--method", "graph", "--out", str(out), "--steps", "60", "--clouds", "10"]
+    assert cli.main(args + ["--shapes", "3", "--seeds-per-cloud", "256", "--threads", "1"]) == 0
+    rows = _rows(out / "loss.csv")
+    assert [r["step"] for r in rows] == [1, 50, 60]
+    assert all(np.isfinite(r["displacement"]) and r["displacement"] > 0 for r in rows)
+    proj = load_object_projector(out / "model.pt")
+    assert proj.meta["config"]["steps"] == 60 and "procedural" in proj.meta["data"]
+    fresh = ObjectNet().state_dict()
+    assert any(not torch.equal(fresh[k], v) for k, v in proj.net.state_dict().items())
+    pts = Sphere().sample_poisson(512, seed=3)
+    assert len(upsample(pts, 2.5, proj).points) == 1280
+
+
+def test_graph_training_rejects_paper_only_options(tmp_path):
+    from pipeline import cli
+
+    assert cli.main(["train", "--method", "graph", "--resume", "--out", str(tmp_path)]) == 2

@@ -15,6 +15,7 @@ from pipeline.surfaces import Box, Sphere, Torus
 from pipeline.upsample import choose_grid, target_count, upsample
 
 SURFACES = {"sphere": Sphere(), "torus": Torus(), "box": Box()}
+PAPER = UpsampleConfig(method="paper")  # these tests prove the paper's method (the reference)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def nn_cv(points):
 
 @pytest.mark.parametrize("name", SURFACES)
 def test_seeds_lie_in_the_band(inputs, name):
-    cfg = UpsampleConfig()
+    cfg = PAPER
     frame = UnitCube.fit(inputs[name])
     cloud = frame.to_unit(inputs[name])
     tree = build_tree(cloud)
@@ -59,7 +60,7 @@ def test_seeds_lie_in_the_band(inputs, name):
 @pytest.mark.parametrize("name", SURFACES)
 def test_output_on_surface_exact_count_and_uniform(inputs, name):
     surface = SURFACES[name]
-    res = upsample(inputs[name], 4, OracleProjector(surface))
+    res = upsample(inputs[name], 4, OracleProjector(surface), PAPER)
     assert res.points.shape == (8192, 3) and res.points.dtype == np.float32
     size = np.ptp(inputs[name], axis=0).max()
     assert surface.distance(res.points).mean() < 1e-3 * size
@@ -75,7 +76,7 @@ def test_output_on_surface_exact_count_and_uniform(inputs, name):
 def test_exact_count_for_any_rate(rate):
     surface = Torus()
     x = surface.sample_poisson(512, seed=2)
-    res = upsample(x, rate, OracleProjector(surface))
+    res = upsample(x, rate, OracleProjector(surface), PAPER)
     assert len(res.points) == target_count(512, rate) == int(np.floor(rate * 512))
     assert surface.distance(res.points).max() < 1e-5
 
@@ -83,7 +84,7 @@ def test_exact_count_for_any_rate(rate):
 def test_fps_thinning_gives_exact_count_on_surface():
     surface = Sphere()
     x = surface.sample_poisson(512, seed=3)
-    res = upsample(x, 3.3, OracleProjector(surface), UpsampleConfig(thinning="fps"))
+    res = upsample(x, 3.3, OracleProjector(surface), PAPER.replace(thinning="fps"))
     assert len(res.points) == int(np.floor(3.3 * 512))
     assert surface.distance(res.points).max() < 1e-5
 
@@ -92,7 +93,7 @@ def test_too_few_seeds_refines_the_grid():
     """A coarse grid that cannot give N points is refined until it can, never short."""
     surface = Sphere()
     x = surface.sample_poisson(256, seed=4)
-    cfg = UpsampleConfig(seed_ratio=0, voxel=0.02)  # ~15k seeds for 16384 points
+    cfg = PAPER.replace(seed_ratio=0, voxel=0.02)  # ~15k seeds for 16384 points
     res = upsample(x, 64, OracleProjector(surface), cfg)
     assert res.tries > 1 and res.voxel < 0.02
     assert len(res.points) == 64 * 256
@@ -102,6 +103,6 @@ def test_too_few_seeds_refines_the_grid():
 def test_deterministic_for_a_seed():
     surface = Box()
     x = surface.sample_poisson(512, seed=6)
-    a = upsample(x, 4, OracleProjector(surface)).points
-    b = upsample(x, 4, OracleProjector(surface)).points
+    a = upsample(x, 4, OracleProjector(surface), PAPER).points
+    b = upsample(x, 4, OracleProjector(surface), PAPER).points
     np.testing.assert_array_equal(a, b)

@@ -18,7 +18,7 @@ from pipeline.errors import InputError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
-OBJECT_METHODS = ("sapcu", "midpoint", "midpoint_4x4x")
+OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu = the default method
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
 RINGS16_METHODS = ("sapcu", "interp", "nearest", "linear", "midpoint")
 
@@ -33,7 +33,14 @@ def register(subparsers) -> None:
     o = sub.add_parser("objects", help="PU-GAN meshes, 4x / 16x: CD, HD, P2F (x1e-3)")
     o.add_argument("--rates", type=int, nargs="+", default=[4, 16], choices=[4, 16])
     o.add_argument("--shapes", nargs="+", default=None, help="dev shape names (default: all)")
-    o.add_argument("--methods", nargs="+", default=list(OBJECT_METHODS), choices=OBJECT_METHODS)
+    o.add_argument(
+        "--methods",
+        nargs="+",
+        default=["sapcu", "midpoint", "midpoint_4x4x"],
+        choices=OBJECT_METHODS,
+        help="sapcu: the default object method (UpsampleConfig.method); sapcu_paper: the paper's "
+        "voxel seeds and per-seed networks (models/sapcu_default.pt; --model applies to sapcu only)",
+    )
     o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
     _common(o)
     o.set_defaults(func=cmd_objects)
@@ -142,6 +149,16 @@ def _sapcu_parts(module: str, name: str, args):
     return fn, load_projector(args.model, device=args.device)
 
 
+def _object_parts(method: str, model, device: str):
+    """(pipeline.upsample.upsample, the object method's projector), imported only when a sapcu
+    method runs, so the baselines work without them."""
+    try:
+        from pipeline.upsample import load_method_projector, upsample
+    except ImportError as exc:
+        raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
+    return upsample, load_method_projector(method, model, device)
+
+
 def _write_json(path: str, res: dict) -> None:
     Path(path).resolve().parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as fh:
@@ -157,11 +174,13 @@ def cmd_objects(args) -> int:
     objects.pugan_dir(args.data)  # fail on a bad data dir before loading a model
     methods = {}
     for m in args.methods:
-        if m == "sapcu":
+        if m in ("sapcu", "sapcu_paper"):
             from pipeline.config import UpsampleConfig
 
-            upsample, projector = _sapcu_parts("pipeline.upsample", "upsample", args)
             cfg = UpsampleConfig(device=args.device)
+            if m == "sapcu_paper":
+                cfg = cfg.replace(method="paper")
+            upsample, projector = _object_parts(cfg.method, args.model if m == "sapcu" else None, args.device)
 
             def run_sapcu(x, r, upsample=upsample, projector=projector, cfg=cfg):
                 res = upsample(np.asarray(x, np.float32), r, projector, cfg)

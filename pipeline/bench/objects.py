@@ -71,6 +71,7 @@ def run_objects(
     """Run and score every (rate, method) on the chosen shapes.
 
     methods: name -> f(points (2048,3) float64, rate) -> (points (M,3), stage timings dict).
+    Each method runs once on the first shape before anything is timed (a warm-up).
     Returns {"runs": {"<method>_<rate>x": {...per_shape, mean...}}, ...}; values raw (not x1e-3).
     """
     root = pugan_dir(data)
@@ -85,6 +86,7 @@ def run_objects(
     inputs = {s: load_xyz(root / "input_2048" / f"{s}.xyz") for s in names}
     meshes = {s: MeshDistance.from_file(root / "meshes" / f"{s}.off") for s in names}
     runs = {}
+    warmed = set()
     for rate in rates:
         gts = {s: load_xyz(root / GT_DIRS[rate] / f"{s}.xyz") for s in names}
         for meth, fn in methods.items():
@@ -95,6 +97,9 @@ def run_objects(
             run_dir = out_dir / key
             run_dir.mkdir(parents=True, exist_ok=True)
             per, pooled, stages = {}, [], {}
+            if meth not in warmed:  # JIT / cache loading is start-up, not compute (issue 9)
+                fn(inputs[names[0]], rate)
+                warmed.add(meth)
             for s in names:
                 t0 = time.perf_counter()
                 pred, timings = fn(inputs[s], rate)

@@ -1,0 +1,214 @@
+"""The object path's default method, "graph" (issue 9; pipeline/object_net.py): geometry proven
+with an oracle projector, exact counts for any rate, the CPU kernels against the torch
+networks, bad input, the shipped model against no model, and the paper's method still there."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from pipeline.config import UpsampleConfig
+from pipeline.errors import InputError
+from pipeline.object_kernels import seed_frames, seed_neighbours
+from pipeline.object_net import (
+    K_SEED,
+    ObjectNet,
+    ObjectProjector,
+    OracleGraphProjector,
+    build_graph,
+    graph_seeds,
+    load_object_projector,
+    seed_inputs,
+)
+from pipeline.projector import OracleProjector, UnitCube
+from pipeline.surfaces import Sphere, Torus
+from pipeline.upsample import target_count, upsample
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return Sphere().sample_poisson(2048, seed=1)
+
+
+@pytest.fixture(scope="module")
+def torus():
+    return Torus().sample_poisson(2048, seed=2)
+
+
+def _graph(points):
+    return build_graph(UnitCube.fit(points).to_unit(points).astype(np.float64))
+
+
+def _nn_cv(points):
+    d = cKDTree(points).query(points, 2)[0][:, 1]
+    return d.std() / d.mean()
+
+
+class _Flat:
+    """No projection: the seeds as they are (what the networks must beat)."""
+
+    method = "graph"
+
+    def project(self, g, seeds, anchors=None, frame=None, timings=None):
+        return seeds.copy(), np.zeros(len(seeds))
+
+
+@pytest.mark.parametrize("rate", [1.0, 1.37, 2.2, 4.0, 5.5, 16.0])
+def test_exact_count_on_surface_for_any_rate(torus, rate):
+    surface = Torus()
+    res = upsample(torus, rate, OracleGraphProjector(surface))
+    assert res.points.shape == (target_count(len(torus), rate), 3)
+    assert res.points.dtype == np.float32
+    assert np.abs(surface.distance(res.points.astype(np.float64))).max() < 1e-5
+    assert len(np.unique(res.points, axis=0)) == len(res.points)
+
+
+def test_oracle_output_is_nearly_as_even_as_poisson_disk(sphere):
+    out = upsample(sphere, 4, OracleGraphProjector(Sphere())).points
+    poisson = Sphere().sample_poisson(len(out), seed=5)
+    assert _nn_cv(out) < 1.3 * _nn_cv(poisson)
+    # and far more even than the candidates it was thinned from
+    g = _graph(sphere)
+    seeds, _ = graph_seeds(g, 4, 1.5, np.random.default_rng(0))
+    assert _nn_cv(out) < 0.8 * _nn_cv(np.vstack([g.points, seeds]))
+
+
+def test_seed_count_follows_the_rate(sphere):
+    g = _graph(sphere)
+    n = len(sphere)
+    for rate in (1.5, 4, 16):
+        seeds, anchors = graph_seeds(g, rate, 1.5, np.random.default_rng(0))
+        assert len(seeds) == math.ceil(1.5 * (math.floor(rate * n) - n))
+        assert anchors.shape == (len(seeds), 2)
+        # every seed lies on or between its anchors' neighbourhood, never far from the inputs
+        gap = g.tree.query(seeds)[0]
+        assert gap.max() < 2.5 * g.h.max()
+
+
+def test_seed_neighbours_are_the_nearest_inputs(torus):
+    g = _graph(torus)
+    seeds, anchors = graph_seeds(g, 8, 1.5, np.random.default_rng(0))
+    idx = seed_neighbours(g.points, g.nb, anchors, seeds, K_SEED)
+    d_kd = g.tree.query(seeds, K_SEED)[0]
+    d = np.linalg.norm(g.points[idx] - seeds[:, None], axis=2)
+    assert np.all(np.diff(d, axis=1) >= -1e-12)  # nearest first
+    assert np.isclose(d, d_kd, rtol=0, atol=1e-12).all(1).mean() > 0.99
+    assert (np.sort(idx, 1)[:, 1:] != np.sort(idx, 1)[:, :-1]).all()  # distinct
+
+
+def test_seed_frames_are_rotations_that_reproduce_the_offsets(torus):
+    g = _graph(torus)
+    seeds, anchors = graph_seeds(g, 4, 1.5, np.random.default_rng(1))
+    si = seed_inputs(g, seeds, anchors)
+    f = si.frame
+    assert np.allclose(np.einsum("sij,skj->sik", f, f), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(f), 1.0, atol=1e-9)
+    back = np.einsum("ski,sij->skj", si.off.astype(np.float64), f) * si.s[:, None, None]
+    assert np.allclose(back, g.points[si.idx] - seeds[:, None], atol=1e-5)
+    # e3 points to the side the neighbours lie on
+    assert (si.off[:, :, 2].mean(1) >= -1e-6).all()
+    # the kernel is the documented function of its inputs
+    off, nrm, s, frame = seed_frames(g.points, np.ascontiguousarray(g.frames[:, 2]), si.idx, seeds)
+    assert np.array_equal(off, si.off) and np.array_equal(frame, si.frame)
+
+
+def test_cpu_kernels_equal_the_torch_heads(torus):
+    torch.manual_seed(0)
+    proj = ObjectProjector(ObjectNet())
+    g = _graph(torus)
+    seeds, anchors = graph_seeds(g, 4, 1.5, np.random.default_rng(0))
+    out, err = proj.project(g, seeds, anchors)
+    si = seed_inputs(g, seeds, anchors)
+    with torch.no_grad():
+        feats = proj.net.encoder(torch.from_numpy(g.point_off))
+        n, d, e = proj.net.heads(feats[torch.from_numpy(si.idx)], torch.from_numpy(si.off), torch.from_numpy(si.nrm))
+    move = np.einsum("si,sij->sj", n.numpy().astype(np.float64), si.frame) * (d.numpy() * si.s)[:, None]
+    assert np.abs(move).max() > 0  # a random net moves the seeds
+    assert np.allclose(out, seeds + move, atol=1e-6)
+    assert np.allclose(err, np.abs(e.numpy()) * si.s / g.h[si.idx[:, 0]], atol=1e-6)
+
+
+def test_shipped_model_moves_seeds_onto_the_surface(torus):
+    """The learned projection against the same seeds left where they are (P2F of new points)."""
+    proj = load_object_projector()
+    g = _graph(torus)
+    seeds, anchors = graph_seeds(g, 4, 1.5, np.random.default_rng(0))
+    frame = UnitCube.fit(torus)
+    out, err = proj.project(g, seeds, anchors)
+    before = np.abs(Torus().distance(frame.from_unit(seeds))).mean()
+    after = np.abs(Torus().distance(frame.from_unit(out))).mean()
+    assert after < 0.5 * before
+    assert np.isfinite(err).all() and (err >= 0).all()
+
+
+def test_shipped_model_beats_no_projection_end_to_end(torus):
+    net = upsample(torus, 4, load_object_projector()).points
+    flat = upsample(torus, 4, _Flat()).points
+    assert len(net) == len(flat) == 4 * len(torus)
+    p2f_net = np.abs(Torus().distance(net.astype(np.float64))).mean()
+    p2f_flat = np.abs(Torus().distance(flat.astype(np.float64))).mean()
+    assert p2f_net < 0.6 * p2f_flat
+
+
+def test_same_seed_same_output(sphere):
+    proj = load_object_projector()
+    a = upsample(sphere, 3.5, proj, UpsampleConfig(seed=3)).points
+    b = upsample(sphere, 3.5, proj, UpsampleConfig(seed=3)).points
+    assert np.array_equal(a, b)
+
+
+def test_fps_thinning_also_exact(sphere):
+    res = upsample(sphere, 2.7, OracleGraphProjector(Sphere()), UpsampleConfig(thinning="fps"))
+    assert len(res.points) == target_count(len(sphere), 2.7)
+
+
+@pytest.mark.parametrize(
+    "points, rate, needle",
+    [
+        (np.full((100, 3), np.nan), 4, "nan"),
+        (np.zeros((0, 3)), 4, "empty"),
+        (np.random.default_rng(0).normal(size=(5, 3)), 4, "at least"),
+        (np.zeros((50, 3)), 4, "distinct"),
+        (np.random.default_rng(0).normal(size=(100, 3)), 0.5, "rate"),
+        (np.random.default_rng(0).normal(size=(100, 3)), float("nan"), "rate"),
+    ],
+)
+def test_bad_input_is_a_clear_input_error(points, rate, needle):
+    with pytest.raises(InputError, match=f"(?i){needle}"):
+        upsample(points, rate, OracleGraphProjector(Sphere()))
+
+
+def test_nan_row_among_good_ones_is_rejected(sphere):
+    bad = sphere.copy()
+    bad[17, 1] = np.inf
+    with pytest.raises(InputError, match="(?i)nan|inf"):
+        upsample(bad, 4, OracleGraphProjector(Sphere()))
+
+
+def test_method_and_projector_must_match(sphere):
+    with pytest.raises(InputError, match="projector"):
+        upsample(sphere, 4, OracleProjector(Sphere()))  # a paper projector, default method graph
+    with pytest.raises(InputError, match="method"):
+        upsample(sphere, 4, OracleGraphProjector(Sphere()), UpsampleConfig(method="voxels"))
+
+
+def test_paper_method_still_runs_as_the_reference(sphere):
+    res = upsample(sphere, 2.5, OracleProjector(Sphere()), UpsampleConfig(method="paper"))
+    assert len(res.points) == target_count(len(sphere), 2.5)
+    assert res.voxel > 0  # the paper's voxel grid was used
+    assert np.abs(Sphere().distance(res.points.astype(np.float64))).max() < 1e-4
+
+
+def test_graph_frames_equal_the_numpy_definition(torus):
+    """build_graph's numba frames (Jacobi eigenvectors) are canonical_frames' (LAPACK)."""
+    from pipeline.object_net import canonical_frames
+
+    g = _graph(torus)
+    off = g.points[g.nb] - g.points[:, None]
+    assert np.allclose(g.frames, canonical_frames(off), atol=1e-9)
+    h = np.sqrt((off**2).sum(-1).mean(1))
+    assert np.allclose(g.h, h)
+    local = np.einsum("nkj,nij->nki", off, g.frames) / h[:, None, None]
+    assert np.allclose(g.point_off, local, atol=1e-5)
