@@ -1,6 +1,6 @@
 """The scan networks' inference on the CPU as two fused numba kernels (issue 9).
 
-Why numba: f_n and f_d are narrow (29-32-32-3 and 29-32-32-2) and run on a million seeds a scan.
+Why numba: f_n and f_d are narrow (29-64-64-3 and 29-64-64-2) and run on a million seeds a scan.
 In torch each layer and each elementwise step is a separate pass over (S, 32) arrays, so the
 work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s). Here a block of
 B seeds goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in L1: the
@@ -23,6 +23,16 @@ config.THREADING_LAYER = "omp"
 
 SEED_BLOCK = 128  # seeds per block: rows of each layer's matrix product
 POINT_BLOCK = 16  # input points per encoder block (x 8 neighbours = 128 rows)
+
+
+def one_blas_thread():
+    """A context in which BLAS runs on the calling thread only. Call the kernels inside it:
+    numba's np.dot calls OpenBLAS, which runs a product above 262k multiply-adds (one 128-row
+    block through a 64-wide layer) on threads of its own, and inside prange's threads that
+    oversubscribes the cores (measured on a width-64 model: 2-20x slower, varying run to run)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 @njit(inline="always", fastmath=True)

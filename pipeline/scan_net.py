@@ -36,9 +36,11 @@ FORMAT = "sapcu-scan-projector-1"
 
 @dataclass
 class ScanNetSpec:
-    point_widths: list[int] = field(default_factory=lambda: [32, 32])  # per-neighbour MLP
+    # Width 64 (issue 11): on held-out dev scans beams F@0.1 0.657 -> 0.674 and random 0.831 ->
+    # 0.834 against width 32, for ~2x the seconds of encode and f_n+f_d.
+    point_widths: list[int] = field(default_factory=lambda: [64, 64])  # per-neighbour MLP
     feature: int = 16  # descriptor per input point
-    head: list[int] = field(default_factory=lambda: [32, 32])  # f_n / f_d hidden layers
+    head: list[int] = field(default_factory=lambda: [64, 64])  # f_n / f_d hidden layers
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -188,7 +190,8 @@ class ScanProjector:
         if self.backend == "numba":
             from pipeline import scan_kernels
 
-            return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w, self._desc_rows)
+            with scan_kernels.one_blas_thread():
+                return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w, self._desc_rows)
         with torch.inference_mode():
             xyz = torch.from_numpy(img.xyz32).to(self.device)
             return self.net.encoder(point_inputs(xyz, torch.from_numpy(nb).to(self.device)))
@@ -202,9 +205,10 @@ class ScanProjector:
         if self.backend == "numba":
             from pipeline import scan_kernels
 
-            return scan_kernels.project_seeds(
-                img.xyz32, feats, tri, np.ascontiguousarray(bary, np.float32), self._n_w, self._d_w
-            )
+            with scan_kernels.one_blas_thread():
+                return scan_kernels.project_seeds(
+                    img.xyz32, feats, tri, np.ascontiguousarray(bary, np.float32), self._n_w, self._d_w
+                )
         return self._project_torch(img, feats, tri, bary, batch_size)
 
     @torch.inference_mode()

@@ -65,6 +65,7 @@ class ScanTrainConfig:
     lr: float = 2e-3
     seed: int = 0
     threads: int = 0
+    width: int = 64  # hidden units of every layer of the encoder and both heads (ScanNetSpec)
 
 
 AUX_DIRECTION = 0.05  # weight of the paper's direction loss beside the displacement loss
@@ -268,6 +269,8 @@ def check_config(cfg: ScanTrainConfig) -> None:
         raise InputError("--steps, --batch and --frames must be >= 1, --scenes >= 0 and --lr > 0")
     if cfg.ckpt_every < 1 or cfg.scan_frames < 0 or cfg.scan_repeats < 1:
         raise InputError("--ckpt-every and --scan-repeats must be >= 1, --scan-frames >= 0")
+    if cfg.width < 4:
+        raise InputError(f"--width must be >= 4, got {cfg.width}")
     if not cfg.decimations:
         raise InputError("--decimations: give at least one KIND:M")
     for how in cfg.decimations:
@@ -300,6 +303,7 @@ RESUME_KEYS = (
     "seed",
     "mix",
     "init",
+    "width",
 )
 
 
@@ -376,7 +380,8 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         except Exception as exc:
             raise InputError(f"--resume: {state_path} is not a train-scan checkpoint ({type(exc).__name__})") from None
         now = _jsonable(cfg)
-        diff = [k for k in RESUME_KEYS if saved.get(k) != now.get(k)]
+        default = _jsonable(ScanTrainConfig())  # a key older checkpoints lack had its default
+        diff = [k for k in RESUME_KEYS if saved.get(k, default.get(k)) != now.get(k)]
         if diff:
             raise InputError(
                 f"--resume: {state_path} was made with other options: "
@@ -390,7 +395,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
 
         net = load_scan_projector(cfg.init, device="cpu", backend="torch").net
     else:
-        net = ScanNet(ScanNetSpec())
+        net = ScanNet(ScanNetSpec(point_widths=[cfg.width] * 2, head=[cfg.width] * 2))
     t0 = time.perf_counter()
     scan_eps, street_eps = build_episodes(cfg, log)
     t_data = time.perf_counter() - t0
@@ -511,6 +516,12 @@ def add_train_scan_options(p) -> None:
     """`sapcu train-scan`'s options (registered by pipeline.commands)."""
     d = ScanTrainConfig()
     p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
+    p.add_argument(
+        "--width",
+        type=int,
+        default=d.width,
+        help="hidden units per layer of the networks (new models; default %(default)s)",
+    )
     p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets (0 = train on --scans only)")
     p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
     p.add_argument(
@@ -582,6 +593,7 @@ def cmd_train_scan(args) -> int:
         decimations=tuple(args.decimations),
         init=args.init,
         ckpt_every=args.ckpt_every,
+        width=args.width,
     )
     check_config(cfg)
     if cfg.init:

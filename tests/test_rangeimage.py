@@ -18,7 +18,7 @@ from pipeline.rangeimage import (
     rings_look_valid,
     scan_rings,
 )
-from pipeline.scan_net import ScanNet, ScanProjector, load_scan_projector, normal_frame
+from pipeline.scan_net import ScanNet, ScanNetSpec, ScanProjector, load_scan_projector, normal_frame
 from pipeline.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
 from pipeline.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
@@ -237,13 +237,14 @@ def test_normal_frame_is_a_rotation_to_x():
     )
 
 
-def test_scan_projector_round_trips_and_projects(scan, tmp_path):
+@pytest.mark.parametrize("width", [32, 64])
+def test_scan_projector_round_trips_and_projects(scan, tmp_path, width):
     xyz, _ = scan
     img = RangeImage.from_points(xyz)
     T = surface_triangles(img, TriangleTests())
     seeds = triangle_seeds(img, T, 3 * len(xyz))
     torch.manual_seed(0)
-    proj = ScanProjector(ScanNet(), device="cpu")
+    proj = ScanProjector(ScanNet(ScanNetSpec(point_widths=[width] * 2, head=[width] * 2)), device="cpu")
     out, err = proj.project(img, proj.encode(img), seeds.corners, seeds.xyz, seeds.bary, batch_size=1000)
     assert out.shape == seeds.xyz.shape and err.shape == (len(seeds.xyz),) and np.isfinite(out).all()
     proj.save(tmp_path / "m.pt")
