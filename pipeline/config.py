@@ -80,6 +80,11 @@ class ScanConfig:
     # worse new points, 0.05 m loses 0.03 F (beams) for 1 cm better.
     oversample: float = 1.3
     max_error: float = 0.1
+    # Thinning prefers the seeds f_d is surest of: selection key + confidence x expected error /
+    # max_error (0 = the same fraction of every triangle, whatever f_d expects). Held-out dev
+    # scans, width-32 model: new points 4.5 -> 4.2 cm off (beams), 1.9 -> 1.5 cm (random), for
+    # F@0.1 -0.003 and -0.001.
+    confidence: float = 1.0
     min_range: float = 0.0  # metres; 0 = no limit
     max_range: float = 0.0  # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360

@@ -184,10 +184,12 @@ def upsample_rangeimage(
     else:
         raise InputError(f"scan: only {len(keep)} new points after {MAX_TRIES} tries, {target_new} needed")
     with timer.stage("thin"):
-        # Same fraction of every triangle; in seed order (a mask, not a sort: linear time), so
-        # the gathers below run in memory order.
+        # The smallest keys: the same fraction of every triangle, less where f_d is unsure of its
+        # seeds (key + confidence x expected error / max_error); in seed order (a mask, not a
+        # sort: linear time), so the gathers below run in memory order.
+        key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / cfg.max_error
         mask = np.zeros(len(error), bool)
-        mask[keep[select(seeds.key[keep], target_new)]] = True
+        mask[keep[select(key, target_new)]] = True
         chosen = np.flatnonzero(mask)
         out = np.empty((n + target_new, 4), np.float32)
         out[:n] = pts

@@ -33,8 +33,11 @@ class TriangleTests:
 
     # Chosen on the 4 dev scans x 2 protocols with plain interpolation (no network), e.g.
     # min_graze_ground 0.5 -> 3 deg took new-point accuracy from 11.7 to 6.9 cm (beams) and
-    # 5.1 to 2.0 cm (random) at the same F@0.1 (0.697 -> 0.707, 0.811 -> 0.829).
-    gap_factor: float = 4.0  # extent <= gap_factor x the input's angular step (along / across rings)...
+    # 5.1 to 2.0 cm (random) at the same F@0.1 (0.697 -> 0.707, 0.811 -> 0.829). gap_factor 4 -> 8
+    # with the networks (f_d's error test drops the seeds it cannot place) on held-out dev scans:
+    # random F@0.1 0.813 -> 0.831 (new points 1.5 -> 1.7 cm off), beams unchanged (0.657); 12
+    # and looser grazing limits gained nothing more.
+    gap_factor: float = 8.0  # extent <= gap_factor x the input's angular step (along / across rings)...
     gap_metres: float = 0.5  # ... or, in azimuth, <= gap_metres at the triangle's range
     min_graze: float = 6.0  # plane vs ray to each vertex, non-ground triangles
     min_graze_ground: float = 3.0  # the same for triangles whose normal is within 30 deg of up

@@ -177,3 +177,17 @@ def test_outlier_test_drops_seeds_expected_further_than_max_error_metres(scan):
     # a looser test keeps them: the 1 m claims pass a 2 m limit
     loose = upsample_scan(scan, ScanConfig(rate=4, max_error=2.0), UnsureBeyond(SCENE, radius=12.0))
     assert np.linalg.norm(loose.points[n:, :3], axis=1).max() > 15.0
+
+
+def test_thinning_prefers_the_seeds_f_d_is_surer_of(scan):
+    """With every seed inside max_error, confidence > 0 takes fewer of the seeds f_d is unsure of
+    (here: beyond 12 m) than an even share of every triangle does; the count stays exact."""
+    n = len(scan)
+    far = {}
+    for confidence in (0.0, 2.0):
+        cfg = ScanConfig(rate=4, max_error=2.0, confidence=confidence)
+        res = upsample_scan(scan, cfg, UnsureBeyond(SCENE, radius=12.0))
+        assert len(res.points) == 4 * n
+        far[confidence] = float(np.mean(np.linalg.norm(res.points[n:, :3], axis=1) > 12.0))
+    assert far[0.0] > 0.05  # the scene has surface beyond 12 m
+    assert far[2.0] < 0.5 * far[0.0]
