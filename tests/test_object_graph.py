@@ -212,3 +212,43 @@ def test_graph_frames_equal_the_numpy_definition(torus):
     assert np.allclose(g.h, h)
     local = np.einsum("nkj,nij->nki", off, g.frames) / h[:, None, None]
     assert np.allclose(g.point_off, local, atol=1e-5)
+
+
+def test_bench_objects_runs_both_methods_and_the_default_beats_midpoint(tmp_path):
+    """`sapcu bench objects` on a one-shape split (a sphere mesh, uniform samples): the default
+    method and --method paper both give exact counts; the default has a lower CD and P2F than
+    the midpoint baseline."""
+    import json
+
+    import open3d as o3d
+
+    from pipeline import cli
+
+    p = tmp_path / "pugan"
+    for d in ("meshes", "input_2048", "gt_4x", "gt_16x"):
+        (p / d).mkdir(parents=True)
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=30)
+    o3d.io.write_triangle_mesh(str(p / "meshes" / "ball.off"), mesh)
+    o3d.utility.random.seed(1)
+    for d, n in (("input_2048", 2048), ("gt_4x", 8192)):
+        np.savetxt(p / d / "ball.xyz", np.asarray(mesh.sample_points_poisson_disk(n).points), fmt="%.6f")
+    out = tmp_path / "res.json"
+    args = ["bench", "objects", "--data", str(tmp_path), "--rates", "4", "--json", str(out)]
+    assert cli.main(args + ["--methods", "sapcu", "sapcu_paper", "midpoint"]) == 0
+    runs = json.loads(out.read_text())["runs"]
+    assert all(runs[k]["mean"]["all_counts_ok"] for k in ("sapcu_4x", "sapcu_paper_4x", "midpoint_4x"))
+    ours, mid = runs["sapcu_4x"]["mean"], runs["midpoint_4x"]["mean"]
+    assert ours["CD"] < mid["CD"] and ours["P2F"] < mid["P2F"]
+    assert "f_n+f_d" in runs["sapcu_4x"]["stage_seconds_per_shape"]
+
+
+@pytest.mark.parametrize("method", ["graph", "paper"])
+def test_cli_upsample_either_method_exact_count(tmp_path, sphere, method, capsys):
+    from pipeline import cli
+
+    src, dst = tmp_path / "in.xyz", tmp_path / "out.xyz"
+    np.savetxt(src, sphere)
+    args = ["upsample", str(src), "-r", "2.5", "-o", str(dst), "--oracle", "sphere", "--method", method]
+    assert cli.main(args) == 0
+    assert len(np.loadtxt(dst)) == 5120
+    assert f"({method}:" in capsys.readouterr().out
