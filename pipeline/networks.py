@@ -35,7 +35,9 @@ class NetSpec:
         return asdict(self)
 
 
-def _mlp(sizes: list[int], norm: bool) -> nn.Sequential:
+def mlp(sizes: list[int], norm: bool = False) -> nn.Sequential:
+    """Linear (+ BatchNorm) + ReLU per consecutive pair of sizes: the hidden layers of every
+    network here (the paper's, the scan and the object networks)."""
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:]):
         layers.append(nn.Linear(a, b))
@@ -50,7 +52,7 @@ class PointNetEncoder(nn.Module):
 
     def __init__(self, widths: list[int]):
         super().__init__()
-        self.mlp = _mlp([4] + list(widths), norm=False)
+        self.mlp = mlp([4] + list(widths), norm=False)
         self.out_dim = 2 * widths[-1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -106,7 +108,7 @@ class ImplicitNet(nn.Module):
             self.encoder = DGCNNEncoder(self.spec.widths, self.spec.graph_k)
         else:
             raise ValueError(f"unknown encoder {self.spec.encoder!r}")
-        self.head = _mlp([self.encoder.out_dim] + list(self.spec.head), norm=True)
+        self.head = mlp([self.encoder.out_dim] + list(self.spec.head), norm=True)
         self.out = nn.Linear(self.spec.head[-1], out_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from pipeline.errors import InputError
+from pipeline.networks import mlp
 from pipeline.object_kernels import eigh3, neighbour_covariances, orient_frames
 from pipeline.scan_net import in_frame, normal_frame
 
@@ -200,13 +201,6 @@ class ObjectNetSpec:
         return asdict(self)
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers)
-
-
 class ObjectNet(nn.Module):
     """Encoder (once per input point) and the two heads (once per seed)."""
 
@@ -214,11 +208,11 @@ class ObjectNet(nn.Module):
         super().__init__()
         self.spec = spec or ObjectNetSpec()
         w = self.spec.point_widths
-        self.enc_mlp = _mlp([4] + w)
+        self.enc_mlp = mlp([4] + w)
         self.enc_out = nn.Linear(2 * w[-1], self.spec.feature)
         width = K_SEED * (6 + self.spec.feature)
-        self.f_n = nn.Sequential(_mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 3))
-        self.f_d = nn.Sequential(_mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 2))
+        self.f_n = nn.Sequential(mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 3))
+        self.f_d = nn.Sequential(mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 2))
 
     def encoder(self, point_off: torch.Tensor) -> torch.Tensor:
         """(N, K_POINT, 3) neighbour offsets (own frame / h) -> (N, feature) descriptors."""

@@ -26,6 +26,7 @@ import torch
 
 from pipeline.errors import InputError
 from pipeline.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
+from pipeline.scan_train import displacement_losses
 
 RATES = (2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
 MODES = {"poisson": 0.45, "uniform": 0.25, "nonuniform": 0.15, "noise": 0.1, "ring": 0.05}
@@ -117,14 +118,7 @@ def losses(net: ObjectNet, batch: list[tuple[Episode, np.ndarray]]):
     n, d, err = net.heads(
         torch.cat(feats), torch.from_numpy(np.concatenate(offs)), torch.from_numpy(np.concatenate(nrms))
     )
-    v = torch.from_numpy(np.concatenate(targets))
-    dt = v.norm(dim=1)
-    nt = v / dt.clamp_min(1e-9)[:, None]
-    w = dt / (dt + 0.05)
-    residual = n * d[:, None] - v
-    loss_vec = (residual**2).sum(1).mean()
-    loss_n = (w * ((n - nt) ** 2).sum(1)).mean()
-    loss_err = ((err - residual.detach().norm(dim=1)) ** 2).mean()
+    loss_vec, loss_n, loss_err = displacement_losses(n, d, err, torch.from_numpy(np.concatenate(targets)))
     return loss_vec + loss_err, loss_n, loss_vec
 
 

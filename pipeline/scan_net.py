@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.errors import InputError
+from pipeline.networks import mlp
 from pipeline.rangeimage import RangeImage, range_neighbours
 
 SCAN_MODEL = Path(__file__).parent / "models" / "sapcu_scan.pt"
@@ -46,19 +47,12 @@ class ScanNetSpec:
         return asdict(self)
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers)
-
-
 class PointEncoder(nn.Module):
     """(N, K, 3) neighbour offsets (ray frame, / spacing) -> (N, feature): MLP, max || mean pool."""
 
     def __init__(self, spec: ScanNetSpec):
         super().__init__()
-        self.mlp = _mlp([4] + spec.point_widths)
+        self.mlp = mlp([4] + spec.point_widths)
         self.out = nn.Linear(2 * spec.point_widths[-1], spec.feature)
 
     def forward(self, off: torch.Tensor) -> torch.Tensor:
@@ -74,10 +68,10 @@ class ScanNet(nn.Module):
         self.spec = spec or ScanNetSpec()
         width = self.spec.feature + 13
         self.encoder = PointEncoder(self.spec)
-        self.f_n = nn.Sequential(_mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 3))
+        self.f_n = nn.Sequential(mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 3))
         # f_d's second output: the expected distance of the projected point from the surface
         # (units of s), the confidence the outlier test reads.
-        self.f_d = nn.Sequential(_mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 2))
+        self.f_d = nn.Sequential(mlp([width] + self.spec.head), nn.Linear(self.spec.head[-1], 2))
 
     def heads(self, feat, off, bary, log_s):
         """feat (S, F), off (S, 3, 3) seed-frame offsets / s, bary (S, 3), log_s (S,) ->

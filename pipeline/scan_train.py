@@ -252,7 +252,15 @@ def losses(net: ScanNet, ep: Episode, idx: np.ndarray) -> tuple[torch.Tensor, to
     bary = torch.from_numpy(ep.bary[idx])
     feat = (feats * bary[:, :, None]).sum(1)
     n, d, err = net.heads(feat, torch.from_numpy(ep.off[idx]), bary, torch.from_numpy(ep.log_s[idx]))
-    v = torch.from_numpy(ep.target[idx])
+    loss_vec, loss_n, loss_err = displacement_losses(n, d, err, torch.from_numpy(ep.target[idx]))
+    return loss_vec + loss_err, loss_n
+
+
+def displacement_losses(n: torch.Tensor, d: torch.Tensor, err: torch.Tensor, v: torch.Tensor):
+    """(|n d - v|^2, the direction loss, f_d's confidence loss), each a mean over the seeds, of
+    heads' outputs n (S, 3) unit, d (S,), err (S,) against offsets v (S, 3) to the closest surface
+    point (all in the same units): the losses of both the scan and the object networks. The
+    direction loss is weighted by how defined the direction is (|v| / (|v| + 0.05))."""
     dt = v.norm(dim=1)
     nt = v / dt.clamp_min(1e-9)[:, None]
     w = dt / (dt + 0.05)
@@ -260,7 +268,7 @@ def losses(net: ScanNet, ep: Episode, idx: np.ndarray) -> tuple[torch.Tensor, to
     loss_vec = (residual**2).sum(1).mean()
     loss_n = (w * ((n - nt) ** 2).sum(1)).mean()
     loss_err = ((err - residual.detach().norm(dim=1)) ** 2).mean()  # f_d's confidence output
-    return loss_vec + loss_err, loss_n
+    return loss_vec, loss_n, loss_err
 
 
 def check_config(cfg: ScanTrainConfig) -> None:
