@@ -1,6 +1,6 @@
 """The scan networks' inference on the CPU as two fused numba kernels (issue 9).
 
-Why numba: f_n and f_d are narrow (29-64-64-3 and 29-64-64-2) and run on a million seeds a scan.
+Why numba: f_n and f_d are narrow (29-48-48-3 and 29-48-48-2) and run on a million seeds a scan.
 In torch each layer and each elementwise step is a separate pass over (S, 32) arrays, so the
 work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s). Here a block of
 B seeds goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in L1: the

@@ -37,11 +37,13 @@ FORMAT = "sapcu-scan-projector-1"
 
 @dataclass
 class ScanNetSpec:
-    # Width 64 (issue 11): on held-out dev scans beams F@0.1 0.657 -> 0.674 and random 0.831 ->
-    # 0.834 against width 32, for ~2x the seconds of encode and f_n+f_d.
-    point_widths: list[int] = field(default_factory=lambda: [64, 64])  # per-neighbour MLP
+    # Width 48 (issue 11), on the held-out half of the dev scans (F@0.1 / new points off, beams;
+    # random): 32 wide 0.657 / 4.2 cm; 0.831 / 1.7 cm -- 48: 0.667 / 3.9 cm; 0.833 / 1.5 cm --
+    # 64: 0.667 / 4.0 cm; 0.835 / 1.5 cm. 48 costs ~2x 32's encode + f_n+f_d seconds, 64 ~3.5x
+    # (full scan 0.51-0.56 s vs 0.84-1.06 s in all, the FOV target 0.15 s missed at 64).
+    point_widths: list[int] = field(default_factory=lambda: [48, 48])  # per-neighbour MLP
     feature: int = 16  # descriptor per input point
-    head: list[int] = field(default_factory=lambda: [64, 64])  # f_n / f_d hidden layers
+    head: list[int] = field(default_factory=lambda: [48, 48])  # f_n / f_d hidden layers
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -65,7 +65,7 @@ class ScanTrainConfig:
     lr: float = 2e-3
     seed: int = 0
     threads: int = 0
-    width: int = 64  # hidden units of every layer of the encoder and both heads (ScanNetSpec)
+    width: int = 48  # hidden units of every layer of the encoder and both heads (ScanNetSpec)
 
 
 AUX_DIRECTION = 0.05  # weight of the paper's direction loss beside the displacement loss
