@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from node import sockets, wire
-from node.params import parse_with_params
+from msgs import sockets, wire
+from msgs.params import parse_with_params
 from pipeline.errors import InputError
 
 
@@ -61,8 +61,8 @@ def socket_options(args) -> sockets.SocketOptions:
 
 def add_upsample_args(p: argparse.ArgumentParser) -> None:
     """The processing options, shared by `sapcu node` and `sapcu worker`; defaults from the config
-    dataclasses (pipeline.config), the one place they are defined."""
-    from pipeline.config import ScanConfig
+    dataclasses (pipeline.method.config), the one place they are defined."""
+    from pipeline.method.config import ScanConfig
 
     scan = ScanConfig()
     p.add_argument("--rate", type=float, default=scan.rate, help="upsampling rate (output = rate x points in range)")
@@ -77,7 +77,7 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
         help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)",
     )
     p.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
-    from pipeline.commands import add_seeding_option
+    from pipeline.app.commands import add_seeding_option
 
     add_seeding_option(p)
     p.add_argument("--device", default=scan.upsample.device, help="auto, cpu, cuda, cuda:1")
@@ -225,7 +225,7 @@ def register(subparsers) -> None:
 
 def node_params(args):
     from node.node import NodeParams
-    from pipeline.config import ScanConfig
+    from pipeline.method.config import ScanConfig
 
     if args.rate <= 0:
         raise InputError(f"--rate must be > 0, got {args.rate}")
@@ -273,7 +273,7 @@ def node_params(args):
 
 
 def run_node(args) -> int:
-    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
+    from msgs.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from node.node import UpsamplerNode
@@ -305,7 +305,7 @@ def run_node(args) -> int:
 
 
 def run_view(args) -> int:
-    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
+    from msgs.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from node.viewer import Viewer, ViewerParams
@@ -353,7 +353,7 @@ def _positive(**vals) -> None:
 
 
 def run_distributor(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from msgs.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
     from node.scaleout import DistributorParams
@@ -379,7 +379,7 @@ def run_distributor(args) -> int:
 
 
 def run_worker(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from msgs.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
     from node.scaleout import WorkerParams
@@ -413,7 +413,7 @@ def run_worker(args) -> int:
 
 
 def run_merger(args) -> int:
-    from node.lifecycle import stop_on_signals
+    from msgs.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
     from node.scaleout import MergerParams

@@ -1,7 +1,7 @@
 """`sapcu view --foxglove`: the live clouds and stats in the Foxglove app, over its WebSocket protocol.
 
 Subscribes like the PNG viewer (node/viewer.py): a ZeroMQ SUB on the node's output (and the
-replay's input with --input-connect), every message decoded through node/wire.py. Each cloud is
+replay's input with --input-connect), every message decoded through msgs/wire.py. Each cloud is
 re-published on a Foxglove WebSocket server (foxglove-sdk) as a `foxglove.PointCloud` (protobuf)
 on a channel named after its topic, the node's stats as JSON on the stats topic:
 
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from node import sockets, wire
+from msgs import sockets, wire
 from pipeline.errors import InputError
 
 log = logging.getLogger("sapcu.foxglove")
@@ -81,7 +81,7 @@ def point_cloud_message(cloud: wire.Cloud):
 
 
 class FoxgloveBridge:
-    """ZeroMQ stream in (node/wire.py), Foxglove WebSocket out; run(stop) until the node's stream
+    """ZeroMQ stream in (msgs/wire.py), Foxglove WebSocket out; run(stop) until the node's stream
     ends, max_frames, timeout or stop. Counts: frames (output clouds), inputs, stats, rejected."""
 
     def __init__(self, params: FoxgloveParams):

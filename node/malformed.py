@@ -2,7 +2,7 @@
 (scripts/bench_fuzz.py) and its CI run (tests/test_fuzz.py).
 
 `generate(n, seed)` yields (category, expected_reason, frames) with frames a list of bytes. A
-category names the rule broken; expected_reason is the `node.wire.REASONS` entry a node (or the
+category names the rule broken; expected_reason is the `msgs.wire.REASONS` entry a node (or the
 scale-out distributor) must count it under, or None where several are right (random bytes).
 Every message reaches a subscriber of `/sapcu/points` (its first frame starts with that prefix)
 and none is valid for a node. NODE_ONLY categories are valid on the wire (a recorder stores them)
@@ -18,7 +18,7 @@ import random
 
 import numpy as np
 
-from node import wire
+from msgs import wire
 
 TOPIC = wire.TOPIC_POINTS.encode()
 MAX_POINTS = 400  # the --max-points the receivers run with

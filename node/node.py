@@ -1,7 +1,7 @@
 """The upsampler node: SUB input scans -> upsampler (node.methods: sapcu or midpoint) -> PUB upsampled clouds.
 
 Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
-  receiver  - SUB: receives, validates (node.wire.decode) and puts the scan into a 1-slot queue;
+  receiver  - SUB: receives, validates (msgs.wire.decode) and puts the scan into a 1-slot queue;
               a scan still waiting when a newer one arrives is dropped and counted (newest wins),
               so a slow upsampler always works on the freshest scan and latency stays bounded;
   worker    - the calling thread: takes the newest scan, upsamples, hands the encoded cloud on;
@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zmq
 
-from node import sockets, wire
-from node.lifecycle import StreamTimeout
-from pipeline.config import ScanConfig
+from msgs import sockets, wire
+from msgs.lifecycle import StreamTimeout
 from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
 
 log = logging.getLogger("sapcu.node")
 

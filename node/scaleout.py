@@ -17,7 +17,7 @@ merger       binds a PULL for results and an XPUB for output; publishes in job o
 
                  frames published by the replay = frames_out + dropped + rejected + failed + gave_up.
 
-Every socket comes from node.sockets (CURVE, reconnect, heartbeat, HWM, max message size), so
+Every socket comes from msgs.sockets (CURVE, reconnect, heartbeat, HWM, max message size), so
 the three roles can run on different machines (docs/scale_out.md).
 
 Messages (multipart; job = 8-byte little-endian id, epoch = 8 bytes, new per distributor run):
@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import zmq
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams, RateLimitedLog, check_input, scan_array
 
 log = logging.getLogger("sapcu.scaleout")

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from node import sockets, wire
-from node.lifecycle import StreamTimeout
-from pipeline.viz import save_scan_views
+from msgs import sockets, wire
+from msgs.lifecycle import StreamTimeout
+from node.viz import save_scan_views
 
 log = logging.getLogger("sapcu.view")
 

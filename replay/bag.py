@@ -4,7 +4,7 @@ Point clouds are stored as sensor_msgs/msg/PointCloud2 (header.stamp = stamp_ns,
 fields, steps and the raw data buffer verbatim), so ROS 2 tools and Foxglove open the bag.
 ROS 2 headers have no seq, so the wire seq is kept in the bag's metadata custom_data:
 key "sapcu.seq:<topic>", value a run-length list "first+count,first+count,..." (one run when no
-message was lost). Reading re-attaches it, and because node.wire encodes deterministically a
+message was lost). Reading re-attaches it, and because msgs.wire encodes deterministically a
 recorded-then-replayed message is byte-identical on the wire.
 Stats messages (JSON) are stored as std_msgs/msg/String.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from node import sockets, wire
+from msgs import sockets, wire
 from pipeline.errors import InputError
 
 log = logging.getLogger("sapcu.record")

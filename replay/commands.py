@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import logging
 
-from node import wire
+from msgs import wire
+from msgs.params import parse_with_params
 from node.commands import add_socket_args, socket_options
-from node.params import parse_with_params
 from pipeline.errors import InputError
 
 log = logging.getLogger("sapcu.replay")
@@ -92,7 +92,7 @@ def register(subparsers) -> None:
 
 
 def run_replay(args) -> int:
-    from node.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
+    from msgs.lifecycle import StreamTimeout, print_summary, stop_on_signals, timed_out
 
     stop = stop_on_signals()  # first: a Ctrl-C during the slow imports still stops cleanly
     from replay.datasets import open_dataset
@@ -147,7 +147,7 @@ def run_replay(args) -> int:
 
 
 def run_record(args) -> int:
-    from node.lifecycle import print_summary, stop_on_signals
+    from msgs.lifecycle import print_summary, stop_on_signals
 
     stop = stop_on_signals()
     from replay.bag import record

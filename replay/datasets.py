@@ -5,8 +5,8 @@ folders of KITTI .bin files (stamps from a given rate) or one such file, rosbag2
 (PointCloud2), and the simulated drive (replay/simulate.py).
 
 `open_path` is the one place a path (and --source/--date/--drive/--sequence) becomes dataloaders:
-`sapcu replay` (through `open_dataset`), `sapcu upsample-scan DATASET` (pipeline/dataset_job.py)
-and `sapcu train-scan --scans` (pipeline/scan_sources.py) all go through it.
+`sapcu replay` (through `open_dataset`), `sapcu upsample-scan DATASET` (pipeline/app/dataset_job.py)
+and `sapcu train-scan --scans` (pipeline/training/scan_sources.py) all go through it.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from node.wire import DEFAULT_FIELDS
+from msgs.wire import DEFAULT_FIELDS
 from pipeline.errors import InputError
 
 _EPOCH = dt.datetime(1970, 1, 1)

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import zmq
 
-from node import sockets, wire
-from node.lifecycle import StreamTimeout
+from msgs import sockets, wire
+from msgs.lifecycle import StreamTimeout
 from pipeline.errors import InputError
 from replay.datasets import Dataset
 

@@ -1,10 +1,10 @@
 """Simulated drive: an HDL-64E-like sensor ray-cast into a procedural street (the embedded default).
 
-The street mesh is `pipeline.shapes.street_scene(seed)`, a pure function of the seed, so a
+The street mesh is `pipeline.synthetic.shapes.street_scene(seed)`, a pure function of the seed, so a
 benchmark can rebuild it (`drive_from_meta`) or read `scene.ply`, and score exact
 point-to-surface distances (`surface_distance`).
 
-World frame (that of pipeline.shapes.street_scene): x along the street, y left, z up, road top
+World frame (that of pipeline.synthetic.shapes.street_scene): x along the street, y left, z up, road top
 at z = -1.73 m, so the sensor (1.73 m above the road, like KITTI's Velodyne) drives along the
 x axis through x = 0, centred on the drive. Scans are in the sensor frame, like KITTI.
 `write_drive` stores a drive in KITTI raw layout (pykitti.raw reads it) plus `sim.json` (seed,
@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.errors import InputError
-from pipeline.shapes import street_scene
+from pipeline.synthetic.shapes import street_scene
 
 
 def _hdl64_elevations() -> list[float]:
@@ -50,7 +50,7 @@ class Sensor:
         el = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))[:, None]
         # Each laser sweeps azimuth counter-clockwise from straight ahead (atan2 angle 0 -> 180,
         # -180 -> 0), as KITTI's HDL-64E scans are ordered: rings then show as the backward
-        # azimuth jumps that `pipeline.rangeimage.estimate_rings` looks for.
+        # azimuth jumps that `pipeline.method.rangeimage.estimate_rings` looks for.
         lo, hi = self.fov_deg
         sweep = np.arange(0.0, 360.0, self.azimuth_step_deg)
         signed = (sweep + 180.0) % 360.0 - 180.0
@@ -65,7 +65,7 @@ class Sensor:
 
 def street_mesh(seed: int, length: float = 100.0) -> o3d.geometry.TriangleMesh:
     """The street for a seed covering a drive of `length` metres centred on x = 0, with 30 m of
-    margin each way (pipeline.shapes.street_scene; a pure function of the seed).
+    margin each way (pipeline.synthetic.shapes.street_scene; a pure function of the seed).
 
     Building it (marching cubes of every car, pole and tree) takes 14-20 s on a 2-core CPU, the
     whole cost of a full-resolution simulated drive's first scan (each later scan is a ~0.1 s ray
@@ -102,9 +102,9 @@ def _mesh_cache(seed: int, half_length: float) -> Path | None:
         return None
     import hashlib
 
-    import pipeline.shapes
+    import pipeline.synthetic.shapes
 
-    src = hashlib.sha1(Path(pipeline.shapes.__file__).read_bytes()).hexdigest()[:12]
+    src = hashlib.sha1(Path(pipeline.synthetic.shapes.__file__).read_bytes()).hexdigest()[:12]
     base = Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sapcu"
     return base / f"street_{seed}_{half_length:.3f}_{src}.npz"
 
@@ -190,7 +190,7 @@ class Drive:
             "sensor": asdict(self.sensor),
             "start_ns": self.start_ns,
             "lane_y": self.lane_y,
-            "scene": "pipeline.shapes.street_scene",
+            "scene": "pipeline.synthetic.shapes.street_scene",
             "poses_T_world_velo": [self.pose(i)[:3].ravel().tolist() for i in range(self.n_frames)],
         }
 

@@ -28,10 +28,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from node import malformed, sockets, wire  # noqa: E402
+from msgs import sockets, wire  # noqa: E402
+from node import malformed  # noqa: E402
 from node.node import NodeParams, UpsamplerNode  # noqa: E402
 from node.scaleout import DistributorParams, MergerParams, WorkerParams, run_distributor, run_merger, run_worker  # noqa: E402
-from pipeline.config import ScanConfig  # noqa: E402
+from pipeline.method.config import ScanConfig  # noqa: E402
 from replay.bag import record  # noqa: E402
 
 HWM = 1_000_000  # every queue holds the whole run: nothing is lost to a high-water mark

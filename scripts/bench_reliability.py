@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from node import sockets, wire  # noqa: E402
+from msgs import sockets, wire  # noqa: E402
 from replay.datasets import Dataset, Frame  # noqa: E402
 from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor, _hdl64_elevations  # noqa: E402
@@ -76,7 +76,7 @@ class Mem(Dataset):
 def _spawn(*argv) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "node.lifecycle", *argv],
+        [sys.executable, "-m", "msgs.lifecycle", *argv],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,

@@ -28,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from node import sockets, wire  # noqa: E402
+from msgs import sockets, wire  # noqa: E402
 from replay.datasets import BinFolder, SimDrive  # noqa: E402
 from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor  # noqa: E402
@@ -48,7 +48,7 @@ def run(ds, name: str, args) -> dict:
     node_cmd = [
         sys.executable,
         "-m",
-        "pipeline.cli",
+        "pipeline.app.cli",
         "node",
         "--input",
         ep_in,

@@ -1,9 +1,9 @@
 """Design checks for the object path on procedural shapes, never on the PU-GAN benchmark shapes.
 
-Shapes: `pipeline.shapes.shape_library(N, seed=777)` (the shipped model trains on seed 0),
+Shapes: `pipeline.synthetic.shapes.shape_library(N, seed=777)` (the shipped model trains on seed 0),
 each centred and scaled into its unit sphere like BENCHMARK.md's meshes; three open3d
 Poisson-disk draws each (input 2048, GT 8192 and 32768; init_factor 5, seeds 1 / 2 / 3), scored
-with the benchmark's own metrics (`pipeline.metrics.object_scores`, x1e-3).
+with the benchmark's own metrics (`pipeline.bench.metrics.object_scores`, x1e-3).
 
     .venv/bin/python scripts/object_proxy.py --shapes 6 --methods oracle flat net midpoint
 
@@ -20,11 +20,11 @@ import time
 import numpy as np
 import open3d as o3d
 
-from pipeline.baselines import object_midpoint, object_midpoint_4x4x
-from pipeline.metrics import MeshDistance, object_scores
-from pipeline.object_net import OracleGraphProjector, load_object_projector
-from pipeline.shapes import shape_library
-from pipeline.upsample import upsample
+from pipeline.bench.metrics import MeshDistance, object_scores
+from pipeline.method.baselines import object_midpoint, object_midpoint_4x4x
+from pipeline.method.object_net import OracleGraphProjector, load_object_projector
+from pipeline.method.upsample import upsample
+from pipeline.synthetic.shapes import shape_library
 
 
 class MeshSurface:

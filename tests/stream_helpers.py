@@ -28,7 +28,7 @@ def midpoint_node(**kw):
     """NodeParams of an in-process node on fresh loopback ports: the midpoint method at 4x (no
     model, fast on any CPU), stats every 0.1 s; kw override."""
     from node.node import NodeParams
-    from pipeline.config import ScanConfig
+    from pipeline.method.config import ScanConfig
 
     return NodeParams(
         input=endpoint(free_port()),
@@ -61,7 +61,7 @@ TEST_MODEL = os.environ.get("SAPCU_TEST_MODEL", "")
 def require_model():
     import pytest
 
-    from pipeline.projector import DEFAULT_MODEL
+    from pipeline.method.projector import DEFAULT_MODEL
 
     path = Path(TEST_MODEL) if TEST_MODEL else DEFAULT_MODEL
     if not path.is_file():
@@ -70,10 +70,10 @@ def require_model():
 
 
 def sapcu(*args: str, **kw) -> subprocess.Popen:
-    """Start `python -m pipeline.cli ARGS` from the repo root, output captured."""
+    """Start `python -m pipeline.app.cli ARGS` from the repo root, output captured."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", *args],
+        [sys.executable, "-m", "pipeline.app.cli", *args],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,
@@ -141,7 +141,7 @@ def node_cmd(inp: str, out: str, *extra: str) -> list[str]:
 
 def recv_until(sub, until, timeout_s: float):
     """Receive (clouds [(seq, n_points)], stats [dict]) on sub until until(clouds, stats) or timeout."""
-    from node import sockets, wire
+    from msgs import sockets, wire
 
     clouds, stats = [], []
     deadline = time.monotonic() + timeout_s

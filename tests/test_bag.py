@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from stream_helpers import Background, endpoint, free_port, small_sensor
 
-from node import sockets, wire
+from msgs import sockets, wire
 from replay import bag
 
 

@@ -15,9 +15,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipeline import cli
+from pipeline.app import cli
 from pipeline.bench import lidar, objects
-from pipeline.metrics import MeshDistance, lidar_scores, object_scores
+from pipeline.bench.metrics import MeshDistance, lidar_scores, object_scores
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 H = 1.73  # m, sensor height above the synthetic ground
@@ -301,7 +301,7 @@ def test_object_metrics_match_the_reference_scorer():
 
 
 def test_run_lidar_reports_stage_timings_and_peak_memory(fake_kitti):
-    from pipeline.baselines import lidar_midpoint
+    from pipeline.method.baselines import lidar_midpoint
 
     def staged(rows):  # a method that reports its own stages, as ScanResult.timings does
         t0 = time.perf_counter()

@@ -6,13 +6,13 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline.io import read_points, write_points
-from pipeline.surfaces import Sphere
+from pipeline.method.io import read_points, write_points
+from pipeline.synthetic.surfaces import Sphere
 
 
 def sapcu(*args, timeout=300):
     return subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
     )
 
 

@@ -27,7 +27,7 @@ KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
 
 def sapcu(*args, timeout=600):
     return subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -125,7 +125,7 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
         names.append(name)
     out = tmp_path / "out"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "upsample-scan", str(src), "-o", str(out)],
+        [sys.executable, "-m", "pipeline.app.cli", "upsample-scan", str(src), "-o", str(out)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -198,7 +198,7 @@ def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
 
 def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     """The same scans as a KITTI raw drive (pykitti) and as a rosbag2 bag give the same files."""
-    from node import wire
+    from msgs import wire
     from replay.bag import BagRecorder
 
     root = tmp_path / "raw"
@@ -226,7 +226,7 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
 
 
 def test_plan_workers():
-    from pipeline.ray_engine import plan_workers
+    from pipeline.app.ray_engine import plan_workers
 
     assert plan_workers({"CPU": 2.0}, 10, 0, 1.0, -1) == (2, 0.0)
     assert plan_workers({"CPU": 16.0, "GPU": 2.0}, 10, 0, 1.0, -1) == (2, 1.0)

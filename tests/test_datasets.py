@@ -39,7 +39,7 @@ def _odometry_sequence(seq: Path, scans: list[Path]) -> None:
 def layouts(tmp_path_factory):
     """Two simulated scans in every layout: .bin folder, one .bin file, KITTI raw drive (two
     drives under one date), KITTI odometry (two sequences), rosbag2 bag folder and .mcap file."""
-    from node import wire
+    from msgs import wire
     from replay.bag import BagRecorder
 
     root = tmp_path_factory.mktemp("layouts")
@@ -102,7 +102,7 @@ def test_auto_detects_each_layout(layouts, key, kinds, names):
 def test_explicit_sources_and_their_options(layouts):
     """--source/--date/--drive/--sequence under a KITTI root, as replay and upsample-scan give them;
     with --date/--drive (--sequence) "auto" means raw (odometry)."""
-    from node import wire
+    from msgs import wire
 
     raw_root, odo_root = layouts["raw_date"].parent, layouts["odometry"]
     for raw, odometry in (("raw", "odometry"), ("auto", "auto")):
@@ -157,8 +157,8 @@ def test_the_three_commands_resolve_through_open_path(layouts, monkeypatch):
     give the same dataloaders as open_path."""
     from argparse import Namespace
 
-    from pipeline.dataset_job import open_scan_dataset
-    from pipeline.scan_sources import open_sources
+    from pipeline.app.dataset_job import open_scan_dataset
+    from pipeline.training.scan_sources import open_sources
     from replay.datasets import open_dataset
 
     args = Namespace(

@@ -14,8 +14,8 @@ import time
 import numpy as np
 from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoint_node, node_cmd, sapcu
 
-from node import sockets, wire
-from node.lifecycle import SUMMARY
+from msgs import sockets, wire
+from msgs.lifecycle import SUMMARY
 from node.node import UpsamplerNode
 from replay.datasets import Dataset
 from replay.replay import ReplayOptions, replay

@@ -19,14 +19,14 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from stream_helpers import REPO, endpoint, free_port
 from websockets.sync.client import connect
 
-from node import sockets, wire
+from msgs import sockets, wire
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
 def start_view(*args):
     return subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "view", "--foxglove", *map(str, args)],
+        [sys.executable, "-m", "pipeline.app.cli", "view", "--foxglove", *map(str, args)],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -14,9 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from stream_helpers import Background, endpoint, free_port
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.config import ScanConfig
+from pipeline.method.config import ScanConfig
 
 TOPIC = wire.TOPIC_POINTS.encode()
 MAX_POINTS = 400

@@ -15,7 +15,7 @@ def _ports() -> list[str]:
 
 
 def test_default_launch_finishes_by_itself(tmp_path):
-    pytest.importorskip("pipeline.lidar")
+    pytest.importorskip("pipeline.method.lidar")
     model = require_model()
     out = tmp_path / "view"
     proc = sapcu(
@@ -231,7 +231,7 @@ def test_viewer_writes_pngs_and_summary_headless(tmp_path):
     import numpy as np
     from stream_helpers import Background, endpoint
 
-    from node import sockets, wire
+    from msgs import sockets, wire
     from node.viewer import Viewer, ViewerParams
 
     out_ep, in_ep = endpoint(free_port()), endpoint(free_port())

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.config import ScanConfig
 from pipeline.errors import InputError
-from pipeline.lidar import DEDUP_EPS, region_mask, upsample_scan
-from pipeline.patches import split_patches
-from pipeline.projector import OracleProjector
-from pipeline.scan_net import OracleScanProjector
-from pipeline.surfaces import Box, Cylinder, Plane, Union
+from pipeline.method.config import ScanConfig
+from pipeline.method.lidar import DEDUP_EPS, region_mask, upsample_scan
+from pipeline.method.patches import split_patches
+from pipeline.method.projector import OracleProjector
+from pipeline.method.scan_net import OracleScanProjector
+from pipeline.synthetic.surfaces import Box, Cylinder, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
 SCENE = Union(
@@ -94,7 +94,7 @@ def _off_ring_share(scan, new):
 def test_gaps_between_rings_are_filled(scan, result):
     """New ground points must lie between the rings, not only on them: unlike the midpoint
     baseline, which only thickens the rings (its neighbours are all on the same ring)."""
-    from pipeline.baselines import LIDAR_BASELINES
+    from pipeline.method.baselines import LIDAR_BASELINES
 
     ground_share, off_ring = _off_ring_share(scan, result.points[len(scan) :, :3])
     mid = LIDAR_BASELINES["midpoint"](scan[:, :3].astype(np.float64))

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from stream_helpers import Background, endpoint, free_port, require_model, sapcu, small_sensor
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.config import ScanConfig
+from pipeline.method.config import ScanConfig
 from replay.datasets import SimDrive
 from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive
 
-pytest.importorskip("pipeline.lidar")
+pytest.importorskip("pipeline.method.lidar")
 
 
 @pytest.fixture(scope="module")
@@ -159,9 +159,9 @@ def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
 
 
 def test_params_file_and_command_line_use_the_same_names(tmp_path):
+    from msgs.params import parse_with_params
     from node.commands import node_params
-    from node.params import parse_with_params
-    from pipeline.cli import build_parser
+    from pipeline.app.cli import build_parser
 
     f = tmp_path / "p.toml"
     f.write_text("rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\n")
@@ -177,7 +177,7 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
 
 def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
     from node.commands import node_params
-    from pipeline.cli import build_parser
+    from pipeline.app.cli import build_parser
 
     parser = build_parser()
     assert node_params(parser.parse_args(["node"])).method == "sapcu"

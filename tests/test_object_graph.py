@@ -1,4 +1,4 @@
-"""The object path's default method, "graph" (issue 9; pipeline/object_net.py): geometry proven
+"""The object path's default method, "graph" (issue 9; pipeline/method/object_net.py): geometry proven
 with an oracle projector, exact counts for any rate, the CPU kernels against the torch
 networks, bad input, the shipped model against no model, and the paper's method still there."""
 
@@ -9,10 +9,10 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from pipeline.config import UpsampleConfig
 from pipeline.errors import InputError
-from pipeline.object_kernels import seed_frames, seed_neighbours
-from pipeline.object_net import (
+from pipeline.method.config import UpsampleConfig
+from pipeline.method.object_kernels import seed_frames, seed_neighbours
+from pipeline.method.object_net import (
     K_SEED,
     ObjectNet,
     ObjectProjector,
@@ -22,9 +22,9 @@ from pipeline.object_net import (
     load_object_projector,
     seed_inputs,
 )
-from pipeline.projector import OracleProjector, UnitCube
-from pipeline.surfaces import Sphere, Torus
-from pipeline.upsample import target_count, upsample
+from pipeline.method.projector import OracleProjector, UnitCube
+from pipeline.method.upsample import target_count, upsample
+from pipeline.synthetic.surfaces import Sphere, Torus
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +203,7 @@ def test_paper_method_still_runs_as_the_reference(sphere):
 
 def test_graph_frames_equal_the_numpy_definition(torus):
     """build_graph's numba frames (Jacobi eigenvectors) are canonical_frames' (LAPACK)."""
-    from pipeline.object_net import canonical_frames
+    from pipeline.method.object_net import canonical_frames
 
     g = _graph(torus)
     off = g.points[g.nb] - g.points[:, None]
@@ -222,7 +222,7 @@ def test_bench_objects_runs_both_methods_and_the_default_beats_midpoint(tmp_path
 
     import open3d as o3d
 
-    from pipeline import cli
+    from pipeline.app import cli
 
     p = tmp_path / "pugan"
     for d in ("meshes", "input_2048", "gt_4x", "gt_16x"):
@@ -244,7 +244,7 @@ def test_bench_objects_runs_both_methods_and_the_default_beats_midpoint(tmp_path
 
 @pytest.mark.parametrize("method", ["graph", "paper"])
 def test_cli_upsample_either_method_exact_count(tmp_path, sphere, method, capsys):
-    from pipeline import cli
+    from pipeline.app import cli
 
     src, dst = tmp_path / "in.xyz", tmp_path / "out.xyz"
     np.savetxt(src, sphere)

@@ -1,4 +1,4 @@
-"""Pretext sampler (pipeline/pretext.py): clouds, seeds in the band and exact labels."""
+"""Pretext sampler (pipeline/training/pretext.py): clouds, seeds in the band and exact labels."""
 
 from __future__ import annotations
 
@@ -6,8 +6,16 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipeline.pretext import MODES, MeshScene, PretextSampler, ring_scan, sample_cloud, sample_seeds, seed_labels
-from pipeline.shapes import family_mesh
+from pipeline.synthetic.shapes import family_mesh
+from pipeline.training.pretext import (
+    MODES,
+    MeshScene,
+    PretextSampler,
+    ring_scan,
+    sample_cloud,
+    sample_seeds,
+    seed_labels,
+)
 
 BAND, EPS = (0.011, 0.015), 0.005
 HALF = np.array([0.3, 0.2, 0.25])  # test box half extents, centred at the origin

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.rangeimage import (
+from pipeline.method.rangeimage import (
     RangeImage,
     candidate_triangles,
     elevation_rings,
@@ -18,9 +18,9 @@ from pipeline.rangeimage import (
     rings_look_valid,
     scan_rings,
 )
-from pipeline.scan_net import ScanNet, ScanNetSpec, ScanProjector, load_scan_projector, normal_frame
-from pipeline.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
-from pipeline.surfaces import Box, Plane, Union
+from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, load_scan_projector, normal_frame
+from pipeline.method.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
+from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
 WALL = Box((0.5, 30.0, 6.0), (15.0, 0.0, 1.27))  # a wall 15 m ahead
@@ -114,9 +114,9 @@ def test_a_shuffled_scan_is_read_by_its_beams(hdl64):
     """An unordered cloud of a spinning sensor whose elevations cluster into beams gets the
     lasers as rings (the same triangles as the ordered scan); one without beams (the pitched
     scan, random points) still has no ring structure and the scan path refuses it."""
-    from pipeline.baselines import RangeInterpolation
-    from pipeline.config import ScanConfig
-    from pipeline.lidar import upsample_scan
+    from pipeline.method.baselines import RangeInterpolation
+    from pipeline.method.config import ScanConfig
+    from pipeline.method.lidar import upsample_scan
 
     xyz, laser, pitched = hdl64
     perm = np.random.default_rng(0).permutation(len(xyz))

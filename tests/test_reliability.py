@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoint_node, node_cmd, recv_until, sapcu
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.config import ScanConfig
+from pipeline.method.config import ScanConfig
 from replay.replay import ReplayOptions, replay
 
 

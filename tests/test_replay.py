@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from stream_helpers import Background, endpoint, free_port, sapcu, small_sensor
 
-from node import sockets, wire
+from msgs import sockets, wire
 from replay.datasets import BinFolder, KittiOdometry, KittiRaw, SimDrive
 from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive, surface_distance, write_drive

@@ -11,7 +11,7 @@ import time
 
 from stream_helpers import REPO, Background, MemoryDrive, endpoint, free_port, sapcu
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams
 from node.scaleout import (
     DistributorParams,
@@ -22,7 +22,7 @@ from node.scaleout import (
     run_merger,
     run_worker,
 )
-from pipeline.config import ScanConfig
+from pipeline.method.config import ScanConfig
 from replay.replay import ReplayOptions, replay
 
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from pipeline.bench.lidar import build_gt_mesh
-from pipeline.metrics import MeshDistance
-from pipeline.rangeimage import estimate_rings
-from pipeline.scan_net import load_scan_projector
-from pipeline.scan_seeds import TriangleTests
-from pipeline.scan_train import ScanTrainConfig, decimate, make_episode, train_scan
-from pipeline.surfaces import Box, Plane, Union
+from pipeline.bench.metrics import MeshDistance
+from pipeline.method.rangeimage import estimate_rings
+from pipeline.method.scan_net import load_scan_projector
+from pipeline.method.scan_seeds import TriangleTests
+from pipeline.synthetic.surfaces import Box, Plane, Union
+from pipeline.training.scan_train import ScanTrainConfig, decimate, make_episode, train_scan
 from replay.simulate import Raycaster, Sensor
 
 SCENE = Union((Plane(-1.73, (-60, 60), (-60, 60)), Box((0.5, 30.0, 6.0), (15.0, 0.0, 1.27))))

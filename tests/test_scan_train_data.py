@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline import cli
+from pipeline.app import cli
 from pipeline.errors import InputError
-from pipeline.rangeimage import estimate_rings
-from pipeline.scan_sources import frames_of, open_sources, pick
-from pipeline.scan_train import ScanTrainConfig, decimate, parse_decimation, range_keep_probability, train_scan
+from pipeline.method.rangeimage import estimate_rings
+from pipeline.training.scan_sources import frames_of, open_sources, pick
+from pipeline.training.scan_train import ScanTrainConfig, decimate, parse_decimation, range_keep_probability, train_scan
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI = REPO.parent / "shared" / "data" / "kitti"
@@ -89,7 +89,7 @@ def datasets(tmp_path_factory):
         pytest.skip("../shared KITTI dev scans absent")
     from stream_helpers import small_sensor
 
-    from node import wire
+    from msgs import wire
     from replay.bag import BagRecorder
     from replay.simulate import Drive, write_drive
 
@@ -192,7 +192,7 @@ def test_init_fine_tunes_the_shipped_model(tmp_path, capsys):
 def _sapcu(*args, **kw):
     env = dict(os.environ, PYTHONPATH=str(REPO / "tests"))
     return subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "train-scan", *map(str, args)],
+        [sys.executable, "-m", "pipeline.app.cli", "train-scan", *map(str, args)],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,

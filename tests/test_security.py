@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from stream_helpers import Background, endpoint, free_port, recv_until
 
-from node import sockets, wire
+from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.config import ScanConfig
 from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
 
 
 def _scan(seq, n=200):
@@ -24,7 +24,7 @@ def _scan(seq, n=200):
 
 
 def test_every_default_endpoint_is_loopback():
-    from pipeline.cli import build_parser
+    from pipeline.app.cli import build_parser
 
     parser = build_parser()
     subs = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction").choices
@@ -81,7 +81,7 @@ def keys(tmp_path):
     """Keypairs written by `sapcu keys`; allowed/ admits the node and the viewer, not the intruder."""
     import shutil
 
-    from pipeline.cli import main
+    from pipeline.app.cli import main
 
     k = tmp_path / "keys"
     for name in ("replay", "node", "viewer", "intruder"):

@@ -1,4 +1,4 @@
-"""Procedural shape library, mesh folders and the street scene (pipeline/shapes.py)."""
+"""Procedural shape library, mesh folders and the street scene (pipeline/synthetic/shapes.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import open3d as o3d
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.shapes import FAMILIES, family_mesh, load_mesh_folder, shape_library, street_scene
+from pipeline.synthetic.shapes import FAMILIES, family_mesh, load_mesh_folder, shape_library, street_scene
 
 
 def edges_shared_by_two(mesh) -> float:

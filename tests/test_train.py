@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.projector import load_projector
-from pipeline.train import TrainConfig, train
+from pipeline.method.projector import load_projector
+from pipeline.training.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_resume_continues_from_the_checkpoint(run):
 
 def test_pool_is_cached_and_deterministic(run):
     cfg, out, _ = run
-    from pipeline.train import build_pool
+    from pipeline.training.train import build_pool
 
     a = build_pool(cfg, cache=None)
     b = build_pool(cfg, cache=out / "cache")  # written by the run, same seed
@@ -84,10 +84,10 @@ def test_pool_is_cached_and_deterministic(run):
 def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
     """`sapcu train --method graph`: pretext clouds of procedural meshes, labelled by the meshes;
     the model file loads, differs from a fresh network, and upsamples to the exact count."""
-    from pipeline import cli
-    from pipeline.object_net import ObjectNet, load_object_projector
-    from pipeline.surfaces import Sphere
-    from pipeline.upsample import upsample
+    from pipeline.app import cli
+    from pipeline.method.object_net import ObjectNet, load_object_projector
+    from pipeline.method.upsample import upsample
+    from pipeline.synthetic.surfaces import Sphere
 
     out = tmp_path / "graph"
     args = ["train", "--method", "graph", "--out", str(out), "--steps", "60", "--clouds", "10"]
@@ -104,6 +104,6 @@ def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
 
 
 def test_graph_training_rejects_paper_only_options(tmp_path):
-    from pipeline import cli
+    from pipeline.app import cli
 
     assert cli.main(["train", "--method", "graph", "--resume", "--out", str(tmp_path)]) == 2

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.config import UpsampleConfig
-from pipeline.neighbours import build_tree
-from pipeline.projector import OracleProjector, UnitCube
-from pipeline.sampling import estimate_area
-from pipeline.seeds import approximate_distance, sample_seeds
-from pipeline.surfaces import Box, Sphere, Torus
-from pipeline.upsample import choose_grid, target_count, upsample
+from pipeline.method.config import UpsampleConfig
+from pipeline.method.neighbours import build_tree
+from pipeline.method.projector import OracleProjector, UnitCube
+from pipeline.method.sampling import estimate_area
+from pipeline.method.seeds import approximate_distance, sample_seeds
+from pipeline.method.upsample import choose_grid, target_count, upsample
+from pipeline.synthetic.surfaces import Box, Sphere, Torus
 
 SURFACES = {"sphere": Sphere(), "torus": Torus(), "box": Box()}
 PAPER = UpsampleConfig(method="paper")  # these tests prove the paper's method (the reference)

@@ -10,7 +10,7 @@ import pytest
 import zmq
 from stream_helpers import Background, small_sensor
 
-from node import wire
+from msgs import wire
 
 
 def _cloud(n=100, c=4, seed=0):
@@ -104,7 +104,7 @@ def test_stats_round_trip_and_nan_becomes_null():
         wire.decode_stats([b"/s", b'{"schema": "x"}'])
 
 
-# --- a subscriber written only from docs/wire_format.md (no node.wire) ------------------------
+# --- a subscriber written only from docs/wire_format.md (no msgs.wire) ------------------------
 
 
 def page_subscriber(endpoint: str, topic: str, n: int, timeout_ms: int = 20000) -> list[dict]:

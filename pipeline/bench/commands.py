@@ -120,7 +120,7 @@ def register(subparsers) -> None:
 
 
 def _add_seeding(p: argparse.ArgumentParser) -> None:
-    from pipeline.commands import add_seeding_option
+    from pipeline.app.commands import add_seeding_option
 
     add_seeding_option(p)
 
@@ -141,7 +141,7 @@ def _sapcu_parts(module: str, name: str, args):
     """(the product's entry point `module.name`, the neural projector), imported only when the
     sapcu method runs, so the baselines work without them."""
     try:
-        from pipeline.projector import load_projector
+        from pipeline.method.projector import load_projector
 
         fn = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as exc:
@@ -150,10 +150,10 @@ def _sapcu_parts(module: str, name: str, args):
 
 
 def _object_parts(method: str, model, device: str):
-    """(pipeline.upsample.upsample, the object method's projector), imported only when a sapcu
+    """(pipeline.method.upsample.upsample, the object method's projector), imported only when a sapcu
     method runs, so the baselines work without them."""
     try:
-        from pipeline.upsample import load_method_projector, upsample
+        from pipeline.method.upsample import load_method_projector, upsample
     except ImportError as exc:
         raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
     return upsample, load_method_projector(method, model, device)
@@ -167,15 +167,15 @@ def _write_json(path: str, res: dict) -> None:
 
 
 def cmd_objects(args) -> int:
-    from pipeline import baselines
     from pipeline.bench import objects
+    from pipeline.method import baselines
 
     _check_data(args.data)
     objects.pugan_dir(args.data)  # fail on a bad data dir before loading a model
     methods = {}
     for m in args.methods:
         if m in ("sapcu", "sapcu_paper"):
-            from pipeline.config import UpsampleConfig
+            from pipeline.method.config import UpsampleConfig
 
             cfg = UpsampleConfig(device=args.device)
             if m == "sapcu_paper":
@@ -204,8 +204,8 @@ def cmd_objects(args) -> int:
 
 
 def cmd_lidar(args) -> int:
-    from pipeline import baselines
     from pipeline.bench import lidar
+    from pipeline.method import baselines
 
     _check_data(args.data)
     lidar.kitti_dir(args.data)
@@ -246,10 +246,10 @@ def _pred_dirs(args) -> dict[str, str]:
 
 def _scan_method(name: str, rate: float, args):
     """The product's scan path as a bench method: KITTI rows (N, 4) float32 -> (points (P, 3)
-    float64, stage timings); "interp" is the same path with pipeline.baselines.RangeInterpolation."""
-    from pipeline import baselines
-    from pipeline.config import ScanConfig
-    from pipeline.lidar import load_scan_projector, upsample_scan
+    float64, stage timings); "interp" is the same path with pipeline.method.baselines.RangeInterpolation."""
+    from pipeline.method import baselines
+    from pipeline.method.config import ScanConfig
+    from pipeline.method.lidar import load_scan_projector, upsample_scan
 
     cfg = ScanConfig(rate=float(rate), seeding="rangeimage" if name == "interp" else args.seeding)
     cfg.upsample = cfg.upsample.replace(device=args.device)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.bench.metrics import MeshDistance, object_scores, object_split_mean
 from pipeline.errors import InputError
-from pipeline.metrics import MeshDistance, object_scores, object_split_mean
 
 N_INPUT = 2048
 GT_DIRS = {4: "gt_4x", 16: "gt_16x"}

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan
-from pipeline.metrics import MeshDistance
+from pipeline.bench.metrics import MeshDistance
 
 
 def _rss_mib() -> float:
@@ -45,9 +45,9 @@ def run_speed(
     midpoint: bool = True,
     log=print,
 ) -> dict:
-    from pipeline.baselines import lidar_midpoint
-    from pipeline.config import ScanConfig
-    from pipeline.lidar import load_scan_projector, upsample_scan
+    from pipeline.method.baselines import lidar_midpoint
+    from pipeline.method.config import ScanConfig
+    from pipeline.method.lidar import load_scan_projector, upsample_scan
 
     items = [(str(p), load_scan(p)) for p in scans] if scans else default_scans(data)
     cfg = ScanConfig(rate=rate, min_range=R_MIN, max_range=R_MAX, seeding=seeding)

@@ -39,7 +39,7 @@ def estimate_area(points: np.ndarray, k: int = 10, tree=None) -> float:
     """Surface area (units^2) sampled by (n, 3) points: the sum of `point_areas`.
     Within ~5 % on Poisson-disk and uniform samples of spheres, tori and boxes.
     `tree`: a KD-tree over points, when the caller has one."""
-    from pipeline.neighbours import build_tree, knn
+    from pipeline.method.neighbours import build_tree, knn
 
     dist, _ = knn(tree if tree is not None else build_tree(points), points, k + 1)
     return float(point_areas(dist[:, -1], k).sum())

@@ -4,7 +4,7 @@ benchmark reproduces BENCHMARK.md's baseline rows.
 Objects (`bench/objects/midpoint.py`): midpoint with open3d's EXACT farthest point sampling.
 LiDAR (`bench/lidar/baselines.py`): midpoint and mls thinned by fpsample 1.0.2
 `bucket_fps_kdline_sampling(h=7, start_idx=0)`. The two FPS flavours pick different point sets,
-so each baseline keeps its own: swapping them changes the figures. `pipeline.sampling.fps`
+so each baseline keeps its own: swapping them changes the figures. `pipeline.method.sampling.fps`
 (float32 input, h adapted to N) also picks a different set, so it is not used here.
 """
 

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from pipeline.config import UpsampleConfig
-from pipeline.neighbours import build_tree, knn
-from pipeline.projector import UnitCube
-from pipeline.shapes import random_rotation
+from pipeline.method.config import UpsampleConfig
+from pipeline.method.neighbours import build_tree, knn
+from pipeline.method.projector import UnitCube
+from pipeline.synthetic.shapes import random_rotation
 
 MODES = ("uniform", "poisson", "nonuniform", "noise", "ring")
 LABEL_POINTS = 5  # paper: the nearest point and points around it, 5 in all
@@ -391,7 +391,7 @@ def _main(argv: list[str] | None = None) -> None:
     import argparse
     import time
 
-    from pipeline.shapes import shape_library
+    from pipeline.synthetic.shapes import shape_library
 
     ap = argparse.ArgumentParser(description=_main.__doc__)
     ap.add_argument("--shapes", type=int, default=20)

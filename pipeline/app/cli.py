@@ -15,7 +15,7 @@ import sys
 from pipeline.errors import InputError
 
 # Modules that add subcommands; each has register(subparsers) -> None.
-COMMAND_MODULES = ["pipeline.commands", "pipeline.bench.commands", "node.commands", "replay.commands"]
+COMMAND_MODULES = ["pipeline.app.commands", "pipeline.bench.commands", "node.commands", "replay.commands"]
 
 
 def build_parser() -> argparse.ArgumentParser:

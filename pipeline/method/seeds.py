@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.geometry import point_triangle_distance
-from pipeline.neighbours import knn
+from pipeline.method.geometry import point_triangle_distance
+from pipeline.method.neighbours import knn
 
 _BITS = 21  # per-axis bits of a packed voxel key
 _BIAS = 1 << (_BITS - 1)

@@ -2,7 +2,7 @@
 
 The dataset is any of replay/datasets.py's dataloaders (KITTI raw drive, KITTI odometry sequence,
 folder of .bin scans, rosbag2 bag); each scan goes through the same entry as the single-file
-command, `ScanUpsampler` (pipeline.lidar.load_scan_projector once, upsample_scan per scan).
+command, `ScanUpsampler` (pipeline.method.lidar.load_scan_projector once, upsample_scan per scan).
 
 Output folder:
 
@@ -16,7 +16,7 @@ Resumable: a scan whose .bin exists is skipped. A .bin only ever appears by an a
 complete, fsynced temporary file (.NAME.part.bin), so a killed run leaves no half file that
 counts as done; leftovers of a killed run are removed on the next start.
 
-Engines: "local" (this process, one model load) or "ray" (pipeline/ray_engine.py: one actor per
+Engines: "local" (this process, one model load) or "ray" (pipeline/app/ray_engine.py: one actor per
 worker, one model load each). Both write through `ScanWriter` in the driver, so the files are
 the same bytes whatever the engine (tests/test_dataset_job.py compares them).
 """
@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import ScanConfig
 from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
 
 MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
@@ -57,7 +57,7 @@ class ScanUpsampler:
     """
 
     def __init__(self, cfg: ScanConfig, model: str | None = None, threads: int = 0):
-        from pipeline.lidar import load_scan_projector
+        from pipeline.method.lidar import load_scan_projector
 
         if threads:
             import torch
@@ -68,8 +68,8 @@ class ScanUpsampler:
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
     def upsample(self, scan: np.ndarray):
-        """scan (N, C>=3) float32 -> pipeline.lidar.ScanResult (points (M, 4) float32, timings s)."""
-        from pipeline.lidar import upsample_scan
+        """scan (N, C>=3) float32 -> pipeline.method.lidar.ScanResult (points (M, 4) float32, timings s)."""
+        from pipeline.method.lidar import upsample_scan
 
         return upsample_scan(scan, self.cfg, self.projector)
 
@@ -105,7 +105,7 @@ def is_dataset_input(path: str, source: str = "auto") -> bool:
         return True
     if source == "file":
         return False
-    from pipeline.io import FORMATS
+    from pipeline.method.io import FORMATS
     from replay.datasets import BAG_SUFFIXES
 
     p = Path(path)
@@ -387,7 +387,7 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
             for i, pts, err in iter_scans(ds, todo):
                 finish(worker.job(i, pts) if err is None else _read_error(i, err))
         elif opts.engine == "ray":
-            from pipeline.ray_engine import run_on_ray
+            from pipeline.app.ray_engine import run_on_ray
 
             extra = run_on_ray(iter_scans(ds, todo), len(todo), cfg, opts, finish)
         else:
@@ -431,7 +431,7 @@ def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-# CLI glue (pipeline/commands.py calls these)
+# CLI glue (pipeline/app/commands.py calls these)
 
 
 def add_dataset_options(p) -> None:

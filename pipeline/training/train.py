@@ -27,9 +27,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.geometry import rotation_to_x
-from pipeline.networks import ImplicitNet, NetSpec
-from pipeline.projector import resolve_device, save_projector
+from pipeline.method.geometry import rotation_to_x
+from pipeline.method.networks import ImplicitNet, NetSpec
+from pipeline.method.projector import resolve_device, save_projector
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +78,9 @@ class Pool:
 
 def build_pool(cfg: TrainConfig, cache: Path | None = None) -> Pool:
     """Pretext draws from the shape library (cached on disk, deterministic for cfg.seed)."""
-    from pipeline import pretext, shapes
-    from pipeline.neighbours import build_tree, knn
+    from pipeline.method.neighbours import build_tree, knn
+    from pipeline.synthetic import shapes
+    from pipeline.training import pretext
 
     key = (
         f"pool_v{shapes.LIBRARY_VERSION}_s{cfg.seed}_n{cfg.shapes}_c{cfg.clouds}x{cfg.seeds_per_cloud}_p{cfg.cloud_points[0]}-{cfg.cloud_points[1]}"

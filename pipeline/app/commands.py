@@ -8,9 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.config import ScanConfig, UpsampleConfig
 from pipeline.errors import InputError
-from pipeline.timing import format_timings
+from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.timing import format_timings
 
 log = logging.getLogger("sapcu")
 
@@ -107,22 +107,22 @@ def register(sub) -> None:
     )
     add_seeding_option(p)
     _add_exec_options(p)
-    from pipeline.dataset_job import add_dataset_options
+    from pipeline.app.dataset_job import add_dataset_options
 
-    add_dataset_options(p)  # issue 12: whole datasets, --engine ray (pipeline/dataset_job.py)
+    add_dataset_options(p)  # issue 12: whole datasets, --engine ray (pipeline/app/dataset_job.py)
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
-    from pipeline.object_train import ObjectTrainConfig
-    from pipeline.train import TrainConfig
+    from pipeline.training.object_train import ObjectTrainConfig
+    from pipeline.training.train import TrainConfig
 
     d, o = TrainConfig(), ObjectTrainConfig()
     p.add_argument(
         "--method",
         choices=["graph", "paper"],
         default=UpsampleConfig.method,
-        help="graph: the encode-once networks of the default object method (pipeline/object_train.py); "
-        "paper: the per-seed networks of the paper's method (pipeline/train.py) (default: %(default)s)",
+        help="graph: the encode-once networks of the default object method (pipeline/training/object_train.py); "
+        "paper: the per-seed networks of the paper's method (pipeline/training/train.py) (default: %(default)s)",
     )
     p.add_argument("--out", default=None, help=f"run folder: model.pt, loss.csv, loss.png (default {o.out} / {d.out})")
     p.add_argument("--steps", type=int, default=None, help=f"default {o.steps} (graph) / {d.steps} (paper)")
@@ -151,7 +151,7 @@ def register(sub) -> None:
         help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
         "the user's own raw scans (self-supervised)",
     )
-    from pipeline.scan_train import add_train_scan_options
+    from pipeline.training.scan_train import add_train_scan_options
 
     add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
@@ -166,7 +166,7 @@ def register(sub) -> None:
 
 def add_seeding_option(p: argparse.ArgumentParser) -> None:
     """--seeding for every scan entry point (upsample-scan, node, bench lidar / speed)."""
-    from pipeline.lidar import SEEDINGS
+    from pipeline.method.lidar import SEEDINGS
 
     p.add_argument(
         "--seeding",
@@ -179,23 +179,23 @@ def add_seeding_option(p: argparse.ArgumentParser) -> None:
 
 
 def _projector(args):
-    from pipeline.upsample import load_method_projector
+    from pipeline.method.upsample import load_method_projector
 
     return load_method_projector(getattr(args, "method", "paper"), args.model, device=args.device)
 
 
 def _oracle(name: str, method: str = "paper"):
-    from pipeline.object_net import OracleGraphProjector
-    from pipeline.projector import OracleProjector
-    from pipeline.surfaces import Box, Sphere, Torus
+    from pipeline.method.object_net import OracleGraphProjector
+    from pipeline.method.projector import OracleProjector
+    from pipeline.synthetic.surfaces import Box, Sphere, Torus
 
     surface = {"sphere": Sphere(), "torus": Torus(), "box": Box()}[name]
     return OracleGraphProjector(surface) if method == "graph" else OracleProjector(surface)
 
 
 def cmd_upsample(args) -> int:
-    from pipeline.io import read_points, write_points
-    from pipeline.upsample import upsample
+    from pipeline.method.io import read_points, write_points
+    from pipeline.method.upsample import upsample
 
     cfg = _upsample_config(args)
     _apply_threads(args.threads)
@@ -215,7 +215,7 @@ def cmd_upsample(args) -> int:
 
 
 def cmd_upsample_scan(args) -> int:
-    from pipeline.io import read_points, write_points
+    from pipeline.method.io import read_points, write_points
 
     ucfg = _upsample_config(args, ScanConfig().upsample)
     _apply_threads(args.threads)
@@ -229,7 +229,7 @@ def cmd_upsample_scan(args) -> int:
         upsample=ucfg,
         seeding=args.seeding,
     )
-    from pipeline.dataset_job import ScanUpsampler, cmd_dataset, is_dataset_input
+    from pipeline.app.dataset_job import ScanUpsampler, cmd_dataset, is_dataset_input
 
     if is_dataset_input(args.input, args.source):
         return cmd_dataset(args, cfg)
@@ -244,9 +244,9 @@ def cmd_upsample_scan(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from pipeline.networks import NetSpec
-    from pipeline.object_train import ObjectTrainConfig, train_object
-    from pipeline.train import TrainConfig, train
+    from pipeline.method.networks import NetSpec
+    from pipeline.training.object_train import ObjectTrainConfig, train_object
+    from pipeline.training.train import TrainConfig, train
 
     pick = lambda v, default: default if v is None else v  # noqa: E731
     t0 = time.perf_counter()
@@ -298,7 +298,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_train_scan(args) -> int:
-    from pipeline.scan_train import cmd_train_scan as run
+    from pipeline.training.scan_train import cmd_train_scan as run
 
     return run(args)
 
@@ -307,11 +307,11 @@ def cmd_demo(args) -> int:
     """The README's main command for objects: bundled shape -> 4x -> .xyz + PNG."""
     import numpy as np
 
-    from pipeline.io import write_points
-    from pipeline.upsample import upsample
-    from pipeline.viz import save_side_by_side
+    from node.viz import save_side_by_side
+    from pipeline.method.io import write_points
+    from pipeline.method.upsample import upsample
 
-    sample = Path(__file__).parent / "data" / "sample_shape.xyz"
+    sample = Path(__file__).parents[1] / "data" / "sample_shape.xyz"
     pts = np.loadtxt(sample, dtype=np.float32)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,11 +18,11 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.errors import InputError
-from pipeline.geometry import rotation_to_x
-from pipeline.neighbours import gather_neighbourhoods, knn
-from pipeline.networks import ImplicitNet, NetSpec
+from pipeline.method.geometry import rotation_to_x
+from pipeline.method.neighbours import gather_neighbourhoods, knn
+from pipeline.method.networks import ImplicitNet, NetSpec
 
-DEFAULT_MODEL = Path(__file__).parent / "models" / "sapcu_default.pt"
+DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_default.pt"
 
 
 def resolve_device(device: str = "auto") -> torch.device:

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
-from pipeline.scan_train import displacement_losses
+from pipeline.method.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
+from pipeline.training.scan_train import displacement_losses
 
 RATES = (2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
 MODES = {"poisson": 0.45, "uniform": 0.25, "nonuniform": 0.15, "noise": 0.1, "ring": 0.05}
@@ -64,7 +64,7 @@ class Episode:
 
 def make_episode(scene, rng: np.random.Generator, cfg: ObjectTrainConfig) -> Episode:
     """A pretext cloud of a MeshScene and up to cfg.seeds_per_cloud labelled graph seeds."""
-    from pipeline.pretext import sample_cloud
+    from pipeline.training.pretext import sample_cloud
 
     n = int(rng.integers(cfg.cloud_points[0], cfg.cloud_points[1] + 1))
     mode = str(rng.choice(list(MODES), p=np.array(list(MODES.values())) / sum(MODES.values())))
@@ -82,8 +82,8 @@ def make_episode(scene, rng: np.random.Generator, cfg: ObjectTrainConfig) -> Epi
 
 
 def build_episodes(cfg: ObjectTrainConfig, log=print) -> list[Episode]:
-    from pipeline import shapes
-    from pipeline.pretext import MeshScene
+    from pipeline.synthetic import shapes
+    from pipeline.training.pretext import MeshScene
 
     meshes = shapes.shape_library(cfg.shapes, seed=cfg.seed, cache_dir=Path(cfg.out) / "cache")
     if cfg.mesh_dir:
@@ -176,7 +176,7 @@ def train_object(cfg: ObjectTrainConfig, log=print) -> Path:
     )
     ObjectProjector(net).save(out / "model.pt", meta)
     try:
-        from pipeline.train import plot_losses
+        from pipeline.training.train import plot_losses
 
         plot_losses(
             out / "loss.csv",

@@ -1,6 +1,6 @@
 """Process lifecycle shared by the long-running commands (node, replay, view, record).
 
-`python -m node.lifecycle COMMAND ...` runs `sapcu COMMAND ...` with SIGINT/SIGTERM caught from
+`python -m msgs.lifecycle COMMAND ...` runs `sapcu COMMAND ...` with SIGINT/SIGTERM caught from
 its first instruction: a stop request that comes while the CLI is still importing (seconds, for
 torch/open3d) is remembered and honoured as soon as the command calls stop_on_signals(), instead
 of a KeyboardInterrupt traceback. The launcher starts its processes this way, with both signals
@@ -57,14 +57,14 @@ def stop_on_signals() -> threading.Event:
 
 
 def main() -> int:
-    from node import lifecycle  # the importable module (not this __main__ copy) holds the flag
+    from msgs import lifecycle  # the importable module (not this __main__ copy) holds the flag
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lifecycle._early)
     # The launcher starts us with both blocked (so one sent during interpreter start-up waits):
     # now that the handler is in place, let a pending one in.
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    from pipeline.cli import main as cli_main
+    from pipeline.app.cli import main as cli_main
 
     return cli_main(sys.argv[1:])
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.rangeimage import RangeImage, candidate_triangles, group_median
+from pipeline.method.rangeimage import RangeImage, candidate_triangles, group_median
 
 # R2 sequence (Roberts 2018): the plastic-number lattice, even for every prefix length.
 _G = 1.32471795724474602596
@@ -71,7 +71,7 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
     gap_metres at its range, and at most gap_factor x the typical ring step in elevation),
     grazing (its plane makes at least min_graze with the ray to each corner; min_graze_ground for
     ground-like triangles, whose normal is within 30 deg of vertical)."""
-    from pipeline.scan_kernels import triangle_keep
+    from pipeline.method.scan_kernels import triangle_keep
 
     T = candidate_triangles(img.xyz, img.ring)
     if len(T) == 0:
@@ -127,7 +127,7 @@ def triangle_seeds(
     the same for every call with the same seed, so `after` (the `per` of an earlier call with
     a smaller count) continues each triangle's sequence where that call stopped, and the two
     draws together are one draw of the larger count."""
-    from pipeline.scan_kernels import fill_seeds
+    from pipeline.method.scan_kernels import fill_seeds
 
     rng = np.random.default_rng(seed)
     area = angular_area(img, T)

@@ -20,15 +20,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.config import UpsampleConfig
 from pipeline.errors import InputError
-from pipeline.io import validate_cloud
-from pipeline.neighbours import build_tree
-from pipeline.outliers import near_input_mask, outlier_mask
-from pipeline.projector import UnitCube
-from pipeline.sampling import estimate_area, fps, point_areas, poisson_eliminate
-from pipeline.seeds import sample_seeds
-from pipeline.timing import StageTimer
+from pipeline.method.config import UpsampleConfig
+from pipeline.method.io import validate_cloud
+from pipeline.method.neighbours import build_tree
+from pipeline.method.outliers import near_input_mask, outlier_mask
+from pipeline.method.projector import UnitCube
+from pipeline.method.sampling import estimate_area, fps, point_areas, poisson_eliminate
+from pipeline.method.seeds import sample_seeds
+from pipeline.method.timing import StageTimer
 
 MAX_TRIES = 5
 METHODS = ("graph", "paper")
@@ -84,11 +84,11 @@ def load_method_projector(method: str, path=None, device: str = "auto"):
     """The projector of an object method: "graph" -> object_net.ObjectProjector (CPU;
     models/sapcu_object.pt), "paper" -> projector.NeuralProjector (models/sapcu_default.pt)."""
     if method == "graph":
-        from pipeline.object_net import load_object_projector
+        from pipeline.method.object_net import load_object_projector
 
         return load_object_projector(path)
     if method == "paper":
-        from pipeline.projector import load_projector
+        from pipeline.method.projector import load_projector
 
         return load_projector(path, device=device)
     raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -114,7 +114,7 @@ def eliminate(candidates: np.ndarray, target: int, area: float) -> np.ndarray:
     r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (object_kernels): linear
     time, ~3x faster than open3d's KD-tree version at 11k candidates, same figures on the oracle
     shapes. `area` as for poisson_eliminate (pass an under-estimate)."""
-    from pipeline.object_kernels import eliminate_graph, radius_neighbours
+    from pipeline.method.object_kernels import eliminate_graph, radius_neighbours
 
     pts = np.ascontiguousarray(candidates[:, :3], np.float64)
     if target >= len(pts):
@@ -198,7 +198,7 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
     the surface are dropped; if fewer than the new points needed remain, the most confident
     dropped ones are taken back, so the count is always exact. The input points are kept as
     candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n)."""
-    from pipeline.object_net import build_graph, graph_seeds
+    from pipeline.method.object_net import build_graph, graph_seeds
 
     points = _check(points, rate, cfg, cfg.tri_neighbours)
     n = len(points)

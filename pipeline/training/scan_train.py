@@ -1,6 +1,6 @@
 """Self-supervised training of the scan networks (issue 9): pretext tasks on meshes, no dense GT.
 
-Pretext (paper 3.2, for scans): a procedural street mesh (`pipeline.shapes.street_scene`) is
+Pretext (paper 3.2, for scans): a procedural street mesh (`pipeline.synthetic.shapes.street_scene`) is
 scanned by the simulated HDL-64E (`replay.simulate`), the scan is decimated the way users'
 scans are sparse (keep 1 ring in m, or a random 1/m of the points, m in 2, 4, 8), the product's
 own seeding runs on the sparse scan, and each seed's label is its closest point on the mesh:
@@ -12,7 +12,7 @@ its full-resolution rings (`pipeline.bench.lidar.build_gt_mesh`, "GT mesh" in BE
 The full scan supervises its own sparse version: still no dense ground truth, no other sensor.
 So a user adapts the networks to their own sensor from its raw scans alone: `--scans` takes .bin
 files and whole datasets (a .bin folder, a KITTI raw drive or odometry sequence, a rosbag2 bag;
-`pipeline.scan_sources`), `--init` starts from a trained model (fine-tuning), and `--mix` sets
+`pipeline.training.scan_sources`), `--init` starts from a trained model (fine-tuning), and `--mix` sets
 the share of steps drawn from those scans rather than from the procedural streets.
 
 A third decimation, 'range:m', is range-dependent dropout: a point is dropped with a probability
@@ -39,10 +39,10 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.rangeimage import RangeImage, range_neighbours, rings_look_valid
-from pipeline.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
-from pipeline.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
-from pipeline.train import plot_losses
+from pipeline.method.rangeimage import RangeImage, range_neighbours, rings_look_valid
+from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
+from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
+from pipeline.training.train import plot_losses
 
 
 @dataclass
@@ -51,7 +51,7 @@ class ScanTrainConfig:
     scenes: int = 12  # procedural streets (seeds 1000.. so none is the demo's drive)
     frames: int = 3  # scans per street
     decimations: tuple = ("beams:8", "beams:4", "beams:2", "random:8", "random:4", "random:2")
-    scans: tuple = ()  # full-resolution scans / datasets (pipeline.scan_sources): their own surface labels them
+    scans: tuple = ()  # full-resolution scans / datasets (pipeline.training.scan_sources): their own surface labels them
     scan_repeats: int = 4  # decimations per kind of each source (other phases / subsets), spread over its frames
     scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
     mix: float | None = None  # share of steps on scan episodes (None: every episode equally likely)
@@ -134,7 +134,7 @@ def make_episode(
     of scan + origin (a simulator's Raycaster, or a MeshDistance over the scan's own surface)."""
     import open3d as o3d
 
-    from pipeline.rangeimage import estimate_rings
+    from pipeline.method.rangeimage import estimate_rings
 
     ring = estimate_rings(scan_xyz)
     sparse = scan_xyz[decimate(scan_xyz, how, rng, ring)]
@@ -174,8 +174,8 @@ def scan_episodes(
     zipper surface (in-range points, 2-50 m): `repeats` of each decimation. None when the scan is
     not a spinning scan in firing order (its rings do not look valid) or has no surface."""
     from pipeline.bench.lidar import build_gt_mesh
-    from pipeline.metrics import MeshDistance
-    from pipeline.rangeimage import estimate_rings
+    from pipeline.bench.metrics import MeshDistance
+    from pipeline.method.rangeimage import estimate_rings
 
     if len(xyz) < 64 or not rings_look_valid(estimate_rings(xyz), len(xyz)):
         return []
@@ -194,9 +194,9 @@ def scan_episodes(
 
 def build_episodes(cfg: ScanTrainConfig, log=print) -> tuple[list[Episode], list[Episode]]:
     """(scan episodes, street episodes): the decimations of every frame read from cfg.scans
-    (`pipeline.scan_sources`), and of cfg.frames simulated scans of cfg.scenes procedural streets.
+    (`pipeline.training.scan_sources`), and of cfg.frames simulated scans of cfg.scenes procedural streets.
     A source that gives no episode at all is an InputError."""
-    from pipeline.scan_sources import frames_of, open_sources, pick
+    from pipeline.training.scan_sources import frames_of, open_sources, pick
     from replay.simulate import Drive
 
     rng = np.random.default_rng(cfg.seed)
@@ -399,7 +399,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        from pipeline.scan_net import load_scan_projector
+        from pipeline.method.scan_net import load_scan_projector
 
         net = load_scan_projector(cfg.init, device="cpu", backend="torch").net
     else:
@@ -521,7 +521,7 @@ def _trim_csv(path: Path, step: int) -> None:
 
 # ------------------------------------------------------------------------------ command line
 def add_train_scan_options(p) -> None:
-    """`sapcu train-scan`'s options (registered by pipeline.commands)."""
+    """`sapcu train-scan`'s options (registered by pipeline.app.commands)."""
     d = ScanTrainConfig()
     p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
     p.add_argument(
@@ -605,10 +605,10 @@ def cmd_train_scan(args) -> int:
     )
     check_config(cfg)
     if cfg.init:
-        from pipeline.scan_net import load_scan_projector
+        from pipeline.method.scan_net import load_scan_projector
 
         load_scan_projector(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
-    from pipeline.scan_sources import open_sources
+    from pipeline.training.scan_sources import open_sources
 
     for path in cfg.scans:  # a bad path fails before the data is built
         open_sources(path)

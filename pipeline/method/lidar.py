@@ -32,21 +32,21 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.config import ScanConfig
 from pipeline.errors import InputError
-from pipeline.io import validate_cloud
-from pipeline.neighbours import build_tree, knn
-from pipeline.outliers import near_input_mask, outlier_mask
-from pipeline.patches import split_patches
-from pipeline.rangeimage import RangeImage, group_median, rings_look_valid
-from pipeline.sampling import fps, point_areas
-from pipeline.scan_seeds import select, surface_triangles, triangle_seeds
-from pipeline.seeds import sample_seeds
-from pipeline.timing import StageTimer
-from pipeline.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
+from pipeline.method.config import ScanConfig
+from pipeline.method.io import validate_cloud
+from pipeline.method.neighbours import build_tree, knn
+from pipeline.method.outliers import near_input_mask, outlier_mask
+from pipeline.method.patches import split_patches
+from pipeline.method.rangeimage import RangeImage, group_median, rings_look_valid
+from pipeline.method.sampling import fps, point_areas
+from pipeline.method.scan_seeds import select, surface_triangles, triangle_seeds
+from pipeline.method.seeds import sample_seeds
+from pipeline.method.timing import StageTimer
+from pipeline.method.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
 
 if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
-    from pipeline.scan_net import SeedProjector
+    from pipeline.method.scan_net import SeedProjector
 
 DEDUP_EPS = 1e-3  # metres: closer new points are duplicates
 
@@ -107,10 +107,10 @@ def load_scan_projector(cfg: ScanConfig, model: str | None = None):
     """The projector the configured seeding reads: the encode-once scan networks for
     "rangeimage", the paper's per-seed networks for "voxel" (`model` overrides the shipped file)."""
     if cfg.seeding == "voxel":
-        from pipeline.projector import load_projector
+        from pipeline.method.projector import load_projector
 
         return load_projector(model or None, device=cfg.upsample.device)
-    from pipeline.scan_net import load_scan_projector as load
+    from pipeline.method.scan_net import load_scan_projector as load
 
     return load(model or None, device=cfg.upsample.device)
 

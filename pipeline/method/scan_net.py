@@ -4,7 +4,7 @@ The paper's networks read each seed's raw k-neighbourhood: ~0.5 MFLOP per seed p
 ~60 us per seed on this CPU, 40 s for a full scan. Here the work is split:
 
 * `PointEncoder`, once per scan: each input point reads its 8 range-image neighbours
-  (`pipeline.rangeimage.range_neighbours`), in its own ray frame and in units of its own spacing,
+  (`pipeline.method.rangeimage.range_neighbours`), in its own ray frame and in units of its own spacing,
   through a small PointNet, to a 16-d descriptor of the local surface.
 * `f_n` / `f_d`, once per seed: the seed reads its triangle's three input points: their offsets
   (in the seed's ray frame, in units of s = RMS offset), their barycentric weights and the
@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.networks import mlp
-from pipeline.rangeimage import RangeImage, range_neighbours
+from pipeline.method.networks import mlp
+from pipeline.method.rangeimage import RangeImage, range_neighbours
 
-SCAN_MODEL = Path(__file__).parent / "models" / "sapcu_scan.pt"
+SCAN_MODEL = Path(__file__).parents[1] / "models" / "sapcu_scan.pt"
 FORMAT = "sapcu-scan-projector-1"
 
 
@@ -131,9 +131,9 @@ def seed_inputs(corners: torch.Tensor, seed: torch.Tensor, bary: torch.Tensor):
 
 
 class SeedProjector(Protocol):
-    """What the range-image path (`pipeline.lidar.upsample_rangeimage`) asks of a projector:
+    """What the range-image path (`pipeline.method.lidar.upsample_rangeimage`) asks of a projector:
     `ScanProjector` (the networks), `OracleScanProjector` (exact, for tests) and
-    `pipeline.baselines.RangeInterpolation` (seeds left on their triangles) all have this shape."""
+    `pipeline.method.baselines.RangeInterpolation` (seeds left on their triangles) all have this shape."""
 
     def encode(self, img: RangeImage) -> Any:
         """Whatever project() reads of every input point, made once per scan."""
@@ -154,11 +154,11 @@ class SeedProjector(Protocol):
 class ScanProjector:
     """Projects a scan's seeds onto its surface with a ScanNet, on `device`.
 
-    backend "auto": the fused numba kernels (pipeline.scan_kernels) on the CPU, torch on CUDA;
+    backend "auto": the fused numba kernels (pipeline.method.scan_kernels) on the CPU, torch on CUDA;
     "torch": torch everywhere (the reference; training uses the same modules)."""
 
     def __init__(self, net: ScanNet, device: str = "auto", meta: dict | None = None, backend: str = "auto"):
-        from pipeline.projector import resolve_device
+        from pipeline.method.projector import resolve_device
 
         if backend not in ("auto", "torch"):
             raise InputError(f"backend must be 'auto' or 'torch', got {backend!r}")
@@ -167,7 +167,7 @@ class ScanProjector:
         self.meta = meta or {}
         self.backend = "numba" if backend == "auto" and self.device.type == "cpu" else "torch"
         if self.backend == "numba":
-            from pipeline import scan_kernels
+            from pipeline.method import scan_kernels
 
             enc, F = self.net.encoder, self.net.spec.feature
             try:
@@ -184,7 +184,7 @@ class ScanProjector:
         heads' first-layer descriptor rows, (N, 2 H) numpy."""
         nb = range_neighbours(img)
         if self.backend == "numba":
-            from pipeline import scan_kernels
+            from pipeline.method import scan_kernels
 
             with scan_kernels.one_blas_thread():
                 return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w, self._desc_rows)
@@ -199,7 +199,7 @@ class ScanProjector:
         descriptors `feats` (from encode) -> projected points (S, 3) float32 and f_d's estimate of
         their remaining distance from the surface, (S,) float32 metres (the outlier test's input)."""
         if self.backend == "numba":
-            from pipeline import scan_kernels
+            from pipeline.method import scan_kernels
 
             with scan_kernels.one_blas_thread():
                 return scan_kernels.project_seeds(

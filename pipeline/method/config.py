@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from pipeline.scan_seeds import TriangleTests
+from pipeline.method.scan_seeds import TriangleTests
 
 
 @dataclass

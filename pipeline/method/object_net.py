@@ -38,11 +38,11 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.networks import mlp
-from pipeline.object_kernels import eigh3, neighbour_covariances, orient_frames
-from pipeline.scan_net import in_frame, normal_frame
+from pipeline.method.networks import mlp
+from pipeline.method.object_kernels import eigh3, neighbour_covariances, orient_frames
+from pipeline.method.scan_net import in_frame, normal_frame
 
-OBJECT_MODEL = Path(__file__).parent / "models" / "sapcu_object.pt"
+OBJECT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_object.pt"
 FORMAT = "sapcu-object-projector-1"
 K_POINT = 16  # neighbours each input point's descriptor reads
 K_SEED = 6  # nearest inputs each seed's heads read
@@ -178,7 +178,7 @@ def seed_inputs(g: CloudGraph, seeds: np.ndarray, anchors: np.ndarray | None = N
     Seed frame: e3 the mean of the neighbours' canonical normals (each signed like the nearest
     one's), flipped so the neighbours' mean offset has e3 >= 0; e1 the tangent part of the
     offset to the nearest input; e2 = e3 x e1 (`object_kernels.seed_frames`)."""
-    from pipeline.object_kernels import seed_frames, seed_neighbours
+    from pipeline.method.object_kernels import seed_frames, seed_neighbours
 
     seeds = np.ascontiguousarray(seeds, np.float64)
     if anchors is None:
@@ -260,7 +260,7 @@ class ObjectProjector:
     def _project(self, g: CloudGraph, seeds: np.ndarray, anchors, timings: dict | None):
         import time
 
-        from pipeline.object_kernels import rotate_by_normal
+        from pipeline.method.object_kernels import rotate_by_normal
 
         t0 = time.perf_counter()
         si = seed_inputs(g, seeds, anchors)
