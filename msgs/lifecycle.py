@@ -1,18 +1,20 @@
 """Process lifecycle shared by the long-running commands (node, replay, view, record).
 
-`python -m msgs.lifecycle COMMAND ...` runs `sapcu COMMAND ...` with SIGINT/SIGTERM caught from
-its first instruction: a stop request that comes while the CLI is still importing (seconds, for
-torch/open3d) is remembered and honoured as soon as the command calls stop_on_signals(), instead
-of a KeyboardInterrupt traceback. The launcher starts its processes this way, with both signals
-blocked until then, so not even one sent during interpreter start-up is lost or fatal.
+Stop signals (stop_on_signals), the one summary line each process prints at exit for the
+launcher (print_summary), and the bounded waits' error (StreamTimeout). `python -m
+pipeline.app.run COMMAND ...` (the launcher's way to start a process) catches SIGINT/SIGTERM
+from its first instruction and records one that comes early here (_early), so that
+stop_on_signals() honours it.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import sys
 import threading
+import time
 
 _pending = False  # a stop signal arrived before stop_on_signals() was called
 
@@ -56,18 +58,26 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def main() -> int:
-    from msgs import lifecycle  # the importable module (not this __main__ copy) holds the flag
+class RateLimitedLog:
+    """One warning line per rejected message, but at most `per_s` a second: a flood of garbage
+    must not turn into a flood of log (the counters still count every one)."""
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lifecycle._early)
-    # The launcher starts us with both blocked (so one sent during interpreter start-up waits):
-    # now that the handler is in place, let a pending one in.
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
-    from pipeline.app.cli import main as cli_main
+    def __init__(self, logger: logging.Logger, per_s: int = 20):
+        self.logger, self.per_s = logger, per_s
+        self.window, self.lines, self.suppressed = 0, 0, 0
+        self.lock = threading.Lock()
 
-    return cli_main(sys.argv[1:])
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    def log(self, fmt: str, *args) -> None:
+        with self.lock:
+            now = int(time.monotonic())
+            if now != self.window:
+                if self.suppressed:
+                    self.logger.warning(
+                        "... %d more rejection(s) not logged (see rejected_by_reason in stats)", self.suppressed
+                    )
+                self.window, self.lines, self.suppressed = now, 0, 0
+            if self.lines >= self.per_s:
+                self.suppressed += 1
+                return
+            self.lines += 1
+        self.logger.warning(fmt, *args)

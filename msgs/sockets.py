@@ -8,6 +8,7 @@ socket, each consumer PUSHes one credit message per frame it is ready for (docs/
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
 from dataclasses import dataclass
@@ -396,3 +397,57 @@ class ConnectionGuard:
         except zmq.ZMQError:
             pass
         self.mon.close(0)
+
+
+# --------------------------------------------------------------------------------------------
+# The same options on every process's command line (node, view, replay, record, scale-out)
+
+
+def add_socket_args(p: argparse.ArgumentParser) -> None:
+    d = SocketOptions()
+    p.add_argument("--sndhwm", type=int, default=d.sndhwm, help="send high-water mark, messages")
+    p.add_argument("--rcvhwm", type=int, default=d.rcvhwm, help="receive high-water mark, messages")
+    p.add_argument("--linger-ms", type=int, default=d.linger_ms, help="ms queued output may take on close")
+    p.add_argument(
+        "--maxmsgsize",
+        type=int,
+        default=d.maxmsgsize,
+        help="largest accepted message, bytes (-1: any); a peer sending more is disconnected",
+    )
+    p.add_argument(
+        "--reconnect-ivl-max-ms",
+        type=int,
+        default=d.reconnect_ivl_max_ms,
+        help="longest wait between reconnection attempts, ms (ZeroMQ retries for ever)",
+    )
+    p.add_argument(
+        "--heartbeat-timeout-ms",
+        type=int,
+        default=d.heartbeat_timeout_ms,
+        help="drop a connection whose peer answers no heartbeat for this long, ms",
+    )
+    p.add_argument(
+        "--curve-secret", default="", help="CURVE: this process's key file (NAME.key_secret from `sapcu keys`)"
+    )
+    p.add_argument("--curve-server", default="", help="CURVE: public key file of the servers this process connects to")
+    p.add_argument("--curve-allow", default="", help="CURVE: folder of client public keys the bound sockets admit")
+
+
+def socket_options(args) -> SocketOptions:
+    for name in ("sndhwm", "rcvhwm", "reconnect_ivl_max_ms", "heartbeat_timeout_ms"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.maxmsgsize == 0 or args.maxmsgsize < -1:
+        raise InputError(f"--maxmsgsize must be > 0 bytes or -1 (no limit), got {args.maxmsgsize}")
+    return SocketOptions(
+        args.sndhwm,
+        args.rcvhwm,
+        args.linger_ms,
+        args.maxmsgsize,
+        reconnect_ivl_max_ms=args.reconnect_ivl_max_ms,
+        heartbeat_timeout_ms=args.heartbeat_timeout_ms,
+        heartbeat_ivl_ms=max(1, min(1000, args.heartbeat_timeout_ms // 3)),
+        curve_secret=args.curve_secret,
+        curve_server=args.curve_server,
+        curve_allow=args.curve_allow,
+    )

@@ -4,117 +4,81 @@ from __future__ import annotations
 
 import argparse
 
-from msgs import sockets, wire
+from msgs import sockets
 from msgs.params import parse_with_params
 from pipeline.errors import InputError
-
-
-def add_socket_args(p: argparse.ArgumentParser) -> None:
-    d = sockets.SocketOptions()
-    p.add_argument("--sndhwm", type=int, default=d.sndhwm, help="send high-water mark, messages")
-    p.add_argument("--rcvhwm", type=int, default=d.rcvhwm, help="receive high-water mark, messages")
-    p.add_argument("--linger-ms", type=int, default=d.linger_ms, help="ms queued output may take on close")
-    p.add_argument(
-        "--maxmsgsize",
-        type=int,
-        default=d.maxmsgsize,
-        help="largest accepted message, bytes (-1: any); a peer sending more is disconnected",
-    )
-    p.add_argument(
-        "--reconnect-ivl-max-ms",
-        type=int,
-        default=d.reconnect_ivl_max_ms,
-        help="longest wait between reconnection attempts, ms (ZeroMQ retries for ever)",
-    )
-    p.add_argument(
-        "--heartbeat-timeout-ms",
-        type=int,
-        default=d.heartbeat_timeout_ms,
-        help="drop a connection whose peer answers no heartbeat for this long, ms",
-    )
-    p.add_argument(
-        "--curve-secret", default="", help="CURVE: this process's key file (NAME.key_secret from `sapcu keys`)"
-    )
-    p.add_argument("--curve-server", default="", help="CURVE: public key file of the servers this process connects to")
-    p.add_argument("--curve-allow", default="", help="CURVE: folder of client public keys the bound sockets admit")
-
-
-def socket_options(args) -> sockets.SocketOptions:
-    for name in ("sndhwm", "rcvhwm", "reconnect_ivl_max_ms", "heartbeat_timeout_ms"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.maxmsgsize == 0 or args.maxmsgsize < -1:
-        raise InputError(f"--maxmsgsize must be > 0 bytes or -1 (no limit), got {args.maxmsgsize}")
-    return sockets.SocketOptions(
-        args.sndhwm,
-        args.rcvhwm,
-        args.linger_ms,
-        args.maxmsgsize,
-        reconnect_ivl_max_ms=args.reconnect_ivl_max_ms,
-        heartbeat_timeout_ms=args.heartbeat_timeout_ms,
-        heartbeat_ivl_ms=max(1, min(1000, args.heartbeat_timeout_ms // 3)),
-        curve_secret=args.curve_secret,
-        curve_server=args.curve_server,
-        curve_allow=args.curve_allow,
-    )
+from pipeline.method.options import apply_threads
 
 
 def add_upsample_args(p: argparse.ArgumentParser) -> None:
     """The processing options, shared by `sapcu node` and `sapcu worker`; defaults from the config
-    dataclasses (pipeline.method.config), the one place they are defined."""
+    dataclasses (pipeline.method.config, NodeParams), choices from the registries (METHODS,
+    SEEDINGS): the one place each is defined."""
+    from node.methods import METHODS
+    from node.node import NodeParams
     from pipeline.method.config import ScanConfig
+    from pipeline.method.options import add_device_options, add_region_options, add_seeding_option
 
-    scan = ScanConfig()
-    p.add_argument("--rate", type=float, default=scan.rate, help="upsampling rate (output = rate x points in range)")
-    p.add_argument("--min-range", type=float, default=scan.min_range, help="metres; 0 = no limit")
-    p.add_argument("--max-range", type=float, default=scan.max_range, help="metres; 0 = no limit")
-    p.add_argument("--fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees (atan2(y, x))")
-    p.add_argument("--model", default="", help="projector file (default: the shipped model)")
+    p.add_argument(
+        "--rate", type=float, default=ScanConfig.rate, help="upsampling rate (output = rate x points in range)"
+    )
+    add_region_options(p)
+    p.add_argument("--model", default=NodeParams.model, help="projector file (default: the shipped model)")
     p.add_argument(
         "--method",
-        choices=["sapcu", "midpoint"],
-        default="sapcu",
+        choices=METHODS,
+        default=NodeParams.method,
         help="sapcu (default, the neural projector) or midpoint (the training-free baseline: no model, milliseconds a scan)",
     )
-    p.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
-    from pipeline.app.commands import add_seeding_option
-
+    p.add_argument(
+        "--max-points",
+        type=int,
+        default=NodeParams.max_points,
+        help="reject clouds with more points (0 = no limit)",
+    )
     add_seeding_option(p)
-    p.add_argument("--device", default=scan.upsample.device, help="auto, cpu, cuda, cuda:1")
-    p.add_argument("--batch-size", type=int, default=scan.upsample.batch_size, help="seeds per network batch")
-    p.add_argument("--threads", type=int, default=scan.upsample.threads, help="torch / kNN threads (0 = all cores)")
+    add_device_options(p)
 
 
 def register(subparsers) -> None:
+    from node.node import NodeParams
+    from node.scaleout import DistributorParams, MergerParams, WorkerParams
+    from node.viewer import ViewerParams
+    from node.viz import COLORS
+
+    n = NodeParams()
     p = subparsers.add_parser("node", help="run the upsampler node (SUB scans -> PUB upsampled clouds)")
     p.add_argument("--params", help="TOML file of these parameters (same names); the command line wins")
-    p.add_argument("--input", default=wire.EP_POINTS, help="endpoint to subscribe to")
-    p.add_argument("--output", default=wire.EP_UPSAMPLED, help="endpoint to publish on (bound)")
-    p.add_argument("--input-topic", default=wire.TOPIC_POINTS)
-    p.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
-    p.add_argument("--stats-topic", default=wire.TOPIC_STATS)
+    p.add_argument("--input", default=n.input, help="endpoint to subscribe to")
+    p.add_argument("--output", default=n.output, help="endpoint to publish on (bound)")
+    p.add_argument("--input-topic", default=n.input_topic)
+    p.add_argument("--output-topic", default=n.output_topic)
+    p.add_argument("--stats-topic", default=n.stats_topic)
     p.add_argument(
-        "--credit", default="", help="replay's flow-control endpoint: pull scans as fast as the node takes them"
+        "--credit", default=n.credit, help="replay's flow-control endpoint: pull scans as fast as the node takes them"
     )
     p.add_argument(
         "--credit-timeout",
         type=float,
-        default=2.0,
+        default=n.credit_timeout,
         help="seconds without a scan after a credit before the node sends another (a lost credit)",
     )
     p.add_argument(
-        "--wait-subscribers", type=int, default=0, help="output subscribers to wait for before pulling scans"
+        "--wait-subscribers",
+        type=int,
+        default=n.wait_subscribers,
+        help="output subscribers to wait for before pulling scans",
     )
     p.add_argument(
         "--wait-timeout",
         type=float,
-        default=0.0,
+        default=n.wait_timeout,
         help="seconds to wait for them; then exit 1 with one line (0 = as long as it takes)",
     )
     p.add_argument(
         "--input-timeout",
         type=float,
-        default=0.0,
+        default=n.input_timeout,
         help="exit 1 with one line after this many seconds without any input message (0 = never)",
     )
     p.add_argument(
@@ -125,40 +89,47 @@ def register(subparsers) -> None:
     p.add_argument(
         "--end-timeout",
         type=float,
-        default=30.0,
+        default=n.end_timeout,
         help="seconds to wait for frames an end of stream names but that never came, and for "
         "room at every subscriber to deliver the end",
     )
-    p.add_argument("--stats-period", type=float, default=1.0, help="seconds between stats messages")
-    p.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = run until stopped)")
-    p.add_argument("--name", default="upsampler")
+    p.add_argument("--stats-period", type=float, default=n.stats_period, help="seconds between stats messages")
+    p.add_argument(
+        "--max-frames", type=int, default=n.max_frames, help="exit after this many outputs (0 = run until stopped)"
+    )
+    p.add_argument("--name", default=n.name)
     add_upsample_args(p)
-    add_socket_args(p)
+    sockets.add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
 
     v = subparsers.add_parser(
         "view", help="view upsampled clouds: PNG frames headless, or live in the Foxglove app with --foxglove"
     )
     v.add_argument("--params", help="TOML file of these parameters (same names)")
-    v.add_argument("--connect", default=wire.EP_UPSAMPLED, help="node output endpoint")
-    v.add_argument("--input-connect", default="", help="replay endpoint, to show the input beside the output")
-    v.add_argument("--topic", default=wire.TOPIC_UPSAMPLED)
-    v.add_argument("--input-topic", default=wire.TOPIC_POINTS)
-    v.add_argument("--stats-topic", default=wire.TOPIC_STATS)
-    v.add_argument("--out", default="out/view", help="folder for PNG frames and summary.json")
-    v.add_argument("--every", type=int, default=1, help="write a PNG every Nth output frame")
-    v.add_argument("--color", choices=["height", "reflectance"], default="height")
-    v.add_argument("--max-frames", type=int, default=0, help="exit after this many output frames (0 = until stopped)")
+    vd = ViewerParams()
+    v.add_argument("--connect", default=vd.connect, help="node output endpoint")
+    v.add_argument(
+        "--input-connect", default=vd.input_connect, help="replay endpoint, to show the input beside the output"
+    )
+    v.add_argument("--topic", default=vd.topic)
+    v.add_argument("--input-topic", default=vd.input_topic)
+    v.add_argument("--stats-topic", default=vd.stats_topic)
+    v.add_argument("--out", default=vd.out, help="folder for PNG frames and summary.json")
+    v.add_argument("--every", type=int, default=vd.every, help="write a PNG every Nth output frame")
+    v.add_argument("--color", choices=COLORS, default=vd.color)
+    v.add_argument(
+        "--max-frames", type=int, default=vd.max_frames, help="exit after this many output frames (0 = until stopped)"
+    )
     v.add_argument(
         "--timeout",
         type=float,
-        default=0.0,
+        default=vd.timeout_s,
         help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)",
     )
     from node.foxglove_view import add_foxglove_options
 
     add_foxglove_options(v)  # issue 12: --foxglove live view (node/foxglove_view.py)
-    add_socket_args(v)
+    sockets.add_socket_args(v)
     v.set_defaults(func=run_view, _parser=v)
 
     k = subparsers.add_parser(
@@ -170,42 +141,51 @@ def register(subparsers) -> None:
 
     d = subparsers.add_parser("distributor", help="scale-out: hand scans to N workers (ROUTER), newest wins")
     d.add_argument("--params", help="TOML file of these parameters (same names)")
-    d.add_argument("--input", default=wire.EP_POINTS, help="endpoint to subscribe to (the replay)")
-    d.add_argument("--input-topic", default=wire.TOPIC_POINTS)
-    d.add_argument("--work", default=wire.EP_WORK, help="endpoint to bind for the workers")
-    d.add_argument("--results", default=wire.EP_RESULTS, help="the merger's results endpoint")
-    d.add_argument("--max-points", type=int, default=2_000_000, help="reject clouds with more points (0 = no limit)")
-    d.add_argument("--stats-period", type=float, default=1.0)
-    add_socket_args(d)
+    dd = DistributorParams()
+    d.add_argument("--input", default=dd.input, help="endpoint to subscribe to (the replay)")
+    d.add_argument("--input-topic", default=dd.input_topic)
+    d.add_argument("--work", default=dd.work, help="endpoint to bind for the workers")
+    d.add_argument("--results", default=dd.results, help="the merger's results endpoint")
+    d.add_argument(
+        "--max-points", type=int, default=dd.max_points, help="reject clouds with more points (0 = no limit)"
+    )
+    d.add_argument("--stats-period", type=float, default=dd.stats_period)
+    sockets.add_socket_args(d)
     d.set_defaults(func=run_distributor, _parser=d)
 
     w = subparsers.add_parser(
         "worker", help="scale-out: an upsampler worker (jobs from a distributor, results to a merger)"
     )
     w.add_argument("--params", help="TOML file of these parameters (same names)")
-    w.add_argument("--work", default=wire.EP_WORK, help="the distributor's endpoint")
-    w.add_argument("--results", default=wire.EP_RESULTS, help="the merger's results endpoint")
-    w.add_argument("--input-topic", default=wire.TOPIC_POINTS)
-    w.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
-    w.add_argument("--max-jobs", type=int, default=0, help="exit after this many jobs (0 = until stopped)")
+    wd = WorkerParams()
+    w.add_argument("--work", default=wd.work, help="the distributor's endpoint")
+    w.add_argument("--results", default=wd.results, help="the merger's results endpoint")
+    w.add_argument("--input-topic", default=wd.node.input_topic)
+    w.add_argument("--output-topic", default=wd.node.output_topic)
+    w.add_argument("--max-jobs", type=int, default=wd.max_jobs, help="exit after this many jobs (0 = until stopped)")
     w.add_argument("--name", default="worker")
     add_upsample_args(w)
-    add_socket_args(w)
+    sockets.add_socket_args(w)
     w.set_defaults(func=run_worker, _parser=w)
 
     m = subparsers.add_parser("merger", help="scale-out: publish the workers' results in seq order")
     m.add_argument("--params", help="TOML file of these parameters (same names)")
-    m.add_argument("--results", default=wire.EP_RESULTS, help="endpoint to bind for results")
-    m.add_argument("--output", default=wire.EP_UPSAMPLED, help="endpoint to publish on (bound)")
-    m.add_argument("--output-topic", default=wire.TOPIC_UPSAMPLED)
-    m.add_argument("--stats-topic", default=wire.TOPIC_STATS)
-    m.add_argument("--window", type=int, default=8, help="later results held before a missing one is given up")
-    m.add_argument("--timeout", type=float, default=5.0, help="seconds a missing result is waited for")
-    m.add_argument("--stats-period", type=float, default=1.0)
-    m.add_argument("--wait-subscribers", type=int, default=0, help="output subscribers to wait for first")
-    m.add_argument("--max-frames", type=int, default=0, help="exit after this many outputs (0 = until stopped)")
-    m.add_argument("--name", default="merger")
-    add_socket_args(m)
+    md = MergerParams()
+    m.add_argument("--results", default=md.results, help="endpoint to bind for results")
+    m.add_argument("--output", default=md.output, help="endpoint to publish on (bound)")
+    m.add_argument("--output-topic", default=md.output_topic)
+    m.add_argument("--stats-topic", default=md.stats_topic)
+    m.add_argument("--window", type=int, default=md.window, help="later results held before a missing one is given up")
+    m.add_argument("--timeout", type=float, default=md.timeout_s, help="seconds a missing result is waited for")
+    m.add_argument("--stats-period", type=float, default=md.stats_period)
+    m.add_argument(
+        "--wait-subscribers", type=int, default=md.wait_subscribers, help="output subscribers to wait for first"
+    )
+    m.add_argument(
+        "--max-frames", type=int, default=md.max_frames, help="exit after this many outputs (0 = until stopped)"
+    )
+    m.add_argument("--name", default=md.name)
+    sockets.add_socket_args(m)
     m.set_defaults(func=run_merger, _parser=m)
 
     la = subparsers.add_parser("launch", help="start the processes of a launch file (launch/*.toml)")
@@ -239,7 +219,7 @@ def node_params(args):
         raise InputError("--wait-timeout >= 0, --input-timeout >= 0 and --end-timeout > 0 are required")
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
-    up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size, threads=args.threads)
+    up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size)
     scan = ScanConfig(
         rate=args.rate,
         min_range=args.min_range,
@@ -268,7 +248,7 @@ def node_params(args):
         input_timeout=args.input_timeout,
         exit_on_end=not args.keep_running,
         end_timeout=args.end_timeout,
-        socket=socket_options(args),
+        socket=sockets.socket_options(args),
     )
 
 
@@ -280,10 +260,7 @@ def run_node(args) -> int:
 
     args = parse_with_params(args._parser, args, "node")
     params = node_params(args)
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     node = UpsamplerNode(params)
     try:
         node.run(stop)
@@ -328,7 +305,7 @@ def run_view(args) -> int:
         color=args.color,
         max_frames=args.max_frames,
         timeout_s=args.timeout,
-        socket=socket_options(args),
+        socket=sockets.socket_options(args),
     )
     viewer = Viewer(params)
     try:
@@ -371,7 +348,7 @@ def run_distributor(args) -> int:
             results=args.results,
             max_points=args.max_points,
             stats_period=args.stats_period,
-            socket=socket_options(args),
+            socket=sockets.socket_options(args),
         ),
         stop,
     )
@@ -382,32 +359,31 @@ def run_worker(args) -> int:
     from msgs.lifecycle import stop_on_signals
 
     stop = stop_on_signals()
+    from node.node import NodeParams
     from node.scaleout import WorkerParams
     from node.scaleout import run_worker as run
 
     args = parse_with_params(args._parser, args, "worker")
-    # node_params needs the node-only options; a worker has no input/output sockets of its own.
-    for k, v in dict(
-        input="",
-        output="",
-        stats_topic=wire.TOPIC_STATS,
-        credit="",
-        wait_subscribers=0,
-        stats_period=1.0,
-        max_frames=0,
-        credit_timeout=1.0,
-        wait_timeout=0.0,
-        input_timeout=0.0,
-        keep_running=True,
-        end_timeout=30.0,
-    ).items():
-        setattr(args, k, v)
+    # node_params needs the node-only options, which a worker does not read: NodeParams' defaults
+    # (and no input/output sockets of its own).
+    n = NodeParams()
+    for k in (
+        "stats_topic",
+        "credit",
+        "wait_subscribers",
+        "stats_period",
+        "max_frames",
+        "credit_timeout",
+        "wait_timeout",
+        "input_timeout",
+        "end_timeout",
+    ):
+        setattr(args, k, getattr(n, k))
+    args.input = args.output = ""
+    args.keep_running = not n.exit_on_end
     if args.max_jobs < 0:
         raise InputError("--max-jobs must be >= 0")
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     run(WorkerParams(work=args.work, results=args.results, node=node_params(args), max_jobs=args.max_jobs), stop)
     return 0
 
@@ -435,7 +411,7 @@ def run_merger(args) -> int:
             wait_subscribers=args.wait_subscribers,
             max_frames=args.max_frames,
             name=args.name,
-            socket=socket_options(args),
+            socket=sockets.socket_options(args),
         ),
         stop,
     )

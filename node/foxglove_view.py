@@ -183,8 +183,6 @@ def run_foxglove_view(args, stop) -> int:
     """`sapcu view --foxglove` with the view command's parsed (and checked) options."""
     if not 0 <= args.foxglove_port <= 65535 or args.foxglove_backlog < 1:
         raise InputError("--foxglove-port must be 0..65535 and --foxglove-backlog >= 1")
-    from node.commands import socket_options
-
     params = FoxgloveParams(
         connect=args.connect,
         input_connect=args.input_connect,
@@ -196,6 +194,6 @@ def run_foxglove_view(args, stop) -> int:
         backlog=args.foxglove_backlog,
         max_frames=args.max_frames,
         timeout_s=args.timeout,
-        socket=socket_options(args),
+        socket=sockets.socket_options(args),
     )
     return FoxgloveBridge(params).run(stop)

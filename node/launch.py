@@ -15,7 +15,7 @@ command line, used as ${name} in any string; ${launch_dir} is the file's folder)
     [process.params]            # options: key -> --key value (true -> --key, false -> omitted,
     rate = 8.0                  #          a list -> --key v1 v2 ...)
 
-Every process runs as `python -m msgs.lifecycle <command> ...` (the sapcu CLI, with stop signals
+Every process runs as `python -m pipeline.app.run <command> ...` (the sapcu CLI, with stop signals
 caught from the first instruction) in its own session, its output prefixed with [name].
 
 The launch ends when every process has exited. Nothing waits for ever: a process that fails
@@ -174,7 +174,7 @@ def launch(
     long the others may take to finish after a required process did; timeout_s: the whole
     launch (0 = no limit); grace_s: SIGINT to SIGKILL."""
     specs = load_launch(path, overrides)
-    base = [sys.executable, "-m", "msgs.lifecycle"]  # = sapcu, with stop signals caught from the start
+    base = [sys.executable, "-m", "pipeline.app.run"]  # = sapcu, with stop signals caught from the start
     if dry_run:
         for s in specs:
             print(f"[{s.name}] sapcu " + " ".join(s.argv))
@@ -193,7 +193,7 @@ def launch(
     try:
         for s in specs:
             # Blocked stop signals are inherited: one sent before the child's handlers exist stays
-            # pending until msgs.lifecycle unblocks them (instead of killing a half-started child).
+            # pending until pipeline.app.run unblocks them (instead of killing a half-started child).
             mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             try:
                 proc = subprocess.Popen(

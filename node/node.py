@@ -23,7 +23,7 @@ import numpy as np
 import zmq
 
 from msgs import sockets, wire
-from msgs.lifecycle import StreamTimeout
+from msgs.lifecycle import RateLimitedLog, StreamTimeout
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 
@@ -210,31 +210,6 @@ def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
         raise wire.WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
     scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity]
     return cloud
-
-
-class RateLimitedLog:
-    """One warning line per rejected message, but at most `per_s` a second: a flood of garbage
-    must not turn into a flood of log (the counters still count every one)."""
-
-    def __init__(self, logger: logging.Logger, per_s: int = 20):
-        self.logger, self.per_s = logger, per_s
-        self.window, self.lines, self.suppressed = 0, 0, 0
-        self.lock = threading.Lock()
-
-    def log(self, fmt: str, *args) -> None:
-        with self.lock:
-            now = int(time.monotonic())
-            if now != self.window:
-                if self.suppressed:
-                    self.logger.warning(
-                        "... %d more rejection(s) not logged (see rejected_by_reason in stats)", self.suppressed
-                    )
-                self.window, self.lines, self.suppressed = now, 0, 0
-            if self.lines >= self.per_s:
-                self.suppressed += 1
-                return
-            self.lines += 1
-        self.logger.warning(fmt, *args)
 
 
 class UpsamplerNode:

@@ -42,7 +42,8 @@ from dataclasses import dataclass, field
 import zmq
 
 from msgs import sockets, wire
-from node.node import NodeParams, RateLimitedLog, check_input, scan_array
+from msgs.lifecycle import RateLimitedLog
+from node.node import NodeParams, check_input, scan_array
 
 log = logging.getLogger("sapcu.scaleout")
 
@@ -70,7 +71,7 @@ class DistributorParams:
     input_topic: str = wire.TOPIC_POINTS
     work: str = WORK  # bound ROUTER the workers connect to
     results: str = RESULTS  # the merger's PULL (connected)
-    max_points: int = 2_000_000
+    max_points: int = NodeParams.max_points
     stats_period: float = 1.0
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from msgs import sockets, wire
 from msgs.lifecycle import StreamTimeout
-from node.viz import save_scan_views
+from node.viz import COLORS, save_scan_views
 
 log = logging.getLogger("sapcu.view")
 
@@ -35,7 +35,7 @@ class ViewerParams:
     stats_topic: str = wire.TOPIC_STATS
     out: str = "out/view"
     every: int = 1
-    color: str = "height"
+    color: str = COLORS[0]  # one of node.viz.COLORS
     max_frames: int = 0
     timeout_s: float = 0.0  # s without a frame before giving up (0 = wait)
     draw_timeout_s: float = 60.0  # s the last pending PNG may take to draw at exit

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+COLORS = ("height", "reflectance")  # what save_scan_views colours points by
+
 
 def _colour(points: np.ndarray, by: str) -> np.ndarray:
     if by == "reflectance" and points.shape[1] > 3:

@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from msgs import sockets, wire
+from msgs.lifecycle import RateLimitedLog
 from pipeline.errors import InputError
+from replay.frame import Frame
 
 log = logging.getLogger("sapcu.record")
 
@@ -298,8 +300,6 @@ def iter_bag(path: str | Path, topics: list[str] | None = None, start: int = 0, 
     Our own float32 layout is kept exactly (fields, seq from custom_data); a foreign PointCloud2
     (e.g. a Velodyne driver's x,y,z,intensity,ring,time) is reduced to float32 x,y,z,intensity.
     """
-    from replay.datasets import Frame
-
     ts = _typestore()
     with _open(path) as reader:
         custom = _custom_data(reader)
@@ -399,8 +399,6 @@ def record(
     point-cloud topic has announced its end, waiting up to end_timeout_s after the first end
     for the others (then end_timed_out is set and one line logged).
     """
-    from node.node import RateLimitedLog
-
     if not topics:
         raise InputError("record needs at least one --topic")
     wanted = set(topics)

@@ -6,7 +6,7 @@ import logging
 
 from msgs import wire
 from msgs.params import parse_with_params
-from node.commands import add_socket_args, socket_options
+from msgs.sockets import add_socket_args, socket_options
 from pipeline.errors import InputError
 
 log = logging.getLogger("sapcu.replay")

@@ -76,7 +76,7 @@ class Mem(Dataset):
 def _spawn(*argv) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "msgs.lifecycle", *argv],
+        [sys.executable, "-m", "pipeline.app.run", *argv],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,

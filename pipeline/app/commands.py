@@ -10,6 +10,7 @@ from pathlib import Path
 
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.options import add_device_options, add_region_options, add_seeding_option, apply_threads
 from pipeline.method.timing import format_timings
 
 log = logging.getLogger("sapcu")
@@ -21,9 +22,7 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
         help="model file (default: the shipped one, pipeline/models/sapcu_object.pt for objects, "
         "sapcu_default.pt for objects with --method paper and scans with --seeding voxel, sapcu_scan.pt for scans)",
     )
-    p.add_argument("--device", default=UpsampleConfig.device, help="auto (CUDA when present), cpu, cuda, cuda:N")
-    p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
-    p.add_argument("--threads", type=int, default=UpsampleConfig.threads, help="CPU threads (0 = all cores)")
+    add_device_options(p)
     p.add_argument(
         "--seed", type=int, default=UpsampleConfig.seed, help="random seed (deterministic output for a seed)"
     )
@@ -57,19 +56,11 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
     return base.replace(
         device=args.device,
         batch_size=args.batch_size,
-        threads=args.threads,
         seed=args.seed,
         seed_ratio=base.seed_ratio if args.seed_ratio is None else args.seed_ratio,
         progress=sys.stderr.isatty(),
         method=getattr(args, "method", base.method),
     )
-
-
-def _apply_threads(threads: int) -> None:
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
 
 
 def register(sub) -> None:
@@ -96,15 +87,7 @@ def register(sub) -> None:
     )
     p.add_argument("-r", "--rate", type=float, default=ScanConfig.rate)
     p.add_argument("-o", "--output", required=True, help="output file; for a dataset, the output folder")
-    p.add_argument(
-        "--min-range", type=float, default=ScanConfig.min_range, help="metres; drop closer points (0 = no limit)"
-    )
-    p.add_argument(
-        "--max-range", type=float, default=ScanConfig.max_range, help="metres; drop farther points (0 = no limit)"
-    )
-    p.add_argument(
-        "--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees"
-    )
+    add_region_options(p)
     add_seeding_option(p)
     _add_exec_options(p)
     from pipeline.app.dataset_job import add_dataset_options
@@ -141,9 +124,9 @@ def register(sub) -> None:
         "--encoder", choices=["pointnet", "dgcnn"], default="pointnet", help="paper: dgcnn = the paper's architecture"
     )
     p.add_argument("--resume", action="store_true", help="paper: continue from OUT/train.pt")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto")
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--device", default=d.device, help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0 = all cores)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
@@ -162,20 +145,6 @@ def register(sub) -> None:
     _add_method_option(p)
     _add_exec_options(p)
     p.set_defaults(func=cmd_demo)
-
-
-def add_seeding_option(p: argparse.ArgumentParser) -> None:
-    """--seeding for every scan entry point (upsample-scan, node, bench lidar / speed)."""
-    from pipeline.method.lidar import SEEDINGS
-
-    p.add_argument(
-        "--seeding",
-        choices=SEEDINGS,
-        default=ScanConfig.seeding,
-        help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
-        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
-        "(models/sapcu_default.pt)",
-    )
 
 
 def _projector(args):
@@ -198,7 +167,7 @@ def cmd_upsample(args) -> int:
     from pipeline.method.upsample import upsample
 
     cfg = _upsample_config(args)
-    _apply_threads(args.threads)
+    apply_threads(args.threads)
     pts = read_points(args.input)
     projector = _oracle(args.oracle, args.method) if args.oracle else _projector(args)
     t0 = time.perf_counter()
@@ -218,7 +187,7 @@ def cmd_upsample_scan(args) -> int:
     from pipeline.method.io import read_points, write_points
 
     ucfg = _upsample_config(args, ScanConfig().upsample)
-    _apply_threads(args.threads)
+    apply_threads(args.threads)
     if args.min_range < 0 or args.max_range < 0:
         raise InputError("--min-range/--max-range must be >= 0")
     cfg = ScanConfig(
@@ -229,7 +198,8 @@ def cmd_upsample_scan(args) -> int:
         upsample=ucfg,
         seeding=args.seeding,
     )
-    from pipeline.app.dataset_job import ScanUpsampler, cmd_dataset, is_dataset_input
+    from pipeline.app.dataset_job import cmd_dataset, is_dataset_input
+    from pipeline.app.scan_worker import ScanUpsampler
 
     if is_dataset_input(args.input, args.source):
         return cmd_dataset(args, cfg)
@@ -316,6 +286,7 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = _upsample_config(args)
+    apply_threads(args.threads)
     t0 = time.perf_counter()
     res = upsample(pts, args.rate, _projector(args), cfg)
     res.timings["total"] = time.perf_counter() - t0

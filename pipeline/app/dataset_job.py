@@ -2,7 +2,7 @@
 
 The dataset is any of replay/datasets.py's dataloaders (KITTI raw drive, KITTI odometry sequence,
 folder of .bin scans, rosbag2 bag); each scan goes through the same entry as the single-file
-command, `ScanUpsampler` (pipeline.method.lidar.load_scan_projector once, upsample_scan per scan).
+command, `ScanUpsampler` (pipeline/app/scan_worker.py).
 
 Output folder:
 
@@ -26,7 +26,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import socket
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.app.scan_worker import ScanUpsampler, read_error
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 
@@ -41,57 +41,6 @@ MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
 CSV_FIELDS = ("index", "name", "input_points", "output_points", "seconds", "worker")
 SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")  # replay.datasets.SOURCES + "file": one scan
-
-
-# --------------------------------------------------------------------------------------------
-# The one scan code path
-
-
-class ScanUpsampler:
-    """One model load, then any number of scans: what the single-file command, the local engine
-    and every Ray actor run.
-
-    cfg: the scan configuration (rate, region, seeding, device; "auto" picks CUDA when this
-    process sees a GPU). model: a model file, or None for the shipped one of cfg.seeding.
-    threads: torch CPU threads (0 = leave torch's default).
-    """
-
-    def __init__(self, cfg: ScanConfig, model: str | None = None, threads: int = 0):
-        from pipeline.method.lidar import load_scan_projector
-
-        if threads:
-            import torch
-
-            torch.set_num_threads(threads)
-        self.cfg = cfg
-        self.projector = load_scan_projector(cfg, model or None)
-        self.worker = f"{socket.gethostname()}:{os.getpid()}"
-
-    def upsample(self, scan: np.ndarray):
-        """scan (N, C>=3) float32 -> pipeline.method.lidar.ScanResult (points (M, 4) float32, timings s)."""
-        from pipeline.method.lidar import upsample_scan
-
-        return upsample_scan(scan, self.cfg, self.projector)
-
-    def job(self, index: int, scan: np.ndarray) -> dict:
-        """Upsample one dataset scan; never raises for a bad scan.
-
-        Returns {"index", "input_points", "points" (M, 4) float32 or None, "seconds" (upsampling
-        wall time), "worker" (host:pid), "error" (one line) or None}.
-        """
-        t0 = time.perf_counter()
-        out = {"index": index, "input_points": int(len(scan)), "points": None, "error": None, "worker": self.worker}
-        try:
-            out["points"] = self.upsample(scan).points
-        except InputError as exc:
-            out["error"] = str(exc)
-        out["seconds"] = time.perf_counter() - t0
-        return out
-
-    def device(self) -> str:
-        """Where this worker's networks run ("cpu", "cuda:0", ...)."""
-        dev = getattr(self.projector, "device", None)
-        return str(dev) if dev is not None else "cpu"
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,7 +334,7 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
                 "seconds_start": time.perf_counter() - t0,
             }
             for i, pts, err in iter_scans(ds, todo):
-                finish(worker.job(i, pts) if err is None else _read_error(i, err))
+                finish(worker.job(i, pts) if err is None else read_error(i, err))
         elif opts.engine == "ray":
             from pipeline.app.ray_engine import run_on_ray
 
@@ -410,10 +359,6 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
         writer.write_summary(record)
         writer.close()
     return summary
-
-
-def _read_error(index: int, error: str) -> dict:
-    return {"index": index, "input_points": 0, "points": None, "error": error, "seconds": 0.0, "worker": "driver"}
 
 
 def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:

@@ -1,6 +1,6 @@
 """`sapcu upsample-scan DATASET -o FOLDER --engine ray`: the dataset job on Ray actors.
 
-Each actor is a `pipeline.app.dataset_job.ScanUpsampler` (the model loaded once per worker); the
+Each actor is a `pipeline.app.scan_worker.ScanUpsampler` (the model loaded once per worker); the
 driver reads the scans (a bag is one stream), hands each to an actor through Ray's object store,
 and writes every result itself through the same ScanWriter as the local engine, so the files do
 not depend on the engine and a remote cluster needs no shared file system. An actor that
@@ -77,7 +77,7 @@ def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
     if n_todo == 0:
         return {"workers": 0, "devices": []}
     ray = _ray()
-    from pipeline.app.dataset_job import ScanUpsampler, _read_error
+    from pipeline.app.scan_worker import ScanUpsampler, read_error
 
     t0 = time.perf_counter()
     started = not ray.is_initialized()
@@ -118,7 +118,7 @@ def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
         load = {i: 0 for i in range(workers)}
         for index, points, error in scans:
             if error is not None:
-                finish(_read_error(index, error))
+                finish(read_error(index, error))
                 continue
             while min(load.values()) >= IN_FLIGHT_PER_WORKER:
                 _collect(ray, pending, load, finish)

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.options import add_seeding_option, add_threads_option, apply_threads
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -70,7 +72,7 @@ def register(subparsers) -> None:
     )
     li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
     _common(li)
-    _add_seeding(li)
+    add_seeding_option(li)
     li.set_defaults(func=cmd_lidar)
 
     r16 = sub.add_parser(
@@ -100,7 +102,7 @@ def register(subparsers) -> None:
         "--emit-inputs", default=None, metavar="DIR", help="write the 16-beam inputs DIR/<frame>_rings16.bin, then exit"
     )
     _common(r16)
-    _add_seeding(r16)
+    add_seeding_option(r16)
     r16.set_defaults(func=cmd_rings16)
 
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
@@ -110,26 +112,20 @@ def register(subparsers) -> None:
         default=None,
         help="KITTI .bin files (default: the dev scans of --data, or a simulated HDL-64E scan without them)",
     )
-    sp.add_argument("--rate", type=float, default=8.0)
+    sp.add_argument("--rate", type=float, default=ScanConfig.rate)
     sp.add_argument("--repeat", type=int, default=3, help="timed runs per scan after one warm-up (mean reported)")
     sp.add_argument("--no-midpoint", action="store_true", help="skip the baseline")
-    sp.add_argument("--threads", type=int, default=0, help="torch threads (0 = all cores)")
+    add_threads_option(sp)
     _common(sp)
-    _add_seeding(sp)
+    add_seeding_option(sp)
     sp.set_defaults(func=cmd_speed)
-
-
-def _add_seeding(p: argparse.ArgumentParser) -> None:
-    from pipeline.app.commands import add_seeding_option
-
-    add_seeding_option(p)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default=str(DEFAULT_DATA), help="folder holding pugan/ and kitti/ (default: %(default)s)")
     p.add_argument("--json", default=None, help="also write the results (raw values, per item) here")
     p.add_argument("--model", default=None, help="projector weights for the sapcu method (default: shipped)")
-    p.add_argument("--device", default="auto", help="torch device of the sapcu method: auto, cpu, cuda")
+    p.add_argument("--device", default=UpsampleConfig.device, help="torch device of the sapcu method: auto, cpu, cuda")
 
 
 def _check_data(data: str) -> None:
@@ -175,8 +171,6 @@ def cmd_objects(args) -> int:
     methods = {}
     for m in args.methods:
         if m in ("sapcu", "sapcu_paper"):
-            from pipeline.method.config import UpsampleConfig
-
             cfg = UpsampleConfig(device=args.device)
             if m == "sapcu_paper":
                 cfg = cfg.replace(method="paper")
@@ -248,7 +242,6 @@ def _scan_method(name: str, rate: float, args):
     """The product's scan path as a bench method: KITTI rows (N, 4) float32 -> (points (P, 3)
     float64, stage timings); "interp" is the same path with pipeline.method.baselines.RangeInterpolation."""
     from pipeline.method import baselines
-    from pipeline.method.config import ScanConfig
     from pipeline.method.lidar import load_scan_projector, upsample_scan
 
     cfg = ScanConfig(rate=float(rate), seeding="rangeimage" if name == "interp" else args.seeding)
@@ -295,10 +288,7 @@ def cmd_speed(args) -> int:
 
     if args.repeat < 1 or not args.rate >= 1:
         raise InputError("--repeat must be >= 1 and --rate >= 1")
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     res = speed.run_speed(
         args.scans,
         args.data,

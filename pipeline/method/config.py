@@ -52,7 +52,6 @@ class UpsampleConfig:
     # Execution.
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda", "cuda:1"
     batch_size: int = 32768  # seeds per network batch
-    threads: int = 0  # torch / kNN threads; 0 = all cores
     seed: int = 0  # RNG seed: same input + seed -> same output
     progress: bool = False  # tqdm bar over projection batches
 

@@ -1,0 +1,62 @@
+"""The upsampler's command-line options, each defined once.
+
+`sapcu upsample`, `upsample-scan`, `demo`, `node`, `worker` and the benches add them from here;
+their defaults and choices are read from the config dataclasses (pipeline.method.config) and the
+method's registries (lidar.SEEDINGS), never written out again.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from pipeline.method.config import ScanConfig, UpsampleConfig
+
+
+def add_seeding_option(p: argparse.ArgumentParser) -> None:
+    """--seeding for every scan entry point (upsample-scan, node, worker, bench lidar / speed)."""
+    from pipeline.method.lidar import SEEDINGS
+
+    p.add_argument(
+        "--seeding",
+        choices=SEEDINGS,
+        default=ScanConfig.seeding,
+        help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
+        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
+        "(models/sapcu_default.pt)",
+    )
+
+
+def add_region_options(p: argparse.ArgumentParser) -> None:
+    """--min-range, --max-range, --fov: a scan's region of interest (ScanConfig)."""
+    p.add_argument(
+        "--min-range", type=float, default=ScanConfig.min_range, help="metres; drop closer points (0 = no limit)"
+    )
+    p.add_argument(
+        "--max-range", type=float, default=ScanConfig.max_range, help="metres; drop farther points (0 = no limit)"
+    )
+    p.add_argument(
+        "--fov", type=float, nargs=2, metavar=("MIN_DEG", "MAX_DEG"), help="azimuth window, atan2(y, x) in degrees"
+    )
+
+
+def add_device_options(p: argparse.ArgumentParser) -> None:
+    """--device, --batch-size (UpsampleConfig) and --threads (the process's CPU threads)."""
+    p.add_argument("--device", default=UpsampleConfig.device, help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--batch-size", type=int, default=UpsampleConfig.batch_size, help="seeds per network batch")
+    add_threads_option(p)
+
+
+def add_threads_option(p: argparse.ArgumentParser) -> None:
+    """--threads: torch's CPU threads for this process (apply_threads); 0 = torch's default, all cores.
+
+    A property of the process, not of one call (torch.set_num_threads is global), so it is an
+    option of the commands and not a field of UpsampleConfig."""
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
+
+
+def apply_threads(threads: int) -> None:
+    """Set torch's CPU threads for this process (0 = leave torch's default)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
