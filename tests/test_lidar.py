@@ -9,7 +9,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
-from pipeline.method.lidar import DEDUP_EPS, region_mask, upsample_scan
+from pipeline.method.lidar import region_mask, upsample_scan
+from pipeline.method.merge import DEDUP_EPS
 from pipeline.method.patches import split_patches
 from pipeline.method.projector import OracleProjector
 from pipeline.method.scan_net import OracleScanProjector

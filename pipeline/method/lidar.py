@@ -35,8 +35,9 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 from pipeline.method.io import validate_cloud
+from pipeline.method.merge import merge_patches
 from pipeline.method.neighbours import build_tree, knn
-from pipeline.method.outliers import near_input_mask, outlier_mask
+from pipeline.method.outliers import outlier_mask
 from pipeline.method.patches import split_patches
 from pipeline.method.rangeimage import RangeImage, group_median, rings_look_valid
 from pipeline.method.sampling import fps, point_areas
@@ -47,8 +48,6 @@ from pipeline.method.upsample import MAX_TRIES, band_for, choose_grid, refine_vo
 
 if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
     from pipeline.method.scan_net import SeedProjector
-
-DEDUP_EPS = 1e-3  # metres: closer new points are duplicates
 
 
 @dataclass
@@ -78,18 +77,6 @@ def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
 def patch_median(values: np.ndarray, patch: np.ndarray, count: int) -> np.ndarray:
     """Median (count,) of values (M,) grouped by patch id (M,); 1 for an empty patch."""
     return group_median(values, patch, count, fill=1.0)
-
-
-def dedup(points: np.ndarray, eps: float, against=None) -> np.ndarray:
-    """Indices of points (M, 3) to keep so that no two kept points, and no kept point and a
-    point of `against` (a KD-tree), are closer than eps: of each close pair the later one goes."""
-    drop = np.zeros(len(points), bool)
-    pairs = build_tree(points).query_pairs(eps, output_type="ndarray")
-    drop[pairs.max(axis=1) if len(pairs) else []] = True
-    if against is not None and against.n:
-        dist, _ = knn(against, points, 1)
-        drop |= dist[:, 0] < eps
-    return np.flatnonzero(~drop)
 
 
 def interpolate_reflectance(src_tree, values: np.ndarray, dst: np.ndarray, k: int = 3) -> np.ndarray:
@@ -245,18 +232,9 @@ def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector,
         )
         timer.merge(proj_times)
         with timer.stage("merge"):
-            projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]
-            ids = patches.patch_of(projected)
-            ids = np.clip(ids, 0, len(patches.centres) - 1)
-            world = patches.from_stack(projected)
-            # Keep a point only in the patch that owns its location: overlaps give context to the
-            # projection near patch borders, but must not double the density there (seams).
-            # ... and only near the input: no extrapolation past the scanned part of a surface.
-            near = near_input_mask(projected, tree, spacing[ids], ucfg.max_gap)
-            mine = patches.owned(projected, world=world) & near
-            world, projected, ids = world[mine], projected[mine], ids[mine]
-            keep = dedup(world, DEDUP_EPS, against=input_tree)
-            world, projected, ids = world[keep], projected[keep], ids[keep]
+            projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]  # outliers (2.3)
+            # ownership, max_gap, de-duplication (pipeline.method.merge)
+            world, projected, ids = merge_patches(projected, patches, tree, spacing, ucfg.max_gap, input_tree)
         if len(world) >= target_new:
             break
         voxel = refine_voxel(voxel, target_new, len(world))
