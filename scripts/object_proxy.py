@@ -22,6 +22,7 @@ import open3d as o3d
 
 from pipeline.bench.metrics import MeshDistance, object_scores
 from pipeline.method.baselines import object_midpoint, object_midpoint_4x4x
+from pipeline.method.config import ObjectConfig
 from pipeline.method.object_net import OracleGraphProjector, load_object_projector
 from pipeline.method.upsample import upsample
 from pipeline.synthetic.shapes import shape_library
@@ -84,7 +85,7 @@ def main(argv=None) -> None:
                         p = OracleGraphProjector(MeshSurface(d["V"], d["T"]))
                     else:
                         p = Flat()
-                    pred = upsample(d["in"].astype(np.float32), rate, p).points.astype(np.float64)
+                    pred = upsample(d["in"].astype(np.float32), ObjectConfig(rate=rate), p).points.astype(np.float64)
                 dt = time.perf_counter() - t0
                 s, _ = object_scores(pred, gt, mesh)
                 rows.setdefault((rate, m), []).append((s["CD"], s["HD"], s["P2F"], dt))

@@ -10,7 +10,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
-from pipeline.method.config import UpsampleConfig
+from pipeline.method.config import ObjectConfig, UpsampleConfig
 from pipeline.method.object_kernels import seed_frames, seed_neighbours
 from pipeline.method.object_net import (
     K_SEED,
@@ -58,7 +58,7 @@ class _Flat:
 @pytest.mark.parametrize("rate", [1.0, 1.37, 2.2, 4.0, 5.5, 16.0])
 def test_exact_count_on_surface_for_any_rate(torus, rate):
     surface = Torus()
-    res = upsample(torus, rate, OracleGraphProjector(surface))
+    res = upsample(torus, ObjectConfig(rate=rate), OracleGraphProjector(surface))
     assert res.points.shape == (target_count(len(torus), rate), 3)
     assert res.points.dtype == np.float32
     assert np.abs(surface.distance(res.points.astype(np.float64))).max() < 1e-5
@@ -66,7 +66,7 @@ def test_exact_count_on_surface_for_any_rate(torus, rate):
 
 
 def test_oracle_output_is_nearly_as_even_as_poisson_disk(sphere):
-    out = upsample(sphere, 4, OracleGraphProjector(Sphere())).points
+    out = upsample(sphere, ObjectConfig(rate=4), OracleGraphProjector(Sphere())).points
     poisson = Sphere().sample_poisson(len(out), seed=5)
     assert _nn_cv(out) < 1.3 * _nn_cv(poisson)
     # and far more even than the candidates it was thinned from
@@ -144,8 +144,8 @@ def test_shipped_model_moves_seeds_onto_the_surface(torus):
 
 
 def test_shipped_model_beats_no_projection_end_to_end(torus):
-    net = upsample(torus, 4, load_object_projector()).points
-    flat = upsample(torus, 4, _Flat()).points
+    net = upsample(torus, ObjectConfig(rate=4), load_object_projector()).points
+    flat = upsample(torus, ObjectConfig(rate=4), _Flat()).points
     assert len(net) == len(flat) == 4 * len(torus)
     p2f_net = np.abs(Torus().distance(net.astype(np.float64))).mean()
     p2f_flat = np.abs(Torus().distance(flat.astype(np.float64))).mean()
@@ -154,13 +154,13 @@ def test_shipped_model_beats_no_projection_end_to_end(torus):
 
 def test_same_seed_same_output(sphere):
     proj = load_object_projector()
-    a = upsample(sphere, 3.5, proj, UpsampleConfig(seed=3)).points
-    b = upsample(sphere, 3.5, proj, UpsampleConfig(seed=3)).points
+    a = upsample(sphere, ObjectConfig(3.5, UpsampleConfig(seed=3)), proj).points
+    b = upsample(sphere, ObjectConfig(3.5, UpsampleConfig(seed=3)), proj).points
     assert np.array_equal(a, b)
 
 
 def test_fps_thinning_also_exact(sphere):
-    res = upsample(sphere, 2.7, OracleGraphProjector(Sphere()), UpsampleConfig(thinning="fps"))
+    res = upsample(sphere, ObjectConfig(2.7, UpsampleConfig(thinning="fps")), OracleGraphProjector(Sphere()))
     assert len(res.points) == target_count(len(sphere), 2.7)
 
 
@@ -177,25 +177,25 @@ def test_fps_thinning_also_exact(sphere):
 )
 def test_bad_input_is_a_clear_input_error(points, rate, needle):
     with pytest.raises(InputError, match=f"(?i){needle}"):
-        upsample(points, rate, OracleGraphProjector(Sphere()))
+        upsample(points, ObjectConfig(rate=rate), OracleGraphProjector(Sphere()))
 
 
 def test_nan_row_among_good_ones_is_rejected(sphere):
     bad = sphere.copy()
     bad[17, 1] = np.inf
     with pytest.raises(InputError, match="(?i)nan|inf"):
-        upsample(bad, 4, OracleGraphProjector(Sphere()))
+        upsample(bad, ObjectConfig(rate=4), OracleGraphProjector(Sphere()))
 
 
 def test_method_and_projector_must_match(sphere):
     with pytest.raises(InputError, match="projector"):
-        upsample(sphere, 4, OracleProjector(Sphere()))  # a paper projector, default method graph
+        upsample(sphere, ObjectConfig(rate=4), OracleProjector(Sphere()))  # a paper projector, default method graph
     with pytest.raises(InputError, match="method"):
-        upsample(sphere, 4, OracleGraphProjector(Sphere()), UpsampleConfig(method="voxels"))
+        upsample(sphere, ObjectConfig(4, UpsampleConfig(method="voxels")), OracleGraphProjector(Sphere()))
 
 
 def test_paper_method_still_runs_as_the_reference(sphere):
-    res = upsample(sphere, 2.5, OracleProjector(Sphere()), UpsampleConfig(method="paper"))
+    res = upsample(sphere, ObjectConfig(2.5, UpsampleConfig(method="paper")), OracleProjector(Sphere()))
     assert len(res.points) == target_count(len(sphere), 2.5)
     assert res.voxel > 0  # the paper's voxel grid was used
     assert np.abs(Sphere().distance(res.points.astype(np.float64))).max() < 1e-4

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.method.config import ObjectConfig
 from pipeline.method.projector import load_projector
 from pipeline.training.train import TrainConfig, train
 
@@ -100,7 +101,7 @@ def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
     fresh = ObjectNet().state_dict()
     assert any(not torch.equal(fresh[k], v) for k, v in proj.net.state_dict().items())
     pts = Sphere().sample_poisson(512, seed=3)
-    assert len(upsample(pts, 2.5, proj).points) == 1280
+    assert len(upsample(pts, ObjectConfig(rate=2.5), proj).points) == 1280
 
 
 def test_graph_training_rejects_paper_only_options(tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.method.config import UpsampleConfig
+from pipeline.method.config import ObjectConfig, UpsampleConfig
 from pipeline.method.neighbours import build_tree
 from pipeline.method.projector import OracleProjector, UnitCube
 from pipeline.method.sampling import estimate_area
@@ -60,7 +60,7 @@ def test_seeds_lie_in_the_band(inputs, name):
 @pytest.mark.parametrize("name", SURFACES)
 def test_output_on_surface_exact_count_and_uniform(inputs, name):
     surface = SURFACES[name]
-    res = upsample(inputs[name], 4, OracleProjector(surface), PAPER)
+    res = upsample(inputs[name], ObjectConfig(4, PAPER), OracleProjector(surface))
     assert res.points.shape == (8192, 3) and res.points.dtype == np.float32
     size = np.ptp(inputs[name], axis=0).max()
     assert surface.distance(res.points).mean() < 1e-3 * size
@@ -76,7 +76,7 @@ def test_output_on_surface_exact_count_and_uniform(inputs, name):
 def test_exact_count_for_any_rate(rate):
     surface = Torus()
     x = surface.sample_poisson(512, seed=2)
-    res = upsample(x, rate, OracleProjector(surface), PAPER)
+    res = upsample(x, ObjectConfig(rate, PAPER), OracleProjector(surface))
     assert len(res.points) == target_count(512, rate) == int(np.floor(rate * 512))
     assert surface.distance(res.points).max() < 1e-5
 
@@ -84,7 +84,7 @@ def test_exact_count_for_any_rate(rate):
 def test_fps_thinning_gives_exact_count_on_surface():
     surface = Sphere()
     x = surface.sample_poisson(512, seed=3)
-    res = upsample(x, 3.3, OracleProjector(surface), PAPER.replace(thinning="fps"))
+    res = upsample(x, ObjectConfig(3.3, PAPER.replace(thinning="fps")), OracleProjector(surface))
     assert len(res.points) == int(np.floor(3.3 * 512))
     assert surface.distance(res.points).max() < 1e-5
 
@@ -94,7 +94,7 @@ def test_too_few_seeds_refines_the_grid():
     surface = Sphere()
     x = surface.sample_poisson(256, seed=4)
     cfg = PAPER.replace(seed_ratio=0, voxel=0.02)  # ~15k seeds for 16384 points
-    res = upsample(x, 64, OracleProjector(surface), cfg)
+    res = upsample(x, ObjectConfig(64, cfg), OracleProjector(surface))
     assert res.tries > 1 and res.voxel < 0.02
     assert len(res.points) == 64 * 256
     assert surface.distance(res.points).max() < 1e-5
@@ -103,6 +103,6 @@ def test_too_few_seeds_refines_the_grid():
 def test_deterministic_for_a_seed():
     surface = Box()
     x = surface.sample_poisson(512, seed=6)
-    a = upsample(x, 4, OracleProjector(surface), PAPER).points
-    b = upsample(x, 4, OracleProjector(surface), PAPER).points
+    a = upsample(x, ObjectConfig(4, PAPER), OracleProjector(surface)).points
+    b = upsample(x, ObjectConfig(4, PAPER), OracleProjector(surface)).points
     np.testing.assert_array_equal(a, b)

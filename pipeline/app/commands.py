@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import add_device_options, add_region_options, add_seeding_option, apply_threads
 from pipeline.method.timing import format_timings
 
@@ -66,7 +66,9 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
 def register(sub) -> None:
     p = sub.add_parser("upsample", help="upsample an object point cloud by any rate r >= 1")
     p.add_argument("input", help=".xyz/.txt, .ply, .pcd, .npy or KITTI .bin")
-    p.add_argument("-r", "--rate", type=float, default=4.0, help="upsampling rate (output = floor(r * n))")
+    p.add_argument(
+        "-r", "--rate", type=float, default=ObjectConfig.rate, help="upsampling rate (output = floor(r * n))"
+    )
     p.add_argument("-o", "--output", required=True, help="output file (format from the suffix)")
     p.add_argument(
         "--oracle",
@@ -141,7 +143,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
-    p.add_argument("-r", "--rate", type=float, default=4.0)
+    p.add_argument("-r", "--rate", type=float, default=ObjectConfig.rate)
     _add_method_option(p)
     _add_exec_options(p)
     p.set_defaults(func=cmd_demo)
@@ -171,7 +173,7 @@ def cmd_upsample(args) -> int:
     pts = read_points(args.input)
     projector = _oracle(args.oracle, args.method) if args.oracle else _projector(args)
     t0 = time.perf_counter()
-    res = upsample(pts, args.rate, projector, cfg)
+    res = upsample(pts, ObjectConfig(rate=args.rate, upsample=cfg), projector)
     res.timings["total"] = time.perf_counter() - t0
     write_points(args.output, res.points)
     print(
@@ -288,7 +290,7 @@ def cmd_demo(args) -> int:
     cfg = _upsample_config(args)
     apply_threads(args.threads)
     t0 = time.perf_counter()
-    res = upsample(pts, args.rate, _projector(args), cfg)
+    res = upsample(pts, ObjectConfig(rate=args.rate, upsample=cfg), _projector(args))
     res.timings["total"] = time.perf_counter() - t0
     write_points(out / "upsampled.xyz", res.points)
     save_side_by_side(

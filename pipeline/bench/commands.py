@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import add_seeding_option, add_threads_option, apply_threads
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -177,7 +177,7 @@ def cmd_objects(args) -> int:
             upsample, projector = _object_parts(cfg.method, args.model if m == "sapcu" else None, args.device)
 
             def run_sapcu(x, r, upsample=upsample, projector=projector, cfg=cfg):
-                res = upsample(np.asarray(x, np.float32), r, projector, cfg)
+                res = upsample(np.asarray(x, np.float32), ObjectConfig(rate=r, upsample=cfg), projector)
                 return res.points, res.timings
 
             methods[m] = run_sapcu

@@ -60,6 +60,17 @@ class UpsampleConfig:
 
 
 @dataclass
+class ObjectConfig:
+    """Object path (pipeline.method.upsample): the rate and the stages' parameters."""
+
+    rate: float = 4.0  # output = floor(rate * input points), any real rate >= 1
+    upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+
+    def replace(self, **changes) -> ObjectConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
 class ScanConfig:
     """LiDAR scan path: region of interest in metres, seeding, and the stages' parameters."""
 

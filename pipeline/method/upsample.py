@@ -1,6 +1,6 @@
 """The object upsampling pipeline (paper section 2), composed from its stages.
 
-`upsample(points, rate, projector, cfg)` returns exactly floor(rate * n) points (N, 3) float32
+`upsample(points, cfg, projector)` returns exactly floor(cfg.rate * n) points (N, 3) float32
 for any real rate >= 1, by one of two methods (`cfg.method`):
 
 * "graph" (default, issue 9; `pipeline.object_net`): normalise -> kNN graph (once) -> seeds on
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import UpsampleConfig
+from pipeline.method.config import ObjectConfig, UpsampleConfig
 from pipeline.method.io import validate_cloud
 from pipeline.method.neighbours import build_tree
 from pipeline.method.outliers import near_input_mask, outlier_mask
@@ -139,9 +139,15 @@ def thin(candidates: np.ndarray, target: int, cfg: UpsampleConfig, area: float, 
     return candidates[fps(candidates, target, start=start)].astype(np.float32)
 
 
-def upsample(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig | None = None) -> UpsampleResult:
-    """Upsample (n, 3+) points to exactly floor(rate * n) points (N, 3) float32 (input frame)."""
-    cfg = cfg or UpsampleConfig()
+def upsample(points: np.ndarray, cfg: ObjectConfig | None = None, projector=None) -> UpsampleResult:
+    """Upsample (n, 3+) points to exactly floor(cfg.rate * n) points (N, 3) float32 (input frame).
+
+    `projector` defaults to the shipped model of cfg.upsample's method; the argument order is
+    upsample_scan's."""
+    path = cfg or ObjectConfig()
+    rate, cfg = path.rate, path.upsample  # the stages read the stage parameters
+    if projector is None:
+        projector = load_method_projector(cfg.method, None, cfg.device)
     kind = getattr(projector, "method", cfg.method)
     if kind != cfg.method and cfg.method in METHODS:
         raise InputError(f"method {cfg.method!r} needs its own projector; got one of method {kind!r}")
