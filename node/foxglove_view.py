@@ -172,10 +172,14 @@ def add_foxglove_options(v) -> None:
         action="store_true",
         help="serve the clouds and stats over the Foxglove WebSocket protocol (the Foxglove app connects live)",
     )
-    g.add_argument("--foxglove-host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
-    g.add_argument("--foxglove-port", type=int, default=8765, help="port (0 = any free one)")
+    d = FoxgloveParams()
+    g.add_argument("--foxglove-host", default=d.host, help="address to serve on (0.0.0.0: every interface)")
+    g.add_argument("--foxglove-port", type=int, default=d.port, help="port (0 = any free one)")
     g.add_argument(
-        "--foxglove-backlog", type=int, default=8, help="messages queued per Foxglove client; the oldest is dropped"
+        "--foxglove-backlog",
+        type=int,
+        default=d.backlog,
+        help="messages queued per Foxglove client; the oldest is dropped",
     )
 
 

@@ -13,6 +13,9 @@ log = logging.getLogger("sapcu.replay")
 
 
 def register(subparsers) -> None:
+    from replay.replay import ReplayOptions
+
+    d = ReplayOptions()
     p = subparsers.add_parser(
         "replay", help="publish scans: simulated drive (default), KITTI raw/odometry/.bin folder, rosbag2"
     )
@@ -23,22 +26,22 @@ def register(subparsers) -> None:
     p.add_argument("--drive", default="", help="KITTI raw drive number, e.g. 0001")
     p.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
     p.add_argument("--bag-topics", nargs="*", default=None, help="bag topics to publish (default: all PointCloud2)")
-    p.add_argument("--bind", default=wire.EP_POINTS, help="endpoint to publish on")
-    p.add_argument("--topic", default=wire.TOPIC_POINTS)
-    p.add_argument("--frame-id", default="velodyne")
+    p.add_argument("--bind", default=d.endpoint, help="endpoint to publish on")
+    p.add_argument("--topic", default=d.topic)
+    p.add_argument("--frame-id", default=d.frame_id)
     p.add_argument(
         "--rate",
         type=float,
         default=0.0,
-        help="replay clock, Hz: stamps of a .bin folder (default 10) and the publish pace unless --pull; "
+        help=f"replay clock, Hz: stamps of a .bin folder (default {d.rate_hz:g}) and the publish pace unless --pull; "
         "default: the recorded timestamps",
     )
     p.add_argument(
         "--pull", action="store_true", help="publish one frame per consumer credit (as fast as it takes them)"
     )
-    p.add_argument("--credit", default=wire.EP_CREDIT, help="flow-control endpoint bound with --pull")
+    p.add_argument("--credit", default=d.credit_endpoint, help="flow-control endpoint bound with --pull")
     p.add_argument("--loop", action="store_true")
-    p.add_argument("--start", type=int, default=0, help="first frame index")
+    p.add_argument("--start", type=int, default=d.start, help="first frame index")
     p.add_argument("--stop", type=int, default=None, help="frame index to stop before (0: the end of the source)")
     p.add_argument(
         "--wait-subscribers",
@@ -49,13 +52,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--wait-timeout",
         type=float,
-        default=0.0,
+        default=d.wait_timeout_s,
         help="seconds to wait for them; then exit 1 with one line (0 = forever)",
     )
     p.add_argument(
         "--end-timeout",
         type=float,
-        default=30.0,
+        default=d.end_timeout_s,
         help="--pull: seconds to wait, after the end of stream, for the consumer's acknowledgement",
     )
     g = p.add_argument_group("simulated drive (--source sim)")
@@ -118,7 +121,7 @@ def run_replay(args) -> int:
         topic=args.topic,
         frame_id=args.frame_id,
         pace="pull" if args.pull else ("fixed" if args.rate else "recorded"),
-        rate_hz=args.rate or 10.0,
+        rate_hz=args.rate or ReplayOptions.rate_hz,
         credit_endpoint=args.credit,
         loop=args.loop,
         start=args.start,

@@ -40,6 +40,7 @@ from pipeline.method.config import ScanConfig
 MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
 CSV_FIELDS = ("index", "name", "input_points", "output_points", "seconds", "worker")
+ENGINES = ("local", "ray")  # this process; Ray actors (pipeline/app/ray_engine.py)
 SOURCES = ("auto", "file", "folder", "raw", "odometry", "bag")  # replay.datasets.SOURCES + "file": one scan
 
 
@@ -235,7 +236,7 @@ class ScanWriter:
 class JobOptions:
     """What `sapcu upsample-scan DATASET -o FOLDER` was asked to do."""
 
-    engine: str = "local"  # "local" | "ray"
+    engine: str = "local"  # one of ENGINES
     workers: int = 0  # Ray actors (0 = one per CPU of the cluster, or per GPU when it has GPUs)
     address: str = ""  # Ray cluster address ("" = start a local Ray)
     cpus_per_worker: float = 1.0  # Ray CPUs an actor reserves
@@ -380,7 +381,8 @@ def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:
 
 
 def add_dataset_options(p) -> None:
-    """The dataset form's options of `sapcu upsample-scan`."""
+    """The dataset form's options of `sapcu upsample-scan`; defaults from JobOptions."""
+    d = JobOptions()
     g = p.add_argument_group("datasets (INPUT a folder, bag or KITTI root; -o a folder)")
     g.add_argument(
         "--source",
@@ -396,21 +398,23 @@ def add_dataset_options(p) -> None:
     g.add_argument("--bag-topics", nargs="*", default=None, help="bag topics (default: all PointCloud2)")
     g.add_argument(
         "--engine",
-        choices=["local", "ray"],
-        default="local",
+        choices=ENGINES,
+        default=d.engine,
         help="local: this process; ray: Ray actors, one model load each (pip install '.[ray]')",
     )
     g.add_argument(
-        "--workers", type=int, default=0, help="Ray actors (0 = one per cluster CPU, or per GPU if it has GPUs)"
+        "--workers", type=int, default=d.workers, help="Ray actors (0 = one per cluster CPU, or per GPU if it has GPUs)"
     )
     g.add_argument(
-        "--address", default="", help="Ray cluster to join, e.g. ray://head:10001 or auto (default: start a local one)"
+        "--address",
+        default=d.address,
+        help="Ray cluster to join, e.g. ray://head:10001 or auto (default: start a local one)",
     )
-    g.add_argument("--cpus-per-worker", type=float, default=1.0, help="Ray CPUs each actor reserves")
+    g.add_argument("--cpus-per-worker", type=float, default=d.cpus_per_worker, help="Ray CPUs each actor reserves")
     g.add_argument(
         "--gpus-per-worker",
         type=float,
-        default=-1.0,
+        default=d.gpus_per_worker,
         help="Ray GPUs each actor reserves (-1 = 1 if the cluster has a GPU per worker, else 0)",
     )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
