@@ -36,9 +36,11 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_method_option(p: argparse.ArgumentParser) -> None:
+    from pipeline.method.upsample import METHODS
+
     p.add_argument(
         "--method",
-        choices=["graph", "paper"],
+        choices=METHODS,
         default=UpsampleConfig.method,
         help="graph: seeds on the input's kNN graph, descriptors once per point, small f_n / f_d "
         "heads per seed (models/sapcu_object.pt); paper: voxel-band seeds, per-seed networks over "
@@ -98,13 +100,14 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
+    from pipeline.method.upsample import METHODS
     from pipeline.training.object_train import ObjectTrainConfig
     from pipeline.training.train import TrainConfig
 
     d, o = TrainConfig(), ObjectTrainConfig()
     p.add_argument(
         "--method",
-        choices=["graph", "paper"],
+        choices=METHODS,
         default=UpsampleConfig.method,
         help="graph: the encode-once networks of the default object method (pipeline/training/object_train.py); "
         "paper: the per-seed networks of the paper's method (pipeline/training/train.py) (default: %(default)s)",
