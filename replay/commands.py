@@ -13,6 +13,7 @@ log = logging.getLogger("sapcu.replay")
 
 
 def register(subparsers) -> None:
+    from replay.datasets import SOURCES
     from replay.replay import ReplayOptions
 
     d = ReplayOptions()
@@ -20,7 +21,7 @@ def register(subparsers) -> None:
         "replay", help="publish scans: simulated drive (default), KITTI raw/odometry/.bin folder, rosbag2"
     )
     p.add_argument("--params", help="TOML file of these parameters (same names); the command line wins")
-    p.add_argument("--source", choices=["sim", "raw", "odometry", "folder", "bag"], default="sim")
+    p.add_argument("--source", choices=["sim", *(s for s in SOURCES if s != "auto")], default="sim")
     p.add_argument("--path", default="", help="dataset root (raw/odometry), .bin folder, or bag")
     p.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
     p.add_argument("--drive", default="", help="KITTI raw drive number, e.g. 0001")

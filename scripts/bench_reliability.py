@@ -33,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from msgs import sockets, wire  # noqa: E402
+from node.methods import METHODS  # noqa: E402
 from replay.datasets import Dataset, Frame  # noqa: E402
 from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor, _hdl64_elevations  # noqa: E402
@@ -485,7 +486,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=["load", "scaleout", "soak"])
     ap.add_argument("--minutes", type=float, default=10.0, help="soak duration")
-    ap.add_argument("--method", default="midpoint", choices=["midpoint", "sapcu"])
+    ap.add_argument("--method", default="midpoint", choices=METHODS)
     ap.add_argument("--rate", type=float, default=8.0)
     ap.add_argument("--beams", type=int, default=16)
     ap.add_argument("--azimuth-step", type=float, default=1.0)
