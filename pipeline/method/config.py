@@ -14,7 +14,7 @@ from pipeline.method.scan_seeds import TriangleTests
 
 @dataclass
 class UpsampleConfig:
-    # Object method: "graph" (issue 9, pipeline.object_net: seeds on the input's kNN graph,
+    # Object method: "graph" (issue 9, pipeline.method.object_net: seeds on the input's kNN graph,
     # descriptors once per input point, small f_n / f_d heads per seed; models/sapcu_object.pt)
     # or "paper" (the reference: voxel-band seeds, per-seed networks over k raw neighbours;
     # models/sapcu_default.pt). Scans do not read it (ScanConfig.seeding).
@@ -76,7 +76,7 @@ class ScanConfig:
 
     rate: float = 8.0  # output = floor(rate * input points in range)
     # Seeding (issue 9): "rangeimage" (default) = seeds on the surface triangles of the scan's
-    # own range image, projected by the encode-once networks of pipeline.scan_net
+    # own range image, projected by the encode-once networks of pipeline.method.scan_net
     # (pipeline/models/sapcu_scan.pt); "voxel" = the paper's voxel-band seeds over patches,
     # projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
     seeding: str = "rangeimage"

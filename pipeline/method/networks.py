@@ -1,7 +1,7 @@
 """The implicit network: one module serves both f_n (out 3, a direction) and f_d (out 1, a distance).
 
 Input: a seed's k neighbours relative to the seed, scale-normalised, (B, k, 3) float32
-(see `pipeline.neighbours.gather_neighbourhoods`). Two encoders:
+(see `pipeline.method.neighbours.gather_neighbourhoods`). Two encoders:
 
 * "pointnet" (default): a shared per-neighbour MLP, then max- and mean-pooling. It is what makes
   projection cheap: about 0.3 MFLOP per seed per network instead of the ~480 MFLOP of DGCNN over

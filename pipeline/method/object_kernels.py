@@ -1,4 +1,4 @@
-"""CPU kernels of the object graph path (`pipeline.object_net`): per-seed geometry in scalar
+"""CPU kernels of the object graph path (`pipeline.method.object_net`): per-seed geometry in scalar
 numba loops (no per-seed Python); the network layers stay torch products over all seeds.
 
 `rotate_by_normal` is `scan_net.normal_frame` + `in_frame` as one pass; inference through it

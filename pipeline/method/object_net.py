@@ -1,6 +1,6 @@
 """Objects, "encode once, query many" (issue 9): kNN-graph seeds and small f_n / f_d heads.
 
-The paper's object path (`pipeline.upsample`, `method="paper"`) seeds a voxel band (4-8 seeds
+The paper's object path (`pipeline.method.upsample`, `method="paper"`) seeds a voxel band (4-8 seeds
 per output point) and runs two networks over every seed's raw k = 32 neighbourhood (~0.5 MFLOP
 per seed per network, ~2.6 s for 2048 -> 8192 points here). This path splits the work:
 
@@ -22,7 +22,7 @@ per seed per network, ~2.6 s for 2048 -> 8192 points here). This path splits the
 The projected point is c + n d (paper 2.2). Every feature is in a canonical local frame and in
 units of a local spacing, so the networks are invariant to rotation, translation and scale.
 Frames, seeds and features are plain numpy and shared by inference and training
-(`pipeline.object_train`), so the two cannot drift apart.
+(`pipeline.training.object_train`), so the two cannot drift apart.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ class UnitCube:
 class NeuralProjector:
     """f_n and f_d with their neighbourhood size k; runs on `device` in batches."""
 
-    method = "paper"  # the object method it serves (pipeline.upsample)
+    method = "paper"  # the object method it serves (pipeline.method.upsample)
 
     def __init__(self, f_n: ImplicitNet, f_d: ImplicitNet, k: int, device: str = "auto", meta: dict | None = None):
         self.device = resolve_device(device)

@@ -6,7 +6,7 @@ work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s)
 B seeds goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in L1: the
 per-seed geometry in scalar loops, every layer as one (B, in) @ (in, out) BLAS product (numba's
 np.dot, ~65 GMAC/s here against ~13 for a dot product per seed and output). torch
-(`pipeline.scan_net`) stays the reference, the training path and the CUDA path;
+(`pipeline.method.scan_net`) stays the reference, the training path and the CUDA path;
 `tests/test_rangeimage.py` checks that both give the same points.
 
 Both kernels assume the shipped shapes: 2 hidden layers per MLP (ScanNetSpec's defaults).
@@ -46,7 +46,7 @@ def _add_bias_relu(h, b, m, relu=True):
 
 @njit(inline="always", fastmath=True)
 def _ray_frame(p, fr):
-    """fr (3, 3) rows e_r, e_az, e_up at point p (as pipeline.scan_net.ray_frame)."""
+    """fr (3, 3) rows e_r, e_az, e_up at point p (as pipeline.method.scan_net.ray_frame)."""
     nr = max(np.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]), 1e-12)
     fr[0, 0], fr[0, 1], fr[0, 2] = p[0] / nr, p[1] / nr, p[2] / nr
     na = max(np.sqrt(p[0] * p[0] + p[1] * p[1]), 1e-12)
@@ -189,7 +189,7 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
             nn = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
             n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
             nv[r, 0], nv[r, 1], nv[r, 2] = n0, n1, n2
-            # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.scan_net.normal_frame
+            # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.method.scan_net.normal_frame
             sign = 1.0 if n2 >= 0 else -1.0
             aa = -1.0 / (sign + n2)
             bb = n0 * n1 * aa
@@ -244,7 +244,7 @@ def head_layers(seq, feature: int) -> tuple[tuple, np.ndarray]:
 def triangle_keep(
     xyz, rng, az, el, T, along, ring_step, gap_factor, gap_metres, sin_graze, sin_graze_ground, cos_ground
 ):
-    """(K,) bool: the surface tests of pipeline.scan_seeds.surface_triangles, one pass per triangle.
+    """(K,) bool: the surface tests of pipeline.method.scan_seeds.surface_triangles, one pass per triangle.
     along (K,) the along-ring azimuth step of the triangle's rings, ring_step the typical
     elevation step between rings (rad); sin_* the sines of the grazing limits."""
     K = T.shape[0]
@@ -280,7 +280,7 @@ def triangle_keep(
 
 @njit(parallel=True, fastmath=True, cache=True)
 def fill_seeds(xyz, T, first, per, start, shift, u, unit, r2a, r2b):
-    """Seeds of pipeline.scan_seeds.triangle_seeds: ranks first[t] .. per[t] - 1 of triangle t's
+    """Seeds of pipeline.method.scan_seeds.triangle_seeds: ranks first[t] .. per[t] - 1 of triangle t's
     sequence, written from start[t]: tri (S,), corners (S, 3) int64, bary (S, 3), key (S,),
     xyz (S, 3) float32; key = (rank + u) / unit[t]."""
     n = per - first

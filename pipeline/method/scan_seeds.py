@@ -3,7 +3,7 @@
 The paper (2.1) fills a voxel band around the whole surface and projects every voxel centre:
 on a full scan that is ~500k seeds of which ~70 % are then thrown away. Here the scan's own
 structure says where the surface was sampled: the zipper triangles between consecutive rings
-(`pipeline.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
+(`pipeline.method.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
 and is not seen at a grazing angle) is a piece of surface, and it gets seeds in proportion to
 its angular area, so the output samples angles evenly, as the sensor does. Each seed starts on
 the triangle (the chord between its three input points); f_n / f_d then move it onto the surface.

@@ -3,7 +3,7 @@
 `upsample(points, cfg, projector)` returns exactly floor(cfg.rate * n) points (N, 3) float32
 for any real rate >= 1, by one of two methods (`cfg.method`):
 
-* "graph" (default, issue 9; `pipeline.object_net`): normalise -> kNN graph (once) -> seeds on
+* "graph" (default, issue 9; `pipeline.method.object_net`): normalise -> kNN graph (once) -> seeds on
   the graph's edges and fan triangles, ~1.5 per new point -> descriptors per input point (once)
   -> f_n / f_d heads per seed -> outliers (f_d's expected error) -> thin (sample elimination).
   `projector` is an `ObjectProjector` (or `OracleGraphProjector`).
@@ -196,7 +196,7 @@ def upsample(points: np.ndarray, cfg: ObjectConfig | None = None, projector=None
 
 
 def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig) -> UpsampleResult:
-    """The "graph" method (issue 9, `pipeline.object_net`): one kNN graph, seeds on its edges
+    """The "graph" method (issue 9, `pipeline.method.object_net`): one kNN graph, seeds on its edges
     and fan triangles, descriptors once per input point, f_n / f_d heads per seed.
 
     Outliers: seeds f_d expects to stay more than cfg.graph_max_error input spacings (h of the

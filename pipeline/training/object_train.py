@@ -1,13 +1,13 @@
-"""Self-supervised training of the object path's encode-once networks (`pipeline.object_net`).
+"""Self-supervised training of the object path's encode-once networks (`pipeline.method.object_net`).
 
 Pretext task (paper 3.2, on the graph path's own seeds): a procedural mesh of
-`pipeline.shapes.shape_library` (plus --mesh-dir meshes) gives a sparse cloud
+`pipeline.synthetic.shapes.shape_library` (plus --mesh-dir meshes) gives a sparse cloud
 (`pretext.sample_cloud`: Poisson-like, uniform, non-uniform, noisy or ring-scanned, 1024-4096
 points); the cloud's kNN graph gives seeds exactly as at inference (`graph_seeds` at a random
 rate in RATES); each seed's label is its offset v to the closest mesh point (open3d
 RaycastingScene). No dense ground-truth point cloud is used: labels come from the mesh.
 
-Loss (as the scan path's, `pipeline.scan_train.losses`): |n d - v|^2 in units of s, f_d's
+Loss (as the scan path's, `pipeline.training.scan_train.losses`): |n d - v|^2 in units of s, f_d's
 second output against the residual left after the move, and the paper's direction term as a
 small auxiliary. Nothing here depends on rotation or scale: features are in canonical local
 frames and units of local spacing (see object_net).
@@ -170,7 +170,7 @@ def train_object(cfg: ObjectTrainConfig, log=print) -> Path:
         data_seconds=round(t_data, 1),
         total_seconds=round(time.perf_counter() - t0, 1),
         final_displacement=float(recent[-1][0]),
-        data="procedural meshes (pipeline.shapes.shape_library"
+        data="procedural meshes (pipeline.synthetic.shapes.shape_library"
         + (" + --mesh-dir" if cfg.mesh_dir else "")
         + "), labels = closest mesh points",
     )

@@ -387,7 +387,7 @@ def pretext_batch(
 
 
 def _main(argv: list[str] | None = None) -> None:
-    """Throughput check: python -m pipeline.pretext [--shapes 20] [--clouds 200] [--mode mix]."""
+    """Throughput check: python -m pipeline.training.pretext [--shapes 20] [--clouds 200] [--mode mix]."""
     import argparse
     import time
 

@@ -1,8 +1,8 @@
 """Self-supervised training of f_n and f_d on pretext tasks (paper section 3).
 
-Data: procedural meshes (`pipeline.shapes`, optionally plus a folder of the user's meshes).
+Data: procedural meshes (`pipeline.synthetic.shapes`, optionally plus a folder of the user's meshes).
 For each draw, a sparse cloud X of the mesh and seeds in the band around it, labelled from the
-mesh surface alone (`pipeline.pretext`): no dense ground-truth point cloud is used anywhere.
+mesh surface alone (`pipeline.training.pretext`): no dense ground-truth point cloud is used anywhere.
 
 The pretext draws are made once into an in-memory pool (k_max sorted neighbour offsets per
 seed), and every step reads a random batch of it with a fresh random rotation and a random
