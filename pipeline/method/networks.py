@@ -47,6 +47,28 @@ def mlp(sizes: list[int], norm: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def load_model_file(path, fmt: str, build, what: str):
+    """(net, meta) from a model file of format `fmt`: build(spec dict) makes the network, whose
+    weights the file then fills. A missing file, another format or weights that do not fit are
+    one InputError naming `what` (e.g. "scan model"); the file's own error text, first line."""
+    from pathlib import Path
+
+    from pipeline.errors import InputError
+
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if ckpt.get("format") != fmt:
+            raise ValueError(f"format {ckpt.get('format')!r}, expected {fmt!r}")
+        net = build(ckpt["spec"])
+        net.load_state_dict(ckpt["net"])
+    except Exception as exc:
+        raise InputError(
+            f"{path}: not a sapcu {what} ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from None
+    return net, ckpt.get("meta", {})
+
+
 class PointNetEncoder(nn.Module):
     """(B, k, 3) -> (B, 2 * widths[-1]): per-neighbour MLP on (x, y, z, |p|), max || mean pool."""
 

@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.method.networks import mlp
+from pipeline.method.networks import load_model_file, mlp
 from pipeline.method.object_kernels import eigh3, neighbour_covariances, orient_frames
 from pipeline.method.scan_net import in_frame, normal_frame
 
@@ -297,17 +297,8 @@ def load_object_projector(path: str | Path | None = None) -> ObjectProjector:
     path = Path(path) if path else OBJECT_MODEL
     if not path.is_file():
         raise InputError(f"{path}: no model file (train one with `sapcu train --method graph`)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        if ckpt.get("format") != FORMAT:
-            raise ValueError(f"format {ckpt.get('format')!r}, expected {FORMAT!r}")
-        net = ObjectNet(ObjectNetSpec(**ckpt["spec"]))
-        net.load_state_dict(ckpt["net"])
-    except Exception as exc:
-        raise InputError(
-            f"{path}: not a sapcu object model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-        ) from None
-    return ObjectProjector(net, ckpt.get("meta", {}))
+    net, meta = load_model_file(path, FORMAT, lambda spec: ObjectNet(ObjectNetSpec(**spec)), "object model")
+    return ObjectProjector(net, meta)
 
 
 class OracleGraphProjector:

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.method.networks import mlp
+from pipeline.method.networks import load_model_file, mlp
 from pipeline.method.rangeimage import RangeImage, range_neighbours
 
 SCAN_MODEL = Path(__file__).parents[1] / "models" / "sapcu_scan.pt"
@@ -239,17 +239,8 @@ def load_scan_projector(path: str | Path | None = None, device: str = "auto", ba
     path = Path(path) if path else SCAN_MODEL
     if not path.is_file():
         raise InputError(f"{path}: no scan model file (train one with `sapcu train-scan`)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        if ckpt.get("format") != FORMAT:
-            raise ValueError(f"format {ckpt.get('format')!r}, expected {FORMAT!r}")
-        net = ScanNet(ScanNetSpec(**ckpt["spec"]))
-        net.load_state_dict(ckpt["net"])
-    except Exception as exc:
-        raise InputError(
-            f"{path}: not a sapcu scan model ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-        ) from None
-    return ScanProjector(net, device=device, meta=ckpt.get("meta", {}), backend=backend)
+    net, meta = load_model_file(path, FORMAT, lambda spec: ScanNet(ScanNetSpec(**spec)), "scan model")
+    return ScanProjector(net, device=device, meta=meta, backend=backend)
 
 
 class OracleScanProjector:
