@@ -21,8 +21,11 @@ from pipeline.method.options import add_seeding_option, add_threads_option, appl
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu = the default method
+# sapcu / interp: the product's scan path with the networks / with plain interpolation on the
+# same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan_grid).
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
-RINGS16_METHODS = ("sapcu", "interp", "nearest", "linear", "midpoint")
+RINGS16_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid", "nearest", "linear", "midpoint")
+SCAN_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid")
 
 
 def register(subparsers) -> None:
@@ -211,7 +214,7 @@ def cmd_lidar(args) -> int:
     pred_dirs = _pred_dirs(args)
     methods = {}
     for m in args.methods:
-        if m in ("sapcu", "interp"):
+        if m in SCAN_METHODS:
             methods[m] = _scan_method(m, lidar.UP, args)
         else:
             methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
@@ -239,14 +242,17 @@ def _pred_dirs(args) -> dict[str, str]:
 
 
 def _scan_method(name: str, rate: float, args):
-    """The product's scan path as a bench method: KITTI rows (N, 4) float32 -> (points (P, 3)
-    float64, stage timings); "interp" is the same path with pipeline.method.baselines.RangeInterpolation."""
+    """The product's scan path as a bench method (SCAN_METHODS): KITTI rows (N, 4) float32 ->
+    (points (P, 3) float64, stage timings). "interp" is the same path with
+    pipeline.method.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
     from pipeline.method import baselines
     from pipeline.method.lidar import load_scan_projector, upsample_scan
 
-    cfg = ScanConfig(rate=float(rate), seeding="rangeimage" if name == "interp" else args.seeding)
+    base, _, layout = name.partition("_")
+    seeding = "grid" if layout == "grid" else "rangeimage" if base == "interp" else args.seeding
+    cfg = ScanConfig(rate=float(rate), seeding=seeding)
     cfg.upsample = cfg.upsample.replace(device=args.device)
-    projector = baselines.RangeInterpolation() if name == "interp" else load_scan_projector(cfg, args.model)
+    projector = baselines.RangeInterpolation() if base == "interp" else load_scan_projector(cfg, args.model)
 
     def run(rows):
         t0 = time.perf_counter()
@@ -273,7 +279,7 @@ def cmd_rings16(args) -> int:
             methods[m] = m
         elif m == "midpoint":
             methods[m] = rings16.midpoint_points
-        else:
+        else:  # SCAN_METHODS
             methods[m] = (lambda run: lambda rows: run(rows)[0])(_scan_method(m, rings16.UP, args))
     res = rings16.run_rings16(files, methods, pred_dirs)
     print()

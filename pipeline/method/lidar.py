@@ -11,6 +11,10 @@ Default (`seeding="rangeimage"`, issue 9), one stage per module:
 The triangles partition the scanned surface, so there are no overlaps to de-duplicate and no
 seams; a batch of consecutive seeds is a tile of the range image (the patches of the design).
 
+Sensor grid (`seeding="grid"`, pipeline.method.scan_grid): the scan a sensor with r times the
+beams would make, r - 1 virtual beams per ring, one seed per input point and beam, projected by
+the same networks and put back on its beam; for range-image outputs (16 -> 64 beams).
+
 Reference (`seeding="voxel"`, the paper's seeding over patches, issue 4):
 
     region of interest -> patches (view embedding, ring stretch, unit cubes, stacked)
@@ -87,7 +91,7 @@ def interpolate_reflectance(src_tree, values: np.ndarray, dst: np.ndarray, k: in
     return ((values[idx] * w).sum(1) / w.sum(1)).astype(np.float32)
 
 
-SEEDINGS = ("rangeimage", "voxel")
+SEEDINGS = ("rangeimage", "grid", "voxel")
 
 
 def load_scan_projector(cfg: ScanConfig, model: str | None = None):
@@ -110,6 +114,10 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         raise InputError(f"seeding must be one of {', '.join(SEEDINGS)}, got {cfg.seeding!r}")
     if not (math.isfinite(cfg.rate) and cfg.rate >= 1):
         raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
+    if cfg.seeding == "grid":
+        from pipeline.method.scan_grid import beam_count
+
+        beam_count(cfg.rate)  # a whole number of virtual beams per ring, before any work
     scan = validate_cloud(scan, min_points=1, what="scan")
     if scan.shape[1] < 4:
         scan = np.hstack([scan[:, :3], np.zeros((len(scan), 1), np.float32)])
@@ -125,7 +133,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
                 f"scan: {n} points in the region of interest, need at least {cfg.upsample.tri_neighbours + 2}"
             )
         target_new = target_count(n, cfg.rate) - n
-    path = upsample_rangeimage if cfg.seeding == "rangeimage" else upsample_voxel
+    path = {"rangeimage": upsample_rangeimage, "grid": upsample_grid, "voxel": upsample_voxel}[cfg.seeding]
     res = path(pts, target_new, cfg, projector, timer)
     res.timings["total"] = time.perf_counter() - t_start
     return res
@@ -137,12 +145,7 @@ def upsample_rangeimage(
     """The default path on the points of the region of interest pts (n, 4), in firing order."""
     n = len(pts)
     with timer.stage("rings"):
-        img = RangeImage.from_points(pts[:, :3])
-        if not rings_look_valid(img.ring, n):
-            raise InputError(
-                f"scan: {int(img.ring.max()) + 1} rings found in {n} points: not a spinning "
-                "LiDAR scan in firing order; use --seeding voxel for unordered clouds"
-            )
+        img = _range_image(pts)
     with timer.stage("triangles"):
         T = surface_triangles(img, cfg.tests)
         if len(T) == 0 and target_new > 0:
@@ -181,10 +184,57 @@ def upsample_rangeimage(
         out = np.empty((n + target_new, 4), np.float32)
         out[:n] = pts
         out[n:, :3] = projected[chosen]
-        refl = np.ascontiguousarray(pts[:, 3])[seeds.corners[chosen]]  # corners' reflectance (M, 3)
-        b = seeds.bary[chosen]
-        out[n:, 3] = b[:, 0] * refl[:, 0] + b[:, 1] * refl[:, 1] + b[:, 2] * refl[:, 2]
+        out[n:, 3] = _corner_reflectance(pts, seeds.corners[chosen], seeds.bary[chosen])
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
+
+
+def upsample_grid(
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+) -> ScanResult:
+    """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
+    virtual beams per ring, one point per input point and beam, every seed kept (a denser
+    sensor's pixel is filled whatever f_d expects of it)."""
+    from pipeline.method.scan_grid import grid_seeds, onto_rays
+
+    n = len(pts)
+    with timer.stage("rings"):
+        img = _range_image(pts)
+    with timer.stage("seeds"):
+        seeds = grid_seeds(img, cfg.rate)
+        chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
+        tri, bary, ray, start, hole = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start, seeds.hole))
+        on = np.flatnonzero(~hole)  # seeds between two rings; a hole's seeds stay where they start
+    with timer.stage("encode"):
+        feats = projector.encode(img)
+    with timer.stage("f_n+f_d"):
+        projected = start.copy()
+        projected[on], _ = projector.project(
+            img, feats, tri[on], start[on].astype(np.float32), bary[on], batch_size=cfg.upsample.batch_size
+        )
+    with timer.stage("thin"):  # the name the other paths give their last stage
+        out = np.empty((n + target_new, 4), np.float32)
+        out[:n] = pts
+        out[n:, :3] = onto_rays(start, projected, ray)
+        out[n:, 3] = _corner_reflectance(pts, tri, bary)
+    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.key), patches=len(img.ring_elevation))
+
+
+def _range_image(pts: np.ndarray) -> RangeImage:
+    """The range image of the region's points pts (n, >=3), or one clear InputError when they
+    hold no rings (not a spinning scan in firing order, nor elevation beams)."""
+    img = RangeImage.from_points(pts[:, :3])
+    if not rings_look_valid(img.ring, len(pts)):
+        raise InputError(
+            f"scan: {int(img.ring.max()) + 1} rings found in {len(pts)} points: not a spinning "
+            "LiDAR scan in firing order; use --seeding voxel for unordered clouds"
+        )
+    return img
+
+
+def _corner_reflectance(pts: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """(S,) reflectance of seeds on triangles tri (S, 3) of pts (n, 4), weights bary (S, 3)."""
+    refl = np.ascontiguousarray(pts[:, 3])[tri]
+    return bary[:, 0] * refl[:, 0] + bary[:, 1] * refl[:, 1] + bary[:, 2] * refl[:, 2]
 
 
 def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:

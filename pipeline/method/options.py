@@ -21,8 +21,9 @@ def add_seeding_option(p: argparse.ArgumentParser) -> None:
         choices=SEEDINGS,
         default=ScanConfig.seeding,
         help="rangeimage: seeds on the scan's range-image triangles, encode-once networks "
-        "(models/sapcu_scan.pt; default); voxel: the paper's voxel-band seeds, per-seed networks "
-        "(models/sapcu_default.pt)",
+        "(models/sapcu_scan.pt; default); grid: the same networks on the virtual beams of a sensor "
+        "with r times the beams (whole-number rates; for range-image outputs, 16 -> 64 beams); "
+        "voxel: the paper's voxel-band seeds, per-seed networks (models/sapcu_default.pt)",
     )
 
 

@@ -1,0 +1,175 @@
+"""Seeds on the sensor's own grid (`seeding="grid"`): the output is the scan a sensor with r
+times the beams would make.
+
+The range-image seeding (`pipeline.method.scan_seeds`) spreads seeds over the surface triangles
+in proportion to angular area: the output samples the surface evenly, but a denser sensor's
+range image stays patchy (on the 16 -> 64 beam benchmark 43 % of the missing rows' pixels stay
+empty). Here each input point p spawns one seed on each of r - 1 virtual beams, at p's azimuth
+and at elevations evenly spaced between p's ring and the ring above (above the top ring: at the
+spacing of the top gap), so every pixel of the denser image gets a point.
+
+A seed starts where its virtual beam crosses the zipper triangle of p and the two azimuth-nearest
+points of the ring above (the chord); f_n / f_d project it onto the surface (paper 2.2); the
+point then goes back onto its beam, where the beam meets the plane through the projected point
+normal to the projection's direction (the tangent plane: f_n points along the surface normal).
+Where the ring above has no point near p's azimuth (above the top ring, a hole, the sky), the
+seed starts on p itself; where p's ring has a hole, the points of the ring above it spawn seeds
+downwards in the same way, so a gap is filled from whichever side has returns. A hole's seed
+does not go through the networks (there is no surface on its far side to read): it starts where
+the plane of p and the ring on its other side meets the beam, or at p's range where that plane
+runs off. The seeds beyond the exact count floor(r n) - n are dropped evenly along the rings,
+copied ranges first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.method.rangeimage import RangeImage, range_neighbours
+from pipeline.method.scan_seeds import along_ring_step
+
+GOLDEN = 0.6180339887498949
+HOLE_STEPS = 8.0  # the other ring's nearest point farther than this many along-ring steps: a hole
+MAX_RANGE_CHANGE = 2.0  # a projection may change the seed's range by this factor at most
+
+
+@dataclass
+class GridSeeds:
+    tri: np.ndarray  # (S, 3) int64: the spawning point, then two points of the neighbouring ring
+    bary: np.ndarray  # (S, 3) float32 weights of the seed on tri (1, 0, 0 where that ring has a hole)
+    ray: np.ndarray  # (S, 3) float64 unit direction of the seed's virtual beam
+    start: np.ndarray  # (S, 3) float64 metres: on the chord (bary on tri), or extrapolated at a hole
+    hole: np.ndarray  # (S,) bool: no ring on the far side (start extrapolates the near surface)
+    key: np.ndarray  # (S,) float64 selection key: the smallest floor(r n) - n are kept
+
+
+def beam_count(rate: float) -> int:
+    """Virtual beams per gap between rings, r - 1, for an integer rate r >= 2."""
+    if not (rate >= 2 and float(rate).is_integer()):
+        raise InputError(f"seeding grid: rate must be a whole number >= 2 (virtual beams per ring), got {rate!r}")
+    return int(rate) - 1
+
+
+def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
+    """Seeds of every virtual beam of the scan `img` at integer `rate` (module docstring): the
+    (rate - 1) n upward seeds, plus downward ones above the holes of the ring below."""
+    beams = beam_count(rate)
+    nb = range_neighbours(img)  # columns 4, 5: the ring above's two azimuth-nearest; 6, 7: below
+    order = img.order  # range-image order: neighbouring seeds stay together, for even thinning
+    top, bottom = img.ring == 0, img.ring == img.ring.max()
+    above = _present(img, nb[:, 4], ~top)[order]
+    below = _present(img, nb[:, 6], ~bottom)[order]
+    up = _spawn(img, order, nb[order][:, [4, 5]], above, nb[order][:, [6, 7]], below, beams, upward=True)
+    # Downward seeds only above the holes of the ring below (elsewhere that gap holds the ring
+    # below's upward seeds), and none below the bottom ring: the extra beams lie between or above.
+    spawns = ~below & ~bottom[order]
+    o = order[spawns]
+    down = _spawn(img, o, nb[o][:, [6, 7]], below[spawns], nb[o][:, [4, 5]], above[spawns], beams, upward=False)
+    tri, bary, ray, start, hole, copied = (np.concatenate(pair) for pair in zip(up, down))
+    # Keys: golden-ratio steps in seed order (the smallest keys keep the same share of every
+    # stretch of a ring), + 1 for the seeds with the least evidence, a hole's copied range, so
+    # they are the first to go. Held-out dev scan full/000001, 16 -> 64 beams: MAE 1.52 -> 1.37 m
+    # against last for every hole seed, IoU 0.251 -> 0.250.
+    key = (np.arange(len(tri)) * GOLDEN) % 1.0 + copied
+    return GridSeeds(tri, bary, ray, start, hole, key)
+
+
+def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray) -> np.ndarray:
+    """(N,) bool: the neighbouring ring has a point within HOLE_STEPS along-ring steps of each
+    point's azimuth (other (N,): that ring's azimuth-nearest point, the point itself if none)."""
+    step = np.maximum(along_ring_step(img)[img.ring], 1e-4)
+    gap = np.abs((img.azimuth[other] - img.azimuth + np.pi) % (2 * np.pi) - np.pi)
+    return ring_exists & (other != np.arange(len(other))) & (gap <= HOLE_STEPS * step)
+
+
+def _spawn(
+    img: RangeImage,
+    pts: np.ndarray,
+    other: np.ndarray,
+    present: np.ndarray,
+    back: np.ndarray,
+    back_present: np.ndarray,
+    beams: int,
+    upward: bool,
+) -> tuple[np.ndarray, ...]:
+    """Seeds of the `beams` virtual beams between each point of pts (M,) and the ring above
+    (upward) or below it, whose two azimuth-nearest points are other (M, 2) and which has a point
+    near pts' azimuth where present (M,); back (M, 2), back_present (M,): the same of the ring on
+    the other side, whose triangle a hole's seeds extrapolate. (tri, bary, ray, start, hole) as
+    in GridSeeds, point-major order, M * beams seeds."""
+    ring, el, last = img.ring[pts], img.ring_elevation, int(img.ring.max())
+    if upward:  # ring 0 is the top ring: "above" is ring - 1; above the top, the top gap's spacing
+        gap = np.where(ring > 0, el[np.maximum(ring - 1, 0)] - el[ring], el[0] - el[min(1, last)])
+    else:
+        gap = el[np.minimum(ring + 1, last)] - el[ring]
+    frac = np.arange(1, beams + 1) / (beams + 1)  # (B,) of the way to the next ring
+    elev = (el[ring][:, None] + frac[None] * gap[:, None]).reshape(-1)  # (M B,) rad
+    az = np.repeat(img.azimuth[pts], beams)
+    ray = np.stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)], 1)
+    tri = np.repeat(np.concatenate([pts[:, None], other], 1), beams, 0)
+    bary = ray_bary(img.xyz[tri], ray)
+    start = (img.xyz[tri] * bary[:, :, None]).sum(1)
+    hole = ~np.repeat(present, beams)
+    bary[hole] = (1.0, 0.0, 0.0)
+    # A hole: the surface of p and the ring behind it goes on (its plane meets the beam), or,
+    # without that ring or where the plane runs off (> MAX_RANGE_CHANGE x), p's range.
+    own = np.repeat(img.range[pts], beams)[hole]
+    behind = np.repeat(np.concatenate([pts[:, None], back], 1), beams, 0)[hole]
+    rng, ok = ray_plane(img.xyz[behind], ray[hole])
+    ok &= np.repeat(back_present, beams)[hole] & (rng > own / MAX_RANGE_CHANGE) & (rng < own * MAX_RANGE_CHANGE)
+    start[hole] = ray[hole] * np.where(ok, rng, own)[:, None]
+    copied = np.zeros(len(tri), bool)
+    copied[np.flatnonzero(hole)[~ok]] = True
+    return tri, bary.astype(np.float32), ray, start, hole, copied
+
+
+def ray_plane(corners: np.ndarray, ray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range (S,) metres at which each ray (S, 3) unit, from the sensor, meets the plane of its
+    triangle corners (S, 3, 3) metres, and (S,) bool where it does (not parallel, not degenerate)."""
+    A, B, C = corners[:, 0], corners[:, 1], corners[:, 2]
+    normal = np.cross(B - A, C - A)
+    den = (normal * ray).sum(1)
+    ok = np.abs(den) > 1e-12 * np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
+    return (normal * A).sum(1) / np.where(ok, den, 1.0), ok
+
+
+def ray_bary(corners: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """(S, 3) barycentric weights of the point where each ray (S, 3) unit, from the sensor,
+    meets the plane of its triangle corners (S, 3, 3) metres; clamped into the triangle (a ray
+    that misses it starts on its nearest part), (1, 0, 0) for a degenerate or parallel one."""
+    A, B, C = corners[:, 0], corners[:, 1], corners[:, 2]
+    rng, ok = ray_plane(corners, ray)
+    hit = ray * rng[:, None]
+    v0, v1, v2 = B - A, C - A, hit - A
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    det = d00 * d11 - d01 * d01
+    ok &= det > 1e-12
+    det = np.where(ok, det, 1.0)
+    wb, wc = (d11 * d20 - d01 * d21) / det, (d00 * d21 - d01 * d20) / det
+    w = np.clip(np.stack([1.0 - wb - wc, wb, wc], 1), 0.0, None)
+    total = w.sum(1, keepdims=True)
+    ok &= total[:, 0] > 0
+    w = w / np.where(total > 0, total, 1.0)
+    w[~ok] = (1.0, 0.0, 0.0)
+    return w
+
+
+def onto_rays(seed: np.ndarray, projected: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """(S, 3) points on the virtual beams ray (S, 3) unit: where each beam meets the plane
+    through projected (S, 3) normal to projected - seed (S, 3), metres. Where the projection did
+    not move the seed (under 0.1 mm), or its plane is within 10 deg of the beam, the projected
+    point's own distance along the beam; a range changed by more than MAX_RANGE_CHANGE x keeps
+    the seed's range."""
+    seed, projected = np.asarray(seed, np.float64), np.asarray(projected, np.float64)
+    m = projected - seed
+    m_len = np.linalg.norm(m, axis=1)
+    along = (m * ray).sum(1)
+    tangent = (m_len > 1e-4) & (np.abs(along) > np.sin(np.radians(10.0)) * m_len)
+    rng = np.where(tangent, (projected * m).sum(1) / np.where(tangent, along, 1.0), (projected * ray).sum(1))
+    seed_rng = np.linalg.norm(seed, axis=1)
+    trusted = (rng > seed_rng / MAX_RANGE_CHANGE) & (rng < seed_rng * MAX_RANGE_CHANGE)
+    return ray * np.where(trusted, rng, seed_rng)[:, None]

@@ -1,0 +1,159 @@
+"""The sensor-grid seeding (pipeline.method.scan_grid) on a simulated sensor: the output is the
+scan a sensor with 4x the beams makes (its virtual beams, at the input's azimuths), on the
+surfaces, with the exact count; holes in a ring are filled from the ring above; the ray maths
+(ray_bary, onto_rays) on cases with known answers."""
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
+from pipeline.method.lidar import upsample_scan
+from pipeline.method.scan_grid import onto_rays, ray_bary
+from pipeline.method.scan_net import OracleScanProjector
+from pipeline.synthetic.surfaces import Box, Plane, Union
+from replay.simulate import Raycaster, Sensor
+
+SCENE = Union(
+    (
+        Plane(-1.73, (-40, 40), (-40, 40)),  # ground
+        Box((0.5, 10.0, 3.0), (-15.0, 0.0, 1.27)),  # a wall
+        Box((1.0, 2.0, 0.8), (8.0, 3.0, -0.93)),  # a car-sized box
+    )
+)
+TOP, BOTTOM, RINGS = 2.0, -24.0, 14
+
+
+def scan_of(elevations_deg, step_deg: float = 0.4) -> np.ndarray:
+    """(N, 4) float32 scan of SCENE by a sensor with these beams, reflectance by height."""
+    dirs = Sensor(elevations_deg=list(elevations_deg), azimuth_step_deg=step_deg).directions()
+    t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
+    ok = np.isfinite(t) & (t < 30)
+    pts = SCENE.closest_point(dirs[ok] * t[ok, None])
+    return np.hstack([pts, np.clip(0.1 + 0.2 * (pts[:, 2] + 1.73), 0, 1)[:, None]]).astype(np.float32)
+
+
+def elevation_deg(xyz):
+    return np.degrees(np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1)))
+
+
+SPARSE = np.linspace(TOP, BOTTOM, RINGS)  # the input sensor's beams, top first
+STEP = SPARSE[0] - SPARSE[1]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return scan_of(SPARSE)
+
+
+@pytest.fixture(scope="module")
+def result(scan):
+    return upsample_scan(scan, ScanConfig(rate=4, seeding="grid"), OracleScanProjector(SCENE))
+
+
+def test_exact_count_input_kept_and_on_the_surfaces(scan, result):
+    assert result.points.shape == (4 * len(scan), 4)
+    np.testing.assert_array_equal(result.points[: len(scan)], scan)
+    dist = SCENE.distance(result.points[len(scan) :, :3])
+    assert np.median(dist) < 1e-3 and np.mean(dist < 0.02) > 0.97
+
+
+def test_new_points_lie_on_the_virtual_beams(scan, result):
+    """Every new point is on one of the 3 virtual beams between two rings (or above the top ring),
+    at the azimuth of an input point: the grid of a 4x denser sensor."""
+    new = result.points[len(scan) :, :3]
+    virtual = np.concatenate([SPARSE[:, None] + STEP * np.array([0.25, 0.5, 0.75])[None]]).ravel()
+    off = np.abs(elevation_deg(new)[:, None] - virtual[None]).min(1)
+    assert np.mean(off < 0.05 * STEP) > 0.99
+    az_in = np.sort(np.degrees(np.arctan2(scan[:, 1], scan[:, 0])))
+    az_new = np.degrees(np.arctan2(new[:, 1], new[:, 0]))
+    j = np.clip(np.searchsorted(az_in, az_new), 1, len(az_in) - 1)
+    assert np.mean(np.minimum(np.abs(az_new - az_in[j]), np.abs(az_new - az_in[j - 1])) < 1e-3) > 0.99
+
+
+def _pixels(xyz, elevations):
+    """Set of (row, azimuth column) pixels (0.4 deg columns) of points xyz on the nearest of these beams."""
+    row = np.abs(elevation_deg(xyz)[:, None] - np.asarray(elevations)[None]).argmin(1)
+    col = np.floor(np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) / 0.4).astype(int)
+    return set(zip(row.tolist(), col.tolist()))
+
+
+def test_fills_the_denser_sensors_pixels_better_than_the_triangle_seeding(scan, result):
+    """The 4x sensor's own scan (its beams between and above the input's) is the truth: nearly
+    every one of its pixels gets a grid point; the triangle seeding leaves many empty."""
+    dense = np.concatenate([SPARSE[:, None] + STEP * np.array([0.0, 0.25, 0.5, 0.75])[None]]).ravel()
+    truth = _pixels(scan_of(dense)[:, :3], dense)
+    grid = _pixels(result.points[:, :3], dense)
+    tri = upsample_scan(scan, ScanConfig(rate=4), OracleScanProjector(SCENE)).points
+    fill_grid = len(truth & grid) / len(truth)
+    fill_tri = len(truth & _pixels(tri[:, :3], dense)) / len(truth)
+    assert fill_grid > 0.95 and fill_grid > fill_tri + 0.1
+
+
+def test_a_hole_in_a_ring_is_filled_from_the_ring_above():
+    """Ring 6's points in a 40 deg sector are gone (a dark patch on the ground): the gap between
+    it and ring 5 there still gets points, spawned downwards by ring 5."""
+    full = scan_of(SPARSE)
+    el, az = elevation_deg(full[:, :3]), np.degrees(np.arctan2(full[:, 1], full[:, 0]))
+    hole = (np.abs(el - SPARSE[6]) < 0.01) & (az > 100) & (az < 140)
+    scan = full[~hole]
+    out = upsample_scan(scan, ScanConfig(rate=4, seeding="grid"), OracleScanProjector(SCENE)).points[len(scan) :]
+    e, a = elevation_deg(out[:, :3]), np.degrees(np.arctan2(out[:, 1], out[:, 0]))
+    in_gap = (e < SPARSE[5] - 0.1 * STEP) & (e > SPARSE[6]) & (a > 105) & (a < 135)
+    per_beam = in_gap.sum() / 3
+    assert per_beam > 0.8 * (30 / 0.4)  # each of the 3 virtual beams across the 30 deg middle
+    assert np.median(SCENE.distance(out[in_gap, :3])) < 1e-3
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.5])
+def test_a_rate_that_is_not_a_whole_number_of_beams_is_rejected(scan, rate):
+    with pytest.raises(InputError, match="whole number"):
+        upsample_scan(scan, ScanConfig(rate=rate, seeding="grid"), OracleScanProjector(SCENE))
+
+
+def test_ray_bary_inside_and_outside_a_triangle():
+    tri = np.array([[[10.0, -1.0, -1.0], [10.0, 1.0, -1.0], [10.0, 0.0, 1.0]]] * 2)
+    rays = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 1.0]])  # through the plane x = 10 at z = 0, z = 10
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    w = ray_bary(tri, rays)
+    np.testing.assert_allclose(w[0], [0.25, 0.25, 0.5], atol=1e-9)  # (10, 0, 0) = A/4 + B/4 + C/2
+    np.testing.assert_allclose(w[1], [0.0, 0.0, 1.0], atol=1e-9)  # above the triangle: its top corner
+    np.testing.assert_allclose(w.sum(1), 1.0)
+
+
+def test_onto_rays_meets_the_tangent_plane():
+    """Seeds above flat ground, projected straight down onto it: each goes back onto its ray,
+    exactly where the ray meets the ground."""
+    rng = np.random.default_rng(0)
+    el = np.radians(rng.uniform(-25, -12, 50))  # beams at least 12 deg off the ground (10 = grazing)
+    az = rng.uniform(0, 2 * np.pi, 50)
+    ray = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    seed = ray * (1.73 / -np.sin(el) * rng.uniform(0.7, 1.3, 50))[:, None]  # within 30 % of the ground
+    projected = seed.copy()
+    projected[:, 2] = -1.73
+    out = onto_rays(seed, projected, ray)
+    np.testing.assert_allclose(out[:, 2], -1.73, atol=1e-9)
+    np.testing.assert_allclose(np.cross(out, ray), 0.0, atol=1e-9)  # on its ray
+
+
+def test_cli_grid_seeding_and_a_bad_rate(tmp_path, scan):
+    """`sapcu upsample-scan --seeding grid` with the shipped networks writes 4n points; a rate
+    that is not a whole number of beams is one line on stderr, exit 2."""
+    import subprocess
+    import sys
+
+    src, out = tmp_path / "scan.bin", tmp_path / "out.bin"
+    scan.tofile(src)
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "pipeline.app.cli", "upsample-scan", src, "-o", out, "--seeding", "grid", *a],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    r = run("-r", "4")
+    assert r.returncode == 0, r.stderr
+    got = np.fromfile(out, np.float32).reshape(-1, 4)
+    assert len(got) == 4 * len(scan) and np.isfinite(got).all()
+    assert np.median(SCENE.distance(got[len(scan) :, :3])) < 0.02  # the learned networks, not the oracle
+    r = run("-r", "2.5")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "whole number" in r.stderr
