@@ -39,10 +39,33 @@ MESH_VERSION = "zipper-v2"
 # ------------------------------------------------------------------------------ protocol
 def load_scan(path: str | os.PathLike) -> np.ndarray:
     """(N,4) float32 KITTI velodyne rows from a .bin file."""
-    raw = np.fromfile(path, dtype="<f4")
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except OSError as e:
+        raise InputError(f"{path}: cannot read scan ({e.strerror or e})") from None
     if raw.size == 0 or raw.size % 4:
         raise InputError(f"{path}: not a KITTI .bin (float32 N x 4); {raw.size} values")
     return raw.reshape(-1, 4)
+
+
+def scan_files(data: str | os.PathLike, scans: list[str] | None, folders: tuple[str, ...]) -> list[Path]:
+    """KITTI .bin files: each of `scans` as a file, or a name full/000000 / full_000000 under
+    DATA/kitti; without `scans`, every .bin of DATA/kitti/<folder> for the given folders."""
+    root = Path(data) / "kitti"
+    if not scans:
+        files = [f for d in folders for f in sorted((root / d).glob("*.bin"))]
+        if not files:
+            where = " or ".join(str(root / d) for d in folders)
+            raise InputError(f"no .bin scans in {where} (give --data DIR holding kitti/, or --scans FILE ...)")
+        return files
+    out = []
+    for s in scans:
+        cands = [Path(s), root / f"{s}.bin", root / (s.replace("_", "/", 1) + ".bin")]
+        hit = next((c for c in cands if c.is_file()), None)
+        if hit is None:
+            raise InputError(f"scan {s}: no such file (nor {cands[1]})")
+        out.append(hit)
+    return out
 
 
 def in_range(xyz: np.ndarray) -> np.ndarray:

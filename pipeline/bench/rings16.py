@@ -158,26 +158,11 @@ def frame_name(path: str | os.PathLike) -> str:
 
 
 def resolve_scans(data: str | os.PathLike, scans: list[str] | None) -> list[Path]:
-    """The scan files: --scans as files, or names full/000000 / full_000000 under DATA/kitti;
-    default every .bin of DATA/kitti/full (the protocol is for 360-degree scans)."""
-    root = Path(data) / "kitti"
-    if not scans:
-        if not (root / "full").is_dir():
-            raise InputError(
-                f"data dir {data} has no {root / 'full'} (give --data DIR holding kitti/full/, or --scans FILE ...)"
-            )
-        files = sorted((root / "full").glob("*.bin"))
-        if not files:
-            raise InputError(f"{root / 'full'} holds no .bin scans")
-        return files
-    out = []
-    for s in scans:
-        cands = [Path(s), root / f"{s}.bin", root / (s.replace("_", "/", 1) + ".bin")]
-        hit = next((c for c in cands if c.is_file()), None)
-        if hit is None:
-            raise InputError(f"scan {s}: no such file (nor {cands[1]})")
-        out.append(hit)
-    return out
+    """The scan files: --scans as files or names, default every .bin of DATA/kitti/full (the
+    protocol is for 360-degree scans)."""
+    from pipeline.bench.lidar import scan_files
+
+    return scan_files(data, scans, ("full",))
 
 
 def load_pred(d: str | os.PathLike, name: str) -> np.ndarray:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan
+from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan, scan_files
 from pipeline.bench.metrics import MeshDistance
 
 
@@ -49,7 +49,11 @@ def run_speed(
     from pipeline.method.config import ScanConfig
     from pipeline.method.lidar import load_scan_projector, upsample_scan
 
-    items = [(str(p), load_scan(p)) for p in scans] if scans else default_scans(data)
+    items = (
+        [(f"{p.parent.name}/{p.stem}", load_scan(p)) for p in scan_files(data, scans, ())]
+        if scans
+        else default_scans(data)
+    )
     cfg = ScanConfig(rate=rate, min_range=R_MIN, max_range=R_MAX, seeding=seeding)
     cfg.upsample = cfg.upsample.replace(device=device)
     projector = load_scan_projector(cfg, model)

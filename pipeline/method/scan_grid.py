@@ -12,13 +12,13 @@ A seed starts where its virtual beam crosses the zipper triangle of p and the tw
 points of the ring above (the chord); f_n / f_d project it onto the surface (paper 2.2); the
 point then goes back onto its beam, where the beam meets the plane through the projected point
 normal to the projection's direction (the tangent plane: f_n points along the surface normal).
-Where the ring above has no point near p's azimuth (above the top ring, a hole, the sky), the
-seed starts on p itself; where p's ring has a hole, the points of the ring above it spawn seeds
-downwards in the same way, so a gap is filled from whichever side has returns. A hole's seed
-does not go through the networks (there is no surface on its far side to read): it starts where
-the plane of p and the ring on its other side meets the beam, or at p's range where that plane
-runs off. The seeds beyond the exact count floor(r n) - n are dropped evenly along the rings,
-copied ranges first.
+Where the ring above has no point near p's azimuth (a hole, the sky), and where p's ring has a
+hole, the points of the ring above it spawn seeds downwards in the same way, so a gap is filled
+from whichever side has returns. Such a seed does not go through the networks (there is no
+surface on the gap's far side to read): it starts where the plane of p and the ring on its
+other side meets the beam, or at p's range where that plane runs off, and above the top ring at
+p's range. The seeds beyond the exact count floor(r n) - n are dropped evenly along the rings,
+ranges copied for want of a plane first.
 """
 
 from __future__ import annotations
@@ -114,15 +114,19 @@ def _spawn(
     start = (img.xyz[tri] * bary[:, :, None]).sum(1)
     hole = ~np.repeat(present, beams)
     bary[hole] = (1.0, 0.0, 0.0)
-    # A hole: the surface of p and the ring behind it goes on (its plane meets the beam), or,
-    # without that ring or where the plane runs off (> MAX_RANGE_CHANGE x), p's range.
+    # A hole between two rings: the surface of p and the ring behind it goes on (its plane meets
+    # the beam); without that ring, or where the plane runs off (> MAX_RANGE_CHANGE x), p's range
+    # is copied. Above the top ring p's range is always copied: what the top beams see is mostly
+    # upright and faces the sensor (walls, trees), and the top rings' plane extrapolates it
+    # badly (dev scans, 16 -> 64 beams: 769 vs 1443 of row 61-63's pixels within 0.1 m).
     own = np.repeat(img.range[pts], beams)[hole]
     behind = np.repeat(np.concatenate([pts[:, None], back], 1), beams, 0)[hole]
     rng, ok = ray_plane(img.xyz[behind], ray[hole])
     ok &= np.repeat(back_present, beams)[hole] & (rng > own / MAX_RANGE_CHANGE) & (rng < own * MAX_RANGE_CHANGE)
-    start[hole] = ray[hole] * np.where(ok, rng, own)[:, None]
-    copied = np.zeros(len(tri), bool)
-    copied[np.flatnonzero(hole)[~ok]] = True
+    above_top = np.repeat(upward & (ring == 0), beams)[hole]
+    start[hole] = ray[hole] * np.where(ok & ~above_top, rng, own)[:, None]
+    copied = np.zeros(len(tri), bool)  # a copy for want of a plane: the first seeds to drop
+    copied[np.flatnonzero(hole)[~ok & ~above_top]] = True
     return tri, bary.astype(np.float32), ray, start, hole, copied
 
 
