@@ -9,7 +9,8 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 from pipeline.method.lidar import upsample_scan
-from pipeline.method.scan_grid import onto_rays, ray_bary
+from pipeline.method.scan_grid import onto_rays
+from pipeline.method.scan_kernels import ray_bary
 from pipeline.method.scan_net import OracleScanProjector
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor

@@ -29,6 +29,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.method.rangeimage import RangeImage, range_neighbours
+from pipeline.method.scan_kernels import grid_fill
 from pipeline.method.scan_seeds import along_ring_step
 
 GOLDEN = 0.6180339887498949
@@ -98,68 +99,34 @@ def _spawn(
     """Seeds of the `beams` virtual beams between each point of pts (M,) and the ring above
     (upward) or below it, whose two azimuth-nearest points are other (M, 2) and which has a point
     near pts' azimuth where present (M,); back (M, 2), back_present (M,): the same of the ring on
-    the other side, whose triangle a hole's seeds extrapolate. (tri, bary, ray, start, hole) as
-    in GridSeeds, point-major order, M * beams seeds."""
+    the other side, whose triangle a hole's seeds extrapolate. (tri, bary, ray, start, hole,
+    copied) as in GridSeeds (copied: a hole's range copied for want of a plane), point-major
+    order, M * beams seeds (the geometry: pipeline.method.scan_kernels.grid_fill)."""
     ring, el, last = img.ring[pts], img.ring_elevation, int(img.ring.max())
     if upward:  # ring 0 is the top ring: "above" is ring - 1; above the top, the top gap's spacing
         gap = np.where(ring > 0, el[np.maximum(ring - 1, 0)] - el[ring], el[0] - el[min(1, last)])
     else:
         gap = el[np.minimum(ring + 1, last)] - el[ring]
-    frac = np.arange(1, beams + 1) / (beams + 1)  # (B,) of the way to the next ring
-    elev = (el[ring][:, None] + frac[None] * gap[:, None]).reshape(-1)  # (M B,) rad
-    az = np.repeat(img.azimuth[pts], beams)
-    ray = np.stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)], 1)
-    tri = np.repeat(np.concatenate([pts[:, None], other], 1), beams, 0)
-    bary = ray_bary(img.xyz[tri], ray)
-    start = (img.xyz[tri] * bary[:, :, None]).sum(1)
-    hole = ~np.repeat(present, beams)
-    bary[hole] = (1.0, 0.0, 0.0)
     # A hole between two rings: the surface of p and the ring behind it goes on (its plane meets
     # the beam); without that ring, or where the plane runs off (> MAX_RANGE_CHANGE x), p's range
     # is copied. Above the top ring p's range is always copied: what the top beams see is mostly
     # upright and faces the sensor (walls, trees), and the top rings' plane extrapolates it
     # badly (dev scans, 16 -> 64 beams: 769 vs 1443 of row 61-63's pixels within 0.1 m).
-    own = np.repeat(img.range[pts], beams)[hole]
-    behind = np.repeat(np.concatenate([pts[:, None], back], 1), beams, 0)[hole]
-    rng, ok = ray_plane(img.xyz[behind], ray[hole])
-    ok &= np.repeat(back_present, beams)[hole] & (rng > own / MAX_RANGE_CHANGE) & (rng < own * MAX_RANGE_CHANGE)
-    above_top = np.repeat(upward & (ring == 0), beams)[hole]
-    start[hole] = ray[hole] * np.where(ok & ~above_top, rng, own)[:, None]
-    copied = np.zeros(len(tri), bool)  # a copy for want of a plane: the first seeds to drop
-    copied[np.flatnonzero(hole)[~ok & ~above_top]] = True
-    return tri, bary.astype(np.float32), ray, start, hole, copied
-
-
-def ray_plane(corners: np.ndarray, ray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Range (S,) metres at which each ray (S, 3) unit, from the sensor, meets the plane of its
-    triangle corners (S, 3, 3) metres, and (S,) bool where it does (not parallel, not degenerate)."""
-    A, B, C = corners[:, 0], corners[:, 1], corners[:, 2]
-    normal = np.cross(B - A, C - A)
-    den = (normal * ray).sum(1)
-    ok = np.abs(den) > 1e-12 * np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
-    return (normal * A).sum(1) / np.where(ok, den, 1.0), ok
-
-
-def ray_bary(corners: np.ndarray, ray: np.ndarray) -> np.ndarray:
-    """(S, 3) barycentric weights of the point where each ray (S, 3) unit, from the sensor,
-    meets the plane of its triangle corners (S, 3, 3) metres; clamped into the triangle (a ray
-    that misses it starts on its nearest part), (1, 0, 0) for a degenerate or parallel one."""
-    A, B, C = corners[:, 0], corners[:, 1], corners[:, 2]
-    rng, ok = ray_plane(corners, ray)
-    hit = ray * rng[:, None]
-    v0, v1, v2 = B - A, C - A, hit - A
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    det = d00 * d11 - d01 * d01
-    ok &= det > 1e-12
-    det = np.where(ok, det, 1.0)
-    wb, wc = (d11 * d20 - d01 * d21) / det, (d00 * d21 - d01 * d20) / det
-    w = np.clip(np.stack([1.0 - wb - wc, wb, wc], 1), 0.0, None)
-    total = w.sum(1, keepdims=True)
-    ok &= total[:, 0] > 0
-    w = w / np.where(total > 0, total, 1.0)
-    w[~ok] = (1.0, 0.0, 0.0)
-    return w
+    return grid_fill(
+        img.xyz,
+        img.range,
+        img.azimuth,
+        el[ring],
+        gap,
+        pts,
+        np.ascontiguousarray(other),
+        present,
+        np.ascontiguousarray(back),
+        back_present,
+        upward & (ring == 0),
+        beams,
+        MAX_RANGE_CHANGE,
+    )
 
 
 def onto_rays(seed: np.ndarray, projected: np.ndarray, ray: np.ndarray) -> np.ndarray:

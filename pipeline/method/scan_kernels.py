@@ -306,3 +306,96 @@ def fill_seeds(xyz, T, first, per, start, shift, u, unit, r2a, r2b):
                 out[s, c] = w[0] * xyz[T[t, 0], c] + w[1] * xyz[T[t, 1], c] + w[2] * xyz[T[t, 2], c]
             key[s] = (j + u[t]) / max(unit[t], 1e-12)
     return tri, corners, bary, key, out
+
+
+@njit(inline="always", fastmath=True)
+def _ray_plane(A, B, C, u0, u1, u2):
+    """(range, hit) where the ray (u0, u1, u2) unit from the sensor meets the plane of the
+    points A, B, C (3,): no hit for a degenerate triangle or a ray parallel to it."""
+    e10, e11, e12 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    e20, e21, e22 = C[0] - A[0], C[1] - A[1], C[2] - A[2]
+    n0, n1, n2 = e11 * e22 - e12 * e21, e12 * e20 - e10 * e22, e10 * e21 - e11 * e20
+    den = n0 * u0 + n1 * u1 + n2 * u2
+    if abs(den) <= 1e-12 * max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-300):
+        return 0.0, False
+    return (n0 * A[0] + n1 * A[1] + n2 * A[2]) / den, True
+
+
+@njit(inline="always", fastmath=True)
+def _bary_on_ray(A, B, C, u0, u1, u2):
+    """Barycentric weights on triangle A, B, C of the point where the ray meets its plane,
+    clamped into the triangle; (1, 0, 0) for a degenerate triangle or a parallel ray."""
+    rho, hit = _ray_plane(A, B, C, u0, u1, u2)
+    if not hit:
+        return 1.0, 0.0, 0.0
+    v00, v01, v02 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    v10, v11, v12 = C[0] - A[0], C[1] - A[1], C[2] - A[2]
+    v20, v21, v22 = rho * u0 - A[0], rho * u1 - A[1], rho * u2 - A[2]
+    d00 = v00 * v00 + v01 * v01 + v02 * v02
+    d01 = v00 * v10 + v01 * v11 + v02 * v12
+    d11 = v10 * v10 + v11 * v11 + v12 * v12
+    d20 = v20 * v00 + v21 * v01 + v22 * v02
+    d21 = v20 * v10 + v21 * v11 + v22 * v12
+    det = d00 * d11 - d01 * d01
+    if det <= 1e-12:
+        return 1.0, 0.0, 0.0
+    wb, wc = (d11 * d20 - d01 * d21) / det, (d00 * d21 - d01 * d20) / det
+    wa = max(1.0 - wb - wc, 0.0)
+    wb, wc = max(wb, 0.0), max(wc, 0.0)
+    total = wa + wb + wc
+    if total <= 0:
+        return 1.0, 0.0, 0.0
+    return wa / total, wb / total, wc / total
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def ray_bary(corners, ray):
+    """(S, 3) float64 weights of _bary_on_ray for triangles corners (S, 3, 3) and rays (S, 3)."""
+    out = np.empty((len(ray), 3))
+    for s in prange(len(ray)):
+        out[s, 0], out[s, 1], out[s, 2] = _bary_on_ray(
+            corners[s, 0], corners[s, 1], corners[s, 2], ray[s, 0], ray[s, 1], ray[s, 2]
+        )
+    return out
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, copy_all, beams, max_change):
+    """The seeds of pipeline.method.scan_grid._spawn, beams per point pts[m] (M,), point-major:
+    virtual beam b at elevation el0[m] + (b + 1) / (beams + 1) gap[m] (rad) and azimuth az[pts[m]];
+    on the chord of (pts[m], other[m]) where present[m], else a hole: on the plane of
+    (pts[m], back[m]) if back_present[m] and within max_change x of p's range, else (and
+    wherever copy_all[m]) at p's range. Returns tri (S, 3) int64, bary (S, 3) float32, ray,
+    start (S, 3) float64, hole, copied (S,) bool (copied: a hole without a usable plane)."""
+    M = len(pts)
+    S = M * beams
+    tri = np.empty((S, 3), np.int64)
+    bary = np.empty((S, 3), np.float32)
+    ray = np.empty((S, 3))
+    start = np.empty((S, 3))
+    hole = np.empty(S, np.bool_)
+    copied = np.empty(S, np.bool_)
+    for m in prange(M):
+        p, a, b = pts[m], other[m, 0], other[m, 1]
+        ca, sa = np.cos(az[p]), np.sin(az[p])
+        for k in range(beams):
+            s = m * beams + k
+            e = el0[m] + (k + 1) / (beams + 1) * gap[m]
+            u0, u1, u2 = np.cos(e) * ca, np.cos(e) * sa, np.sin(e)
+            ray[s, 0], ray[s, 1], ray[s, 2] = u0, u1, u2
+            tri[s, 0], tri[s, 1], tri[s, 2] = p, a, b
+            if present[m]:
+                w0, w1, w2 = _bary_on_ray(xyz[p], xyz[a], xyz[b], u0, u1, u2)
+                for c in range(3):
+                    start[s, c] = w0 * xyz[p, c] + w1 * xyz[a, c] + w2 * xyz[b, c]
+                bary[s, 0], bary[s, 1], bary[s, 2] = w0, w1, w2
+                hole[s], copied[s] = False, False
+                continue
+            bary[s, 0], bary[s, 1], bary[s, 2] = 1.0, 0.0, 0.0
+            own = rng[p]
+            rho, ok = _ray_plane(xyz[p], xyz[back[m, 0]], xyz[back[m, 1]], u0, u1, u2)
+            ok = ok and back_present[m] and own / max_change < rho < own * max_change
+            use = rho if ok and not copy_all[m] else own
+            start[s, 0], start[s, 1], start[s, 2] = u0 * use, u1 * use, u2 * use
+            hole[s], copied[s] = True, not ok and not copy_all[m]
+    return tri, bary, ray, start, hole, copied
