@@ -77,8 +77,10 @@ class ScanConfig:
     rate: float = 8.0  # output = floor(rate * input points in range)
     # Seeding (issue 9): "rangeimage" (default) = seeds on the surface triangles of the scan's
     # own range image, projected by the encode-once networks of pipeline.method.scan_net
-    # (pipeline/models/sapcu_scan.pt); "voxel" = the paper's voxel-band seeds over patches,
-    # projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
+    # (pipeline/models/sapcu_scan.pt); "grid" = the same networks on the virtual beams of a
+    # sensor with `rate` times the beams (pipeline.method.scan_grid; whole-number rates; for
+    # range-image outputs such as 16 -> 64 beams); "voxel" = the paper's voxel-band seeds over
+    # patches, projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
     seeding: str = "rangeimage"
     tests: TriangleTests = field(default_factory=TriangleTests)  # which triangles are surface
     # Outliers: drop seeds whose projection f_d expects to be more than max_error metres off the
