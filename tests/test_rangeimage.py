@@ -282,3 +282,23 @@ def test_bad_scan_model_files(tmp_path):
 def test_shipped_scan_model_loads():
     proj = load_scan_projector(device="cpu")
     assert proj.meta.get("trained_by") == "sapcu train-scan"
+
+
+def test_one_blas_thread_holds_every_blas_to_one_thread():
+    """Inside the kernels' context every loaded BLAS, scipy's (the one numba's np.dot calls)
+    included, runs on one thread; after it, the counts are back; the context can be re-entered."""
+    from threadpoolctl import threadpool_info
+
+    from pipeline.method.scan_kernels import one_blas_thread
+
+    def blas():
+        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    with one_blas_thread():
+        inside = blas()
+    before = blas()
+    assert any("scipy.libs" in f for f in inside), inside  # scipy's own OpenBLAS, numba's
+    assert set(inside.values()) == {1}
+    with one_blas_thread():
+        assert set(blas().values()) == {1}
+    assert blas() == before
