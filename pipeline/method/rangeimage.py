@@ -167,41 +167,23 @@ def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.n
     return order if agree else beam
 
 
-def _zipper(ia, pa, ib, pb):
-    """Triangles of the strip between two rings, both closed circles sorted by azimuth (deg).
-    Walks both rings in azimuth order; each step advances the ring whose next point comes
-    first and emits (current a, current b, newly reached point)."""
-    ia2, pa2 = np.r_[ia, ia[:1]], np.r_[pa, pa[:1] + 360.0]
-    ib2, pb2 = np.r_[ib, ib[:1]], np.r_[pb, pb[:1] + 360.0]
-    ev = np.r_[pa2[1:], pb2[1:]]
-    isa = np.r_[np.ones(len(pa2) - 1, bool), np.zeros(len(pb2) - 1, bool)]
-    isa = isa[np.argsort(ev, kind="stable")]
-    i = np.cumsum(isa) - isa  # a-advances before this step = current a position
-    j = np.cumsum(~isa) - ~isa
-    ta = np.stack([ia2[i], ia2[i + isa], ib2[j]], 1)
-    tb = np.stack([ia2[i], ib2[j + ~isa], ib2[j]], 1)
-    return np.where(isa[:, None], ta, tb)
-
-
-def sorted_rings(P: np.ndarray, ring: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per ring id 0..max: (point indices sorted by azimuth, their azimuths in degrees [0, 360))."""
-    phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
-    order = np.lexsort((phi, ring))  # one sort for all rings
-    bounds = np.searchsorted(ring[order], np.arange(int(ring.max()) + 2))
-    return [(order[a:b], phi[order[a:b]]) for a, b in zip(bounds[:-1], bounds[1:])]
-
-
 def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3)."""
+    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3): each
+    strip walks both rings in azimuth order, and each step advances the ring whose next point
+    comes first and emits (current point of the upper ring, newly reached point, current point
+    of the lower ring), the reached point taking the place of the ring it advanced
+    (`pipeline.method.scan_kernels.zipper_triangles`, all strips in one pass)."""
+    from pipeline.method.scan_kernels import zipper_triangles
+
     if len(P) == 0:
         return np.zeros((0, 3), np.int64)
-    rings = sorted_rings(P, ring)
-    tris = [
-        _zipper(*rings[k], *rings[k + 1])
-        for k in range(len(rings) - 1)  # per ring, not per point
-        if len(rings[k][0]) and len(rings[k + 1][0])
-    ]
-    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+    phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
+    order = np.lexsort((phi, ring))  # one sort for all rings
+    start = np.searchsorted(ring[order], np.arange(int(ring.max()) + 2))
+    size = np.diff(start)
+    pairs = np.flatnonzero((size[:-1] > 0) & (size[1:] > 0))  # strips with points on both rings
+    offset = np.r_[0, np.cumsum(size[pairs] + size[pairs + 1])]
+    return zipper_triangles(order, phi[order], start, pairs, offset)
 
 
 def rings_look_valid(ring: np.ndarray, n: int) -> bool:

@@ -409,3 +409,30 @@ def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, c
             start[s, 0], start[s, 1], start[s, 2] = u0 * use, u1 * use, u2 * use
             hole[s], copied[s] = True, not ok and not copy_all[m]
     return tri, bary, ray, start, hole, copied
+
+
+@njit(parallel=True, cache=True)
+def zipper_triangles(order, phi, start, pairs, offset):
+    """The zipper triangles of pipeline.method.rangeimage.candidate_triangles, every strip at once:
+    strip q lies between rings pairs[q] and pairs[q] + 1, whose points are order[start[k] :
+    start[k + 1]] sorted by azimuth phi (deg, [0, 360)), both closed circles; it fills rows
+    offset[q] : offset[q + 1] of the (T, 3) int64 result. Each step advances the ring whose next
+    point comes first (ring k on ties) and emits (current of k, newly reached point or current of
+    k + 1, ...) as the sorted-events form of the zipper did."""
+    T = np.empty((offset[-1], 3), np.int64)
+    for q in prange(len(pairs)):
+        a0, b0 = start[pairs[q]], start[pairs[q] + 1]
+        na, nb = b0 - a0, start[pairs[q] + 2] - b0
+        i, j, t = 0, 0, offset[q]
+        while i < na or j < nb:
+            ea = (phi[a0 + i + 1] if i + 1 < na else phi[a0] + 360.0) if i < na else np.inf
+            eb = (phi[b0 + j + 1] if j + 1 < nb else phi[b0] + 360.0) if j < nb else np.inf
+            cur_a, cur_b = order[a0 + i % na], order[b0 + j % nb]
+            if ea <= eb:
+                T[t, 0], T[t, 1], T[t, 2] = cur_a, order[a0 + (i + 1) % na], cur_b
+                i += 1
+            else:
+                T[t, 0], T[t, 1], T[t, 2] = cur_a, order[b0 + (j + 1) % nb], cur_b
+                j += 1
+            t += 1
+    return T
