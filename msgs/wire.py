@@ -275,15 +275,7 @@ def encode_stats(topic: str, stats: dict) -> list[bytes]:
 
 def decode_stats(frames) -> tuple[str, dict]:
     """(topic, stats dict) from a 2-frame stats message; WireError when it is not one."""
-    if len(frames) != 2:
-        raise WireError(f"expected 2 frames (topic, stats JSON), got {len(frames)}", "frames")
-    topic = _topic(frames[0])
-    body = _json(_frame_bytes(frames[1]), "stats message")
-    if not isinstance(body, dict) or body.get("schema") != STATS_SCHEMA:
-        raise WireError("not a sapcu.stats message", "schema")
-    if not _is_uint(body.get("version")) or body["version"] != VERSION:
-        raise WireError(f"unsupported stats version {body.get('version')!r} (this build reads {VERSION})", "version")
-    return topic, body
+    return _json_message(frames, STATS_SCHEMA, "stats")
 
 
 # --- end of stream -----------------------------------------------------------------------------
@@ -330,22 +322,27 @@ def is_end(frames) -> bool:
 
 def decode_end(frames) -> End:
     """Validate an end-of-stream message; WireError(reason) when it breaks docs/wire_format.md."""
-    if len(frames) != 2:
-        raise WireError(f"expected 2 frames (topic, end JSON), got {len(frames)}", "frames")
-    topic = _topic(frames[0])
-    body = _json(_frame_bytes(frames[1]), "end-of-stream message")
-    if not isinstance(body, dict) or body.get("schema") != END_SCHEMA:
-        raise WireError("not a sapcu.end message", "schema")
-    if not _is_uint(body.get("version")) or body["version"] != VERSION:
-        raise WireError(
-            f"unsupported end-of-stream version {body.get('version')!r} (this build reads {VERSION})", "version"
-        )
+    topic, body = _json_message(frames, END_SCHEMA, "end-of-stream", short="end")
     last, n, counts = body.get("last_seq", ...), body.get("frames"), body.get("counts", ...)
     if not (last is None or _is_uint(last)) or not _is_uint(n) or not isinstance(counts, dict):
         raise WireError(
             "end-of-stream message needs last_seq (integer >= 0 or null), frames (integer >= 0) and counts (object)"
         )
     return End(topic, last, n, counts)
+
+
+def _json_message(frames, schema: str, what: str, short: str | None = None) -> tuple[str, dict]:
+    """(topic, body) of a 2-frame JSON message (topic, JSON object) of this schema and version;
+    WireError(reason "frames" / "schema" / "version", or the JSON's) when it is not one."""
+    if len(frames) != 2:
+        raise WireError(f"expected 2 frames (topic, {short or what} JSON), got {len(frames)}", "frames")
+    topic = _topic(frames[0])
+    body = _json(_frame_bytes(frames[1]), f"{what} message")
+    if not isinstance(body, dict) or body.get("schema") != schema:
+        raise WireError(f"not a {schema} message", "schema")
+    if not _is_uint(body.get("version")) or body["version"] != VERSION:
+        raise WireError(f"unsupported {what} version {body.get('version')!r} (this build reads {VERSION})", "version")
+    return topic, body
 
 
 def _topic(frame) -> str:
