@@ -227,6 +227,13 @@ class RangeImage:
         return self._order
 
     @property
+    def neighbours(self) -> np.ndarray:
+        """(N, 8) int64 `range_neighbours` of the scan, made once (encode and the seeds read them)."""
+        if getattr(self, "_neighbours", None) is None:
+            self._neighbours = range_neighbours(self)
+        return self._neighbours
+
+    @property
     def xyz32(self) -> np.ndarray:
         """(N, 3) float32 copy of xyz, made once (seeds and networks read float32)."""
         if getattr(self, "_xyz32", None) is None:
@@ -241,25 +248,9 @@ ACROSS = (-1, 1)  # ... and in the rings above and below: the two nearest in azi
 def range_neighbours(img: RangeImage) -> np.ndarray:
     """(N, 8) int64 neighbours of each point in the range image: 2 each side along its ring
     (clamped at a ring's ends), and the 2 azimuth-nearest points of each adjacent ring (the point
-    itself where that ring is absent). All rings at once: one sort, one searchsorted."""
-    n = len(img.ring)
-    order = img.order
-    ring_s = img.ring[order]
-    count = int(img.ring.max()) + 1
-    start = np.searchsorted(ring_s, np.arange(count + 1))
-    pos = np.empty(n, np.int64)
-    pos[order] = np.arange(n)
-    lo, hi = start[img.ring], start[img.ring + 1] - 1
-    cols = [order[np.clip(pos + d, lo, hi)] for d in ALONG]
-    key = ring_s * 10.0 + img.azimuth[order]  # azimuth < 2 pi < 10: sorted by (ring, az)
-    for dr in ACROSS:
-        other = img.ring + dr
-        ok = (other >= 0) & (other < count)
-        other = np.clip(other, 0, count - 1)
-        olo, ohi = start[other], start[other + 1] - 1
-        ok &= ohi >= olo
-        j = np.searchsorted(key, other * 10.0 + img.azimuth)
-        for d in (-1, 0):
-            at = np.minimum(np.clip(j + d, olo, np.maximum(ohi, olo)), n - 1)
-            cols.append(np.where(ok, order[at], np.arange(n)))
-    return np.stack(cols, 1)
+    itself where that ring is absent). All rings at once, one pass
+    (`pipeline.method.scan_kernels.range_neighbours`)."""
+    from pipeline.method.scan_kernels import range_neighbours as kernel
+
+    start = np.searchsorted(img.ring[img.order], np.arange(int(img.ring.max()) + 2))
+    return kernel(img.order, img.ring, img.azimuth, start)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import RangeImage, range_neighbours
+from pipeline.method.rangeimage import RangeImage
 from pipeline.method.scan_kernels import grid_fill
 from pipeline.method.scan_seeds import along_ring_step
 
@@ -58,7 +58,7 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     """Seeds of every virtual beam of the scan `img` at integer `rate` (module docstring): the
     (rate - 1) n upward seeds, plus downward ones above the holes of the ring below."""
     beams = beam_count(rate)
-    nb = range_neighbours(img)  # columns 4, 5: the ring above's two azimuth-nearest; 6, 7: below
+    nb = img.neighbours  # columns 4, 5: the ring above's two azimuth-nearest; 6, 7: below
     order = img.order  # range-image order: neighbouring seeds stay together, for even thinning
     top, bottom = img.ring == 0, img.ring == img.ring.max()
     above = _present(img, nb[:, 4], ~top)[order]

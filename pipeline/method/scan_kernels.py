@@ -436,3 +436,33 @@ def zipper_triangles(order, phi, start, pairs, offset):
                 j += 1
             t += 1
     return T
+
+
+@njit(parallel=True, cache=True)
+def range_neighbours(order, ring, azimuth, start):
+    """(N, 8) int64 range-image neighbours (pipeline.method.rangeimage.range_neighbours): for each
+    point, the points 2 and 1 before and 1 and 2 after it along its ring (clamped at the ring's
+    ends), then the two azimuth-nearest points (the ones just before and at its azimuth, clamped)
+    of the ring above and of the ring below, the point itself where that ring is absent or empty.
+    order (N,): the points sorted by (ring, azimuth); start (R + 1,): where each ring begins in it."""
+    n = len(order)
+    count = len(start) - 1
+    az_s = azimuth[order]
+    nb = np.empty((n, 8), np.int64)
+    for q in prange(n):
+        p = order[q]
+        r = ring[p]
+        lo, hi = start[r], start[r + 1] - 1
+        for c, d in enumerate((-2, -1, 1, 2)):
+            nb[p, c] = order[min(max(q + d, lo), hi)]
+        for side in range(2):
+            other = r - 1 if side == 0 else r + 1
+            if other < 0 or other >= count or start[other + 1] <= start[other]:
+                nb[p, 4 + 2 * side] = p
+                nb[p, 5 + 2 * side] = p
+                continue
+            olo, ohi = start[other], start[other + 1] - 1
+            j = olo + np.searchsorted(az_s[olo : ohi + 1], azimuth[p])
+            nb[p, 4 + 2 * side] = order[min(max(j - 1, olo), ohi)]
+            nb[p, 5 + 2 * side] = order[min(max(j, olo), ohi)]
+    return nb

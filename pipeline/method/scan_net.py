@@ -29,7 +29,7 @@ from torch import nn
 
 from pipeline.errors import InputError
 from pipeline.method.networks import load_model_file, mlp
-from pipeline.method.rangeimage import RangeImage, range_neighbours
+from pipeline.method.rangeimage import RangeImage
 
 SCAN_MODEL = Path(__file__).parents[1] / "models" / "sapcu_scan.pt"
 FORMAT = "sapcu-scan-projector-1"
@@ -182,7 +182,7 @@ class ScanProjector:
         """What the seeds read of every input point, once per scan: descriptors (N, feature) as a
         device tensor on torch; on the numba backend those descriptors already through both
         heads' first-layer descriptor rows, (N, 2 H) numpy."""
-        nb = range_neighbours(img)
+        nb = img.neighbours
         if self.backend == "numba":
             from pipeline.method import scan_kernels
 

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import RangeImage, range_neighbours, rings_look_valid
+from pipeline.method.rangeimage import RangeImage, rings_look_valid
 from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
 from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
 from pipeline.training.train import plot_losses
@@ -152,7 +152,7 @@ def make_episode(
         P = torch.from_numpy(img.xyz.astype(np.float32))
         tri_t = torch.from_numpy(tri)
         order, b, off, s, frame = seed_inputs(P[tri_t], torch.from_numpy(xyz), torch.from_numpy(bary))
-        point_off = point_inputs(P, torch.from_numpy(range_neighbours(img)))
+        point_off = point_inputs(P, torch.from_numpy(img.neighbours))
     q = o3d.core.Tensor((xyz.astype(np.float64) + origin).astype(np.float32))
     closest = caster.scene.compute_closest_points(q)["points"].numpy().astype(np.float64) - origin
     v = torch.from_numpy((closest - xyz).astype(np.float32))
