@@ -143,6 +143,8 @@ def upsample_rangeimage(
     pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
 ) -> ScanResult:
     """The default path on the points of the region of interest pts (n, 4), in firing order."""
+    from pipeline.method.scan_kernels import assemble
+
     n = len(pts)
     with timer.stage("rings"):
         img = _range_image(pts)
@@ -180,11 +182,7 @@ def upsample_rangeimage(
         key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / cfg.max_error
         mask = np.zeros(len(error), bool)
         mask[keep[select(key, target_new)]] = True
-        chosen = np.flatnonzero(mask)
-        out = np.empty((n + target_new, 4), np.float32)
-        out[:n] = pts
-        out[n:, :3] = projected[chosen]
-        out[n:, 3] = _corner_reflectance(pts, seeds.corners[chosen], seeds.bary[chosen])
+        out = assemble(pts, projected, np.flatnonzero(mask), seeds.corners, seeds.bary)  # + reflectance
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
 
 
@@ -195,6 +193,7 @@ def upsample_grid(
     virtual beams per ring, one point per input point and beam, every seed kept (a denser
     sensor's pixel is filled whatever f_d expects of it)."""
     from pipeline.method.scan_grid import grid_seeds, onto_rays
+    from pipeline.method.scan_kernels import assemble
 
     n = len(pts)
     with timer.stage("rings"):
@@ -212,10 +211,7 @@ def upsample_grid(
             img, feats, tri[on], start[on].astype(np.float32), bary[on], batch_size=cfg.upsample.batch_size
         )
     with timer.stage("thin"):  # the name the other paths give their last stage
-        out = np.empty((n + target_new, 4), np.float32)
-        out[:n] = pts
-        out[n:, :3] = onto_rays(start, projected, ray)
-        out[n:, 3] = _corner_reflectance(pts, tri, bary)
+        out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.key), patches=len(img.ring_elevation))
 
 
@@ -229,12 +225,6 @@ def _range_image(pts: np.ndarray) -> RangeImage:
             "LiDAR scan in firing order; use --seeding voxel for unordered clouds"
         )
     return img
-
-
-def _corner_reflectance(pts: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
-    """(S,) reflectance of seeds on triangles tri (S, 3) of pts (n, 4), weights bary (S, 3)."""
-    refl = np.ascontiguousarray(pts[:, 3])[tri]
-    return bary[:, 0] * refl[:, 0] + bary[:, 1] * refl[:, 1] + bary[:, 2] * refl[:, 2]
 
 
 def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:

@@ -466,3 +466,23 @@ def range_neighbours(order, ring, azimuth, start):
             nb[p, 4 + 2 * side] = order[min(max(j - 1, olo), ohi)]
             nb[p, 5 + 2 * side] = order[min(max(j, olo), ohi)]
     return nb
+
+
+@njit(parallel=True, cache=True)
+def assemble(pts, projected, chosen, corners, bary):
+    """(n + M, 4) float32 output: the input pts (n, 4) (x, y, z, reflectance), then the M chosen
+    seeds' projections projected[chosen] (S, 3) with the barycentric reflectance of their
+    triangle's corners (S, 3) (weights bary (S, 3)), in one pass."""
+    n, m = len(pts), len(chosen)
+    out = np.empty((n + m, 4), np.float32)
+    for i in prange(n):
+        for c in range(4):
+            out[i, c] = pts[i, c]
+    for k in prange(m):
+        s = chosen[k]
+        for c in range(3):
+            out[n + k, c] = projected[s, c]
+        out[n + k, 3] = (
+            bary[s, 0] * pts[corners[s, 0], 3] + bary[s, 1] * pts[corners[s, 1], 3] + bary[s, 2] * pts[corners[s, 2], 3]
+        )
+    return out
