@@ -190,8 +190,8 @@ def upsample_grid(
     pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
 ) -> ScanResult:
     """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
-    virtual beams per ring, one point per input point and beam, every seed kept (a denser
-    sensor's pixel is filled whatever f_d expects of it)."""
+    virtual beams per ring, one point per input point and beam. No outlier test: a denser
+    sensor's pixel gets its point whatever f_d expects of it."""
     from pipeline.method.scan_grid import grid_seeds, onto_rays
     from pipeline.method.scan_kernels import assemble
 
@@ -206,10 +206,11 @@ def upsample_grid(
     with timer.stage("encode"):
         feats = projector.encode(img)
     with timer.stage("f_n+f_d"):
-        projected = start.copy()
-        projected[on], _ = projector.project(
+        p, _ = projector.project(
             img, feats, tri[on], start[on].astype(np.float32), bary[on], batch_size=cfg.upsample.batch_size
         )
+        projected = start.copy()
+        projected[on] = p
     with timer.stage("thin"):  # the name the other paths give their last stage
         out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
     return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.key), patches=len(img.ring_elevation))

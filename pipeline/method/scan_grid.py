@@ -12,13 +12,13 @@ A seed starts where its virtual beam crosses the zipper triangle of p and the tw
 points of the ring above (the chord); f_n / f_d project it onto the surface (paper 2.2); the
 point then goes back onto its beam, where the beam meets the plane through the projected point
 normal to the projection's direction (the tangent plane: f_n points along the surface normal).
-Where the ring above has no point near p's azimuth (a hole, the sky), and where p's ring has a
-hole, the points of the ring above it spawn seeds downwards in the same way, so a gap is filled
-from whichever side has returns. Such a seed does not go through the networks (there is no
-surface on the gap's far side to read): it starts where the plane of p and the ring on its
-other side meets the beam, or at p's range where that plane runs off, and above the top ring at
-p's range. The seeds beyond the exact count floor(r n) - n are dropped evenly along the rings,
-ranges copied for want of a plane first.
+Where the ring above has no point near p's azimuth (a hole in it, the sky, above the top ring),
+p's seeds are hole seeds; where p's own ring has a hole, the points of the ring above it spawn
+seeds downwards into that gap, so a gap is filled from whichever side has returns. A hole seed
+does not go through the networks (the gap's far side has no surface to read): it starts where
+the plane of p and the ring on its other side meets the beam, at p's range where that plane
+runs off, and at p's range above the top ring. The seeds beyond the exact count floor(r n) - n
+are dropped evenly along the rings, the ranges copied for want of a plane first.
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     tri, bary, ray, start, hole, copied = (np.concatenate(pair) for pair in zip(up, down))
     # Keys: golden-ratio steps in seed order (the smallest keys keep the same share of every
     # stretch of a ring), + 1 for the seeds with the least evidence, a hole's copied range, so
-    # they are the first to go. Held-out dev scan full/000001, 16 -> 64 beams: MAE 1.52 -> 1.37 m
-    # against last for every hole seed, IoU 0.251 -> 0.250.
+    # they are the first to go. Held-out dev scan full/000001, 16 -> 64 beams (before the top
+    # ring's copy): MAE 1.37 m, IoU 0.250; with every hole seed last instead, 1.52 m, 0.251.
     key = (np.arange(len(tri)) * GOLDEN) % 1.0 + copied
     return GridSeeds(tri, bary, ray, start, hole, key)
 
