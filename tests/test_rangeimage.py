@@ -284,21 +284,22 @@ def test_shipped_scan_model_loads():
     assert proj.meta.get("trained_by") == "sapcu train-scan"
 
 
-def test_one_blas_thread_holds_every_blas_to_one_thread():
-    """Inside the kernels' context every loaded BLAS, scipy's (the one numba's np.dot calls)
-    included, runs on one thread; after it, the counts are back; the context can be re-entered."""
+def test_one_blas_thread_holds_numbas_blas_to_one_thread():
+    """Inside the kernels' context the BLAS numba's np.dot calls (scipy's own OpenBLAS, via
+    scipy.linalg.cython_blas) runs on one thread, even when torch and other libraries were loaded
+    after the context's controller was made; after it, the count is back; it can be re-entered."""
+    import torch  # noqa: F401  (its BLAS loaded too, whatever the order of the tests)
     from threadpoolctl import threadpool_info
 
     from pipeline.method.scan_kernels import one_blas_thread
 
-    def blas():
-        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    def scipy_blas():
+        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if "scipy.libs" in i["filepath"]}
 
     with one_blas_thread():
-        inside = blas()
-    before = blas()
-    assert any("scipy.libs" in f for f in inside), inside  # scipy's own OpenBLAS, numba's
-    assert set(inside.values()) == {1}
+        inside = scipy_blas()
+    assert inside and set(inside.values()) == {1}, inside
+    before = scipy_blas()
     with one_blas_thread():
-        assert set(blas().values()) == {1}
-    assert blas() == before
+        assert set(scipy_blas().values()) == {1}
+    assert scipy_blas() == before
