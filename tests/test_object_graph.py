@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, UpsampleConfig
+from pipeline.method.geometry import UnitCube
 from pipeline.method.object_kernels import seed_frames, seed_neighbours
 from pipeline.method.object_net import (
     K_SEED,
@@ -22,7 +23,7 @@ from pipeline.method.object_net import (
     load_object_projector,
     seed_inputs,
 )
-from pipeline.method.projector import OracleProjector, UnitCube
+from pipeline.method.projector import OracleProjector
 from pipeline.method.upsample import target_count, upsample
 from pipeline.synthetic.surfaces import Sphere, Torus
 

@@ -7,8 +7,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.method.config import ObjectConfig, UpsampleConfig
+from pipeline.method.geometry import UnitCube
 from pipeline.method.neighbours import build_tree
-from pipeline.method.projector import OracleProjector, UnitCube
+from pipeline.method.projector import OracleProjector
 from pipeline.method.sampling import estimate_area
 from pipeline.method.seeds import approximate_distance, sample_seeds
 from pipeline.method.upsample import choose_grid, target_count, upsample

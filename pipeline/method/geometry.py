@@ -2,7 +2,29 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+
+@dataclass
+class UnitCube:
+    """The normalisation frame: unit = (p - centre) / scale, so the cloud fits [-0.5, 0.5]^3."""
+
+    centre: np.ndarray
+    scale: float
+
+    @staticmethod
+    def fit(points: np.ndarray) -> UnitCube:
+        lo, hi = points[:, :3].min(0), points[:, :3].max(0)
+        return UnitCube(((lo + hi) / 2).astype(np.float64), float(max((hi - lo).max(), 1e-12)))
+
+    def to_unit(self, p: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
+        """`ref` (unused here) is where p came from: frames made of several patches need it."""
+        return ((p[:, :3] - self.centre) / self.scale).astype(np.float32)
+
+    def from_unit(self, p: np.ndarray) -> np.ndarray:
+        return p[:, :3].astype(np.float64) * self.scale + self.centre
 
 
 def point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

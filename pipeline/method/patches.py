@@ -92,7 +92,7 @@ class Patches:
     def grid(self) -> int:
         return int(np.ceil(len(self.centres) ** (1 / 3) - 1e-9))
 
-    # The projector interface's frame protocol (see pipeline.method.projector.UnitCube).
+    # The projector interface's frame protocol (see pipeline.method.geometry.UnitCube).
     def from_unit(self, p: np.ndarray) -> np.ndarray:
         return self.from_stack(p)
 

@@ -10,7 +10,6 @@ unit-cube frame:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,26 +31,6 @@ def resolve_device(device: str = "auto") -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise InputError(f"device {device!r} requested but CUDA is not available")
     return dev
-
-
-@dataclass
-class UnitCube:
-    """The normalisation frame: unit = (p - centre) / scale, so the cloud fits [-0.5, 0.5]^3."""
-
-    centre: np.ndarray
-    scale: float
-
-    @staticmethod
-    def fit(points: np.ndarray) -> UnitCube:
-        lo, hi = points[:, :3].min(0), points[:, :3].max(0)
-        return UnitCube(((lo + hi) / 2).astype(np.float64), float(max((hi - lo).max(), 1e-12)))
-
-    def to_unit(self, p: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
-        """`ref` (unused here) is where p came from: frames made of several patches need it."""
-        return ((p[:, :3] - self.centre) / self.scale).astype(np.float32)
-
-    def from_unit(self, p: np.ndarray) -> np.ndarray:
-        return p[:, :3].astype(np.float64) * self.scale + self.centre
 
 
 class NeuralProjector:

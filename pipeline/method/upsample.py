@@ -22,10 +22,10 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, UpsampleConfig
+from pipeline.method.geometry import UnitCube
 from pipeline.method.io import validate_cloud
 from pipeline.method.neighbours import build_tree
 from pipeline.method.outliers import near_input_mask, outlier_mask
-from pipeline.method.projector import UnitCube
 from pipeline.method.sampling import estimate_area, fps, point_areas, poisson_eliminate
 from pipeline.method.seeds import sample_seeds
 from pipeline.method.timing import StageTimer

@@ -20,8 +20,8 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.method.config import UpsampleConfig
+from pipeline.method.geometry import UnitCube
 from pipeline.method.neighbours import build_tree, knn
-from pipeline.method.projector import UnitCube
 from pipeline.synthetic.shapes import random_rotation
 
 MODES = ("uniform", "poisson", "nonuniform", "noise", "ring")
