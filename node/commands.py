@@ -219,6 +219,10 @@ def node_params(args):
         raise InputError("--wait-timeout >= 0, --input-timeout >= 0 and --end-timeout > 0 are required")
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
+    if args.seeding == "grid":
+        from pipeline.method.scan_grid import beam_count
+
+        beam_count(args.rate)  # a whole number of virtual beams per ring, before the node starts
     up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size)
     scan = ScanConfig(
         rate=args.rate,

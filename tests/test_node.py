@@ -175,6 +175,21 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
         parse_with_params(args._parser, args, "node")
 
 
+def test_grid_seeding_parameter_and_its_rate_check():
+    """--seeding grid reaches the node's ScanConfig; a rate that is not a whole number of beams
+    is refused when the node's parameters are read, before any model or socket."""
+    from node.commands import node_params
+    from pipeline.app.cli import build_parser
+
+    parser = build_parser()
+    assert node_params(parser.parse_args(["node", "--seeding", "grid", "--rate", "4"])).scan.seeding == "grid"
+    with pytest.raises(wire.InputError, match="whole number"):
+        node_params(parser.parse_args(["node", "--seeding", "grid", "--rate", "2.5"]))
+    assert (
+        node_params(parser.parse_args(["node", "--rate", "2.5"])).scan.rate == 2.5
+    )  # the default seeding takes any rate
+
+
 def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
     from node.commands import node_params
     from pipeline.app.cli import build_parser
