@@ -1,4 +1,7 @@
-"""The scan networks' inference on the CPU as two fused numba kernels (issue 9).
+"""The scan path's numba kernels (issue 9): the networks' inference on the CPU (encode_points,
+project_seeds), and the per-point / per-seed geometry of the stages around them (zipper
+triangles, range-image neighbours, triangle tests, seed filling, grid seeds, output assembly),
+each one parallel pass where numpy would make several passes over (N, 3) arrays.
 
 Why numba: f_n and f_d are narrow (29-48-48-3 and 29-48-48-2) and run on a million seeds a scan.
 In torch each layer and each elementwise step is a separate pass over (S, 32) arrays, so the
@@ -9,7 +12,8 @@ np.dot, ~65 GMAC/s here against ~13 for a dot product per seed and output). torc
 (`pipeline.method.scan_net`) stays the reference, the training path and the CUDA path;
 `tests/test_rangeimage.py` checks that both give the same points.
 
-Both kernels assume the shipped shapes: 2 hidden layers per MLP (ScanNetSpec's defaults).
+The two network kernels assume the shipped shapes: 2 hidden layers per MLP (ScanNetSpec's
+defaults).
 """
 
 from __future__ import annotations
