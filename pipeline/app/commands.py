@@ -101,10 +101,9 @@ def register(sub) -> None:
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
     from pipeline.method.upsample import METHODS
-    from pipeline.training.object_train import ObjectTrainConfig
-    from pipeline.training.train import TrainConfig
+    from pipeline.training.config import ObjectTrainConfig, TrainConfig
 
-    d, o = TrainConfig(), ObjectTrainConfig()
+    d, o = TrainConfig, ObjectTrainConfig  # the classes: their defaults, without building a spec
     p.add_argument(
         "--method",
         choices=METHODS,
@@ -139,8 +138,6 @@ def register(sub) -> None:
         help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
         "the user's own raw scans (self-supervised)",
     )
-    from pipeline.training.scan_train import add_train_scan_options
-
     add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
 
@@ -307,3 +304,68 @@ def cmd_demo(args) -> int:
     )
     print(format_timings(res.timings))
     return 0
+
+
+def add_train_scan_options(p) -> None:
+    """`sapcu train-scan`'s options (defaults: pipeline.training.config.ScanTrainConfig)."""
+    from pipeline.training.config import ScanTrainConfig
+
+    d = ScanTrainConfig()
+    p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
+    p.add_argument(
+        "--width",
+        type=int,
+        default=d.width,
+        help="hidden units per layer of the networks (new models; default %(default)s)",
+    )
+    p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets (0 = train on --scans only)")
+    p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
+    p.add_argument(
+        "--scans",
+        nargs="*",
+        default=[],
+        metavar="PATH",
+        help="full-resolution scans that label their own decimations (no mesh needed): KITTI .bin files, "
+        ".bin folders, KITTI raw drive (<date>_drive_<id>_sync) or odometry (sequences/<seq>) folders, bags",
+    )
+    p.add_argument(
+        "--scan-frames",
+        type=int,
+        default=d.scan_frames,
+        help="frames read per dataset of --scans, evenly spaced (0 = all; default %(default)s)",
+    )
+    p.add_argument(
+        "--scan-repeats",
+        type=int,
+        default=d.scan_repeats,
+        help="decimations of each kind per --scans source, spread over its frames (default %(default)s)",
+    )
+    p.add_argument(
+        "--mix",
+        type=float,
+        default=None,
+        metavar="W",
+        help="share of steps drawn from --scans, the rest from the streets (0..1; default: every episode "
+        "equally likely)",
+    )
+    p.add_argument(
+        "--decimations",
+        nargs="+",
+        default=list(d.decimations),
+        metavar="KIND:M",
+        help="pretext decimations: beams:M (1 ring in M), random:M (1/M of the points), range:M (dropout "
+        "rising with range, 1/M kept); default: %(default)s",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="MODEL",
+        help="start from this scan model (fine-tune), e.g. pipeline/models/sapcu_scan.pt",
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run of OUT/train.pt (same options)")
+    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between OUT/train.pt checkpoints")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (cosine decay)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads)

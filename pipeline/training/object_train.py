@@ -18,7 +18,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,29 +26,12 @@ import torch
 
 from pipeline.errors import InputError
 from pipeline.method.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
+from pipeline.training.config import ObjectTrainConfig
 from pipeline.training.scan_train import displacement_losses
 
 RATES = (2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
 MODES = {"poisson": 0.45, "uniform": 0.25, "nonuniform": 0.15, "noise": 0.1, "ring": 0.05}
 AUX_DIRECTION = 0.1
-
-
-@dataclass
-class ObjectTrainConfig:
-    out: str = "runs/object"
-    steps: int = 6000
-    clouds: int = 1200  # pretext clouds in the pool
-    seeds_per_cloud: int = 768  # labelled seeds kept per cloud
-    clouds_per_step: int = 4
-    seeds_per_step: int = 2048
-    shapes: int = 200  # procedural library size
-    mesh_dir: str | None = None
-    cloud_points: tuple[int, int] = (1024, 4096)
-    oversample: float = 1.5  # as UpsampleConfig.oversample
-    lr: float = 2e-3  # Adam, cosine-decayed to 0
-    spec: dict = field(default_factory=lambda: ObjectNetSpec().to_dict())
-    seed: int = 0
-    threads: int = 1
 
 
 @dataclass

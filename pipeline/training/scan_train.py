@@ -42,31 +42,8 @@ from pipeline.errors import InputError
 from pipeline.method.rangeimage import RangeImage, rings_look_valid
 from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
 from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
+from pipeline.training.config import ScanTrainConfig
 from pipeline.training.train import plot_losses
-
-
-@dataclass
-class ScanTrainConfig:
-    out: str = "runs/scan"
-    scenes: int = 12  # procedural streets (seeds 1000.. so none is the demo's drive)
-    frames: int = 3  # scans per street
-    decimations: tuple = ("beams:8", "beams:4", "beams:2", "random:8", "random:4", "random:2")
-    scans: tuple = ()  # full-resolution scans / datasets (pipeline.training.scan_sources): their own surface labels them
-    scan_repeats: int = 4  # decimations per kind of each source (other phases / subsets), spread over its frames
-    scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
-    mix: float | None = None  # share of steps on scan episodes (None: every episode equally likely)
-    init: str | None = None  # scan model to start from (fine-tuning); None = random init
-    ckpt_every: int = 250  # steps between OUT/train.pt checkpoints
-    seeds_per_episode: int = 40000
-    min_range: float = 2.0
-    max_range: float = 50.0
-    steps: int = 4000
-    batch: int = 4096  # seeds per step
-    lr: float = 2e-3
-    seed: int = 0
-    threads: int = 0
-    width: int = 48  # hidden units of every layer of the encoder and both heads (ScanNetSpec)
-
 
 AUX_DIRECTION = 0.05  # weight of the paper's direction loss beside the displacement loss
 
@@ -520,69 +497,6 @@ def _trim_csv(path: Path, step: int) -> None:
 
 
 # ------------------------------------------------------------------------------ command line
-def add_train_scan_options(p) -> None:
-    """`sapcu train-scan`'s options (registered by pipeline.app.commands)."""
-    d = ScanTrainConfig()
-    p.add_argument("--out", default=d.out, help="run folder: model.pt, train.pt, loss.csv, loss.png, config.json")
-    p.add_argument(
-        "--width",
-        type=int,
-        default=d.width,
-        help="hidden units per layer of the networks (new models; default %(default)s)",
-    )
-    p.add_argument("--scenes", type=int, default=d.scenes, help="procedural streets (0 = train on --scans only)")
-    p.add_argument("--frames", type=int, default=d.frames, help="scans per street")
-    p.add_argument(
-        "--scans",
-        nargs="*",
-        default=[],
-        metavar="PATH",
-        help="full-resolution scans that label their own decimations (no mesh needed): KITTI .bin files, "
-        ".bin folders, KITTI raw drive (<date>_drive_<id>_sync) or odometry (sequences/<seq>) folders, bags",
-    )
-    p.add_argument(
-        "--scan-frames",
-        type=int,
-        default=d.scan_frames,
-        help="frames read per dataset of --scans, evenly spaced (0 = all; default %(default)s)",
-    )
-    p.add_argument(
-        "--scan-repeats",
-        type=int,
-        default=d.scan_repeats,
-        help="decimations of each kind per --scans source, spread over its frames (default %(default)s)",
-    )
-    p.add_argument(
-        "--mix",
-        type=float,
-        default=None,
-        metavar="W",
-        help="share of steps drawn from --scans, the rest from the streets (0..1; default: every episode "
-        "equally likely)",
-    )
-    p.add_argument(
-        "--decimations",
-        nargs="+",
-        default=list(d.decimations),
-        metavar="KIND:M",
-        help="pretext decimations: beams:M (1 ring in M), random:M (1/M of the points), range:M (dropout "
-        "rising with range, 1/M kept); default: %(default)s",
-    )
-    p.add_argument(
-        "--init",
-        default=None,
-        metavar="MODEL",
-        help="start from this scan model (fine-tune), e.g. pipeline/models/sapcu_scan.pt",
-    )
-    p.add_argument("--resume", action="store_true", help="continue the run of OUT/train.pt (same options)")
-    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between OUT/train.pt checkpoints")
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch", type=int, default=d.batch, help="seeds per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (cosine decay)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--threads", type=int, default=d.threads)
-
-
 def cmd_train_scan(args) -> int:
     """`sapcu train-scan`: bad options and unreadable --scans are one InputError line (exit 2)."""
     cfg = ScanTrainConfig(

@@ -20,7 +20,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,33 +30,9 @@ import torch.nn.functional as F
 from pipeline.method.geometry import rotation_to_x
 from pipeline.method.networks import ImplicitNet, NetSpec
 from pipeline.method.projector import resolve_device, save_projector
+from pipeline.training.config import TrainConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class TrainConfig:
-    out: str = "runs/train"
-    steps: int = 20000
-    batch: int = 1024  # seeds per step
-    lr: float = 1e-4  # Adam (paper); cosine-decayed to lr/20 when cosine=True
-    cosine: bool = True
-    k_range: tuple[int, int] = (20, 40)  # neighbourhood sizes drawn per step (inference k=32)
-    k_max: int = 48
-    k_infer: int = 32  # neighbourhood size written into the model (paper: 100)
-    shapes: int = 200  # procedural library size
-    mesh_dir: str | None = None  # extra user meshes
-    clouds: int = 4000  # pretext draws in the pool
-    seeds_per_cloud: int = 64
-    cloud_points: tuple[int, int] = (1024, 4096)  # sparse cloud sizes (paper: 2048)
-    eps: float = 0.005  # band margin epsilon of paper 3.2
-    direction_jitter_deg: float = 3.0  # noise on W_r's direction while training f_d
-    spec: dict = field(default_factory=lambda: NetSpec().to_dict())
-    seed: int = 0
-    device: str = "auto"
-    threads: int = 0
-    log_every: int = 50
-    ckpt_every: int = 1000
 
 
 @dataclass
