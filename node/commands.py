@@ -7,7 +7,7 @@ import argparse
 from msgs import sockets
 from msgs.params import parse_with_params
 from pipeline.errors import InputError
-from pipeline.method.options import apply_threads
+from pipeline.method.options import apply_threads, scan_config
 
 
 def add_upsample_args(p: argparse.ArgumentParser) -> None:
@@ -209,8 +209,6 @@ def node_params(args):
 
     if args.rate <= 0:
         raise InputError(f"--rate must be > 0, got {args.rate}")
-    if args.min_range < 0 or args.max_range < 0 or (args.max_range and args.max_range <= args.min_range):
-        raise InputError(f"range limits must satisfy 0 <= min < max (0 = none), got {args.min_range}, {args.max_range}")
     if args.batch_size < 1 or args.threads < 0 or args.stats_period <= 0 or args.max_frames < 0:
         raise InputError("--batch-size >= 1, --threads >= 0, --stats-period > 0 and --max-frames >= 0 are required")
     if args.max_points < 0 or not args.credit_timeout > 0:
@@ -219,19 +217,7 @@ def node_params(args):
         raise InputError("--wait-timeout >= 0, --input-timeout >= 0 and --end-timeout > 0 are required")
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
         raise InputError(f"--method midpoint needs an integer --rate >= 2, got {args.rate}")
-    if args.seeding == "grid":
-        from pipeline.method.scan_grid import beam_count
-
-        beam_count(args.rate)  # a whole number of virtual beams per ring, before the node starts
-    up = ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size)
-    scan = ScanConfig(
-        rate=args.rate,
-        min_range=args.min_range,
-        max_range=args.max_range,
-        fov_deg=tuple(args.fov) if args.fov else None,
-        upsample=up,
-        seeding=args.seeding,
-    )
+    scan = scan_config(args, ScanConfig().upsample.replace(device=args.device, batch_size=args.batch_size))
     return NodeParams(
         input=args.input,
         output=args.output,

@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pytest
+from data_helpers import write_fake_pugan
 
 from pipeline.app import cli
 from pipeline.bench import lidar, objects
@@ -55,17 +55,7 @@ def ground_scan(n_rings=64, az_step=1.0, el_top=-3.0, el_step=0.3, jitter=True):
 @pytest.fixture(scope="module")
 def fake_pugan(tmp_path_factory):
     """DATA/pugan with one shape 'ball': a unit icosphere-ish mesh, 2048 inputs, 8192 GT."""
-    root = tmp_path_factory.mktemp("data")
-    p = root / "pugan"
-    for d in ("meshes", "input_2048", "gt_4x", "gt_16x"):
-        (p / d).mkdir(parents=True)
-    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=30)
-    o3d.io.write_triangle_mesh(str(p / "meshes" / "ball.off"), mesh)
-    o3d.utility.random.seed(1)
-    for d, n in (("input_2048", 2048), ("gt_4x", 8192)):
-        pts = np.asarray(mesh.sample_points_uniformly(n).points)
-        np.savetxt(p / d / "ball.xyz", pts, fmt="%.6f")
-    return root
+    return write_fake_pugan(tmp_path_factory.mktemp("data"))
 
 
 @pytest.fixture(scope="module")

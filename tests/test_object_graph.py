@@ -221,18 +221,11 @@ def test_bench_objects_runs_both_methods_and_the_default_beats_midpoint(tmp_path
     the midpoint baseline."""
     import json
 
-    import open3d as o3d
+    from data_helpers import write_fake_pugan
 
     from pipeline.app import cli
 
-    p = tmp_path / "pugan"
-    for d in ("meshes", "input_2048", "gt_4x", "gt_16x"):
-        (p / d).mkdir(parents=True)
-    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=30)
-    o3d.io.write_triangle_mesh(str(p / "meshes" / "ball.off"), mesh)
-    o3d.utility.random.seed(1)
-    for d, n in (("input_2048", 2048), ("gt_4x", 8192)):
-        np.savetxt(p / d / "ball.xyz", np.asarray(mesh.sample_points_poisson_disk(n).points), fmt="%.6f")
+    write_fake_pugan(tmp_path, poisson=True)
     out = tmp_path / "res.json"
     args = ["bench", "objects", "--data", str(tmp_path), "--rates", "4", "--json", str(out)]
     assert cli.main(args + ["--methods", "sapcu", "sapcu_paper", "midpoint"]) == 0

@@ -10,7 +10,13 @@ from pathlib import Path
 
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
-from pipeline.method.options import add_device_options, add_region_options, add_seeding_option, apply_threads
+from pipeline.method.options import (
+    add_device_options,
+    add_region_options,
+    add_seeding_option,
+    apply_threads,
+    scan_config,
+)
 from pipeline.method.timing import format_timings
 
 log = logging.getLogger("sapcu")
@@ -188,18 +194,8 @@ def cmd_upsample(args) -> int:
 def cmd_upsample_scan(args) -> int:
     from pipeline.method.io import read_points, write_points
 
-    ucfg = _upsample_config(args, ScanConfig().upsample)
+    cfg = scan_config(args, _upsample_config(args, ScanConfig().upsample))
     apply_threads(args.threads)
-    if args.min_range < 0 or args.max_range < 0:
-        raise InputError("--min-range/--max-range must be >= 0")
-    cfg = ScanConfig(
-        rate=args.rate,
-        min_range=args.min_range,
-        max_range=args.max_range,
-        fov_deg=tuple(args.fov) if args.fov else None,
-        upsample=ucfg,
-        seeding=args.seeding,
-    )
     from pipeline.app.dataset_job import cmd_dataset, is_dataset_input
     from pipeline.app.scan_worker import ScanUpsampler
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import resource
 import time
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan, scan_files
 from pipeline.bench.metrics import MeshDistance
+from pipeline.errors import InputError
 
 
 def _rss_mib() -> float:
@@ -25,13 +25,14 @@ def _rss_mib() -> float:
 
 
 def default_scans(data: str) -> list[tuple[str, np.ndarray]]:
-    root = Path(data) / "kitti"
-    files = sorted(root.glob("full/*.bin")) + sorted(root.glob("fov/*.bin")) if root.is_dir() else []
-    if files:
-        return [(f"{f.parent.name}/{f.stem}", load_scan(f)) for f in files]
-    from replay.simulate import Drive
+    """The dev scans of DATA/kitti/full and fov, or a simulated full HDL-64E scan without them."""
+    try:
+        files = scan_files(data, None, ("full", "fov"))
+    except InputError:  # no dev scans here (a fresh machine): the simulated one stands in
+        from replay.simulate import Drive
 
-    return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0))]
+        return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0))]
+    return [(f"{f.parent.name}/{f.stem}", load_scan(f)) for f in files]
 
 
 def run_speed(

@@ -40,6 +40,29 @@ def add_region_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def scan_config(args: argparse.Namespace, upsample: UpsampleConfig) -> ScanConfig:
+    """The ScanConfig of a scan command's options (-r/--rate, add_region_options,
+    add_seeding_option) over the stage parameters `upsample`; one InputError line for range
+    limits that are not 0 <= min < max (0 = none), or a grid seeding's rate that is not a whole
+    number of beams, before the command loads a model."""
+    from pipeline.errors import InputError
+
+    if args.min_range < 0 or args.max_range < 0 or (args.max_range and args.max_range <= args.min_range):
+        raise InputError(f"range limits must satisfy 0 <= min < max (0 = none), got {args.min_range}, {args.max_range}")
+    if args.seeding == "grid":
+        from pipeline.method.scan_grid import beam_count
+
+        beam_count(args.rate)
+    return ScanConfig(
+        rate=args.rate,
+        min_range=args.min_range,
+        max_range=args.max_range,
+        fov_deg=tuple(args.fov) if args.fov else None,
+        upsample=upsample,
+        seeding=args.seeding,
+    )
+
+
 def add_device_options(p: argparse.ArgumentParser) -> None:
     """--device, --batch-size (UpsampleConfig) and --threads (the process's CPU threads)."""
     p.add_argument("--device", default=UpsampleConfig.device, help="auto (CUDA when present), cpu, cuda, cuda:N")

@@ -167,8 +167,9 @@ def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.n
     return order if agree else beam
 
 
-def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3): each
+def candidate_triangles(P: np.ndarray, ring: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
+    """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3)
+    (`order`: the points sorted by (ring, azimuth), if already known, RangeImage.order): each
     strip walks both rings in azimuth order, and each step advances the ring whose next point
     comes first and emits (current point of the upper ring, newly reached point, current point
     of the lower ring), the reached point taking the place of the ring it advanced
@@ -178,7 +179,7 @@ def candidate_triangles(P: np.ndarray, ring: np.ndarray) -> np.ndarray:
     if len(P) == 0:
         return np.zeros((0, 3), np.int64)
     phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
-    order = np.lexsort((phi, ring))  # one sort for all rings
+    order = np.lexsort((phi, ring)) if order is None else order  # one sort for all rings
     start = np.searchsorted(ring[order], np.arange(int(ring.max()) + 2))
     size = np.diff(start)
     pairs = np.flatnonzero((size[:-1] > 0) & (size[1:] > 0))  # strips with points on both rings

@@ -61,8 +61,9 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     nb = img.neighbours  # columns 4, 5: the ring above's two azimuth-nearest; 6, 7: below
     order = img.order  # range-image order: neighbouring seeds stay together, for even thinning
     top, bottom = img.ring == 0, img.ring == img.ring.max()
-    above = _present(img, nb[:, 4], ~top)[order]
-    below = _present(img, nb[:, 6], ~bottom)[order]
+    step = np.maximum(along_ring_step(img)[img.ring], 1e-4)  # (N,) rad, each point's ring's
+    above = _present(img, nb[:, 4], ~top, step)[order]
+    below = _present(img, nb[:, 6], ~bottom, step)[order]
     up = _spawn(img, order, nb[order][:, [4, 5]], above, nb[order][:, [6, 7]], below, beams, upward=True)
     # Downward seeds only above the holes of the ring below (elsewhere that gap holds the ring
     # below's upward seeds), and none below the bottom ring: the extra beams lie between or above.
@@ -78,10 +79,10 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     return GridSeeds(tri, bary, ray, start, hole, key)
 
 
-def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray) -> np.ndarray:
-    """(N,) bool: the neighbouring ring has a point within HOLE_STEPS along-ring steps of each
-    point's azimuth (other (N,): that ring's azimuth-nearest point, the point itself if none)."""
-    step = np.maximum(along_ring_step(img)[img.ring], 1e-4)
+def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """(N,) bool: the neighbouring ring has a point within HOLE_STEPS along-ring steps (step (N,)
+    rad) of each point's azimuth (other (N,): that ring's azimuth-nearest point, the point itself
+    if none)."""
     gap = np.abs((img.azimuth[other] - img.azimuth + np.pi) % (2 * np.pi) - np.pi)
     return ring_exists & (other != np.arange(len(other))) & (gap <= HOLE_STEPS * step)
 

@@ -18,6 +18,8 @@ defaults).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import config, njit, prange
 
@@ -29,24 +31,23 @@ SEED_BLOCK = 128  # seeds per block: rows of each layer's matrix product
 POINT_BLOCK = 16  # input points per encoder block (x 8 neighbours = 128 rows)
 
 
-_BLAS = []  # the ThreadpoolController of one_blas_thread, made once
-
-
 def one_blas_thread():
     """A context in which BLAS runs on the calling thread only. Call the kernels inside it:
     numba's np.dot calls OpenBLAS, which runs a product above 262k multiply-adds (one 128-row
     block through a 64-wide layer) on threads of its own, and inside prange's threads that
-    oversubscribes the cores (measured on a width-64 model: 2-20x slower, varying run to run).
+    oversubscribes the cores (measured on a width-64 model: 2-20x slower, varying run to run)."""
+    return _blas_controller().limit(limits=1, user_api="blas")
 
-    One controller for the process: `threadpool_limits` looks up the loaded libraries on every
-    call (1.6 ms here, twice a scan), the controller once (0.03 ms a call after). It is made
-    after scipy's BLAS is loaded, the one numba's np.dot calls (scipy.linalg.cython_blas)."""
-    if not _BLAS:
-        import scipy.linalg.cython_blas  # noqa: F401
-        from threadpoolctl import ThreadpoolController
 
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=1, user_api="blas")
+@functools.cache
+def _blas_controller():
+    """One ThreadpoolController for the process: `threadpool_limits` looks up the loaded
+    libraries on every call (1.6 ms here, twice a scan), a controller once (0.03 ms a call after).
+    Made after scipy's BLAS is loaded, the one numba's np.dot calls (scipy.linalg.cython_blas)."""
+    import scipy.linalg.cython_blas  # noqa: F401
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 @njit(inline="always", fastmath=True)

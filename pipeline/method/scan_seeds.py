@@ -73,7 +73,7 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
     ground-like triangles, whose normal is within 30 deg of vertical)."""
     from pipeline.method.scan_kernels import triangle_keep
 
-    T = candidate_triangles(img.xyz, img.ring)
+    T = candidate_triangles(img.xyz, img.ring, img.order)
     if len(T) == 0:
         return T
     k = np.minimum(img.ring[T[:, 0]], img.ring[T[:, 2]])  # the strip's upper ring
