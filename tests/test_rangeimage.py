@@ -19,7 +19,7 @@ from pipeline.method.rangeimage import (
     scan_rings,
 )
 from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, load_scan_projector, normal_frame
-from pipeline.method.scan_seeds import TriangleTests, angular_area, select, surface_triangles, triangle_seeds
+from pipeline.method.scan_seeds import TriangleTests, select, sensor_area, surface_triangles, triangle_seeds
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -203,16 +203,16 @@ def test_no_triangle_spans_the_occlusion_edge(scan):
     assert on_wall[T].all(1).sum() > 0.8 * on_wall[C].all(1).sum()
 
 
-def test_seeds_follow_angular_area_and_select_is_exact(scan):
+def test_seeds_follow_sensor_area_and_select_is_exact(scan):
     xyz, _ = scan
     img = RangeImage.from_points(xyz)
     T = surface_triangles(img, TriangleTests())
     seeds = triangle_seeds(img, T, 40 * len(xyz), seed=1)
     assert abs(len(seeds.xyz) - 40 * len(xyz)) < 0.02 * 40 * len(xyz)
     assert (seeds.bary >= -1e-6).all() and np.allclose(seeds.bary.sum(1), 1, atol=1e-5)
-    # per triangle, counts follow the angular area (within stochastic rounding)
+    # per triangle, counts follow the sensor area (within stochastic rounding)
     per = np.bincount(seeds.tri, minlength=len(T))
-    expect = angular_area(img, T) * len(seeds.xyz) / angular_area(img, T).sum()
+    expect = sensor_area(img, T) * len(seeds.xyz) / sensor_area(img, T).sum()
     assert np.abs(per - expect).max() < 1.0 + 1e-6
     for n in (0, 1, 777, len(seeds.xyz) // 2, len(seeds.xyz)):
         pick = select(seeds.key, n)
@@ -222,6 +222,26 @@ def test_seeds_follow_angular_area_and_select_is_exact(scan):
     big = per >= 20
     assert big.sum() > 100
     assert np.abs(half[big] / per[big] - 0.5).max() < 0.2
+
+
+def test_seeds_follow_the_sensor_not_the_angle():
+    """A sensor with two blocks of rings, 0.4 and 1.2 deg apart (HDL-64E's blocks differ by 1.5x),
+    on one wall: every ring gap gets the same seeds per azimuth, as the sensor fires the same
+    samples into each; an angular area would give the wide block's gaps three times as many."""
+    wall = Box((0.5, 40.0, 20.0), (15.0, 0.0, 0.0))
+    el = np.r_[np.arange(10.0, 6.9, -0.4), np.arange(5.8, -6.0, -1.2)]
+    sensor = Sensor(elevations_deg=list(el), azimuth_step_deg=0.2, fov_deg=(-40.0, 40.0))
+    dirs = sensor.directions()
+    t, _ = Raycaster(wall.mesh()).cast(np.zeros(3, np.float32), dirs)
+    ok = np.isfinite(t)
+    img = RangeImage.from_points((dirs[ok] * t[ok, None]).astype(np.float64))
+    assert int(img.ring.max()) + 1 == len(el)
+    T = surface_triangles(img, TriangleTests())
+    seeds = triangle_seeds(img, T, 20 * ok.sum(), seed=0)
+    gap = img.ring[T].min(1)[seeds.tri]  # the ring gap (upper ring) of each seed
+    narrow, wide = np.bincount(gap[gap < 7], minlength=7), np.bincount(gap[gap >= 9] - 9)
+    assert narrow.min() > 0.9 * narrow.mean() and wide.min() > 0.9 * wide.mean()
+    assert abs(wide.mean() / narrow.mean() - 1.0) < 0.1
 
 
 def test_normal_frame_is_a_rotation_to_x():

@@ -90,13 +90,17 @@ class ScanConfig:
     # beams F@0.1 0.666 / new points 4.6 cm off, random 0.814 / 1.8 cm, against interpolation on
     # the same seeds 0.665 / 7.0 cm and 0.807 / 2.7 cm; 0.12-0.15 m gain <= 0.002 F for 0.3-0.7 cm
     # worse new points, 0.05 m loses 0.03 F (beams) for 1 cm better.
-    oversample: float = 1.3
+    # oversample / confidence on the held-out dev scans (the shipped recipe at width 48, seeds by
+    # sensor area), beams F@0.1 / new points off, random the same: 1.3 / 1.0: 0.6701 / 4.11 cm,
+    # 0.8389 / 1.67 cm; 1.3 / 1.5: 0.6698 / 4.07, 0.8392 / 1.49; 1.6 / 1.0: 0.6687 / 3.92, 0.8385 /
+    # 1.64; 1.6 / 1.5 (the default): 0.6666 / 3.76, 0.8380 / 1.42. 23 % more seeds projected.
+    oversample: float = 1.6
     max_error: float = 0.1
     # Thinning prefers the seeds f_d is surest of: selection key + confidence x expected error /
     # max_error (0 = the same fraction of every triangle, whatever f_d expects). Held-out dev
     # scans, width-32 model: new points 4.5 -> 4.2 cm off (beams), 1.9 -> 1.5 cm (random), for
-    # F@0.1 -0.003 and -0.001.
-    confidence: float = 1.0
+    # F@0.1 -0.003 and -0.001 (confidence 1 against 0).
+    confidence: float = 1.5
     min_range: float = 0.0  # metres; 0 = no limit
     max_range: float = 0.0  # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360

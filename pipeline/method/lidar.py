@@ -3,7 +3,7 @@
 Default (`seeding="rangeimage"`, issue 9), one stage per module:
 
     region of interest -> range image (rings from firing order; pipeline.method.rangeimage)
-      -> surface triangles + seeds in proportion to angular area (pipeline.method.scan_seeds)
+      -> surface triangles + seeds in proportion to the sensor samples (pipeline.method.scan_seeds)
       -> encode once, f_n / f_d per seed in batches (pipeline.method.scan_net)
       -> outliers (seeds whose projection f_d itself expects to be off the surface)
       -> exact count by stratified keys (linear time) -> reflectance from the triangle corners

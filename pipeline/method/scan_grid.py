@@ -2,7 +2,7 @@
 times the beams would make.
 
 The range-image seeding (`pipeline.method.scan_seeds`) spreads seeds over the surface triangles
-in proportion to angular area: the output samples the surface evenly, but a denser sensor's
+in proportion to the sensor samples they span, at low-discrepancy points inside them: a denser sensor's
 range image stays patchy (on the 16 -> 64 beam benchmark 43 % of the missing rows' pixels stay
 empty). Here each input point p spawns one seed on each of r - 1 virtual beams, at p's azimuth
 and at elevations evenly spaced between p's ring and the ring above (above the top ring: at the

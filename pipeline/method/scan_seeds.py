@@ -5,7 +5,8 @@ on a full scan that is ~500k seeds of which ~70 % are then thrown away. Here the
 structure says where the surface was sampled: the zipper triangles between consecutive rings
 (`pipeline.method.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
 and is not seen at a grazing angle) is a piece of surface, and it gets seeds in proportion to
-its angular area, so the output samples angles evenly, as the sensor does. Each seed starts on
+the sensor samples it spans (its area in azimuth x rings), so the output follows the sensor's own
+sampling, ring by ring. Each seed starts on
 the triangle (the chord between its three input points); f_n / f_d then move it onto the surface.
 
 Seeds are stratified: triangle t gets floor(c_t + u) seeds for an expected count c_t, at the
@@ -105,12 +106,15 @@ def along_ring_step(img: RangeImage) -> np.ndarray:
     return group_median(np.diff(az)[same], ring[1:][same], int(img.ring.max()) + 1, fill=0.0)
 
 
-def angular_area(img: RangeImage, T: np.ndarray) -> np.ndarray:
-    """(T,) solid-angle-like area of each triangle in (azimuth, elevation), rad^2."""
-    az, el = img.azimuth[T], img.elevation[T]
+def sensor_area(img: RangeImage, T: np.ndarray) -> np.ndarray:
+    """(T,) area of each triangle in the sensor's own grid, azimuth (rad) x rings: in proportion
+    to the samples the sensor fires into it, since it fires every ring at the same azimuth steps,
+    however far apart its rings are in elevation (HDL-64E: ~0.33 deg in the upper block, ~0.5 deg
+    in the lower, which an angular area would give half as many points again)."""
+    az, ring = img.azimuth[T], img.ring[T].astype(np.float64)
     daz = (az[:, 1:] - az[:, :1] + np.pi) % (2 * np.pi) - np.pi  # wrap across azimuth 0
-    de = el[:, 1:] - el[:, :1]
-    return 0.5 * np.abs(daz[:, 0] * de[:, 1] - daz[:, 1] * de[:, 0])
+    dr = ring[:, 1:] - ring[:, :1]
+    return 0.5 * np.abs(daz[:, 0] * dr[:, 1] - daz[:, 1] * dr[:, 0])
 
 
 def triangle_seeds(
@@ -121,7 +125,7 @@ def triangle_seeds(
     seed: int = 0,
     after: np.ndarray | None = None,
 ) -> Seeds:
-    """About `count` seeds spread over the triangles T (K, 3) in proportion to angular area.
+    """About `count` seeds spread over the triangles T (K, 3) in proportion to `sensor_area`.
 
     Keys are (rank + u) / (unit x the triangle's share of the area), unit defaulting to count:
     the same for every call with the same seed, so `after` (the `per` of an earlier call with
@@ -130,7 +134,7 @@ def triangle_seeds(
     from pipeline.method.scan_kernels import fill_seeds
 
     rng = np.random.default_rng(seed)
-    area = angular_area(img, T)
+    area = sensor_area(img, T)
     share = area / max(area.sum(), 1e-300)
     u = rng.random(len(T), dtype=np.float32)
     shift = rng.random((len(T), 2), dtype=np.float32)  # Cranley-Patterson shift per triangle
