@@ -1,7 +1,7 @@
 """The sensor-grid seeding (pipeline.method.scan_grid) on a simulated sensor: the output is the
 scan a sensor with 4x the beams makes (its virtual beams, at the input's azimuths), on the
 surfaces, with the exact count; holes in a ring are filled from the ring above; the ray maths
-(ray_bary, onto_rays) on cases with known answers."""
+(grid_fill, onto_rays) on cases with known answers."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,7 @@ from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 from pipeline.method.lidar import upsample_scan
 from pipeline.method.scan_grid import onto_rays
-from pipeline.method.scan_kernels import ray_bary
+from pipeline.method.scan_kernels import grid_fill
 from pipeline.method.scan_net import OracleScanProjector
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
@@ -112,14 +112,23 @@ def test_a_rate_that_is_not_a_whole_number_of_beams_is_rejected(scan, rate):
         upsample_scan(scan, ScanConfig(rate=rate, seeding="grid"), OracleScanProjector(SCENE))
 
 
-def test_ray_bary_inside_and_outside_a_triangle():
-    tri = np.array([[[10.0, -1.0, -1.0], [10.0, 1.0, -1.0], [10.0, 0.0, 1.0]]] * 2)
-    rays = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 1.0]])  # through the plane x = 10 at z = 0, z = 10
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    w = ray_bary(tri, rays)
-    np.testing.assert_allclose(w[0], [0.25, 0.25, 0.5], atol=1e-9)  # (10, 0, 0) = A/4 + B/4 + C/2
-    np.testing.assert_allclose(w[1], [0.0, 0.0, 1.0], atol=1e-9)  # above the triangle: its top corner
-    np.testing.assert_allclose(w.sum(1), 1.0)
+def test_grid_fill_puts_a_seed_where_its_beam_crosses_the_chord():
+    """A point p and two points of the ring above it, on the plane x = 10; p's virtual beams at
+    azimuth 0 cross it at z = 0 (inside the triangle) and at z = 10 (above it: clamped to the edge
+    between the two upper corners)."""
+    xyz = np.array([[10.0, 0.0, -1.0], [10.0, -1.0, 1.0], [10.0, 1.0, 1.0]])
+    rng, az = np.linalg.norm(xyz, axis=1), np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
+    one = np.zeros(1, np.int64)
+    for el, expect in ((0.0, [0.5, 0.25, 0.25]), (np.pi / 4, [0.0, 0.5, 0.5])):  # (10, 0, 0) = A/2 + B/4 + C/4
+        el0, gap = np.array([el - 0.1]), np.array([0.2])  # one beam, halfway up the gap: at el
+        tri, bary, ray, start, hole, copied = grid_fill(
+            xyz, rng, az, el0, gap, one, np.array([[1, 2]]), np.ones(1, bool), np.array([[0, 0]]),
+            np.zeros(1, bool), np.zeros(1, bool), 1, 2.0,
+        )  # fmt: skip
+        np.testing.assert_allclose(bary[0], expect, atol=1e-6)
+        np.testing.assert_allclose(bary.sum(1), 1.0, atol=1e-6)
+        np.testing.assert_allclose(start[0], bary[0].astype(np.float64) @ xyz, atol=1e-5)
+        assert not hole[0] and not copied[0] and list(tri[0]) == [0, 1, 2]
 
 
 def test_onto_rays_meets_the_tangent_plane():

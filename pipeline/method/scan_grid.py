@@ -64,12 +64,12 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     step = np.maximum(along_ring_step(img)[img.ring], 1e-4)  # (N,) rad, each point's ring's
     above = _present(img, nb[:, 4], ~top, step)[order]
     below = _present(img, nb[:, 6], ~bottom, step)[order]
-    up = _spawn(img, order, nb[order][:, [4, 5]], above, nb[order][:, [6, 7]], below, beams, upward=True)
+    nb_up, nb_down = nb[order][:, 4:6], nb[order][:, 6:8]  # in range-image order, as the seeds
+    up = _spawn(img, order, nb_up, above, nb_down, below, beams, upward=True)
     # Downward seeds only above the holes of the ring below (elsewhere that gap holds the ring
     # below's upward seeds), and none below the bottom ring: the extra beams lie between or above.
     spawns = ~below & ~bottom[order]
-    o = order[spawns]
-    down = _spawn(img, o, nb[o][:, [6, 7]], below[spawns], nb[o][:, [4, 5]], above[spawns], beams, upward=False)
+    down = _spawn(img, order[spawns], nb_down[spawns], below[spawns], nb_up[spawns], above[spawns], beams, upward=False)
     tri, bary, ray, start, hole, copied = (np.concatenate(pair) for pair in zip(up, down))
     # Keys: golden-ratio steps in seed order (the smallest keys keep the same share of every
     # stretch of a ring), + 1 for the seeds with the least evidence, a hole's copied range, so

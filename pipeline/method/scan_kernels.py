@@ -364,17 +364,6 @@ def _bary_on_ray(A, B, C, u0, u1, u2):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def ray_bary(corners, ray):
-    """(S, 3) float64 weights of _bary_on_ray for triangles corners (S, 3, 3) and rays (S, 3)."""
-    out = np.empty((len(ray), 3))
-    for s in prange(len(ray)):
-        out[s, 0], out[s, 1], out[s, 2] = _bary_on_ray(
-            corners[s, 0], corners[s, 1], corners[s, 2], ray[s, 0], ray[s, 1], ray[s, 2]
-        )
-    return out
-
-
-@njit(parallel=True, fastmath=True, cache=True)
 def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, copy_all, beams, max_change):
     """The seeds of pipeline.method.scan_grid._spawn, beams per point pts[m] (M,), point-major:
     virtual beam b at elevation el0[m] + (b + 1) / (beams + 1) gap[m] (rad) and azimuth az[pts[m]];
