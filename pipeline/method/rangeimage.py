@@ -61,6 +61,11 @@ def estimate_rings(xyz: np.ndarray, T: float = 20.0, J: float = 5.0) -> np.ndarr
     return np.cumsum(ring)
 
 
+def azimuth(xyz: np.ndarray) -> np.ndarray:
+    """(N,) azimuth of each point xyz (N, 3) around the sensor's vertical axis, radians in [0, 2 pi)."""
+    return np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
+
+
 def elevation(xyz: np.ndarray) -> np.ndarray:
     """(N,) elevation of each point xyz (N, 3) above the sensor's horizontal plane, radians."""
     return np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1))
@@ -167,24 +172,27 @@ def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.n
     return order if agree else beam
 
 
-def candidate_triangles(P: np.ndarray, ring: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
+def candidate_triangles(
+    P: np.ndarray, ring: np.ndarray, order: np.ndarray | None = None, az: np.ndarray | None = None
+) -> np.ndarray:
     """(T,3) int64: all zipper triangles between consecutive rings of the points P (M,3)
-    (`order`: the points sorted by (ring, azimuth), if already known, RangeImage.order): each
-    strip walks both rings in azimuth order, and each step advances the ring whose next point
-    comes first and emits (current point of the upper ring, newly reached point, current point
-    of the lower ring), the reached point taking the place of the ring it advanced
-    (`pipeline.method.scan_kernels.zipper_triangles`, all strips in one pass)."""
+    (`order`: the points sorted by (ring, azimuth), `az`: their `azimuth`, where already known,
+    as RangeImage.order and .azimuth): each strip walks both rings in azimuth order, and each
+    step advances the ring whose next point comes first and emits (current point of the upper
+    ring, newly reached point, current point of the lower ring), the reached point taking the
+    place of the ring it advanced (`pipeline.method.scan_kernels.zipper_triangles`, all strips
+    in one pass)."""
     from pipeline.method.scan_kernels import zipper_triangles
 
     if len(P) == 0:
         return np.zeros((0, 3), np.int64)
-    phi = np.degrees(np.arctan2(P[:, 1], P[:, 0])) % 360.0
-    order = np.lexsort((phi, ring)) if order is None else order  # one sort for all rings
+    az = azimuth(P) if az is None else az
+    order = np.lexsort((az, ring)) if order is None else order  # one sort for all rings
     start = np.searchsorted(ring[order], np.arange(int(ring.max()) + 2))
     size = np.diff(start)
     pairs = np.flatnonzero((size[:-1] > 0) & (size[1:] > 0))  # strips with points on both rings
     offset = np.r_[0, np.cumsum(size[pairs] + size[pairs + 1])]
-    return zipper_triangles(order, phi[order], start, pairs, offset)
+    return zipper_triangles(order, az[order], start, pairs, offset)
 
 
 def rings_look_valid(ring: np.ndarray, n: int) -> bool:
@@ -217,8 +225,7 @@ class RangeImage:
         el = elevation(xyz)
         ring = scan_rings(xyz, el) if ring is None else ring
         rng = np.linalg.norm(xyz, axis=1)
-        az = np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
-        return RangeImage(xyz, ring, az, el, rng, group_median(el, ring, int(ring.max()) + 1))
+        return RangeImage(xyz, ring, azimuth(xyz), el, rng, group_median(el, ring, int(ring.max()) + 1))
 
     @property
     def order(self) -> np.ndarray:

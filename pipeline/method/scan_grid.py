@@ -2,11 +2,11 @@
 times the beams would make.
 
 The range-image seeding (`pipeline.method.scan_seeds`) spreads seeds over the surface triangles
-in proportion to the sensor samples they span, at low-discrepancy points inside them: a denser sensor's
-range image stays patchy (on the 16 -> 64 beam benchmark 43 % of the missing rows' pixels stay
-empty). Here each input point p spawns one seed on each of r - 1 virtual beams, at p's azimuth
-and at elevations evenly spaced between p's ring and the ring above (above the top ring: at the
-spacing of the top gap), so every pixel of the denser image gets a point.
+in proportion to the sensor samples they span, at low-discrepancy points inside them: a denser
+sensor's range image stays patchy (on the 16 -> 64 beam benchmark 43 % of the missing rows'
+pixels stay empty). Here each input point p spawns one seed on each of r - 1 virtual beams, at
+p's azimuth and at elevations evenly spaced between p's ring and the ring above (above the top
+ring: at the spacing of the top gap), so every pixel of the denser image gets a point.
 
 A seed starts where its virtual beam crosses the zipper triangle of p and the two azimuth-nearest
 points of the ring above (the chord); f_n / f_d project it onto the surface (paper 2.2); the

@@ -406,10 +406,10 @@ def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, c
 
 
 @njit(parallel=True, cache=True)
-def zipper_triangles(order, phi, start, pairs, offset):
+def zipper_triangles(order, az, start, pairs, offset):
     """The zipper triangles of pipeline.method.rangeimage.candidate_triangles, every strip at once:
     strip q lies between rings pairs[q] and pairs[q] + 1, whose points are order[start[k] :
-    start[k + 1]] sorted by azimuth phi (deg, [0, 360)), both closed circles; it fills rows
+    start[k + 1]] sorted by azimuth az (rad, [0, 2 pi)), both closed circles; it fills rows
     offset[q] : offset[q + 1] of the (T, 3) int64 result. Each step advances the ring whose next
     point comes first (ring k on ties) and emits (current of k, newly reached point or current of
     k + 1, ...) as the sorted-events form of the zipper did."""
@@ -419,8 +419,8 @@ def zipper_triangles(order, phi, start, pairs, offset):
         na, nb = b0 - a0, start[pairs[q] + 2] - b0
         i, j, t = 0, 0, offset[q]
         while i < na or j < nb:
-            ea = (phi[a0 + i + 1] if i + 1 < na else phi[a0] + 360.0) if i < na else np.inf
-            eb = (phi[b0 + j + 1] if j + 1 < nb else phi[b0] + 360.0) if j < nb else np.inf
+            ea = (az[a0 + i + 1] if i + 1 < na else az[a0] + 2 * np.pi) if i < na else np.inf
+            eb = (az[b0 + j + 1] if j + 1 < nb else az[b0] + 2 * np.pi) if j < nb else np.inf
             cur_a, cur_b = order[a0 + i % na], order[b0 + j % nb]
             if ea <= eb:
                 T[t, 0], T[t, 1], T[t, 2] = cur_a, order[a0 + (i + 1) % na], cur_b

@@ -5,9 +5,9 @@ on a full scan that is ~500k seeds of which ~70 % are then thrown away. Here the
 structure says where the surface was sampled: the zipper triangles between consecutive rings
 (`pipeline.method.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
 and is not seen at a grazing angle) is a piece of surface, and it gets seeds in proportion to
-the sensor samples it spans (its area in azimuth x rings), so the output follows the sensor's own
-sampling, ring by ring. Each seed starts on
-the triangle (the chord between its three input points); f_n / f_d then move it onto the surface.
+the sensor samples it spans (its area in azimuth x rings), so the output follows the sensor's
+own sampling, ring by ring. Each seed starts on the triangle (the chord between its three input
+points); f_n / f_d then move it onto the surface.
 
 Seeds are stratified: triangle t gets floor(c_t + u) seeds for an expected count c_t, at the
 first points of a shifted low-discrepancy (R2) sequence inside the triangle, and each seed
@@ -74,7 +74,7 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
     ground-like triangles, whose normal is within 30 deg of vertical)."""
     from pipeline.method.scan_kernels import triangle_keep
 
-    T = candidate_triangles(img.xyz, img.ring, img.order)
+    T = candidate_triangles(img.xyz, img.ring, img.order, img.azimuth)
     if len(T) == 0:
         return T
     k = np.minimum(img.ring[T[:, 0]], img.ring[T[:, 2]])  # the strip's upper ring
