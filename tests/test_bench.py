@@ -344,3 +344,37 @@ def test_bench_lidar_interp_is_the_range_image_baseline(fake_kitti, tmp_path):
     summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
     assert summ["interp"]["ratio"] == 8.0 and summ["interp"]["new_acc_mean"] < 1e-3
     assert summ["interp"]["comp_rec@0.1"] > summ["midpoint"]["comp_rec@0.1"]
+
+
+def test_direction_oracle_interpolates_the_input_range_at_each_missing_points_own_direction():
+    """A scan whose range grows linearly with the ring (10 m + 0.5 m per ring, the same all
+    round): the oracle is exact wherever linear interpolation is (along a ring under random,
+    between kept rings under beams) and copies the nearest kept ring beyond the outermost one."""
+    az = np.radians(np.arange(0.0, 360.0, 1.0) + 0.1)
+    rows = []
+    for k in range(64):
+        el, r = np.radians(2.0 - 0.4 * k), 10.0 + 0.5 * k
+        rows.append(np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), np.full(len(az), r * np.sin(el))])
+    xyz = np.concatenate(rows)
+    ring = lidar.estimate_rings(xyz)
+    assert ring.max() == 63
+    rng = np.linalg.norm(xyz, axis=1)
+    for proto in ("beams", "random"):
+        idx = lidar.sparse_rows(xyz, proto, ring)
+        pred = lidar.direction_oracle(xyz, ring, idx)
+        assert len(pred) == len(xyz) and np.array_equal(pred[: len(idx)], xyz[idx])
+        missing = np.setdiff1d(np.arange(len(xyz)), idx)  # in index order, as the oracle adds them
+        new = pred[len(idx) :]
+        got = np.linalg.norm(new, axis=1)
+        assert np.allclose(new / got[:, None], xyz[missing] / rng[missing, None])  # each point's own direction
+        want = rng[missing] if proto == "random" else 10.0 + 0.5 * np.minimum(ring[missing], 56)
+        assert np.allclose(got, want), proto
+
+
+def test_bench_lidar_scores_the_direction_oracle_as_a_reference(fake_kitti, tmp_path):
+    js = tmp_path / "res.json"
+    args = ["bench", "lidar", "--data", str(fake_kitti), "--protocols", "beams", "--json", str(js)]
+    assert cli.main(args + ["--methods", "sparse", "--references", "oracle_direction"]) == 0
+    summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
+    assert summ["oracle_direction"]["comp_rec@0.1"] > summ["sparse"]["comp_rec@0.1"]
+    assert summ["oracle_direction"]["new_acc_mean"] < 0.05  # flat ground between rings 2.4 deg apart

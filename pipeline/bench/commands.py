@@ -73,6 +73,14 @@ def register(subparsers) -> None:
         metavar="DIR",
         help="write the sparse inputs DIR/<scan>_<protocol>.bin + manifest.json, then exit",
     )
+    li.add_argument(
+        "--references",
+        nargs="+",
+        default=[],
+        choices=["oracle_direction"],
+        help="also score bounds that read the full scan, not methods: oracle_direction puts every "
+        "missing point at its true direction, at the range the input interpolates there",
+    )
     li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
     _common(li)
     add_seeding_option(li)
@@ -220,7 +228,9 @@ def cmd_lidar(args) -> int:
             methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
                 baselines.LIDAR_BASELINES[m]
             )
-    res = lidar.run_lidar(args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out)
+    res = lidar.run_lidar(
+        args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out, references=args.references
+    )
     print()
     print(lidar.format_table(res))
     if args.json:
@@ -236,7 +246,7 @@ def _pred_dirs(args) -> dict[str, str]:
         if name in pred_dirs:
             raise InputError(f"duplicate --pred-dir name {name}")
         pred_dirs[name] = d
-    if not args.methods and not pred_dirs:
+    if not args.methods and not pred_dirs and not getattr(args, "references", None):
         raise InputError("nothing to score: give --methods and/or --pred-dir")
     return pred_dirs
 

@@ -129,6 +129,48 @@ def build_gt_mesh(xyz: np.ndarray, ring: np.ndarray | None = None) -> tuple[np.n
     return P, T[keep].astype(np.int32)
 
 
+# ------------------------------------------------------------------------------ a bound, not a method
+def direction_oracle(xyz: np.ndarray, ring: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(M, 3) float64 metres: the sparse input xyz[idx] plus every other in-range point of the full
+    scan xyz (N, 3), at its own true direction and at the range the input gives it by linear
+    interpolation: along its ring between the kept points on either side in azimuth where its
+    ring has kept points (`random`), else between the nearest kept rings above and below at its
+    azimuth, weighted by ring index (`beams`); beyond the outermost kept rings, the nearest one's.
+
+    It reads the GT (every missing point's direction, the ring ids), so it is a reference for
+    what the input's ranges allow, like BENCHMARK.md's oracle_poisson, not a method."""
+    keep = np.zeros(len(xyz), bool)
+    keep[idx] = True
+    miss = ~keep & in_range(xyz)
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
+    rng = np.linalg.norm(xyz, axis=1)
+    kept_rings = np.unique(ring[idx][np.bincount(ring[idx])[ring[idx]] >= 2])  # rings with 2+ kept points
+
+    def range_on(k: int, q: np.ndarray) -> np.ndarray:
+        """The input's range along kept ring k at the azimuths of points q, linear and circular."""
+        on = idx[ring[idx] == k]
+        o = np.argsort(az[on])
+        return np.interp(az[q], az[on][o], rng[on][o], period=2 * np.pi)
+
+    out = np.full(len(xyz), np.nan)
+    for g in np.unique(ring[miss]):
+        q = np.flatnonzero(miss & (ring == g))
+        below, above = kept_rings[kept_rings <= g], kept_rings[kept_rings >= g]
+        if len(below) and below[-1] == g:
+            out[q] = range_on(g, q)
+        elif len(below) and len(above):
+            k0, k1 = below[-1], above[0]
+            f = (g - k0) / (k1 - k0)
+            out[q] = (1 - f) * range_on(k0, q) + f * range_on(k1, q)
+        elif len(kept_rings):
+            out[q] = range_on(below[-1] if len(below) else above[0], q)
+    q = np.flatnonzero(miss & np.isfinite(out))
+    return np.vstack([xyz[idx], xyz[q] * (out[q] / rng[q])[:, None]])
+
+
+REFERENCES = {"oracle_direction": direction_oracle}
+
+
 # ------------------------------------------------------------------------------ the run
 def kitti_dir(data: str | os.PathLike) -> Path:
     root = Path(data) / "kitti"
@@ -226,8 +268,11 @@ def run_lidar(
     scans: list[str] | None = None,
     out_dir: str | os.PathLike | None = None,
     log: Callable[[str], None] = print,
+    references: tuple[str, ...] = (),
 ) -> dict:
     """Score every (scan, protocol, method); returns {"per_scan": [...], "summary": [...], "meta": {...}}.
+
+    references: names in REFERENCES (bounds that read the full scan), scored like the methods.
 
     out_dir: when given, each method's output is also written as out_dir/<method>/<scan>_<protocol>.npy
     (float64, exact), which `bench/lidar/run_bench.py --methods none --pred-dir` scores alike.
@@ -242,7 +287,10 @@ def run_lidar(
     if bad:
         raise InputError(f"unknown protocol(s) {' '.join(bad)}; choose from {' '.join(PROTOCOLS)}")
     pred_dirs = dict(pred_dirs or {})
-    clash = sorted(set(pred_dirs) & set(methods))
+    bad = [r for r in references if r not in REFERENCES]
+    if bad:
+        raise InputError(f"unknown reference(s) {' '.join(bad)}; choose from {' '.join(REFERENCES)}")
+    clash = sorted(set(pred_dirs) & (set(methods) | set(references)))
     if clash:
         raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods")
     for d in pred_dirs.values():  # fail before the long run, not half-way through it
@@ -260,7 +308,7 @@ def run_lidar(
         for proto in protocols:
             idx = sparse_rows(xyz, proto, ring)
             sp_rows, sp = scan[idx], xyz[idx]
-            for meth in list(methods) + list(pred_dirs):
+            for meth in list(methods) + list(references) + list(pred_dirs):
                 stages, rss = {}, {}
                 if meth in methods:
                     rss0 = _peak_rss_mib()
@@ -271,6 +319,8 @@ def run_lidar(
                     if out_dir is not None:
                         (Path(out_dir) / meth).mkdir(parents=True, exist_ok=True)
                         np.save(Path(out_dir) / meth / (fname(name, proto) + ".npy"), pred)
+                elif meth in references:
+                    pred, dt = REFERENCES[meth](xyz, ring, idx), float("nan")
                 else:
                     pred, dt = load_pred(pred_dirs[meth], name, proto), float("nan")
                 m = lidar_scores(pred, gt, sp, mesh)
