@@ -17,7 +17,12 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
     from node.methods import METHODS
     from node.node import NodeParams
     from pipeline.method.config import ScanConfig
-    from pipeline.method.options import add_device_options, add_region_options, add_seeding_option
+    from pipeline.method.options import (
+        add_device_options,
+        add_region_options,
+        add_seeding_option,
+        add_selection_options,
+    )
 
     p.add_argument(
         "--rate", type=float, default=ScanConfig.rate, help="upsampling rate (output = rate x points in range)"
@@ -37,6 +42,7 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
         help="reject clouds with more points (0 = no limit)",
     )
     add_seeding_option(p)
+    add_selection_options(p)
     add_device_options(p)
 
 

@@ -175,6 +175,28 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
         parse_with_params(args._parser, args, "node")
 
 
+def test_selection_parameters_reach_the_scan_config_and_bad_ones_are_refused(tmp_path):
+    """--max-error / --confidence (the accuracy-for-coverage trade of the scan path) reach the
+    node's ScanConfig from the command line or a params file; a bad value is one InputError
+    line when the parameters are read, before any model or socket."""
+    from msgs.params import parse_with_params
+    from node.commands import node_params
+    from pipeline.app.cli import build_parser
+    from pipeline.method.config import ScanConfig
+
+    parser = build_parser()
+    default = node_params(parser.parse_args(["node"])).scan
+    assert (default.max_error, default.confidence) == (ScanConfig.max_error, ScanConfig.confidence)
+    f = tmp_path / "p.toml"
+    f.write_text("max_error = 0.05\nconfidence = 2.5\n")
+    args = parser.parse_args(["node", "--params", str(f)])
+    scan = node_params(parse_with_params(args._parser, args, "node")).scan
+    assert (scan.max_error, scan.confidence) == (0.05, 2.5)
+    for bad, needle in ((["--max-error", "0"], "--max-error"), (["--confidence", "-1"], "--confidence")):
+        with pytest.raises(wire.InputError, match=needle):
+            node_params(parser.parse_args(["node", *bad]))
+
+
 def test_grid_seeding_parameter_and_its_rate_check():
     """--seeding grid reaches the node's ScanConfig; a rate that is not a whole number of beams
     is refused when the node's parameters are read, before any model or socket."""

@@ -14,6 +14,7 @@ from pipeline.method.options import (
     add_device_options,
     add_region_options,
     add_seeding_option,
+    add_selection_options,
     apply_threads,
     scan_config,
 )
@@ -99,6 +100,7 @@ def register(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="output file; for a dataset, the output folder")
     add_region_options(p)
     add_seeding_option(p)
+    add_selection_options(p)
     _add_exec_options(p)
     from pipeline.app.dataset_job import add_dataset_options
 

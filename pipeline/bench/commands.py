@@ -16,7 +16,13 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
-from pipeline.method.options import add_seeding_option, add_threads_option, apply_threads
+from pipeline.method.options import (
+    add_seeding_option,
+    add_selection_options,
+    add_threads_option,
+    apply_threads,
+    selection,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -84,6 +90,7 @@ def register(subparsers) -> None:
     li.add_argument("--out", default=None, help="also write each method's output OUT/<method>/<scan>_<protocol>.npy")
     _common(li)
     add_seeding_option(li)
+    add_selection_options(li)
     li.set_defaults(func=cmd_lidar)
 
     r16 = sub.add_parser(
@@ -114,6 +121,7 @@ def register(subparsers) -> None:
     )
     _common(r16)
     add_seeding_option(r16)
+    add_selection_options(r16)
     r16.set_defaults(func=cmd_rings16)
 
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
@@ -260,7 +268,7 @@ def _scan_method(name: str, rate: float, args):
 
     base, _, layout = name.partition("_")
     seeding = "grid" if layout == "grid" else "rangeimage" if base == "interp" else args.seeding
-    cfg = ScanConfig(rate=float(rate), seeding=seeding)
+    cfg = ScanConfig(rate=float(rate), seeding=seeding, **selection(args))
     cfg.upsample = cfg.upsample.replace(device=args.device)
     projector = baselines.RangeInterpolation() if base == "interp" else load_scan_projector(cfg, args.model)
 

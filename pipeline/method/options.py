@@ -27,6 +27,38 @@ def add_seeding_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_selection_options(p: argparse.ArgumentParser) -> None:
+    """--max-error, --confidence: which projected seeds of the range-image path become points
+    (ScanConfig): the scan path's trade between accuracy and coverage."""
+    p.add_argument(
+        "--max-error",
+        type=float,
+        default=ScanConfig.max_error,
+        help="metres; drop the seeds f_d expects to end farther than this from the surface",
+    )
+    p.add_argument(
+        "--confidence",
+        type=float,
+        default=ScanConfig.confidence,
+        help="how strongly thinning prefers the seeds f_d is surest of (0 = the same share of "
+        "every triangle); higher: new points closer to the surface, a little less coverage",
+    )
+
+
+def selection(args: argparse.Namespace) -> dict:
+    """{max_error, confidence} of add_selection_options, or one InputError line unless max_error
+    > 0 and confidence >= 0 (both finite)."""
+    import math
+
+    from pipeline.errors import InputError
+
+    if not (math.isfinite(args.max_error) and args.max_error > 0):
+        raise InputError(f"--max-error must be > 0 metres, got {args.max_error}")
+    if not (math.isfinite(args.confidence) and args.confidence >= 0):
+        raise InputError(f"--confidence must be >= 0, got {args.confidence}")
+    return dict(max_error=args.max_error, confidence=args.confidence)
+
+
 def add_region_options(p: argparse.ArgumentParser) -> None:
     """--min-range, --max-range, --fov: a scan's region of interest (ScanConfig)."""
     p.add_argument(
@@ -42,9 +74,10 @@ def add_region_options(p: argparse.ArgumentParser) -> None:
 
 def scan_config(args: argparse.Namespace, upsample: UpsampleConfig) -> ScanConfig:
     """The ScanConfig of a scan command's options (-r/--rate, add_region_options,
-    add_seeding_option) over the stage parameters `upsample`; one InputError line for range
-    limits that are not 0 <= min < max (0 = none), or a grid seeding's rate that is not a whole
-    number of beams, before the command loads a model."""
+    add_seeding_option, add_selection_options) over the stage parameters `upsample`; one
+    InputError line for range limits that are not 0 <= min < max (0 = none), a grid seeding's
+    rate that is not a whole number of beams, or a bad selection option, before the command
+    loads a model."""
     from pipeline.errors import InputError
 
     if args.min_range < 0 or args.max_range < 0 or (args.max_range and args.max_range <= args.min_range):
@@ -60,6 +93,7 @@ def scan_config(args: argparse.Namespace, upsample: UpsampleConfig) -> ScanConfi
         fov_deg=tuple(args.fov) if args.fov else None,
         upsample=upsample,
         seeding=args.seeding,
+        **selection(args),
     )
 
 
