@@ -372,6 +372,9 @@ def test_direction_oracle_interpolates_the_input_range_at_each_missing_points_ow
 
 
 def test_bench_lidar_scores_the_direction_oracle_as_a_reference(fake_kitti, tmp_path):
+    from pipeline.bench.commands import LIDAR_REFERENCES
+
+    assert LIDAR_REFERENCES == tuple(lidar.REFERENCES)  # the CLI's choices are the registry's
     js = tmp_path / "res.json"
     args = ["bench", "lidar", "--data", str(fake_kitti), "--protocols", "beams", "--json", str(js)]
     assert cli.main(args + ["--methods", "sparse", "--references", "oracle_direction"]) == 0

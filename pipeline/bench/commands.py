@@ -30,6 +30,7 @@ OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu 
 # sapcu / interp: the product's scan path with the networks / with plain interpolation on the
 # same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan_grid).
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
+LIDAR_REFERENCES = ("oracle_direction",)  # the keys of pipeline.bench.lidar.REFERENCES (not imported here: scipy)
 RINGS16_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid", "nearest", "linear", "midpoint")
 SCAN_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid")
 
@@ -83,7 +84,7 @@ def register(subparsers) -> None:
         "--references",
         nargs="+",
         default=[],
-        choices=["oracle_direction"],
+        choices=LIDAR_REFERENCES,
         help="also score bounds that read the full scan, not methods: oracle_direction puts every "
         "missing point at its true direction, at the range the input interpolates there",
     )

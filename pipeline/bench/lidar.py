@@ -292,7 +292,7 @@ def run_lidar(
         raise InputError(f"unknown reference(s) {' '.join(bad)}; choose from {' '.join(REFERENCES)}")
     clash = sorted(set(pred_dirs) & (set(methods) | set(references)))
     if clash:
-        raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods")
+        raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods or --references")
     for d in pred_dirs.values():  # fail before the long run, not half-way through it
         for s in names:
             for p in protocols:
