@@ -228,7 +228,7 @@ def cmd_lidar(args) -> int:
         for m in man:
             print(f"{m['file']}: {m['n_points']} pts -> write {m['n_target']} pts as {m['expected_output']}")
         return 0
-    pred_dirs = _pred_dirs(args)
+    pred_dirs = _pred_dirs(args, args.methods + args.references)
     methods = {}
     for m in args.methods:
         if m in SCAN_METHODS:
@@ -247,15 +247,16 @@ def cmd_lidar(args) -> int:
     return 0
 
 
-def _pred_dirs(args) -> dict[str, str]:
-    """--pred-dir NAME=DIR (or DIR, named by its folder) -> {name: dir}; something must be scored."""
+def _pred_dirs(args, run_here: list[str]) -> dict[str, str]:
+    """--pred-dir NAME=DIR (or DIR, named by its folder) -> {name: dir}; with `run_here` (the
+    methods and references the command runs itself) something must be scored."""
     pred_dirs = {}
     for p in args.pred_dir:
         name, d = p.split("=", 1) if "=" in p else (Path(p).name, p)
         if name in pred_dirs:
             raise InputError(f"duplicate --pred-dir name {name}")
         pred_dirs[name] = d
-    if not args.methods and not pred_dirs and not getattr(args, "references", None):
+    if not run_here and not pred_dirs:
         raise InputError("nothing to score: give --methods and/or --pred-dir")
     return pred_dirs
 
@@ -291,7 +292,7 @@ def cmd_rings16(args) -> int:
         for m in rings16.emit_inputs(files, args.emit_inputs):
             print(f"{m['file']}: {m['n_points']} pts -> target {m['n_target']} pts")
         return 0
-    pred_dirs = _pred_dirs(args)
+    pred_dirs = _pred_dirs(args, args.methods)
     methods = {}
     for m in args.methods:
         if m in ("nearest", "linear"):

@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.bench.metrics import NEW_EPS, SURF_TAUS, MeshDistance, lidar_scores
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
+from pipeline.method.rangeimage import azimuth, candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
 
 R_MIN, R_MAX = 2.0, 50.0  # m, 3-D distance from the sensor
 PROTOCOLS = ("beams", "random")
@@ -142,15 +142,17 @@ def direction_oracle(xyz: np.ndarray, ring: np.ndarray, idx: np.ndarray) -> np.n
     keep = np.zeros(len(xyz), bool)
     keep[idx] = True
     miss = ~keep & in_range(xyz)
-    az = np.arctan2(xyz[:, 1], xyz[:, 0])
-    rng = np.linalg.norm(xyz, axis=1)
+    az, rng = azimuth(xyz), np.linalg.norm(xyz, axis=1)
     kept_rings = np.unique(ring[idx][np.bincount(ring[idx])[ring[idx]] >= 2])  # rings with 2+ kept points
+    lines = {}  # each kept ring's input points in azimuth order, sorted once (several missing rings read one)
+    for k in kept_rings:
+        on = idx[ring[idx] == k]
+        lines[int(k)] = on[np.argsort(az[on])]
 
     def range_on(k: int, q: np.ndarray) -> np.ndarray:
         """The input's range along kept ring k at the azimuths of points q, linear and circular."""
-        on = idx[ring[idx] == k]
-        o = np.argsort(az[on])
-        return np.interp(az[q], az[on][o], rng[on][o], period=2 * np.pi)
+        on = lines[int(k)]
+        return np.interp(az[q], az[on], rng[on], period=2 * np.pi)
 
     out = np.full(len(xyz), np.nan)
     for g in np.unique(ring[miss]):
