@@ -381,3 +381,16 @@ def test_bench_lidar_scores_the_direction_oracle_as_a_reference(fake_kitti, tmp_
     summ = {s["method"]: s for s in json.loads(js.read_text())["summary"]}
     assert summ["oracle_direction"]["comp_rec@0.1"] > summ["sparse"]["comp_rec@0.1"]
     assert summ["oracle_direction"]["new_acc_mean"] < 0.05  # flat ground between rings 2.4 deg apart
+
+
+def test_bench_lidar_seed_redraws_the_scan_paths_seeds(fake_kitti, tmp_path):
+    """--seed: the same seed gives the same points, another seed another draw of as many."""
+
+    def run(seed: int, out: str) -> np.ndarray:
+        args = ["bench", "lidar", "--data", str(fake_kitti), "--methods", "interp", "--protocols", "random"]
+        assert cli.main(args + ["--seed", str(seed), "--out", str(tmp_path / out)]) == 0
+        return np.load(tmp_path / out / "interp" / "full_000000_random.npy")
+
+    a, again, b = run(0, "a"), run(0, "again"), run(1, "b")
+    assert np.array_equal(a, again)
+    assert len(a) == len(b) and not np.array_equal(np.sort(a, axis=0), np.sort(b, axis=0))
