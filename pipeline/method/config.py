@@ -99,8 +99,13 @@ class ScanConfig:
     # Thinning prefers the seeds f_d is surest of: selection key + confidence x expected error /
     # max_error (0 = the same fraction of every triangle, whatever f_d expects). Held-out dev
     # scans, width-32 model: new points 4.5 -> 4.2 cm off (beams), 1.9 -> 1.5 cm (random), for
-    # F@0.1 -0.003 and -0.001 (confidence 1 against 0).
-    confidence: float = 1.5
+    # F@0.1 -0.003 and -0.001 (confidence 1 against 0). Cross-validated over the 4 dev scans with
+    # the --mix 0.8 recipe, mean of seeds 0-4 (beams F@0.1 / new points off; random the same):
+    # 1.5: 0.7280 / 3.00 cm, 0.8600 / 1.27 cm; 1.75: 0.7261 / 2.92, 0.8589 / 1.20; 2 (the default):
+    # 0.7238 / 2.85, 0.8578 / 1.14; 2.5: 0.7196 / 2.76, 0.8552 / 1.04. 2 is the lowest with beams'
+    # new points <= 3 cm by a margin, and still above interpolation on either half (>= 0.012 F
+    # under beams, >= 0.0025 under random, every seed).
+    confidence: float = 2.0
     min_range: float = 0.0  # metres; 0 = no limit
     max_range: float = 0.0  # metres; 0 = no limit
     fov_deg: tuple[float, float] | None = None  # azimuth window (deg, atan2(y, x)); None = 360
