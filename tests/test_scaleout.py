@@ -153,8 +153,16 @@ def test_a_killed_worker_costs_at_most_its_job_and_the_stream_goes_on():
     rep = Background(
         replay,
         ds,
+        # A deep send queue: on a busy machine the distributor can fall behind a 40 Hz stream, and
+        # what ZeroMQ drops at a full PUB queue reaches no one who could count it (CI failed so).
         ReplayOptions(
-            endpoint=eps["input"], pace="fixed", rate_hz=40, loop=True, wait_subscribers=1, wait_timeout_s=30
+            endpoint=eps["input"],
+            pace="fixed",
+            rate_hz=40,
+            loop=True,
+            wait_subscribers=1,
+            wait_timeout_s=30,
+            socket=sockets.SocketOptions(sndhwm=1000),
         ),
         rep_stop,
         on_sent=lambda s, m: sent.append(s),
