@@ -13,6 +13,7 @@ from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import (
     add_device_options,
     add_region_options,
+    add_seed_option,
     add_seeding_option,
     add_selection_options,
     apply_threads,
@@ -30,9 +31,7 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
         "sapcu_default.pt for objects with --method paper and scans with --seeding voxel, sapcu_scan.pt for scans)",
     )
     add_device_options(p)
-    p.add_argument(
-        "--seed", type=int, default=UpsampleConfig.seed, help="random seed (deterministic output for a seed)"
-    )
+    add_seed_option(p)
     p.add_argument(
         "--seed-ratio",
         type=float,

@@ -17,6 +17,7 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import (
+    add_seed_option,
     add_seeding_option,
     add_selection_options,
     add_threads_option,
@@ -92,7 +93,7 @@ def register(subparsers) -> None:
     _common(li)
     add_seeding_option(li)
     add_selection_options(li)
-    _add_seed_option(li)
+    add_seed_option(li)
     li.set_defaults(func=cmd_lidar)
 
     r16 = sub.add_parser(
@@ -124,7 +125,7 @@ def register(subparsers) -> None:
     _common(r16)
     add_seeding_option(r16)
     add_selection_options(r16)
-    _add_seed_option(r16)
+    add_seed_option(r16)
     r16.set_defaults(func=cmd_rings16)
 
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
@@ -148,18 +149,6 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="also write the results (raw values, per item) here")
     p.add_argument("--model", default=None, help="projector weights for the sapcu method (default: shipped)")
     p.add_argument("--device", default=UpsampleConfig.device, help="torch device of the sapcu method: auto, cpu, cuda")
-
-
-def _add_seed_option(p: argparse.ArgumentParser) -> None:
-    """--seed of the scan benches: the random draw of the scan path's seeds (sapcu and interp; the
-    grid seeding draws nothing). A difference between two settings smaller than what a few seeds
-    move is the draw, not the setting."""
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=ScanConfig().upsample.seed,
-        help="random seed of the scan path's seeds (sapcu, interp): rerun with a few to see what the draw moves",
-    )
 
 
 def _check_data(data: str) -> None:

@@ -104,6 +104,15 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
     add_threads_option(p)
 
 
+def add_seed_option(p: argparse.ArgumentParser) -> None:
+    """--seed (UpsampleConfig.seed): the random draw of the seeding, for upsample, upsample-scan
+    and the scan benches. The same seed gives the same points; a difference between two settings
+    smaller than what a few seeds move is the draw, not the setting."""
+    p.add_argument(
+        "--seed", type=int, default=UpsampleConfig.seed, help="random seed (deterministic output for a seed)"
+    )
+
+
 def add_threads_option(p: argparse.ArgumentParser) -> None:
     """--threads: torch's CPU threads for this process (apply_threads); 0 = torch's default, all cores.
 
