@@ -148,6 +148,14 @@ def register(sub) -> None:
     add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
 
+    p = sub.add_parser(
+        "train-context",
+        help="train the scene-context range model (a CNN over the range image, queried per seed) on "
+        "the user's own raw scans and/or simulated streets (self-supervised: dropped rows and points)",
+    )
+    add_train_context_options(p)
+    p.set_defaults(func=cmd_train_context)
+
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("-r", "--rate", type=float, default=ObjectConfig.rate)
@@ -270,6 +278,54 @@ def cmd_train_scan(args) -> int:
     from pipeline.training.scan_train import cmd_train_scan as run
 
     return run(args)
+
+
+def cmd_train_context(args) -> int:
+    from pipeline.training.config import ContextTrainConfig
+    from pipeline.training.context_train import train_context
+
+    keys = (
+        "out",
+        "scans",
+        "scan_frames",
+        "scenes",
+        "frames",
+        "mix",
+        "steps",
+        "lr",
+        "queries",
+        "seed",
+        "threads",
+        "init",
+    )
+    train_context(ContextTrainConfig(**{k: getattr(args, k) for k in keys}))
+    return 0
+
+
+def add_train_context_options(p) -> None:
+    """`sapcu train-context`'s options (defaults: pipeline.training.config.ContextTrainConfig)."""
+    from pipeline.training.config import ContextTrainConfig
+
+    d = ContextTrainConfig.__dataclass_fields__
+    p.add_argument("--out", default=d["out"].default, help="run folder: model.pt, loss.csv, config.json")
+    p.add_argument(
+        "--scans",
+        nargs="*",
+        default=[],
+        metavar="PATH",
+        help="full-resolution scans whose decimations they label: KITTI .bin files, .bin folders, "
+        "KITTI raw drives or odometry sequences, bags",
+    )
+    p.add_argument("--scan-frames", type=int, default=d["scan_frames"].default, help="frames per dataset (0 = all)")
+    p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
+    p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
+    p.add_argument("--mix", type=float, default=d["mix"].default, help="share of steps on --scans")
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--queries", type=int, default=d["queries"].default, help="labelled rays per step")
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--threads", type=int, default=d["threads"].default, help="torch CPU threads (0 = all cores)")
+    p.add_argument("--init", default=None, help="a context model to fine-tune")
 
 
 def cmd_demo(args) -> int:

@@ -95,15 +95,21 @@ SEEDINGS = ("rangeimage", "grid", "voxel")
 
 
 def load_scan_projector(cfg: ScanConfig, model: str | None = None):
-    """The projector the configured seeding reads: the encode-once scan networks for
-    "rangeimage", the paper's per-seed networks for "voxel" (`model` overrides the shipped file)."""
+    """The projector the configured seeding reads: for "rangeimage" and "grid", the scene-context
+    range model (pipeline.method.scan_context, models/sapcu_context.pt) by default, or the file
+    `model` names, whichever kind it holds (a context model, or the encode-once per-seed
+    networks of pipeline.method.scan_net, e.g. models/sapcu_scan.pt); for "voxel" the paper's
+    per-seed networks."""
     if cfg.seeding == "voxel":
         from pipeline.method.projector import load_projector
 
         return load_projector(model or None, device=cfg.upsample.device)
-    from pipeline.method.scan_net import load_scan_projector as load
+    from pipeline.method import scan_context, scan_net
+    from pipeline.method.networks import model_format
 
-    return load(model or None, device=cfg.upsample.device)
+    if model and model_format(model) == scan_net.FORMAT:
+        return scan_net.load_scan_projector(model, device=cfg.upsample.device)
+    return scan_context.load_context_projector(model or None, device=cfg.upsample.device)
 
 
 def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None) -> ScanResult:
@@ -169,7 +175,8 @@ def upsample_rangeimage(
         else:
             seeds, projected, error = seeds.concat(more), np.concatenate([projected, p]), np.concatenate([error, e])
         with timer.stage("outliers"):
-            keep = np.flatnonzero(error <= cfg.max_error)
+            # inf: the model expects no return there (a scan-context projector's absence)
+            keep = np.flatnonzero(np.isfinite(error) & (error <= cfg.max_error))
         if len(keep) >= target_new:
             break
         count *= 1.1 * target_new / max(len(keep), 1)
@@ -179,7 +186,8 @@ def upsample_rangeimage(
         # The smallest keys: the same fraction of every triangle, less where f_d is unsure of its
         # seeds (key + confidence x expected error / max_error); in seed order (a mask, not a
         # sort: linear time), so the gathers below run in memory order.
-        key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / cfg.max_error
+        scale = cfg.max_error if np.isfinite(cfg.max_error) else 1.0
+        key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / scale
         mask = np.zeros(len(error), bool)
         mask[keep[select(key, target_new)]] = True
         out = assemble(pts, projected, np.flatnonzero(mask), seeds.corners, seeds.bary)  # + reflectance
@@ -202,7 +210,9 @@ def upsample_grid(
         seeds = grid_seeds(img, cfg.rate)
         chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
         tri, bary, ray, start, hole = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start, seeds.hole))
-        on = np.flatnonzero(~hole)  # seeds between two rings; a hole's seeds stay where they start
+        # seeds between two rings; a hole's seeds stay where they start, unless the projector
+        # sees the scene around them (pipeline.method.scan_context)
+        on = np.arange(len(hole)) if getattr(projector, "sees_context", False) else np.flatnonzero(~hole)
     with timer.stage("encode"):
         feats = projector.encode(img)
     with timer.stage("f_n+f_d"):

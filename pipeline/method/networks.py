@@ -47,6 +47,15 @@ def mlp(sizes: list[int], norm: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def model_format(path) -> str | None:
+    """The "format" a sapcu model file declares, or None when it is no readable model file
+    (load_model_file then says what is wrong with it)."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True).get("format")
+    except Exception:
+        return None
+
+
 def load_model_file(path, fmt: str, build, what: str):
     """(net, meta) from a model file of format `fmt`: build(spec dict) makes the network, whose
     weights the file then fills. A missing file, another format or weights that do not fit are

@@ -480,3 +480,64 @@ def assemble(pts, projected, chosen, corners, bary):
             bary[s, 0] * pts[corners[s, 0], 3] + bary[s, 1] * pts[corners[s, 1], 3] + bary[s, 2] * pts[corners[s, 2], 3]
         )
     return out
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def context_query(seeds, row_el, width, col0, n_cols, wrap, grid, sub_rows):
+    """The scene-context model's answer at every seed (pipeline.method.scan_context, one pass):
+    seeds (S, 3) float32 metres; row_el (R,) float64 ring elevations, rad, descending; the image's
+    azimuth bins (width over 360 deg, first column col0, n_cols columns, wrap for 360 deg); grid
+    (G, n_cols, 3) float32 sub-row grid (log range / 10 m, return log-odds, log error / m).
+    -> (S, 3) float32 points on the seeds' rays at the predicted range, (S,) float32 expected
+    error, metres (inf where no return is expected). The same arithmetic as
+    ContextImage.position + ContextNet.lookup (tests/test_scan_context.py checks both agree)."""
+    S, R, G = seeds.shape[0], row_el.shape[0], grid.shape[0]
+    out = np.empty((S, 3), np.float32)
+    err = np.empty(S, np.float32)
+    two_pi = 2.0 * np.pi
+    top_gap = max(row_el[0] - row_el[1], 1e-6) if R > 1 else 1.0
+    bottom_gap = max(row_el[R - 2] - row_el[R - 1], 1e-6) if R > 1 else 1.0
+    for i in prange(S):
+        x, y, z = np.float64(seeds[i, 0]), np.float64(seeds[i, 1]), np.float64(seeds[i, 2])
+        h = np.sqrt(x * x + y * y)
+        el = np.arctan2(z, h)
+        az = np.arctan2(y, x) % two_pi
+        if R == 1:
+            row = 0.0
+        elif el > row_el[0]:
+            row = -(el - row_el[0]) / top_gap
+        elif el < row_el[R - 1]:
+            row = R - 1 + (row_el[R - 1] - el) / bottom_gap
+        else:  # binary search: row_el[k] >= el > row_el[k + 1]
+            lo, hi = 0, R - 1
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if row_el[mid] >= el:
+                    lo = mid
+                else:
+                    hi = mid
+            row = lo + (row_el[lo] - el) / max(row_el[lo] - row_el[hi], 1e-12)
+        col = (az * (width / two_pi) - col0) % width
+        if not wrap and col > (width + n_cols) / 2:
+            col -= width
+        col -= 0.5
+        u = (row + 1.0) * sub_rows - 0.5
+        s0 = min(max(np.floor(u), 0.0), G - 2.0)
+        wu = min(max(u - s0, 0.0), 1.0)
+        jf = np.floor(col)
+        wc = min(max(col - jf, 0.0), 1.0)
+        j0, j1 = int(jf), int(jf) + 1
+        if wrap:
+            j0, j1 = j0 % n_cols, j1 % n_cols
+        else:
+            j0, j1 = min(max(j0, 0), n_cols - 1), min(max(j1, 0), n_cols - 1)
+        a = int(s0)
+        v = np.zeros(3)
+        for k in range(3):
+            t = grid[a, j0, k] * (1.0 - wc) + grid[a, j1, k] * wc
+            b = grid[a + 1, j0, k] * (1.0 - wc) + grid[a + 1, j1, k] * wc
+            v[k] = t * (1.0 - wu) + b * wu
+        scale = np.exp(v[0] + np.log(10.0)) / max(np.sqrt(h * h + z * z), 1e-9)
+        out[i, 0], out[i, 1], out[i, 2] = x * scale, y * scale, z * scale
+        err[i] = np.exp(v[2]) if v[1] >= 0.0 else np.inf
+    return out, err

@@ -2,7 +2,8 @@
 for its help when it builds the parser, and importing torch for that cost every `sapcu`
 command 1.4 s. TrainConfig: the paper's per-seed networks (pipeline.training.train);
 ObjectTrainConfig: the graph method's (pipeline.training.object_train); ScanTrainConfig: the scan
-networks (pipeline.training.scan_train)."""
+networks (pipeline.training.scan_train); ContextTrainConfig: the scene-context range model
+(pipeline.training.context_train)."""
 
 from __future__ import annotations
 
@@ -65,7 +66,8 @@ class ObjectTrainConfig:
 
 @dataclass
 class ScanTrainConfig:
-    """`sapcu train-scan`: the scan networks (pipeline.training.scan_train)."""
+    """`sapcu train-scan`: the scan networks (pipeline.training.scan_train); ContextTrainConfig: the scene-context range model
+    (pipeline.training.context_train)."""
 
     out: str = "runs/scan"
     scenes: int = 12  # procedural streets (seeds 1000.. so none is the demo's drive)
@@ -86,3 +88,31 @@ class ScanTrainConfig:
     seed: int = 0
     threads: int = 0
     width: int = 48  # hidden units of every layer of the encoder and both heads (ScanNetSpec)
+
+
+@dataclass
+class ContextTrainConfig:
+    """`sapcu train-context`: the scene-context range model (pipeline.training.context_train)."""
+
+    out: str = "runs/ctx"
+    scans: tuple = ()  # full-resolution scans / datasets (pipeline.training.scan_sources)
+    scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
+    scenes: int = 8  # simulated streets (seeds 1000..; none is the demo's drive)
+    frames: int = 3  # scans per street
+    mix: float = 0.7  # share of steps on real scans (when there are both)
+    beams: tuple = (2, 3, 4, 5, 6, 7, 8)
+    random: tuple = (2, 4, 8)
+    beams_p: float = 0.65  # share of beams decimations (the rest random)
+    block_p: float = 0.3
+    arc_deg: tuple = (60.0, 180.0)  # azimuth crop of 360-degree scans
+    full_p: float = 0.1  # share of 360-degree scans kept whole (circular padding)
+    queries: int = 12000  # labelled rays per step
+    steps: int = 4000
+    lr: float = 2e-3
+    absent_weight: float = 1.0  # weight of the return / no-return loss
+    min_range: float = 2.0
+    max_range: float = 50.0
+    seed: int = 0
+    threads: int = 1
+    init: str | None = None
+    spec: dict = field(default_factory=lambda: _spec("scan_context", "ContextSpec"))

@@ -1,0 +1,302 @@
+"""f_d with scene context (issue 23): a range model that sees tens of pixels of the range image
+around every seed.
+
+The per-seed heads of `pipeline.method.scan_net` read one triangle's corners: what lies between
+two rings at an occlusion edge, behind a missing return or below the lowest ring is beyond them,
+so their projection stays close to interpolation. Here the work is split as range-image
+networks split it, on the sensor's own manifold:
+
+* **encode, once per scan** (`ContextNet.encode`): the scan's range image (`context_image`: one
+  row per ring in elevation order, one column per along-ring step of the input, so a sparse
+  input gives a coarse image; channels: return, log range, the row's elevation and its gaps to
+  the neighbouring rows) through a dilated residual CNN (receptive field 25 rows x 129 columns;
+  circular in azimuth for a 360-degree scan) to a feature map.
+* **query, once per seed** (`ContextNet.query`): the seed's ray gives its position in that image
+  (fractional row from its elevation between the rings', column from its azimuth); the features
+  of the two rings around it (interpolated along the ring), its offsets to them and their ranges
+  go through a small MLP to (the range along the ray as a residual over interpolation, the log-odds
+  that the ray has a return at all, the error it expects in metres).
+
+The new point is the seed moved along its ray n (the direction from the sensor: a seed of
+either seeding lies on one) by the learned distance d = predicted range - seed range (paper 2.2
+with n fixed to the ray); `error` is the expected distance (Laplace scale) and is infinite where
+the model expects no return, so the outlier test (2.3, `ScanConfig.max_error`) drops those seeds.
+
+Self-supervised (`pipeline.training.context_train`): rows, points and azimuth blocks of raw
+scans are dropped and the dropped returns and absences are the labels; no dense ground truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipeline.errors import InputError
+from pipeline.method.networks import load_model_file
+from pipeline.method.rangeimage import RangeImage
+
+CONTEXT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_context.pt"
+FORMAT = "sapcu-scan-context-1"
+LOG_R0 = math.log(10.0)  # log ranges are stored relative to 10 m
+EL_SCALE, GAP_SCALE = 5.0, 20.0  # elevation / ring gaps (rad) scaled to ~unit inputs
+IN_CHANNELS = 5
+MIN_COLUMNS = 16
+
+
+@dataclass
+class ContextSpec:
+    channels: int = 32
+    # (rows, columns) dilation of each residual 3x3 block: receptive field 25 x 129 pixels
+    dilations: list = field(default_factory=lambda: [[1, 1], [1, 2], [2, 4], [2, 8], [4, 16], [1, 32], [1, 1]])
+    head: int = 64  # hidden 1x1 layer of the output head
+    sub_rows: int = 8  # outputs per pixel and gap between rings (the query interpolates them)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class ContextImage:
+    """A scan as the CNN reads it. Rows: rings by descending elevation; columns: azimuth bins of
+    2 pi / width rad, cropped to the occupied arc (`col0` the first bin, `wrap` for 360 degrees).
+
+    logr (R, C) float32 log(range / 10 m), 0 where empty; valid (R, C) bool; row_el (R,) rad;
+    row_of_ring (rings,) int64: the image row of each ring id of the RangeImage.
+    """
+
+    logr: np.ndarray
+    valid: np.ndarray
+    row_el: np.ndarray
+    width: int
+    col0: int
+    wrap: bool
+    row_of_ring: np.ndarray
+
+    def channels(self) -> np.ndarray:
+        """(IN_CHANNELS, R, C) float32 network input."""
+        R, C = self.logr.shape
+        el = np.broadcast_to(self.row_el[:, None] * EL_SCALE, (R, C))
+        up = np.r_[self.row_el[0] - self.row_el[min(1, R - 1)], self.row_el[:-1] - self.row_el[1:]]
+        down = np.r_[self.row_el[:-1] - self.row_el[1:], self.row_el[max(R - 2, 0)] - self.row_el[-1]]
+        gaps = [np.broadcast_to(g[:, None] * GAP_SCALE, (R, C)) for g in (up, down)]
+        return np.stack([self.valid.astype(np.float32), self.logr, el, *gaps]).astype(np.float32)
+
+    def position(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row, column) float64 image coordinates of the rays through xyz (S, 3) metres: the row
+        from the ray's elevation between the rows' (linear beyond the first and last), the column
+        from its azimuth (pixel j's centre at j)."""
+        xyz = np.asarray(xyz, np.float64)
+        el = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
+        az = np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
+        return self.row_at(el), self.column_at(az)
+
+    def row_at(self, el: np.ndarray) -> np.ndarray:
+        """Fractional rows (S,) of elevations el (S,) rad."""
+        e = self.row_el
+        R = len(e)
+        if R == 1:
+            return np.zeros(len(el))
+        row = np.interp(-el, -e, np.arange(R, dtype=np.float64))
+        top, bottom = el > e[0], el < e[-1]
+        row[top] = -(el[top] - e[0]) / max(e[0] - e[1], 1e-6)
+        row[bottom] = R - 1 + (e[-1] - el[bottom]) / max(e[-2] - e[-1], 1e-6)
+        return row
+
+    def column_at(self, az: np.ndarray) -> np.ndarray:
+        """Fractional columns (S,) of azimuths az (S,) rad in [0, 2 pi) (pixel j's centre at j)."""
+        col = (az * (self.width / (2 * np.pi)) - self.col0) % self.width
+        if not self.wrap:  # a crop: what lies before its first column is negative
+            col = np.where(col > (self.width + self.logr.shape[1]) / 2, col - self.width, col)
+        return col - 0.5
+
+
+def image_width(img: RangeImage) -> int:
+    """Azimuth bins over 360 degrees: one per median along-ring step of the input (a multiple of
+    8), so a point in every pixel of a ring at the input's own density."""
+    from pipeline.method.scan_seeds import along_ring_step
+
+    step = along_ring_step(img)
+    step = float(np.median(step[step > 0])) if (step > 0).any() else 2 * np.pi / 64
+    return int(max(MIN_COLUMNS, min(8192, 8 * round(2 * np.pi / step / 8))))
+
+
+def context_image(img: RangeImage, width: int | None = None, margin: int = 8) -> ContextImage:
+    """The range image of a scan `img` (rings -> rows by elevation, `image_width` columns unless
+    width is given); where several points fall in one pixel the nearest is kept."""
+    W = int(width or image_width(img))
+    n_rings = int(img.ring.max()) + 1
+    present = np.bincount(img.ring, minlength=n_rings) > 0
+    rings = np.flatnonzero(present)
+    rings = rings[np.argsort(-img.ring_elevation[rings], kind="stable")]
+    row_of_ring = np.full(n_rings, -1, np.int64)
+    row_of_ring[rings] = np.arange(len(rings))
+    col = np.minimum((img.azimuth * (W / (2 * np.pi))).astype(np.int64), W - 1)
+    occupied = np.bincount(col, minlength=W) > 0
+    col0, n_cols, wrap = _occupied_arc(occupied, margin)
+    local = (col - col0) % W
+    R = len(rings)
+    logr = np.zeros((R, n_cols), np.float32)
+    valid = np.zeros((R, n_cols), bool)
+    row = row_of_ring[img.ring]
+    far_first = np.argsort(-img.range, kind="stable")  # the nearest point is written last and wins
+    flat = row[far_first] * n_cols + local[far_first]
+    logr.reshape(-1)[flat] = np.log(np.maximum(img.range[far_first], 1e-3)) - LOG_R0
+    valid.reshape(-1)[flat] = True
+    return ContextImage(logr, valid, img.ring_elevation[rings].astype(np.float64), W, col0, wrap, row_of_ring)
+
+
+def _occupied_arc(occupied: np.ndarray, margin: int) -> tuple[int, int, bool]:
+    """(first column, columns, wraps) of the arc holding every occupied bin of occupied (W,):
+    the circle less its largest empty run (with `margin` bins each side), or the whole circle
+    when that run is under 1/8 of it."""
+    W = len(occupied)
+    if not occupied.any():
+        return 0, W, True
+    shift = int(np.argmax(occupied))  # start the scan at an occupied bin: runs do not wrap
+    occ = np.roll(occupied, -shift)
+    idx = np.flatnonzero(occ)
+    gaps = np.diff(np.r_[idx, idx[0] + W]) - 1  # empty bins after each occupied one
+    g = int(np.argmax(gaps))
+    if gaps[g] < W // 8:
+        return 0, W, True
+    first = (idx[(g + 1) % len(idx)] + shift - margin) % W
+    n_cols = W - int(gaps[g]) + 2 * margin
+    return int(first), int(n_cols), False
+
+
+class ContextNet(nn.Module):
+    """The encoder: image (1, IN_CHANNELS, R, C) -> for every pixel and each of `sub_rows`
+    positions in the gap below its ring (and, for the top ring, above it) a range (a residual over
+    the two rings' interpolation), a return log-odds and an expected error; `lookup` reads them
+    at any ray's position (bilinear over sub-rows x columns), so a query costs a few gathers."""
+
+    def __init__(self, spec: ContextSpec | None = None):
+        super().__init__()
+        self.spec = spec or ContextSpec()
+        C, K = self.spec.channels, self.spec.sub_rows
+        self.inp = nn.Conv2d(IN_CHANNELS, C, 3)
+        self.blocks = nn.ModuleList(nn.Conv2d(C, C, 3, dilation=tuple(d)) for d in self.spec.dilations)
+        self.norms = nn.ModuleList(nn.GroupNorm(4, C) for _ in self.spec.dilations)
+        self.head = nn.Sequential(nn.Conv2d(C, self.spec.head, 1), nn.ReLU(), nn.Conv2d(self.spec.head, 6 * K, 1))
+
+    @staticmethod
+    def _pad(x: torch.Tensor, dr: int, dc: int, wrap: bool) -> torch.Tensor:
+        x = F.pad(x, (dc, dc, 0, 0), mode="circular") if wrap else F.pad(x, (dc, dc, 0, 0))
+        return F.pad(x, (0, 0, dr, dr), mode="replicate")
+
+    def forward(self, x: torch.Tensor, logr: torch.Tensor, valid: torch.Tensor, wrap: bool) -> torch.Tensor:
+        """x (1, IN_CHANNELS, R, C), the image's logr / valid (R, C) -> (K (R + 1), C, 3) sub-row
+        grid: (log range / 10 m, return log-odds, log expected error / m); sub-row g lies at
+        fractional row -1 + (g + 0.5) / K (the first K above the top ring)."""
+        h = F.relu(self.inp(self._pad(x, 1, 1, wrap)))
+        for conv, norm in zip(self.blocks, self.norms):
+            dr, dc = conv.dilation
+            h = h + F.relu(norm(conv(self._pad(h, dr, dc, wrap))))
+        K, (R, C) = self.spec.sub_rows, logr.shape
+        out = self.head(h)[0].reshape(2, K, 3, R, C)  # (below | above, sub-row, value, R, C)
+        below = out[0].permute(2, 0, 3, 1)  # (R, K, C, 3)
+        above = out[1][:, :, 0].permute(0, 2, 1)  # (K, C, 3): the top ring's gap above it
+        base_below, base_above = _gap_bases(logr, valid, K)
+        below = below + F.pad(base_below[..., None], (0, 2))
+        above = above + F.pad(base_above[..., None], (0, 2))
+        return torch.cat([above, below.reshape(R * K, C, 3)])
+
+    @staticmethod
+    def lookup(grid: torch.Tensor, row: torch.Tensor, col: torch.Tensor, wrap: bool, sub_rows: int):
+        """The grid's three values (S, 3) at fractional image positions row / col (S,)."""
+        G, C, _ = grid.shape
+        u = (row + 1) * sub_rows - 0.5
+        s0 = u.floor().clamp(0, G - 2)
+        wu = (u - s0).clamp(0.0, 1.0)[:, None]
+        j0f = col.floor()
+        wc = (col - j0f).clamp(0.0, 1.0)[:, None]
+        j0, j1 = j0f.long(), j0f.long() + 1
+        j0, j1 = (j0 % C, j1 % C) if wrap else (j0.clamp(0, C - 1), j1.clamp(0, C - 1))
+        flat, a = grid.reshape(G * C, 3), s0.long() * C
+        top = flat[a + j0] * (1 - wc) + flat[a + j1] * wc
+        bottom = flat[a + C + j0] * (1 - wc) + flat[a + C + j1] * wc
+        return top * (1 - wu) + bottom * wu
+
+
+def _gap_bases(logr: torch.Tensor, valid: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interpolated log range at the K sub-rows of each gap: below ring i, (R, K, C), linear
+    between rings i and i + 1 where both have a return, else the one that has (the bottom ring's
+    own below it), else 0 (10 m); above the top ring, (K, C), the top ring's."""
+    v = valid.to(logr.dtype)
+    lr0, v0 = logr, v
+    lr1, v1 = torch.cat([logr[1:], logr[-1:]]), torch.cat([v[1:], v[-1:]])
+    t = ((torch.arange(K, dtype=logr.dtype) + 0.5) / K)[None, :, None]
+    both = (v0 * v1)[:, None]
+    lerp = lr0[:, None] + (lr1 - lr0)[:, None] * t
+    one = (lr0 * v0 + lr1 * v1 * (1 - v0))[:, None]
+    below = both * lerp + (1 - both) * one
+    return below, (logr[0] * v[0])[None].expand(K, -1)
+
+
+class ContextProjector:
+    """The scan path's projector (`pipeline.method.scan_net.SeedProjector`) with a ContextNet:
+    every seed goes along its ray to the predicted range. Torch on `device` (CUDA when present)."""
+
+    sees_context = True  # the grid seeding sends it its hole seeds too
+
+    def __init__(self, net: ContextNet, device: str = "auto", meta: dict | None = None):
+        from pipeline.method.projector import resolve_device
+
+        self.device = resolve_device(device)
+        self.net = net.to(self.device).eval()
+        self.meta = meta or {}
+        self.sub_rows = self.net.spec.sub_rows
+
+    def encode(self, img: RangeImage):
+        """(ContextImage, sub-row grid), once per scan."""
+        cim = context_image(img)
+        with torch.inference_mode():
+            x = torch.from_numpy(cim.channels()[None]).to(self.device)
+            lr, v = torch.from_numpy(cim.logr).to(self.device), torch.from_numpy(cim.valid).to(self.device)
+            return cim, self.net(x, lr, v, cim.wrap)
+
+    def project(self, img, feats, tri, seed_xyz, bary, batch_size: int = 131072):
+        """Seeds (S, 3) metres -> (S, 3) float32 points on the seeds' rays at the predicted range,
+        and the expected error (S,) float32 metres (inf where no return is expected). One numba
+        pass on the CPU (scan_kernels.context_query), torch on CUDA."""
+        cim, grid = feats
+        seed_xyz = np.ascontiguousarray(seed_xyz, np.float32)
+        if self.device.type == "cpu":
+            from pipeline.method.scan_kernels import context_query
+
+            g = np.ascontiguousarray(grid.numpy())
+            return context_query(seed_xyz, cim.row_el, cim.width, cim.col0, g.shape[1], cim.wrap, g, self.sub_rows)
+        return self.project_torch(cim, grid, seed_xyz)
+
+    def project_torch(self, cim: ContextImage, grid: torch.Tensor, seed_xyz: np.ndarray):
+        """project() in torch (the reference, and the CUDA path)."""
+        row, col = cim.position(seed_xyz)
+        with torch.inference_mode():
+            r_t = torch.from_numpy(row.astype(np.float32)).to(self.device)
+            c_t = torch.from_numpy(col.astype(np.float32)).to(self.device)
+            v = ContextNet.lookup(grid, r_t, c_t, cim.wrap, self.sub_rows).cpu().numpy()
+        rng_seed = np.linalg.norm(seed_xyz, axis=1)
+        out = seed_xyz * (np.exp(v[:, 0] + LOG_R0) / np.maximum(rng_seed, 1e-9))[:, None]
+        err = np.where(v[:, 1] >= 0, np.exp(v[:, 2]), np.inf).astype(np.float32)
+        return out.astype(np.float32), err
+
+    def save(self, path: str | Path, meta: dict | None = None) -> None:
+        sd = {k: t.detach().cpu() for k, t in self.net.state_dict().items()}
+        torch.save(
+            {"format": FORMAT, "spec": self.net.spec.to_dict(), "net": sd, "meta": {**self.meta, **(meta or {})}}, path
+        )
+
+
+def load_context_projector(path: str | Path | None = None, device: str = "auto") -> ContextProjector:
+    """The shipped context model (pipeline/models/sapcu_context.pt) unless `path` names another."""
+    path = Path(path) if path else CONTEXT_MODEL
+    if not path.is_file():
+        raise InputError(f"{path}: no scan context model file (train one with `sapcu train-context`)")
+    net, meta = load_model_file(path, FORMAT, lambda spec: ContextNet(ContextSpec(**spec)), "scan context model")
+    return ContextProjector(net, device=device, meta=meta)

@@ -1,0 +1,252 @@
+"""Self-supervised training of the scene-context range model (issue 23,
+`pipeline.method.scan_context`): raw scans label their own decimations.
+
+Each step takes one full-resolution scan (a real one from --scans, read by the replay
+dataloaders, or a simulated HDL-64E street scan), crops it to a random arc of azimuth (camera-FOV
+crops as they come), and drops part of it the ways users' scans are sparse:
+
+* `beams:k`: keep one ring in k (k = 2..8, any phase): the 16 -> 64 beam task and its kin;
+* `random:m`: keep a random 1/m of the points;
+* with probability `block_p`, also drop 1-3 azimuth blocks of 2-15 degrees from what is kept
+  (missing returns: black cars, glass, sky holes).
+
+The dropped returns are the labels of the range along their rays, and the pixels of the full
+scan that hold no return (within one column either side) are the labels of "no return". The
+model reads only the sparse scan. No dense ground truth, no other sensor, no mesh.
+
+    sapcu train-context --out runs/ctx --scans A.bin B.bin --scenes 8 --steps 4000
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.errors import InputError
+from pipeline.method.rangeimage import RangeImage, rings_look_valid
+from pipeline.method.scan_context import LOG_R0, ContextImage, ContextNet, ContextProjector, ContextSpec, context_image
+from pipeline.training.config import ContextTrainConfig
+
+
+@dataclass
+class FullScan:
+    """One full-resolution scan, prepared once: xyz (N, 3) float64 metres in firing order, its
+    RangeImage and ContextImage (the labels' grid)."""
+
+    name: str
+    xyz: np.ndarray
+    img: RangeImage
+    cim: ContextImage
+
+    @staticmethod
+    def of(name: str, xyz: np.ndarray, cfg: ContextTrainConfig) -> FullScan | None:
+        r = np.linalg.norm(xyz, axis=1)
+        xyz = xyz[(r >= cfg.min_range) & (r <= cfg.max_range)]
+        if len(xyz) < 256:
+            return None
+        img = RangeImage.from_points(xyz)
+        if not rings_look_valid(img.ring, len(xyz)) or int(img.ring.max()) < 7:
+            return None
+        return FullScan(name, xyz, img, context_image(img, margin=0))
+
+
+@dataclass
+class Batch:
+    """One episode: the sparse scan's network input and its labelled rays."""
+
+    x: np.ndarray  # (IN_CHANNELS, R, C) float32
+    wrap: bool
+    logr: np.ndarray  # (R, C) float32
+    valid: np.ndarray  # (R, C) bool
+    row: np.ndarray  # (Q,) float32 query positions
+    col: np.ndarray
+    target: np.ndarray  # (Q,) float32 range, metres (0 where no return)
+    has: np.ndarray  # (Q,) bool
+
+
+def arc_mask(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig) -> np.ndarray:
+    """(N,) bool: a random arc of a 360-degree scan (all of it with probability full_p); a crop
+    as it is."""
+    if not scan.cim.wrap or rng.random() < cfg.full_p:
+        return np.ones(len(scan.xyz), bool)
+    width = np.radians(rng.uniform(*cfg.arc_deg))
+    start = rng.uniform(0, 2 * np.pi)
+    return (scan.img.azimuth - start) % (2 * np.pi) < width
+
+
+def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: ContextTrainConfig):
+    """(kept (N,) bool, labelled rows (R_full,) bool): the pretext's sparse scan inside the arc,
+    and the full image's rows whose empty pixels are labels of no return."""
+    row = scan.cim.row_of_ring[scan.img.ring]
+    n_rows = len(scan.cim.row_el)
+    if rng.random() < cfg.beams_p:
+        k = int(rng.choice(cfg.beams))
+        kept_rows = (np.arange(n_rows) % k) == rng.integers(k)
+        keep = arc & kept_rows[row]
+        label_rows = ~kept_rows
+    else:
+        m = int(rng.choice(cfg.random))
+        keep = arc & (rng.random(len(arc)) < 1.0 / m)
+        label_rows = np.ones(n_rows, bool)
+    if rng.random() < cfg.block_p:
+        for _ in range(int(rng.integers(1, 4))):
+            start, width = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(2.0, 15.0))
+            keep &= (scan.img.azimuth - start) % (2 * np.pi) >= width
+    return keep, label_rows
+
+
+def absences(scan: FullScan, arc: np.ndarray, label_rows: np.ndarray) -> np.ndarray:
+    """(A, 3) unit rays of the full image's empty pixels (no return within one column either
+    side) in labelled rows, inside the arc's columns."""
+    cim = scan.cim
+    occ = cim.valid
+    near = occ | np.roll(occ, 1, 1) | np.roll(occ, -1, 1)
+    cols = (np.floor(scan.img.azimuth[arc] * cim.width / (2 * np.pi)).astype(np.int64) - cim.col0) % cim.width
+    in_arc = np.zeros(occ.shape[1], bool)
+    in_arc[cols[cols < occ.shape[1]]] = True
+    r, c = np.nonzero(~near & label_rows[:, None] & in_arc[None, :])
+    el = cim.row_el[r]
+    az = (cim.col0 + c + 0.5) * (2 * np.pi / cim.width)
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+
+
+def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig) -> Batch | None:
+    """One pretext episode of a full scan, or None when its sparse version holds no rings."""
+    arc = arc_mask(scan, rng, cfg)
+    keep, label_rows = decimation(scan, arc, rng, cfg)
+    sparse = scan.xyz[keep]
+    if len(sparse) < 64:
+        return None
+    img = RangeImage.from_points(sparse)
+    if not rings_look_valid(img.ring, len(sparse)) or int(img.ring.max()) < 1:
+        return None
+    cim = context_image(img)
+    dropped = scan.xyz[arc & ~keep]
+    empty = absences(scan, arc, label_rows)
+    rays = np.concatenate([dropped, empty])
+    target = np.r_[np.linalg.norm(dropped, axis=1), np.zeros(len(empty))]
+    pick = rng.choice(len(rays), min(cfg.queries, len(rays)), replace=False) if len(rays) else np.zeros(0, np.int64)
+    row, col = cim.position(rays[pick])
+    inside = (col >= -1) & (col <= cim.logr.shape[1])  # a crop's rays outside its columns say nothing
+    pick, row, col = pick[inside], row[inside], col[inside]
+    if len(pick) == 0:
+        return None
+    return Batch(
+        cim.channels(),
+        cim.wrap,
+        cim.logr,
+        cim.valid,
+        row.astype(np.float32),
+        col.astype(np.float32),
+        target[pick].astype(np.float32),
+        target[pick] > 0,
+    )
+
+
+def batch_loss(net: ContextNet, b: Batch, cfg: ContextTrainConfig) -> tuple[torch.Tensor, dict]:
+    """Laplace negative log-likelihood of the range (metres) on rays with a return, plus the
+    return / no-return cross-entropy on all labelled rays."""
+    grid = net(torch.from_numpy(b.x[None]), torch.from_numpy(b.logr), torch.from_numpy(b.valid), b.wrap)
+    v = ContextNet.lookup(grid, torch.from_numpy(b.row), torch.from_numpy(b.col), b.wrap, net.spec.sub_rows)
+    lr, logit, log_b = v[:, 0], v[:, 1], v[:, 2]
+    has = torch.from_numpy(b.has)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, has.float())
+    if has.any():
+        pred = torch.exp(lr[has] + LOG_R0)
+        true = torch.from_numpy(b.target)[has]
+        log_b = log_b[has].clamp(math.log(0.003), math.log(20.0))
+        abs_err = (pred - true).abs()
+        nll = (abs_err / log_b.exp() + log_b).mean()
+        mae = float(abs_err.detach().mean())
+    else:
+        nll, mae = torch.zeros(()), 0.0
+    return nll + cfg.absent_weight * bce, {"nll": float(nll.detach()), "bce": float(bce.detach()), "mae": mae}
+
+
+def load_full_scans(cfg: ContextTrainConfig, log=print) -> tuple[list[FullScan], list[FullScan]]:
+    """(real scans from cfg.scans, simulated street scans)."""
+    from pipeline.training.scan_sources import frames_of, open_sources
+    from replay.simulate import Drive
+
+    real: list[FullScan] = []
+    for path in cfg.scans:
+        for name, src in open_sources(path):
+            before = len(real)
+            for i, xyz in frames_of(src, cfg.scan_frames):
+                s = FullScan.of(f"{name}[{i}]", xyz, cfg)
+                if s is not None:
+                    real.append(s)
+            if len(real) == before:
+                raise InputError(f"--scans {name}: no full-resolution spinning-LiDAR scan in firing order")
+            log(f"{name}: {len(real) - before} scans")
+    sim: list[FullScan] = []
+    for k in range(cfg.scenes):
+        drive = Drive(n_frames=max(cfg.frames, 1) * 5, seed=1000 + k)
+        for f in range(cfg.frames):
+            s = FullScan.of(f"street{k}[{f * 5}]", drive.scan(f * 5)[:, :3].astype(np.float64), cfg)
+            if s is not None:
+                sim.append(s)
+    if cfg.scenes:
+        log(f"{cfg.scenes} streets: {len(sim)} scans")
+    if not real and not sim:
+        raise InputError("train-context: no training scans (give --scans or --scenes > 0)")
+    return real, sim
+
+
+def train_context(cfg: ContextTrainConfig, log=print) -> Path:
+    """Train (or fine-tune from cfg.init) and write OUT/model.pt, loss.csv, config.json."""
+    from pipeline.method.options import apply_threads
+    from pipeline.method.scan_context import load_context_projector
+
+    apply_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    real, sim = load_full_scans(cfg, log)
+    net = load_context_projector(cfg.init).net.train() if cfg.init else ContextNet(ContextSpec(**cfg.spec))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
+    t0, step, window = time.perf_counter(), 0, []
+    with open(out / "loss.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "loss", "nll", "bce", "mae_m", "seconds"])
+        while step < cfg.steps:
+            pool = real if real and (not sim or rng.random() < cfg.mix) else sim
+            b = make_batch(pool[int(rng.integers(len(pool)))], rng, cfg)
+            if b is None:
+                continue
+            loss, parts = batch_loss(net, b, cfg)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            step += 1
+            window.append([float(loss.detach()), parts["nll"], parts["bce"], parts["mae"]])
+            if step % 50 == 0 or step == cfg.steps:
+                m = np.mean(window, 0)
+                w.writerow([step, *np.round(m, 5), round(time.perf_counter() - t0, 1)])
+                fh.flush()
+                window = []
+                if step % 500 == 0 or step == cfg.steps:
+                    log(f"step {step}/{cfg.steps} loss {m[0]:.4f} nll {m[1]:.4f} bce {m[2]:.4f} mae {m[3]:.3f} m")
+                    _save(net, out / "model.pt", cfg, step, time.perf_counter() - t0)
+    log(f"wrote {out / 'model.pt'} ({time.perf_counter() - t0:.1f} s)")
+    return out / "model.pt"
+
+
+def _save(net: ContextNet, path: Path, cfg: ContextTrainConfig, step: int, seconds: float) -> None:
+    """OUT/model.pt as the product loads it, with how it was trained (written every 500 steps,
+    so a long run can be scored before it ends)."""
+    meta = {"steps": step, "of": cfg.steps, "seconds": round(seconds, 1), "config": asdict(cfg)}
+    ContextProjector(net, device="cpu").save(path, meta={"train": meta})
+    net.train()

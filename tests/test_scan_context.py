@@ -1,0 +1,235 @@
+"""The scene-context range model (pipeline.method.scan_context) and its training
+(pipeline.training.context_train): the image it reads, where a ray falls in it, the sub-row
+grid it answers from, and the scan path with it (exact counts, points on their seeds' rays)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
+from pipeline.method.lidar import load_scan_projector, upsample_scan
+from pipeline.method.rangeimage import RangeImage
+from pipeline.method.scan_context import (
+    LOG_R0,
+    ContextNet,
+    ContextProjector,
+    ContextSpec,
+    _gap_bases,
+    _occupied_arc,
+    context_image,
+)
+from pipeline.synthetic.surfaces import Box, Plane, Union
+from replay.simulate import Raycaster, Sensor
+
+SCENE = Union(
+    (
+        Plane(-1.73, (-40, 40), (-40, 40)),  # ground
+        Box((0.5, 10.0, 3.0), (-15.0, 0.0, 1.27)),  # a wall
+        Box((1.0, 2.0, 0.8), (8.0, 3.0, -0.93)),  # a car-sized box
+    )
+)
+BEAMS = np.linspace(2.0, -24.0, 14)  # deg, top first
+
+
+def scan_of(elevations_deg, step_deg: float = 0.4, fov: tuple[float, float] | None = None) -> np.ndarray:
+    """(N, 4) float32 scan of SCENE by a sensor with these beams (in firing order), reflectance 0.5;
+    fov (deg): keep only that azimuth window, as a camera-FOV crop."""
+    dirs = Sensor(elevations_deg=list(elevations_deg), azimuth_step_deg=step_deg).directions()
+    t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
+    ok = np.isfinite(t) & (t < 30)
+    pts = dirs[ok] * t[ok, None]
+    if fov is not None:
+        az = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
+        pts = pts[(az >= fov[0]) & (az <= fov[1])]
+    return np.hstack([pts, np.full((len(pts), 1), 0.5)]).astype(np.float32)
+
+
+def elevation_deg(xyz):
+    return np.degrees(np.arctan2(xyz[:, 2], np.linalg.norm(xyz[:, :2], axis=1)))
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return scan_of(BEAMS)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A small untrained context model on disk (the mechanics do not need a trained one)."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ctx") / "ctx.pt"
+    ContextProjector(ContextNet(ContextSpec(channels=8, dilations=[[1, 1], [1, 2]], head=8)), device="cpu").save(path)
+    return path
+
+
+def test_image_rows_are_rings_by_elevation_and_pixels_hold_the_nearest_return(scan):
+    img = RangeImage.from_points(scan[:, :3])
+    cim = context_image(img)
+    assert cim.logr.shape[0] == len(BEAMS)
+    assert np.all(np.diff(cim.row_el) < 0)  # top row first
+    np.testing.assert_allclose(np.degrees(cim.row_el), BEAMS, atol=1e-3)
+    assert cim.wrap  # a 360-degree scan
+    # the input's step 0.4 deg gives ~900 columns (a multiple of 8): one return per pixel of a ring
+    assert abs(cim.logr.shape[1] - 900) <= 8 and cim.logr.shape[1] % 8 == 0
+    row, col = cim.position(img.xyz)
+    np.testing.assert_allclose(row, cim.row_of_ring[img.ring], atol=1e-3)
+    r, c = cim.row_of_ring[img.ring], np.floor(col + 0.5).astype(int) % cim.logr.shape[1]
+    assert cim.valid[r, c].all()
+    # every pixel holds the nearest of the returns that fall in it
+    nearest = np.full(cim.logr.shape, np.inf)
+    np.minimum.at(nearest, (r, c), img.range)
+    got = np.exp(cim.logr[r, c] + LOG_R0)
+    np.testing.assert_allclose(got, nearest[r, c], rtol=1e-5)
+
+
+def test_a_crop_across_azimuth_zero_is_one_arc_holding_every_point():
+    crop = scan_of(BEAMS, fov=(-40.0, 40.0))  # the camera's window: across azimuth 0 / 360
+    img = RangeImage.from_points(crop[:, :3])
+    cim = context_image(img, margin=8)
+    assert not cim.wrap
+    assert 8 * 2 + 190 <= cim.logr.shape[1] <= 8 * 2 + 205  # 80 deg at 0.4 deg, and the margins
+    _, col = cim.position(img.xyz)
+    assert col.min() >= 8 - 1 and col.max() <= cim.logr.shape[1] - 8
+    assert int(cim.valid.sum()) == len(np.unique(np.c_[cim.row_of_ring[img.ring], np.floor(col + 0.5)], axis=0))
+
+
+def test_occupied_arc_whole_circle_and_a_wrapping_gap():
+    occ = np.ones(64, bool)
+    occ[10:12] = False  # a gap under 1/8 of the circle: the whole circle
+    assert _occupied_arc(occ, 2) == (0, 64, True)
+    occ = np.zeros(64, bool)
+    occ[:5] = occ[60:] = True  # occupied across 0: the arc starts at 60 (less the margin)
+    assert _occupied_arc(occ, 1) == (59, 11, False)
+
+
+def test_lookup_interpolates_the_sub_row_grid_and_wraps_in_azimuth():
+    G, C, K = 8, 4, 2
+    grid = torch.arange(G * C * 3, dtype=torch.float32).reshape(G, C, 3)
+    # sub-row g is at row -1 + (g + 0.5) / K; column j at j
+    row = torch.tensor([-1 + 2.5 / K, -1 + 3.0 / K, -1 + 2.5 / K])
+    col = torch.tensor([1.0, 1.0, -0.5])
+    v = ContextNet.lookup(grid, row, col, True, K)
+    np.testing.assert_allclose(v[0], grid[2, 1])
+    np.testing.assert_allclose(v[1], (grid[2, 1] + grid[3, 1]) / 2)
+    np.testing.assert_allclose(v[2], (grid[2, 3] + grid[2, 0]) / 2)  # between the last column and the first
+
+
+def test_gap_bases_interpolate_between_rings_and_fall_back_to_the_ring_with_a_return():
+    logr = torch.tensor([[np.log(1.0), np.log(1.0)], [np.log(4.0), 0.0]], dtype=torch.float32)
+    valid = torch.tensor([[True, True], [True, False]])
+    below, above = _gap_bases(logr, valid, 2)
+    # gap below ring 0, column 0: sub-rows at t = 1/4, 3/4 between log 1 and log 4
+    np.testing.assert_allclose(below[0, :, 0], [np.log(4.0) / 4, 3 * np.log(4.0) / 4], rtol=1e-6)
+    np.testing.assert_allclose(below[0, :, 1], [0.0, 0.0])  # ring 1 empty there: ring 0's (log 1)
+    np.testing.assert_allclose(below[1, :, 0], [np.log(4.0)] * 2)  # below the bottom ring: its own
+    np.testing.assert_allclose(above[:, 0], [0.0, 0.0])
+
+
+@pytest.mark.parametrize("seeding, rate", [("rangeimage", 8.0), ("rangeimage", 2.5), ("grid", 4.0)])
+def test_scan_path_with_a_context_model_exact_count_points_on_seed_rays(scan, tiny_model, seeding, rate):
+    cfg = ScanConfig(rate=rate, seeding=seeding)
+    cfg.max_error = np.inf  # an untrained model: keep every seed it places
+    proj = load_scan_projector(cfg, str(tiny_model))
+    assert isinstance(proj, ContextProjector)
+    res = upsample_scan(scan, cfg, proj)
+    n = len(scan)
+    assert len(res.points) == int(np.floor(rate * n))
+    np.testing.assert_array_equal(res.points[:n], scan)  # the input is kept
+    new = res.points[n:, :3]
+    assert np.isfinite(new).all()
+    if seeding == "grid":  # on the virtual beams: between the input's rings, r - 1 per gap
+        el = elevation_deg(new)
+        assert el.max() <= BEAMS[0] + (BEAMS[0] - BEAMS[1]) + 1e-3
+
+
+def test_projected_points_stay_on_their_seeds_rays(scan, tiny_model):
+    proj = load_scan_projector(ScanConfig(), str(tiny_model))
+    img = RangeImage.from_points(scan[:, :3])
+    feats = proj.encode(img)
+    seeds = (img.xyz[:200] + img.xyz[200:400]) / 2
+    out, err = proj.project(img, feats, np.zeros((200, 3), np.int64), seeds, np.zeros((200, 3)))
+    cos = (out * seeds).sum(1) / np.linalg.norm(out, axis=1) / np.linalg.norm(seeds, axis=1)
+    assert np.all(cos > 1 - 1e-6)
+    assert err.dtype == np.float32 and np.all((err > 0) | np.isinf(err))
+
+
+def test_model_files_of_either_kind_load_by_their_format(tmp_path, tiny_model):
+    from pipeline.method.scan_net import ScanNet, ScanProjector
+
+    ScanProjector(ScanNet(), device="cpu").save(tmp_path / "points.pt")
+    assert isinstance(load_scan_projector(ScanConfig(), str(tmp_path / "points.pt")), ScanProjector)
+    assert isinstance(load_scan_projector(ScanConfig(), str(tiny_model)), ContextProjector)
+    (tmp_path / "junk.pt").write_bytes(b"not a model")
+    with pytest.raises(InputError, match="not a sapcu scan context model"):
+        load_scan_projector(ScanConfig(), str(tmp_path / "junk.pt"))
+
+
+def test_train_context_on_a_scan_file_writes_a_model_the_scan_path_loads(tmp_path):
+    from pipeline.training.config import ContextTrainConfig
+    from pipeline.training.context_train import train_context
+
+    dense = scan_of(np.linspace(2.0, -24.0, 40), step_deg=0.5)
+    path = tmp_path / "dense.bin"
+    dense.astype("<f4").tofile(path)
+    cfg = ContextTrainConfig(
+        out=str(tmp_path / "run"),
+        scans=(str(path),),
+        scenes=0,
+        steps=6,
+        queries=500,
+        spec=ContextSpec(channels=8).to_dict(),
+    )
+    model = train_context(cfg, log=lambda *_: None)
+    rows = (tmp_path / "run" / "loss.csv").read_text().splitlines()
+    assert rows[0].startswith("step,loss") and rows[-1].startswith("6,")
+    proj = load_scan_projector(ScanConfig(), str(model))
+    assert isinstance(proj, ContextProjector) and proj.meta["train"]["steps"] == 6
+    sparse = dense[np.isin(RangeImage.from_points(dense[:, :3]).ring, np.arange(0, 40, 4))]
+    cfg2 = ScanConfig(rate=4.0)
+    cfg2.max_error = np.inf
+    assert len(upsample_scan(sparse, cfg2, proj).points) == 4 * len(sparse)
+
+
+def test_train_context_cli_refuses_a_missing_scan_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.app.cli",
+            "train-context",
+            "--scenes",
+            "0",
+            "--scans",
+            str(tmp_path / "no.bin"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode != 0
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "no.bin" in lines[0] and "Traceback" not in p.stderr
+
+
+def test_numba_query_kernel_matches_the_torch_reference(tiny_model):
+    crop = scan_of(BEAMS, fov=(-40.0, 40.0))
+    proj = load_scan_projector(ScanConfig(), str(tiny_model))
+    for cloud in (crop, scan_of(BEAMS)):
+        img = RangeImage.from_points(cloud[:, :3])
+        cim, grid = feats = proj.encode(img)
+        rng = np.random.default_rng(0)
+        # seeds between, above and below the rings, and beyond the crop's columns
+        seeds = img.xyz[rng.integers(len(img.xyz), size=3000)] * rng.uniform(0.8, 1.2, (3000, 1))
+        seeds[:1000, 2] += rng.uniform(-3, 3, 1000)
+        fast, fast_err = proj.project(img, feats, None, seeds, None)
+        ref, ref_err = proj.project_torch(cim, grid, seeds.astype(np.float32))
+        np.testing.assert_allclose(fast, ref, rtol=2e-4, atol=2e-4)
+        finite = np.isfinite(ref_err)
+        np.testing.assert_array_equal(np.isfinite(fast_err), finite)
+        np.testing.assert_allclose(fast_err[finite], ref_err[finite], rtol=2e-4)
