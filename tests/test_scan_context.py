@@ -14,10 +14,10 @@ from pipeline.method.lidar import load_scan_projector, upsample_scan
 from pipeline.method.rangeimage import RangeImage
 from pipeline.method.scan_context import (
     LOG_R0,
+    ContextImage,
     ContextNet,
     ContextProjector,
     ContextSpec,
-    _gap_bases,
     _occupied_arc,
     context_image,
 )
@@ -74,8 +74,13 @@ def test_image_rows_are_rings_by_elevation_and_pixels_hold_the_nearest_return(sc
     assert cim.wrap  # a 360-degree scan
     # the input's step 0.4 deg gives ~900 columns (a multiple of 8): one return per pixel of a ring
     assert abs(cim.logr.shape[1] - 900) <= 8 and cim.logr.shape[1] % 8 == 0
-    row, col = cim.position(img.xyz)
+    row, col, base, has = cim.places(img.xyz)
     np.testing.assert_allclose(row, cim.row_of_ring[img.ring], atol=1e-3)
+    # the chord at a return's own ray is its own range (lerped with the next column's, a step of
+    # the ring away: off only at the edges of objects)
+    assert has.all()
+    rel = np.abs(np.exp(base + LOG_R0) / img.range - 1)
+    assert np.quantile(rel, 0.99) < 2e-3 and rel.max() > 0.05
     r, c = cim.row_of_ring[img.ring], np.floor(col + 0.5).astype(int) % cim.logr.shape[1]
     assert cim.valid[r, c].all()
     # every pixel holds the nearest of the returns that fall in it
@@ -91,7 +96,7 @@ def test_a_crop_across_azimuth_zero_is_one_arc_holding_every_point():
     cim = context_image(img, margin=8)
     assert not cim.wrap
     assert 8 * 2 + 190 <= cim.logr.shape[1] <= 8 * 2 + 205  # 80 deg at 0.4 deg, and the margins
-    _, col = cim.position(img.xyz)
+    _, col, _, _ = cim.places(img.xyz)
     assert col.min() >= 8 - 1 and col.max() <= cim.logr.shape[1] - 8
     assert int(cim.valid.sum()) == len(np.unique(np.c_[cim.row_of_ring[img.ring], np.floor(col + 0.5)], axis=0))
 
@@ -117,15 +122,40 @@ def test_lookup_interpolates_the_sub_row_grid_and_wraps_in_azimuth():
     np.testing.assert_allclose(v[2], (grid[2, 3] + grid[2, 0]) / 2)  # between the last column and the first
 
 
-def test_gap_bases_interpolate_between_rings_and_fall_back_to_the_ring_with_a_return():
-    logr = torch.tensor([[np.log(1.0), np.log(1.0)], [np.log(4.0), 0.0]], dtype=torch.float32)
-    valid = torch.tensor([[True, True], [True, False]])
-    below, above = _gap_bases(logr, valid, 2)
-    # gap below ring 0, column 0: sub-rows at t = 1/4, 3/4 between log 1 and log 4
-    np.testing.assert_allclose(below[0, :, 0], [np.log(4.0) / 4, 3 * np.log(4.0) / 4], rtol=1e-6)
-    np.testing.assert_allclose(below[0, :, 1], [0.0, 0.0])  # ring 1 empty there: ring 0's (log 1)
-    np.testing.assert_allclose(below[1, :, 0], [np.log(4.0)] * 2)  # below the bottom ring: its own
-    np.testing.assert_allclose(above[:, 0], [0.0, 0.0])
+def test_rows_follow_each_ring_s_own_elevation_where_the_rings_wander(scan):
+    """A scan tilted by 1.5 deg: each ring wanders +-1.5 deg in elevation along azimuth (KITTI's
+    by up to 0.7 deg, more than its ring gap); a return still falls on its own ring's row."""
+    t = np.radians(1.5)
+    tilted = scan.copy()
+    tilted[:, 1] = np.cos(t) * scan[:, 1] - np.sin(t) * scan[:, 2]
+    tilted[:, 2] = np.sin(t) * scan[:, 1] + np.cos(t) * scan[:, 2]
+    img = RangeImage.from_points(tilted[:, :3])
+    cim = context_image(img)
+    row, _, _, _ = cim.places(img.xyz)
+    own = cim.row_of_ring[img.ring]
+    # all but the few returns the firing order gives the next ring where a ring starts
+    assert np.mean(np.abs(row - own) < 1e-2) > 0.97
+    median_rows = np.interp(-np.arcsin(img.xyz[:, 2] / img.range), -cim.row_el, np.arange(len(cim.row_el)))
+    assert np.mean(np.abs(median_rows - own) < 0.1) < 0.5  # what one elevation per ring gives
+
+
+def test_the_chord_between_two_rings_lies_on_a_flat_ground_and_one_ring_stands_in_for_a_hole():
+    h, el = 1.73, np.array([-0.10, -0.20])  # two rings on the ground plane z = -h
+    r = h / np.sin(-el)
+    logr = np.log(np.repeat(r[:, None], 2, 1)) - LOG_R0
+    valid = np.array([[True, True], [True, False]])  # ring 1 has no return in column 1
+    cim = ContextImage(
+        logr.astype(np.float32), valid, np.repeat(el[:, None], 2, 1).astype(np.float32), el, 2, 0, False, np.arange(2)
+    )
+    e = -0.15
+    ray = lambda az: np.array([[np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]])  # noqa: E731
+    row, col, base, has = cim.places(ray(0.5 * np.pi))  # column 0's centre (2 columns over 360 deg)
+    assert has[0] and 0 < row[0] < 1 and abs(col[0]) < 1e-5
+    np.testing.assert_allclose(np.exp(base[0] + LOG_R0), h / np.sin(-e), rtol=1e-4)  # on the ground
+    linear = r[0] + (r[1] - r[0]) * row[0]
+    assert abs(linear - h / np.sin(-e)) > 0.2  # what interpolating the range would give
+    _, _, base, _ = cim.places(ray(1.5 * np.pi))  # column 1: ring 1 empty, ring 0's range
+    np.testing.assert_allclose(np.exp(base[0] + LOG_R0), r[0], rtol=1e-4)
 
 
 @pytest.mark.parametrize("seeding, rate", [("rangeimage", 8.0), ("rangeimage", 2.5), ("grid", 4.0)])

@@ -50,6 +50,8 @@ from pipeline.method.seeds import sample_seeds
 from pipeline.method.timing import StageTimer
 from pipeline.method.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
 
+SEED_CAP = 16  # seeds per new point at most, whatever the outlier test keeps
+
 if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
     from pipeline.method.scan_net import SeedProjector
 
@@ -179,9 +181,17 @@ def upsample_rangeimage(
             keep = np.flatnonzero(np.isfinite(error) & (error <= cfg.max_error))
         if len(keep) >= target_new:
             break
-        count *= 1.1 * target_new / max(len(keep), 1)
-    else:
-        raise InputError(f"scan: only {len(keep)} new points after {MAX_TRIES} tries, {target_new} needed")
+        grown = min(count * min(4.0, 1.1 * target_new / max(len(keep), 1)), SEED_CAP * max(target_new, 1))
+        if grown <= count:
+            break
+        count = grown
+    if len(keep) < target_new:
+        # Short even at the seed cap (a model unsure of most of a sparse scan): the surest of the
+        # other seeds fill the count, so the count stays exact.
+        if len(error) < target_new:
+            raise InputError(f"scan: only {len(error)} seeds after {MAX_TRIES} tries, {target_new} needed")
+        rest = np.setdiff1d(np.arange(len(error)), keep)
+        keep = np.sort(np.r_[keep, rest[np.argsort(error[rest], kind="stable")[: target_new - len(keep)]]])
     with timer.stage("thin"):
         # The smallest keys: the same fraction of every triangle, less where f_d is unsure of its
         # seeds (key + confidence x expected error / max_error); in seed order (a mask, not a

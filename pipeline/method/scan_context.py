@@ -6,16 +6,19 @@ two rings at an occlusion edge, behind a missing return or below the lowest ring
 so their projection stays close to interpolation. Here the work is split as range-image
 networks split it, on the sensor's own manifold:
 
-* **encode, once per scan** (`ContextNet.encode`): the scan's range image (`context_image`: one
-  row per ring in elevation order, one column per along-ring step of the input, so a sparse
+* **encode, once per scan** (`ContextProjector.encode`): the scan's range image (`context_image`:
+  one row per ring in elevation order, one column per along-ring step of the input, so a sparse
   input gives a coarse image; channels: return, log range, the row's elevation and its gaps to
-  the neighbouring rows) through a dilated residual CNN (receptive field 25 rows x 129 columns;
-  circular in azimuth for a 360-degree scan) to a feature map.
-* **query, once per seed** (`ContextNet.query`): the seed's ray gives its position in that image
-  (fractional row from its elevation between the rings', column from its azimuth); the features
-  of the two rings around it (interpolated along the ring), its offsets to them and their ranges
-  go through a small MLP to (the range along the ray as a residual over interpolation, the log-odds
-  that the ray has a return at all, the error it expects in metres).
+  the neighbouring rows) through a dilated residual CNN (`ContextNet`; receptive field 25 rows x
+  129 columns, circular in azimuth for a 360-degree scan). Its 1x1 head writes, for every pixel
+  and `sub_rows` positions in the gap below its ring, the log range (a residual over the chord
+  between the two rings' returns), the log-odds of a return and the log of the error it
+  expects: a sub-row grid, (sub_rows (R + 1), C, 3).
+* **query, once per seed** (`ContextProjector.project`): the seed's ray gives its place in that
+  image (`ContextImage.places`: column from its azimuth, fractional row from its elevation
+  between the two rings' own elevations at that column, and the chord's range there) and the
+  grid is read there bilinearly (`ContextNet.lookup`; a numba pass on the CPU), so any seed of
+  either seeding, any virtual beam and any rate costs a few gathers.
 
 The new point is the seed moved along its ray n (the direction from the sensor: a seed of
 either seeding lies on one) by the learned distance d = predicted range - seed range (paper 2.2
@@ -42,7 +45,7 @@ from pipeline.method.networks import load_model_file
 from pipeline.method.rangeimage import RangeImage
 
 CONTEXT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_context.pt"
-FORMAT = "sapcu-scan-context-1"
+FORMAT = "sapcu-scan-context-2"  # 2: per-pixel elevations, residual over the chord
 LOG_R0 = math.log(10.0)  # log ranges are stored relative to 10 m
 EL_SCALE, GAP_SCALE = 5.0, 20.0  # elevation / ring gaps (rad) scaled to ~unit inputs
 IN_CHANNELS = 5
@@ -66,12 +69,15 @@ class ContextImage:
     """A scan as the CNN reads it. Rows: rings by descending elevation; columns: azimuth bins of
     2 pi / width rad, cropped to the occupied arc (`col0` the first bin, `wrap` for 360 degrees).
 
-    logr (R, C) float32 log(range / 10 m), 0 where empty; valid (R, C) bool; row_el (R,) rad;
-    row_of_ring (rings,) int64: the image row of each ring id of the RangeImage.
+    logr (R, C) float32 log(range / 10 m), 0 where empty; valid (R, C) bool; el (R, C) float32
+    each pixel's elevation, rad (its return's; where empty, lerped along the ring); row_el (R,)
+    the rings' median elevations; row_of_ring (rings,) int64: the image row of each ring id of
+    the RangeImage.
     """
 
     logr: np.ndarray
     valid: np.ndarray
+    el: np.ndarray
     row_el: np.ndarray
     width: int
     col0: int
@@ -79,41 +85,22 @@ class ContextImage:
     row_of_ring: np.ndarray
 
     def channels(self) -> np.ndarray:
-        """(IN_CHANNELS, R, C) float32 network input."""
-        R, C = self.logr.shape
-        el = np.broadcast_to(self.row_el[:, None] * EL_SCALE, (R, C))
-        up = np.r_[self.row_el[0] - self.row_el[min(1, R - 1)], self.row_el[:-1] - self.row_el[1:]]
-        down = np.r_[self.row_el[:-1] - self.row_el[1:], self.row_el[max(R - 2, 0)] - self.row_el[-1]]
-        gaps = [np.broadcast_to(g[:, None] * GAP_SCALE, (R, C)) for g in (up, down)]
-        return np.stack([self.valid.astype(np.float32), self.logr, el, *gaps]).astype(np.float32)
+        """(IN_CHANNELS, R, C) float32 network input: return, log range, elevation and the
+        elevation gaps to the rings above and below, per pixel."""
+        e = self.el
+        up = np.concatenate([e[:1] - e[1:2], e[:-1] - e[1:]]) if len(e) > 1 else np.zeros_like(e)
+        down = np.concatenate([e[:-1] - e[1:], e[-2:-1] - e[-1:]]) if len(e) > 1 else np.zeros_like(e)
+        parts = [self.valid.astype(np.float32), self.logr, e * EL_SCALE, up * GAP_SCALE, down * GAP_SCALE]
+        return np.stack(parts).astype(np.float32)
 
-    def position(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(row, column) float64 image coordinates of the rays through xyz (S, 3) metres: the row
-        from the ray's elevation between the rows' (linear beyond the first and last), the column
-        from its azimuth (pixel j's centre at j)."""
-        xyz = np.asarray(xyz, np.float64)
-        el = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
-        az = np.arctan2(xyz[:, 1], xyz[:, 0]) % (2 * np.pi)
-        return self.row_at(el), self.column_at(az)
+    def places(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where the rays through xyz (S, 3) metres meet the image: fractional row and column
+        (S,) float32 (pixel (i, j)'s centre at (i, j)), the chord's log range / 10 m (S,) and
+        whether the pixels around held a return (S,) bool (scan_kernels._context_place)."""
+        from pipeline.method.scan_kernels import context_places
 
-    def row_at(self, el: np.ndarray) -> np.ndarray:
-        """Fractional rows (S,) of elevations el (S,) rad."""
-        e = self.row_el
-        R = len(e)
-        if R == 1:
-            return np.zeros(len(el))
-        row = np.interp(-el, -e, np.arange(R, dtype=np.float64))
-        top, bottom = el > e[0], el < e[-1]
-        row[top] = -(el[top] - e[0]) / max(e[0] - e[1], 1e-6)
-        row[bottom] = R - 1 + (e[-1] - el[bottom]) / max(e[-2] - e[-1], 1e-6)
-        return row
-
-    def column_at(self, az: np.ndarray) -> np.ndarray:
-        """Fractional columns (S,) of azimuths az (S,) rad in [0, 2 pi) (pixel j's centre at j)."""
-        col = (az * (self.width / (2 * np.pi)) - self.col0) % self.width
-        if not self.wrap:  # a crop: what lies before its first column is negative
-            col = np.where(col > (self.width + self.logr.shape[1]) / 2, col - self.width, col)
-        return col - 0.5
+        rays = np.ascontiguousarray(xyz, np.float32)
+        return context_places(rays, self.el, self.logr, self.valid, self.width, self.col0, self.wrap)
 
 
 def image_width(img: RangeImage) -> int:
@@ -148,7 +135,24 @@ def context_image(img: RangeImage, width: int | None = None, margin: int = 8) ->
     flat = row[far_first] * n_cols + local[far_first]
     logr.reshape(-1)[flat] = np.log(np.maximum(img.range[far_first], 1e-3)) - LOG_R0
     valid.reshape(-1)[flat] = True
-    return ContextImage(logr, valid, img.ring_elevation[rings].astype(np.float64), W, col0, wrap, row_of_ring)
+    elev = np.zeros((R, n_cols), np.float32)
+    elev.reshape(-1)[flat] = np.arctan2(img.xyz[far_first, 2], np.hypot(img.xyz[far_first, 0], img.xyz[far_first, 1]))
+    _fill_along_rings(elev, valid, wrap)
+    # Strictly descending down every column, so a ray's rows are found by bisection, whatever a
+    # stray ring of a few points says.
+    eps = np.float32(1e-5) * np.arange(R, dtype=np.float32)[:, None]
+    elev = np.minimum.accumulate(elev + eps, axis=0) - eps
+    return ContextImage(logr, valid, elev, img.ring_elevation[rings].astype(np.float64), W, col0, wrap, row_of_ring)
+
+
+def _fill_along_rings(el: np.ndarray, valid: np.ndarray, wrap: bool) -> None:
+    """Empty pixels of el (R, C) get their ring's elevation lerped between its returns either
+    side (rings wander smoothly in elevation along azimuth); one loop step per ring."""
+    cols = np.arange(el.shape[1], dtype=np.float64)
+    for i in range(len(el)):
+        have = np.flatnonzero(valid[i])
+        if len(have) and len(have) < len(cols):
+            el[i] = np.interp(cols, have, el[i, have], period=len(cols) if wrap else None)
 
 
 def _occupied_arc(occupied: np.ndarray, margin: int) -> tuple[int, int, bool]:
@@ -173,7 +177,7 @@ def _occupied_arc(occupied: np.ndarray, margin: int) -> tuple[int, int, bool]:
 class ContextNet(nn.Module):
     """The encoder: image (1, IN_CHANNELS, R, C) -> for every pixel and each of `sub_rows`
     positions in the gap below its ring (and, for the top ring, above it) a range (a residual over
-    the two rings' interpolation), a return log-odds and an expected error; `lookup` reads them
+    the chord between the two rings), a return log-odds and an expected error; `lookup` reads them
     at any ray's position (bilinear over sub-rows x columns), so a query costs a few gathers."""
 
     def __init__(self, spec: ContextSpec | None = None):
@@ -190,22 +194,19 @@ class ContextNet(nn.Module):
         x = F.pad(x, (dc, dc, 0, 0), mode="circular") if wrap else F.pad(x, (dc, dc, 0, 0))
         return F.pad(x, (0, 0, dr, dr), mode="replicate")
 
-    def forward(self, x: torch.Tensor, logr: torch.Tensor, valid: torch.Tensor, wrap: bool) -> torch.Tensor:
-        """x (1, IN_CHANNELS, R, C), the image's logr / valid (R, C) -> (K (R + 1), C, 3) sub-row
-        grid: (log range / 10 m, return log-odds, log expected error / m); sub-row g lies at
-        fractional row -1 + (g + 0.5) / K (the first K above the top ring)."""
+    def forward(self, x: torch.Tensor, wrap: bool) -> torch.Tensor:
+        """x (1, IN_CHANNELS, R, C) -> (K (R + 1), C, 3) sub-row grid: (log range residual over
+        the chord, return log-odds, log expected error / m); sub-row g lies at fractional row
+        -1 + (g + 0.5) / K (the first K above the top ring)."""
         h = F.relu(self.inp(self._pad(x, 1, 1, wrap)))
         for conv, norm in zip(self.blocks, self.norms):
             dr, dc = conv.dilation
             h = h + F.relu(norm(conv(self._pad(h, dr, dc, wrap))))
-        K, (R, C) = self.spec.sub_rows, logr.shape
+        K, (R, C) = self.spec.sub_rows, x.shape[-2:]
         out = self.head(h)[0].reshape(2, K, 3, R, C)  # (below | above, sub-row, value, R, C)
-        below = out[0].permute(2, 0, 3, 1)  # (R, K, C, 3)
+        below = out[0].permute(2, 0, 3, 1).reshape(R * K, C, 3)  # sub-row g below ring i: i K + g
         above = out[1][:, :, 0].permute(0, 2, 1)  # (K, C, 3): the top ring's gap above it
-        base_below, base_above = _gap_bases(logr, valid, K)
-        below = below + F.pad(base_below[..., None], (0, 2))
-        above = above + F.pad(base_above[..., None], (0, 2))
-        return torch.cat([above, below.reshape(R * K, C, 3)])
+        return torch.cat([above, below])
 
     @staticmethod
     def lookup(grid: torch.Tensor, row: torch.Tensor, col: torch.Tensor, wrap: bool, sub_rows: int):
@@ -222,21 +223,6 @@ class ContextNet(nn.Module):
         top = flat[a + j0] * (1 - wc) + flat[a + j1] * wc
         bottom = flat[a + C + j0] * (1 - wc) + flat[a + C + j1] * wc
         return top * (1 - wu) + bottom * wu
-
-
-def _gap_bases(logr: torch.Tensor, valid: torch.Tensor, K: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Interpolated log range at the K sub-rows of each gap: below ring i, (R, K, C), linear
-    between rings i and i + 1 where both have a return, else the one that has (the bottom ring's
-    own below it), else 0 (10 m); above the top ring, (K, C), the top ring's."""
-    v = valid.to(logr.dtype)
-    lr0, v0 = logr, v
-    lr1, v1 = torch.cat([logr[1:], logr[-1:]]), torch.cat([v[1:], v[-1:]])
-    t = ((torch.arange(K, dtype=logr.dtype) + 0.5) / K)[None, :, None]
-    both = (v0 * v1)[:, None]
-    lerp = lr0[:, None] + (lr1 - lr0)[:, None] * t
-    one = (lr0 * v0 + lr1 * v1 * (1 - v0))[:, None]
-    below = both * lerp + (1 - both) * one
-    return below, (logr[0] * v[0])[None].expand(K, -1)
 
 
 class ContextProjector:
@@ -257,9 +243,7 @@ class ContextProjector:
         """(ContextImage, sub-row grid), once per scan."""
         cim = context_image(img)
         with torch.inference_mode():
-            x = torch.from_numpy(cim.channels()[None]).to(self.device)
-            lr, v = torch.from_numpy(cim.logr).to(self.device), torch.from_numpy(cim.valid).to(self.device)
-            return cim, self.net(x, lr, v, cim.wrap)
+            return cim, self.net(torch.from_numpy(cim.channels()[None]).to(self.device), cim.wrap)
 
     def project(self, img, feats, tri, seed_xyz, bary, batch_size: int = 131072):
         """Seeds (S, 3) metres -> (S, 3) float32 points on the seeds' rays at the predicted range,
@@ -271,18 +255,17 @@ class ContextProjector:
             from pipeline.method.scan_kernels import context_query
 
             g = np.ascontiguousarray(grid.numpy())
-            return context_query(seed_xyz, cim.row_el, cim.width, cim.col0, g.shape[1], cim.wrap, g, self.sub_rows)
+            return context_query(seed_xyz, cim.el, cim.logr, cim.valid, cim.width, cim.col0, cim.wrap, g, self.sub_rows)
         return self.project_torch(cim, grid, seed_xyz)
 
     def project_torch(self, cim: ContextImage, grid: torch.Tensor, seed_xyz: np.ndarray):
         """project() in torch (the reference, and the CUDA path)."""
-        row, col = cim.position(seed_xyz)
+        row, col, base, _ = cim.places(seed_xyz)
         with torch.inference_mode():
-            r_t = torch.from_numpy(row.astype(np.float32)).to(self.device)
-            c_t = torch.from_numpy(col.astype(np.float32)).to(self.device)
+            r_t, c_t = torch.from_numpy(row).to(self.device), torch.from_numpy(col).to(self.device)
             v = ContextNet.lookup(grid, r_t, c_t, cim.wrap, self.sub_rows).cpu().numpy()
         rng_seed = np.linalg.norm(seed_xyz, axis=1)
-        out = seed_xyz * (np.exp(v[:, 0] + LOG_R0) / np.maximum(rng_seed, 1e-9))[:, None]
+        out = seed_xyz * (np.exp(base + v[:, 0] + LOG_R0) / np.maximum(rng_seed, 1e-9))[:, None]
         err = np.where(v[:, 1] >= 0, np.exp(v[:, 2]), np.inf).astype(np.float32)
         return out.astype(np.float32), err
 

@@ -482,45 +482,113 @@ def assemble(pts, projected, chosen, corners, bary):
     return out
 
 
+@njit(fastmath=True, cache=True)
+def _context_place(x, y, z, el_img, logr, valid, width, col0, wrap):
+    """One ray's place in a scan-context image (pipeline.method.scan_context.ContextImage):
+    (fractional row, fractional column, chord log range / 10 m, 1 if the chord had a return).
+
+    The column comes from the azimuth (pixel j's centre at j). The row from the elevation
+    between the two rings' own elevations at that column (el_img (R, C) rad, each pixel's,
+    lerped between the two columns): KITTI's rings wander +-0.7 deg along azimuth, more than
+    the gap between rings, so one elevation per ring would misplace a ray by rings. The chord:
+    the range where the ray meets the segment between the two rings' returns in its vertical
+    plane (what the zipper triangles interpolate), else the one ring's range, lerped over the
+    columns."""
+    R, C = el_img.shape
+    two_pi = 2.0 * np.pi
+    h = np.sqrt(x * x + y * y)
+    el = np.arctan2(z, h)
+    col = (np.arctan2(y, x) % two_pi) * (width / two_pi) - col0
+    col = col % width
+    if not wrap and col > (width + C) / 2:
+        col -= width  # before the crop's first column
+    col -= 0.5
+    jf = np.floor(col)
+    wc = min(max(col - jf, 0.0), 1.0)
+    j0, j1 = int(jf), int(jf) + 1
+    if wrap:
+        j0, j1 = j0 % C, j1 % C
+    else:
+        j0, j1 = min(max(j0, 0), C - 1), min(max(j1, 0), C - 1)
+    # rows: the last ring at or above the ray (descending elevations, binary search)
+    e_first = el_img[0, j0] * (1.0 - wc) + el_img[0, j1] * wc
+    e_last = el_img[R - 1, j0] * (1.0 - wc) + el_img[R - 1, j1] * wc
+    if R == 1:
+        return 0.0, col, logr[0, j0] * (1.0 - wc) + logr[0, j1] * wc, 1.0
+    if el >= e_first:
+        lo = -1
+    elif el < e_last:
+        lo = R - 1
+    else:
+        lo, hi = 0, R - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if el_img[mid, j0] * (1.0 - wc) + el_img[mid, j1] * wc >= el:
+                lo = mid
+            else:
+                hi = mid
+    a, b = max(lo, 0), min(lo + 1, R - 1)
+    ea = el_img[a, j0] * (1.0 - wc) + el_img[a, j1] * wc
+    eb = el_img[b, j0] * (1.0 - wc) + el_img[b, j1] * wc
+    if lo == -1:  # above the top ring, one of its gaps per row
+        row = -(el - ea) / max(ea - el_img[1, j0] * (1.0 - wc) - el_img[1, j1] * wc, 1e-6)
+    elif lo == R - 1:  # below the bottom ring
+        row = R - 1 + (ea - el) / max(el_img[R - 2, j0] * (1.0 - wc) + el_img[R - 2, j1] * wc - ea, 1e-6)
+    else:
+        row = lo + min(max((ea - el) / max(ea - eb, 1e-9), 0.0), 1.0)
+    ce, se = np.cos(el), np.sin(el)
+    total, weight = 0.0, 0.0
+    for j, w in ((j0, 1.0 - wc), (j1, wc)):
+        va, vb = valid[a, j] and lo >= 0, valid[b, j] and lo < R - 1
+        if va and vb:
+            ra, rb = np.exp(logr[a, j]), np.exp(logr[b, j])
+            pax, pay = ra * np.cos(el_img[a, j]), ra * np.sin(el_img[a, j])
+            dx, dy = rb * np.cos(el_img[b, j]) - pax, rb * np.sin(el_img[b, j]) - pay
+            den = ce * dy - se * dx
+            r = (pax * dy - pay * dx) / den if abs(den) > 1e-12 else 0.0
+            lr = np.log(r) if r > 0.0 and r < 4.0 * max(ra, rb) else (logr[a, j] + logr[b, j]) / 2
+        elif va or vb or valid[a, j] or valid[b, j]:
+            k = a if valid[a, j] and (va or not vb) else b
+            lr = logr[k, j]
+        else:
+            continue
+        total += w * lr
+        weight += w
+    if weight > 0.0:
+        return row, col, total / weight, 1.0
+    return row, col, 0.0, 0.0
+
+
+@njit(parallel=True, cache=True)
+def context_places(rays, el_img, logr, valid, width, col0, wrap):
+    """_context_place of every ray (S, 3) -> row, column, chord log range (S,) float32 and has
+    (S,) bool (a return in the four pixels around it)."""
+    S = rays.shape[0]
+    row, col, base = np.empty(S, np.float32), np.empty(S, np.float32), np.empty(S, np.float32)
+    has = np.empty(S, np.bool_)
+    for i in prange(S):
+        r, c, b, h = _context_place(
+            np.float64(rays[i, 0]), np.float64(rays[i, 1]), np.float64(rays[i, 2]), el_img, logr, valid, width, col0, wrap
+        )
+        row[i], col[i], base[i], has[i] = r, c, b, h > 0.0
+    return row, col, base, has
+
+
 @njit(parallel=True, fastmath=True, cache=True)
-def context_query(seeds, row_el, width, col0, n_cols, wrap, grid, sub_rows):
+def context_query(seeds, el_img, logr, valid, width, col0, wrap, grid, sub_rows):
     """The scene-context model's answer at every seed (pipeline.method.scan_context, one pass):
-    seeds (S, 3) float32 metres; row_el (R,) float64 ring elevations, rad, descending; the image's
-    azimuth bins (width over 360 deg, first column col0, n_cols columns, wrap for 360 deg); grid
-    (G, n_cols, 3) float32 sub-row grid (log range / 10 m, return log-odds, log error / m).
+    seeds (S, 3) float32 metres; the image (ContextImage: el_img, logr (R, C), valid, azimuth bins
+    of width over 360 deg from col0, wrap for 360 deg); grid (G, C, 3) float32 sub-row grid
+    (log range residual over the chord, return log-odds, log error / m).
     -> (S, 3) float32 points on the seeds' rays at the predicted range, (S,) float32 expected
-    error, metres (inf where no return is expected). The same arithmetic as
-    ContextImage.position + ContextNet.lookup (tests/test_scan_context.py checks both agree)."""
-    S, R, G = seeds.shape[0], row_el.shape[0], grid.shape[0]
+    error, metres (inf where no return is expected). The arithmetic of ContextNet.lookup
+    (tests/test_scan_context.py checks both agree)."""
+    S, G, C = seeds.shape[0], grid.shape[0], grid.shape[1]
     out = np.empty((S, 3), np.float32)
     err = np.empty(S, np.float32)
-    two_pi = 2.0 * np.pi
-    top_gap = max(row_el[0] - row_el[1], 1e-6) if R > 1 else 1.0
-    bottom_gap = max(row_el[R - 2] - row_el[R - 1], 1e-6) if R > 1 else 1.0
     for i in prange(S):
         x, y, z = np.float64(seeds[i, 0]), np.float64(seeds[i, 1]), np.float64(seeds[i, 2])
-        h = np.sqrt(x * x + y * y)
-        el = np.arctan2(z, h)
-        az = np.arctan2(y, x) % two_pi
-        if R == 1:
-            row = 0.0
-        elif el > row_el[0]:
-            row = -(el - row_el[0]) / top_gap
-        elif el < row_el[R - 1]:
-            row = R - 1 + (row_el[R - 1] - el) / bottom_gap
-        else:  # binary search: row_el[k] >= el > row_el[k + 1]
-            lo, hi = 0, R - 1
-            while hi - lo > 1:
-                mid = (lo + hi) // 2
-                if row_el[mid] >= el:
-                    lo = mid
-                else:
-                    hi = mid
-            row = lo + (row_el[lo] - el) / max(row_el[lo] - row_el[hi], 1e-12)
-        col = (az * (width / two_pi) - col0) % width
-        if not wrap and col > (width + n_cols) / 2:
-            col -= width
-        col -= 0.5
+        row, col, base, _ = _context_place(x, y, z, el_img, logr, valid, width, col0, wrap)
         u = (row + 1.0) * sub_rows - 0.5
         s0 = min(max(np.floor(u), 0.0), G - 2.0)
         wu = min(max(u - s0, 0.0), 1.0)
@@ -528,16 +596,16 @@ def context_query(seeds, row_el, width, col0, n_cols, wrap, grid, sub_rows):
         wc = min(max(col - jf, 0.0), 1.0)
         j0, j1 = int(jf), int(jf) + 1
         if wrap:
-            j0, j1 = j0 % n_cols, j1 % n_cols
+            j0, j1 = j0 % C, j1 % C
         else:
-            j0, j1 = min(max(j0, 0), n_cols - 1), min(max(j1, 0), n_cols - 1)
+            j0, j1 = min(max(j0, 0), C - 1), min(max(j1, 0), C - 1)
         a = int(s0)
         v = np.zeros(3)
         for k in range(3):
             t = grid[a, j0, k] * (1.0 - wc) + grid[a, j1, k] * wc
             b = grid[a + 1, j0, k] * (1.0 - wc) + grid[a + 1, j1, k] * wc
             v[k] = t * (1.0 - wu) + b * wu
-        scale = np.exp(v[0] + np.log(10.0)) / max(np.sqrt(h * h + z * z), 1e-9)
+        scale = np.exp(base + v[0] + np.log(10.0)) / max(np.sqrt(x * x + y * y + z * z), 1e-9)
         out[i, 0], out[i, 1], out[i, 2] = x * scale, y * scale, z * scale
         err[i] = np.exp(v[2]) if v[1] >= 0.0 else np.inf
     return out, err

@@ -63,10 +63,9 @@ class Batch:
 
     x: np.ndarray  # (IN_CHANNELS, R, C) float32
     wrap: bool
-    logr: np.ndarray  # (R, C) float32
-    valid: np.ndarray  # (R, C) bool
     row: np.ndarray  # (Q,) float32 query positions
     col: np.ndarray
+    base: np.ndarray  # (Q,) float32 the chord's log range / 10 m there
     target: np.ndarray  # (Q,) float32 range, metres (0 where no return)
     has: np.ndarray  # (Q,) bool
 
@@ -112,7 +111,7 @@ def absences(scan: FullScan, arc: np.ndarray, label_rows: np.ndarray) -> np.ndar
     in_arc = np.zeros(occ.shape[1], bool)
     in_arc[cols[cols < occ.shape[1]]] = True
     r, c = np.nonzero(~near & label_rows[:, None] & in_arc[None, :])
-    el = cim.row_el[r]
+    el = cim.el[r, c]  # the ring's own elevation there
     az = (cim.col0 + c + 0.5) * (2 * np.pi / cim.width)
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
 
@@ -133,18 +132,17 @@ def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig
     rays = np.concatenate([dropped, empty])
     target = np.r_[np.linalg.norm(dropped, axis=1), np.zeros(len(empty))]
     pick = rng.choice(len(rays), min(cfg.queries, len(rays)), replace=False) if len(rays) else np.zeros(0, np.int64)
-    row, col = cim.position(rays[pick])
+    row, col, base, _ = cim.places(rays[pick])
     inside = (col >= -1) & (col <= cim.logr.shape[1])  # a crop's rays outside its columns say nothing
-    pick, row, col = pick[inside], row[inside], col[inside]
+    pick, row, col, base = pick[inside], row[inside], col[inside], base[inside]
     if len(pick) == 0:
         return None
     return Batch(
         cim.channels(),
         cim.wrap,
-        cim.logr,
-        cim.valid,
-        row.astype(np.float32),
-        col.astype(np.float32),
+        row,
+        col,
+        base,
         target[pick].astype(np.float32),
         target[pick] > 0,
     )
@@ -153,9 +151,9 @@ def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig
 def batch_loss(net: ContextNet, b: Batch, cfg: ContextTrainConfig) -> tuple[torch.Tensor, dict]:
     """Laplace negative log-likelihood of the range (metres) on rays with a return, plus the
     return / no-return cross-entropy on all labelled rays."""
-    grid = net(torch.from_numpy(b.x[None]), torch.from_numpy(b.logr), torch.from_numpy(b.valid), b.wrap)
+    grid = net(torch.from_numpy(b.x[None]), b.wrap)
     v = ContextNet.lookup(grid, torch.from_numpy(b.row), torch.from_numpy(b.col), b.wrap, net.spec.sub_rows)
-    lr, logit, log_b = v[:, 0], v[:, 1], v[:, 2]
+    lr, logit, log_b = torch.from_numpy(b.base) + v[:, 0], v[:, 1], v[:, 2]
     has = torch.from_numpy(b.has)
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, has.float())
     if has.any():
