@@ -264,6 +264,23 @@ def _check_fields(fields, point_step) -> tuple[str, ...]:
     return tuple(names)
 
 
+def scan_columns(points: np.ndarray, fields) -> np.ndarray:
+    """(N, 4) float32 x, y, z, intensity of points (N, C) named by fields (intensity 0 where
+    absent): what the scan path reads of a cloud of any fields. ValueError without x, y, z."""
+    fields = list(fields)
+    if fields == list(DEFAULT_FIELDS):
+        return points
+    cols = [points[:, fields.index(k)] for k in ("x", "y", "z")]
+    inten = points[:, fields.index("intensity")] if "intensity" in fields else np.zeros(len(points), np.float32)
+    return np.column_stack([*cols, inten]).astype(np.float32)
+
+
+def ring_column(points: np.ndarray, fields) -> np.ndarray | None:
+    """(N,) int64 of the `ring` column of points (N, C) named by fields; None without one."""
+    fields = list(fields)
+    return points[:, fields.index("ring")].astype(np.int64) if "ring" in fields else None
+
+
 # --- stats -------------------------------------------------------------------------------------
 
 

@@ -22,6 +22,7 @@ from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog
 from pipeline.errors import InputError
 from replay.frame import Frame
+from replay.scanfiles import columns_to_scan
 
 log = logging.getLogger("sapcu.record")
 
@@ -298,7 +299,8 @@ def iter_bag(path: str | Path, topics: list[str] | None = None, start: int = 0, 
     in log-time order, one message in memory at a time.
 
     Our own float32 layout is kept exactly (fields, seq from custom_data); a foreign PointCloud2
-    (e.g. a Velodyne driver's x,y,z,intensity,ring,time) is reduced to float32 x,y,z,intensity.
+    (e.g. a Velodyne driver's x,y,z,intensity,ring,time) becomes float32 x, y, z, intensity 0..1
+    and its ring / time (an organised one's rows as rings), `_pc2_points`.
     """
     ts = _typestore()
     with _open(path) as reader:
@@ -314,10 +316,10 @@ def iter_bag(path: str | Path, topics: list[str] | None = None, start: int = 0, 
             if stop is not None and i >= stop:
                 return
             msg = ts.deserialize_cdr(raw, PC2_TYPE)
-            names, pts = _pc2_points(msg, path)
+            names, pts, height, rings_from = _pc2_points(msg, path)
             seq = seqs[conn.topic][k] if k < len(seqs[conn.topic]) else None
             stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            yield Frame(pts, stamp, i, names, msg.header.frame_id, seq, conn.topic, log_ns, msg.height or 1)
+            yield Frame(pts, stamp, i, names, msg.header.frame_id, seq, conn.topic, log_ns, height, rings_from)
 
 
 class _open:
@@ -351,7 +353,11 @@ def _pc2_connections(reader, topics):
 _NP = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 
 
-def _pc2_points(msg, path) -> tuple[tuple[str, ...], np.ndarray]:
+def _pc2_points(msg, path) -> tuple[tuple[str, ...], np.ndarray, int, str]:
+    """(fields, (N, C) float32 points, height, rings_from) of a PointCloud2 message: sapcu's own
+    packed float32 layout verbatim (a replay re-sends the same bytes); any other (a Velodyne
+    driver's x, y, z, intensity, ring, time; an Ouster's organised cloud) through
+    `replay.scanfiles.columns_to_scan`, to x, y, z, intensity 0..1[, ring][, time]."""
     n = msg.width * msg.height
     data = np.asarray(msg.data, dtype=np.uint8)
     if msg.is_bigendian:
@@ -360,20 +366,18 @@ def _pc2_points(msg, path) -> tuple[tuple[str, ...], np.ndarray]:
         raise InputError(f"{path}: PointCloud2 data is {len(data)} bytes, expected {n * msg.point_step}")
     packed = all(f.datatype == 7 and f.count == 1 and f.offset == 4 * i for i, f in enumerate(msg.fields))
     if packed and msg.point_step == 4 * len(msg.fields):
-        return tuple(f.name for f in msg.fields), data[: n * msg.point_step].view("<f4").reshape(n, len(msg.fields))
-    by_name = {f.name: f for f in msg.fields}
-    if not all(k in by_name for k in "xyz"):
-        raise InputError(f"{path}: PointCloud2 without x, y, z fields")
+        pts = data[: n * msg.point_step].view("<f4").reshape(n, len(msg.fields))
+        names = tuple(f.name for f in msg.fields)
+        return names, pts, msg.height or 1, "ring field" if "ring" in names else ""
     rec = data[: n * msg.point_step].reshape(n, msg.point_step)
-    out = np.zeros((n, 4), np.float32)
-    for j, name in enumerate(("x", "y", "z", "intensity")):
-        f = by_name.get(name)
-        if f is None or f.datatype not in _NP:
-            continue
+    cols = {}
+    for f in msg.fields:
+        if f.datatype not in _NP or f.count != 1 or f.offset + np.dtype(_NP[f.datatype]).itemsize > msg.point_step:
+            continue  # not a scalar field we can read (rgb blobs, descriptors): not a point attribute of ours
         width = np.dtype(_NP[f.datatype]).itemsize
-        out[:, j] = rec[:, f.offset : f.offset + width].copy().view(_NP[f.datatype])[:, 0]
-    keep = np.isfinite(out).all(1)  # drivers mark missing returns with NaN
-    return wire.DEFAULT_FIELDS, out[keep]
+        cols[f.name] = rec[:, f.offset : f.offset + width].copy().view(_NP[f.datatype])[:, 0]
+    scan = columns_to_scan(cols, msg.height or 1, f"{path}: PointCloud2")
+    return scan.fields, scan.points, 1, scan.rings_from
 
 
 def record(

@@ -15,6 +15,7 @@ log = logging.getLogger("sapcu.replay")
 def register(subparsers) -> None:
     from replay.datasets import SOURCES
     from replay.replay import ReplayOptions
+    from replay.sensors import SENSORS
 
     d = ReplayOptions()
     p = subparsers.add_parser(
@@ -65,8 +66,16 @@ def register(subparsers) -> None:
     g = p.add_argument_group("simulated drive (--source sim)")
     g.add_argument("--frames", type=int, default=20, help="frames in the drive")
     g.add_argument("--seed", type=int, default=0, help="street and noise seed")
-    g.add_argument("--beams", type=int, default=64, help="lasers, spread over the HDL-64E's elevations")
-    g.add_argument("--azimuth-step", type=float, default=0.1728, help="degrees between firings")
+    g.add_argument(
+        "--sensor",
+        default="hdl64e",
+        choices=list(SENSORS),
+        help="sensor profile: elevations and azimuth step (replay/simulate.py SENSORS; vlp32c: non-uniform beams)",
+    )
+    g.add_argument(
+        "--beams", type=int, default=0, help="lasers, spread over the profile's elevation range (0: the profile's own)"
+    )
+    g.add_argument("--azimuth-step", type=float, default=0.0, help="degrees between firings (0: the profile's)")
     g.add_argument("--sim-fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees")
     g.add_argument("--sim-max-range", type=float, default=120.0, help="metres")
     g.add_argument(

@@ -1,8 +1,10 @@
 """Dataloaders behind one interface: `len(ds)`, `ds.frame(i) -> Frame`, `ds.iter(start, stop)`.
 
 Formats: KITTI raw drives (pykitti.raw), KITTI odometry sequences (pykitti.odometry), plain
-folders of KITTI .bin files (stamps from a given rate) or one such file, rosbag2 bags
-(PointCloud2), and the simulated drive (replay/simulate.py).
+folders of scan files (KITTI .bin, nuScenes .pcd.bin, PCD: replay/scanfiles.py; stamps from a
+given rate) or one such file, rosbag2 bags (PointCloud2, any fields), and the simulated drive
+(replay/simulate.py). Every frame's points are named by its fields: x, y, z, intensity (0..1),
+and ring / time where the data carries them (`Frame.scan()`, `Frame.rings()`).
 
 `open_path` is the one place a path (and --source/--date/--drive/--sequence) becomes dataloaders:
 `sapcu replay` (through `open_dataset`), `sapcu upsample-scan DATASET` (pipeline/app/dataset_job.py)
@@ -20,6 +22,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from replay.frame import Frame
+from replay.scanfiles import SCAN_SUFFIXES, is_scan_file, read_scan, scan_suffix
 
 _EPOCH = dt.datetime(1970, 1, 1)
 
@@ -50,19 +53,10 @@ class Dataset:
         return self.iter()
 
 
-def _check_scan(points: np.ndarray, what: str) -> np.ndarray:
-    if points.ndim != 2 or points.shape[1] != 4 or points.shape[0] == 0:
-        raise InputError(f"{what}: expected a non-empty (N, 4) float32 scan, got shape {points.shape}")
-    if not np.isfinite(points).all():
-        raise InputError(f"{what}: scan holds NaN or infinite values")
-    return points
-
-
-def _load_bin(path: str) -> np.ndarray:
-    size = os.path.getsize(path)
-    if size == 0 or size % 16:
-        raise InputError(f"{path}: {size} bytes is not a whole number of KITTI points (16 bytes each)")
-    return _check_scan(np.fromfile(path, dtype="<f4").reshape(-1, 4), path)
+def scan_frame(path: str, stamp_ns: int, index: int) -> Frame:
+    """The Frame of one scan file of any format (replay/scanfiles.py, told by its suffix)."""
+    scan = read_scan(path)
+    return Frame(scan.points, stamp_ns, index, scan.fields, rings_from=scan.rings_from)
 
 
 class KittiRaw(Dataset):
@@ -92,7 +86,7 @@ class KittiRaw(Dataset):
             raise InputError(f"{velo_ts}: {len(self.stamps)} timestamps for {self.n} scans")
 
     def frame(self, i: int) -> Frame:
-        return Frame(_load_bin(self.raw.velo_files[i]), self.stamps[i], i)
+        return scan_frame(self.raw.velo_files[i], self.stamps[i], i)
 
 
 def _parse_kitti_time(line: str) -> int:
@@ -121,24 +115,26 @@ class KittiOdometry(Dataset):
         self.stamps = [int(round(t.total_seconds() * 1e9)) for t in self.odo.timestamps]
 
     def frame(self, i: int) -> Frame:
-        return Frame(_load_bin(self.odo.velo_files[i]), self.stamps[i], i)
+        return scan_frame(self.odo.velo_files[i], self.stamps[i], i)
 
 
-def bin_files(folder: str | os.PathLike) -> list[str]:
-    """The KITTI .bin scans of a folder, sorted by name; hidden files (a writer's temporary
-    .NAME.part.bin, which pathlib's glob matches unlike a shell's) are not scans."""
-    return sorted(str(p) for p in Path(folder).glob("*.bin") if not p.name.startswith("."))
+def scan_files(folder: str | os.PathLike) -> list[str]:
+    """The scan files of a folder (KITTI .bin, nuScenes .pcd.bin, .pcd), sorted by name; hidden
+    files (a writer's temporary .NAME.part.bin, which pathlib's glob matches unlike a shell's)
+    are not scans."""
+    return sorted(str(p) for p in Path(folder).iterdir() if p.is_file() and is_scan_file(p))
 
 
 class BinFolder(Dataset):
-    """A plain folder of KITTI .bin scans, sorted by name; stamps i / rate_hz from start_ns."""
+    """A plain folder of scan files (replay/scanfiles.py: KITTI .bin, nuScenes .pcd.bin, .pcd),
+    sorted by name; stamps i / rate_hz from start_ns."""
 
     def __init__(self, folder: str, rate_hz: float = 10.0, start_ns: int = 0):
         if not Path(folder).is_dir():
-            raise InputError(f"{folder} is not a folder of .bin scans")
-        self._set(bin_files(folder), rate_hz, start_ns)
+            raise InputError(f"{folder} is not a folder of scan files")
+        self._set(scan_files(folder), rate_hz, start_ns)
         if self.n == 0:
-            raise InputError(f"{folder} holds no .bin files")
+            raise InputError(f"{folder} holds no scan files ({', '.join(SCAN_SUFFIXES)})")
 
     def _set(self, files: list[str], rate_hz: float, start_ns: int) -> None:
         if not rate_hz > 0:
@@ -147,15 +143,15 @@ class BinFolder(Dataset):
         self.rate_hz, self.start_ns = rate_hz, start_ns
 
     def frame(self, i: int) -> Frame:
-        return Frame(_load_bin(self.files[i]), self.start_ns + int(round(i * 1e9 / self.rate_hz)), i)
+        return scan_frame(self.files[i], self.start_ns + int(round(i * 1e9 / self.rate_hz)), i)
 
 
 class BinFile(BinFolder):
-    """One KITTI .bin scan as a one-frame dataset (stamp start_ns)."""
+    """One scan file (any format of replay/scanfiles.py) as a one-frame dataset (stamp start_ns)."""
 
     def __init__(self, path: str, rate_hz: float = 10.0, start_ns: int = 0):
-        if not Path(path).is_file():
-            raise InputError(f"{path} is not a .bin scan file")
+        if not Path(path).is_file() or scan_suffix(path) is None:
+            raise InputError(f"{path} is not a scan file ({', '.join(SCAN_SUFFIXES)})")
         self._set([str(path)], rate_hz, start_ns)
 
 
@@ -215,14 +211,15 @@ def open_path(
 
     source "auto" recognises the layout from the path alone:
 
-    * a KITTI ``.bin`` file (float32 N x 4): that one scan (`BinFile`);
+    * a scan file (KITTI ``.bin``, nuScenes ``.pcd.bin``, ``.pcd``; replay/scanfiles.py):
+      that one scan (`BinFile`);
     * a rosbag2 bag (an .mcap / .db3 file, or a folder holding metadata.yaml / .mcap / .db3):
       its PointCloud2 messages on bag_topics (`Bag`);
     * a KITTI raw drive folder ``<root>/<date>/<date>_drive_<id>_sync`` (`KittiRaw`, pykitti.raw;
       needs the drive's calibration files), or a date folder holding such drives: every drive;
     * a KITTI odometry sequence folder ``<root>/sequences/<seq>`` (`KittiOdometry`), or an odometry
       root holding ``sequences/``: every sequence;
-    * any other folder of (non-hidden) ``.bin`` files (`BinFolder`, stamps from rate_hz).
+    * any other folder of (non-hidden) scan files (`BinFolder`, stamps from rate_hz).
 
     With --date/--drive (or --sequence) "auto" means "raw" (or "odometry"). An explicit source
     ("folder", "raw" with date and drive under the KITTI root `path`, "odometry" with sequence,
@@ -252,12 +249,12 @@ def open_path(
     p = Path(path)
     if not p.exists():
         raise InputError(f"{where}: no such file or folder")
-    if p.is_file() and p.suffix.lower() == ".bin":
+    if p.is_file() and scan_suffix(p):
         return [(str(p), BinFile(str(p), rate_hz))]
     if is_bag(p):
         return open_path(p, "bag", bag_topics=bag_topics)
     if p.is_file():
-        raise InputError(f"{where}: not a KITTI .bin scan nor a bag (.mcap/.db3)")
+        raise InputError(f"{where}: not a scan file ({', '.join(SCAN_SUFFIXES)}) nor a bag (.mcap/.db3)")
     m = RAW_DRIVE.match(p.name)
     if m and m.group(1) == p.parent.name:
         return open_path(p.parent.parent, "raw", date=m.group(1), drive=m.group(2))
@@ -271,9 +268,9 @@ def open_path(
         if not seqs:
             raise InputError(f"{where}: {p / 'sequences'} holds no <seq>/velodyne folder")
         return [s for d in seqs for s in open_path(d, label=label)]
-    if bin_files(p):
+    if scan_files(p):
         return open_path(p, "folder", rate_hz=rate_hz)
-    raise InputError(f"{where}: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence")
+    raise InputError(f"{where}: a folder with no scan files, bag, KITTI raw drive or odometry sequence")
 
 
 def open_one(
@@ -311,15 +308,21 @@ def open_dataset(args) -> Dataset:
 
 
 def sim_sensor(args):
-    """The simulator's Sensor from CLI options (beams, azimuth step, fov, max range)."""
-    from replay.simulate import Sensor, _hdl64_elevations
+    """The simulator's Sensor from CLI options: the --sensor profile (replay.simulate.SENSORS),
+    --beams lasers spread over its elevation range (0: the profile's own), --azimuth-step
+    (0: the profile's), the azimuth window and max range."""
+    from replay.sensors import SENSORS, sensor_profile
 
-    el = _hdl64_elevations()
-    if args.beams and args.beams != 64:
-        if not 1 <= args.beams <= 64:
-            raise InputError(f"--beams must be 1..64, got {args.beams}")
+    name = getattr(args, "sensor", "") or "hdl64e"
+    if name not in SENSORS:
+        raise InputError(f"unknown --sensor {name!r}; use one of {', '.join(SENSORS)}")
+    el = SENSORS[name]["elevations_deg"]
+    if args.beams and args.beams != len(el):
+        if not 1 <= args.beams <= 128:
+            raise InputError(f"--beams must be 1..128, got {args.beams}")
         el = list(np.linspace(el[0], el[-1], args.beams).round(4))
-    if not args.azimuth_step > 0:
+    step = args.azimuth_step or SENSORS[name]["azimuth_step_deg"]
+    if not step > 0:
         raise InputError(f"--azimuth-step must be > 0 degrees, got {args.azimuth_step}")
     fov = tuple(args.sim_fov) if args.sim_fov else (-180.0, 180.0)
-    return Sensor(elevations_deg=el, azimuth_step_deg=args.azimuth_step, fov_deg=fov, max_range=args.sim_max_range)
+    return sensor_profile(name, elevations_deg=el, azimuth_step_deg=step, fov_deg=fov, max_range=args.sim_max_range)

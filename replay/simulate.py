@@ -1,4 +1,7 @@
-"""Simulated drive: an HDL-64E-like sensor ray-cast into a procedural street (the embedded default).
+"""Simulated drive: a spinning LiDAR ray-cast into a procedural street (the embedded default).
+
+The sensor is an HDL-64E by default; `SENSORS` holds the profiles of other spinning LiDARs
+(HDL-32E, VLP-16, OS1-64, and the VLP-32C's non-uniform beam spacing), `sensor_profile(name)`.
 
 The street mesh is `pipeline.synthetic.shapes.street_scene(seed)`, a pure function of the seed, so a
 benchmark can rebuild it (`drive_from_meta`) or read `scene.ply`, and score exact
@@ -24,41 +27,7 @@ import open3d as o3d
 
 from pipeline.errors import InputError
 from pipeline.synthetic.shapes import street_scene
-
-
-def _hdl64_elevations() -> list[float]:
-    # Two blocks of 32 lasers like the HDL-64E: upper +2 .. -8.33 deg, lower -8.83 .. -24.9 deg.
-    return list(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]).round(4))
-
-
-@dataclass
-class Sensor:
-    """Spinning multi-beam LiDAR model; angles in degrees, lengths in metres."""
-
-    elevations_deg: list[float] = field(default_factory=_hdl64_elevations)
-    azimuth_step_deg: float = 0.1728  # HDL-64E at 10 Hz (0.08 deg at 5 Hz)
-    fov_deg: tuple[float, float] = (-180.0, 180.0)  # azimuth window, atan2(y, x)
-    rate_hz: float = 10.0
-    min_range: float = 0.9
-    max_range: float = 120.0
-    range_noise: float = 0.02  # 1-sigma, metres
-    dropout: float = 0.01  # probability a return is lost
-    speed: float = 8.0  # car speed, m/s
-
-    def directions(self) -> np.ndarray:
-        """(B*A, 3) float32 unit ray directions, laser by laser (top laser first), like KITTI."""
-        el = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))[:, None]
-        # Each laser sweeps azimuth counter-clockwise from straight ahead (atan2 angle 0 -> 180,
-        # -180 -> 0), as KITTI's HDL-64E scans are ordered: rings then show as the backward
-        # azimuth jumps that `pipeline.method.rangeimage.estimate_rings` looks for.
-        lo, hi = self.fov_deg
-        sweep = np.arange(0.0, 360.0, self.azimuth_step_deg)
-        signed = (sweep + 180.0) % 360.0 - 180.0
-        inside = (signed >= lo) & (signed <= hi) if lo <= hi else (signed >= lo) | (signed <= hi)
-        az = np.radians(sweep[inside])[None, :]
-        d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) + 0 * az), -1)
-        return d.reshape(-1, 3).astype(np.float32)
-
+from replay.sensors import Sensor, _hdl64_elevations, sensor_profile  # noqa: F401  (the simulator's sensors)
 
 # --- scene ----------------------------------------------------------------------------------
 
@@ -169,7 +138,12 @@ class Drive:
         return T
 
     def scan(self, i: int) -> np.ndarray:
-        """(N, 4) float32 scan of frame i in the sensor frame: x, y, z metres, reflectance 0..1."""
+        """(N, 4) float32 scan of frame i in the sensor frame: x, y, z metres, reflectance 0..1,
+        laser by laser (top laser first), each in firing order."""
+        return self.sweep(i)[0]
+
+    def sweep(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(scan (N, 4) float32 as `scan`, laser (N,) int64: each point's laser, 0 = the top one)."""
         s = self.sensor
         rng = np.random.default_rng([self.seed, i])
         origin = self.pose(i)[:3, 3].astype(np.float32)
@@ -181,7 +155,8 @@ class Drive:
         # Reflectance falls with incidence and range, like KITTI's 0..1 values; a little speckle.
         refl = 0.15 + 0.6 * cos_inc * np.exp(-r / 80.0) + rng.normal(0, 0.03, r.shape)
         pts = np.concatenate([d * r[:, None], np.clip(refl, 0, 1)[:, None]], 1)
-        return pts.astype(np.float32)
+        laser = np.flatnonzero(keep) // (len(self._dirs) // len(s.elevations_deg))
+        return pts.astype(np.float32), laser
 
     def meta(self) -> dict:
         return {

@@ -19,9 +19,9 @@ from replay.datasets import (
     BinFolder,
     KittiOdometry,
     KittiRaw,
-    bin_files,
     open_one,
     open_path,
+    scan_files,
 )
 from replay.simulate import Drive, write_drive
 
@@ -120,8 +120,8 @@ def test_explicit_sources_and_their_options(layouts):
     [
         (["{root}/nope"], {}, "{root}/nope: no such file or folder"),
         (["{root}/nope"], {"label": "--scans"}, "--scans {root}/nope: no such file or folder"),
-        (["{root}/raw/2011_09_26/calib_cam_to_cam.txt"], {}, "not a KITTI .bin scan nor a bag (.mcap/.db3)"),
-        (["{root}/empty"], {}, "{root}/empty: a folder with no .bin scans, bag, KITTI raw drive or odometry sequence"),
+        (["{root}/raw/2011_09_26/calib_cam_to_cam.txt"], {}, "nor a bag (.mcap/.db3)"),
+        (["{root}/empty"], {}, "{root}/empty: a folder with no scan files, bag, KITTI raw drive or odometry sequence"),
         (["{root}/odo_empty"], {}, "odo_empty/sequences holds no <seq>/velodyne folder"),
         (
             ["{root}", "raw"],
@@ -129,7 +129,7 @@ def test_explicit_sources_and_their_options(layouts):
             "--source raw needs --date (e.g. 2011_09_26) and --drive (e.g. 0001)",
         ),
         (["{root}", "odometry"], {}, "--source odometry needs --sequence (e.g. 00)"),
-        (["{root}/nope", "folder"], {}, "{root}/nope is not a folder of .bin scans"),
+        (["{root}/nope", "folder"], {}, "{root}/nope is not a folder of scan files"),
         (["{root}", "sim"], {}, "unknown --source 'sim'"),
     ],
 )
@@ -183,13 +183,13 @@ def test_bin_folder_ignores_hidden_temporaries(tmp_path, layouts):
     folder = tmp_path / "out"
     folder.mkdir()
     (folder / ".000001.part.bin").write_bytes(b"\0" * 20)  # torn: not a whole KITTI point
-    with pytest.raises(InputError, match="holds no .bin files"):
+    with pytest.raises(InputError, match="holds no scan files"):
         BinFolder(str(folder))
-    with pytest.raises(InputError, match="a folder with no .bin scans"):
+    with pytest.raises(InputError, match="a folder with no scan files"):
         open_path(folder)
     shutil.copy(layouts["scans"][0], folder / "000000.bin")
     ds = BinFolder(str(folder))
-    assert ds.files == [str(folder / "000000.bin")] == bin_files(folder)
+    assert ds.files == [str(folder / "000000.bin")] == scan_files(folder)
     assert [len(f.points) for f in ds] == [len(np.fromfile(layouts["scans"][0], "<f4")) // 4]
     ((_, auto),) = open_path(folder)
     assert auto.files == ds.files
@@ -198,5 +198,5 @@ def test_bin_folder_ignores_hidden_temporaries(tmp_path, layouts):
 def test_bin_file_is_one_frame(layouts):
     ds = BinFile(str(layouts["file"]))
     assert len(ds) == 1 and ds.files == [str(layouts["file"])]
-    with pytest.raises(InputError, match="is not a .bin scan file"):
+    with pytest.raises(InputError, match="is not a scan file"):
         BinFile(str(layouts["folder"]))

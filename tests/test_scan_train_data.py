@@ -130,11 +130,12 @@ def test_each_dataset_layout_reads_its_real_scans(datasets, key, kind):
     ((name, src),) = open_sources(str(datasets[key]))
     assert type(src).__name__ == kind
     got = list(frames_of(src, 0))
-    assert [i for i, _ in got] == [0, 1]
-    for (_, xyz), f in zip(got, FOV):
+    assert [i for i, _, _ in got] == [0, 1]
+    for (_, xyz, rings), f in zip(got, FOV):
         ref = np.fromfile(f, dtype="<f4").reshape(-1, 4)[:, :3]
         np.testing.assert_array_equal(xyz, ref.astype(np.float64))  # firing order and values kept
-    assert [i for i, _ in frames_of(src, 1)] == [0]
+        assert rings is None  # KITTI layouts carry no ring column
+    assert [i for i, _, _ in frames_of(src, 1)] == [0]
 
 
 def test_pick_spreads_frames_evenly():
@@ -254,8 +255,8 @@ def test_a_killed_run_resumes_to_the_same_model(tmp_path):
     "args, message",
     [
         (["--scans", "/nonexistent/scans"], "no such file or folder"),
-        (["--scans", str(REPO / "pipeline")], "no .bin scans"),
-        (["--scans", str(REPO / "README.md")], "not a KITTI .bin scan nor a bag"),
+        (["--scans", str(REPO / "pipeline")], "no scan files"),
+        (["--scans", str(REPO / "README.md")], "nor a bag"),
         (["--decimations", "beams:4", "rings:2"], "decimation 'rings:2'"),
         (["--mix", "1.5"], "--mix must be within 0..1"),
         (["--mix", "0.5"], "draws from --scans, but none are given"),

@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import (
@@ -193,7 +195,7 @@ def cmd_upsample(args) -> int:
 
 
 def cmd_upsample_scan(args) -> int:
-    from pipeline.method.io import read_points, write_points
+    from pipeline.method.io import write_points
 
     cfg = scan_config(args, _upsample_config(args, ScanConfig().upsample))
     apply_threads(args.threads)
@@ -204,12 +206,33 @@ def cmd_upsample_scan(args) -> int:
         return cmd_dataset(args, cfg)
     if args.engine != "local":
         raise InputError(f"--engine {args.engine} runs datasets; {args.input} is one scan file")
-    scan = read_points(args.input, channels=4)
-    res = ScanUpsampler(cfg, args.model).upsample(scan)
+    scan, rings, rings_from = read_scan_input(args.input)
+    res = ScanUpsampler(cfg, args.model).upsample(scan, rings)
     write_points(args.output, res.points)
     print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
-    print(format_timings(res.timings))
+    print(format_timings(res.timings) + ring_note(res.ring_source, rings_from))
     return 0
+
+
+def read_scan_input(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """(scan (N, 4) float32, rings from the data (N,) or None, where they came from) of one
+    scan file: the scan formats through replay/scanfiles.py (KITTI .bin, nuScenes .pcd.bin,
+    PCD with any fields), the other point-cloud files through pipeline.method.io."""
+    from pipeline.method.io import read_points
+    from replay.datasets import scan_frame
+    from replay.scanfiles import scan_suffix
+
+    if scan_suffix(path) is None:
+        return read_points(path, channels=4), None, ""
+    frame = scan_frame(path, 0, 0)
+    return frame.scan(), frame.rings(), frame.rings_from
+
+
+def ring_note(ring_source: str, rings_from: str = "") -> str:
+    """' | rings from ...' for a stage line: where the range image's rings came from."""
+    if not ring_source:
+        return ""
+    return f" | rings from {ring_source}" + (f" ({rings_from})" if ring_source == "data" and rings_from else "")
 
 
 def cmd_train(args) -> int:

@@ -99,8 +99,9 @@ def scan_names(ds) -> list[str]:
 
 
 def iter_scans(ds, indices: list[int]):
-    """(index, points (N, C) float32 or None, error line or None) for each wanted index, in
-    order. A bag is streamed once (its messages cannot be seeked); files are read one by one."""
+    """(index, scan (N, 4) float32 or None, its rings from the data (N,) or None, error line or
+    None) for each wanted index, in order (`replay.frame.Frame.scan`, `.rings`). A bag is
+    streamed once (its messages cannot be seeked); files are read one by one."""
     from replay.datasets import Bag
 
     if not indices:
@@ -111,19 +112,21 @@ def iter_scans(ds, indices: list[int]):
             for i, frame in enumerate(ds.iter(indices[0]), start=indices[0]):
                 last = i
                 if i in wanted:
-                    yield i, frame.points, None
+                    yield i, frame.scan(), frame.rings(), None
         except InputError as exc:  # a bag cannot be read past a broken message: the rest fails with it
             for i in indices:
                 if i > last:
-                    yield i, None, f"bag unreadable from message {last + 1} on: {exc}"
+                    yield i, None, None, f"bag unreadable from message {last + 1} on: {exc}"
         return
     for i in indices:
         try:
-            yield i, ds.frame(i).points, None
+            frame = ds.frame(i)
         except InputError as exc:
-            yield i, None, str(exc)
+            yield i, None, None, str(exc)
         except OSError as exc:
-            yield i, None, f"{getattr(exc, 'filename', '') or 'scan'}: cannot read ({exc.strerror or exc})"
+            yield i, None, None, f"{getattr(exc, 'filename', '') or 'scan'}: cannot read ({exc.strerror or exc})"
+        else:
+            yield i, frame.scan(), frame.rings(), None
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,8 +337,8 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
                 "devices": [worker.device()] if worker else [],
                 "seconds_start": time.perf_counter() - t0,
             }
-            for i, pts, err in iter_scans(ds, todo):
-                finish(worker.job(i, pts) if err is None else read_error(i, err))
+            for i, pts, rings, err in iter_scans(ds, todo):
+                finish(worker.job(i, pts, rings) if err is None else read_error(i, err))
         elif opts.engine == "ray":
             from pipeline.app.ray_engine import run_on_ray
 

@@ -69,7 +69,8 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
 
 
 def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
-    """Upsample scans ((index, points (N, C) float32 | None, error | None) tuples) on Ray actors,
+    """Upsample scans ((index, points (N, 4) float32 | None, rings (N,) | None, error | None)
+    tuples, `dataset_job.iter_scans`) on Ray actors,
     calling finish(result) in the driver for each (results in completion order).
 
     Returns what the manifest records about the run: workers, GPUs each, their devices.
@@ -116,14 +117,14 @@ def run_on_ray(scans, n_todo: int, cfg, opts, finish) -> dict:
 
         pending: dict = {}  # ObjectRef -> actor
         load = {i: 0 for i in range(workers)}
-        for index, points, error in scans:
+        for index, points, rings, error in scans:
             if error is not None:
                 finish(read_error(index, error))
                 continue
             while min(load.values()) >= IN_FLIGHT_PER_WORKER:
                 _collect(ray, pending, load, finish)
             k = min(load, key=load.get)
-            ref = actors[k].job.remote(index, points)
+            ref = actors[k].job.remote(index, points, rings)
             pending[ref] = k
             load[k] += 1
         while pending:

@@ -36,13 +36,14 @@ class ScanUpsampler:
         self.projector = load_scan_projector(cfg, model or None)
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
-    def upsample(self, scan: np.ndarray):
-        """scan (N, C>=3) float32 -> pipeline.method.lidar.ScanResult (points (M, 4) float32, timings s)."""
+    def upsample(self, scan: np.ndarray, rings: np.ndarray | None = None):
+        """scan (N, C>=3) float32 (rings (N,): from the data, or None) -> pipeline.method.lidar.ScanResult
+        (points (M, 4) float32, timings s, ring_source)."""
         from pipeline.method.lidar import upsample_scan
 
-        return upsample_scan(scan, self.cfg, self.projector)
+        return upsample_scan(scan, self.cfg, self.projector, rings)
 
-    def job(self, index: int, scan: np.ndarray) -> dict:
+    def job(self, index: int, scan: np.ndarray, rings: np.ndarray | None = None) -> dict:
         """Upsample one dataset scan; never raises for a bad scan.
 
         Returns {"index", "input_points", "points" (M, 4) float32 or None, "seconds" (upsampling
@@ -51,7 +52,7 @@ class ScanUpsampler:
         t0 = time.perf_counter()
         out = {"index": index, "input_points": int(len(scan)), "points": None, "error": None, "worker": self.worker}
         try:
-            out["points"] = self.upsample(scan).points
+            out["points"] = self.upsample(scan, rings).points
         except InputError as exc:
             out["error"] = str(exc)
         out["seconds"] = time.perf_counter() - t0

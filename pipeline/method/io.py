@@ -21,6 +21,8 @@ FORMATS = (".xyz", ".txt", ".npy", ".bin", ".ply", ".pcd")
 
 
 def _suffix(path: Path) -> str:
+    if path.name.lower().endswith(".pcd.bin"):  # 5 float32 a point: not a KITTI .bin (replay/scanfiles.py)
+        raise InputError(f"{path}: a nuScenes sweep (.pcd.bin) is a scan: use sapcu upsample-scan")
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise InputError(f"{path}: unknown point-cloud format '{suffix or '(none)'}'; use one of {', '.join(FORMATS)}")

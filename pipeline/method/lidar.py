@@ -43,7 +43,7 @@ from pipeline.method.merge import merge_patches
 from pipeline.method.neighbours import build_tree, knn
 from pipeline.method.outliers import outlier_mask
 from pipeline.method.patches import split_patches
-from pipeline.method.rangeimage import RangeImage, group_median, rings_look_valid
+from pipeline.method.rangeimage import RangeImage, group_median, ring_major, rings_look_valid
 from pipeline.method.sampling import fps, point_areas
 from pipeline.method.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.method.seeds import sample_seeds
@@ -61,6 +61,7 @@ class ScanResult:
     kept_input: int = 0  # input points in the region of interest
     seeds: int = 0
     patches: int = 0  # patches (voxel path) or surface triangles (range image)
+    ring_source: str = ""  # range-image paths: where the rings came from (rangeimage.RING_SOURCES)
 
 
 def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
@@ -106,9 +107,11 @@ def load_scan_projector(cfg: ScanConfig, model: str | None = None):
     return load(model or None, device=cfg.upsample.device)
 
 
-def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None) -> ScanResult:
+def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None, rings=None) -> ScanResult:
     """Upsample a scan (N, 4) float32 (x, y, z metres, reflectance) to (floor(r * n), 4), n the
-    points in the region of interest. `projector` defaults to the shipped model of cfg.seeding."""
+    points in the region of interest. `projector` defaults to the shipped model of cfg.seeding.
+    rings (N,): ring ids from the data (a ring field, an organised cloud's rows), None to find
+    them; with them the points are taken ring by ring (`rangeimage.ring_major`), in any order."""
     cfg = cfg or ScanConfig()
     if cfg.seeding not in SEEDINGS:
         raise InputError(f"seeding must be one of {', '.join(SEEDINGS)}, got {cfg.seeding!r}")
@@ -126,7 +129,11 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
     timer = StageTimer()
     t_start = time.perf_counter()
     with timer.stage("region"):
-        pts = scan[region_mask(scan, cfg)]
+        keep = region_mask(scan, cfg)
+        pts = scan[keep]
+        if rings is not None:
+            order, rings = ring_major(pts, np.asarray(rings)[keep])
+            pts = pts[order]
         n = len(pts)
         if n < cfg.upsample.tri_neighbours + 2:
             raise InputError(
@@ -134,20 +141,21 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             )
         target_new = target_count(n, cfg.rate) - n
     path = {"rangeimage": upsample_rangeimage, "grid": upsample_grid, "voxel": upsample_voxel}[cfg.seeding]
-    res = path(pts, target_new, cfg, projector, timer)
+    res = path(pts, target_new, cfg, projector, timer, rings)
     res.timings["total"] = time.perf_counter() - t_start
     return res
 
 
 def upsample_rangeimage(
-    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer, rings=None
 ) -> ScanResult:
-    """The default path on the points of the region of interest pts (n, 4), in firing order."""
+    """The default path on the points of the region of interest pts (n, 4), in firing order
+    (rings (n,): their rings from the data, or None)."""
     from pipeline.method.scan_kernels import assemble
 
     n = len(pts)
     with timer.stage("rings"):
-        img = _range_image(pts)
+        img = _range_image(pts, rings)
     with timer.stage("triangles"):
         T = surface_triangles(img, cfg.tests)
         if len(T) == 0 and target_new > 0:
@@ -183,11 +191,11 @@ def upsample_rangeimage(
         mask = np.zeros(len(error), bool)
         mask[keep[select(key, target_new)]] = True
         out = assemble(pts, projected, np.flatnonzero(mask), seeds.corners, seeds.bary)  # + reflectance
-    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
+    return ScanResult(out, timer.seconds, n, len(seeds.xyz), len(T), img.ring_source)
 
 
 def upsample_grid(
-    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer, rings=None
 ) -> ScanResult:
     """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
     virtual beams per ring, one point per input point and beam. No outlier test: a denser
@@ -197,7 +205,7 @@ def upsample_grid(
 
     n = len(pts)
     with timer.stage("rings"):
-        img = _range_image(pts)
+        img = _range_image(pts, rings)
     with timer.stage("seeds"):
         seeds = grid_seeds(img, cfg.rate)
         chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
@@ -213,13 +221,14 @@ def upsample_grid(
         projected[on] = p
     with timer.stage("thin"):  # the name the other paths give their last stage
         out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
-    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.key), patches=len(img.ring_elevation))
+    return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source)
 
 
-def _range_image(pts: np.ndarray) -> RangeImage:
-    """The range image of the region's points pts (n, >=3), or one clear InputError when they
-    hold no rings (not a spinning scan in firing order, nor elevation beams)."""
-    img = RangeImage.from_points(pts[:, :3])
+def _range_image(pts: np.ndarray, rings=None) -> RangeImage:
+    """The range image of the region's points pts (n, >=3) (rings (n,) from the data, or None),
+    or one clear InputError when they hold no rings (not a spinning scan in firing order, nor
+    elevation beams)."""
+    img = RangeImage.from_points(pts[:, :3], rings)
     if not rings_look_valid(img.ring, len(pts)):
         raise InputError(
             f"scan: {int(img.ring.max()) + 1} rings found in {len(pts)} points: not a spinning "
@@ -228,8 +237,11 @@ def _range_image(pts: np.ndarray) -> RangeImage:
     return img
 
 
-def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:
-    """The paper's seeding over patches (the reference) on the region's points pts (n, 4)."""
+def upsample_voxel(
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer, rings=None
+) -> ScanResult:
+    """The paper's seeding over patches (the reference) on the region's points pts (n, 4); it
+    reads no rings (`rings` is ignored)."""
     ucfg = cfg.upsample
     n = len(pts)
     with timer.stage("patches"):

@@ -142,10 +142,19 @@ def ring_impurity(ring: np.ndarray, beam: np.ndarray) -> float:
 MAX_IMPURITY = 0.05  # order-based rings straddling beams for more than 5 % of the points: wrong
 
 
+RING_SOURCES = ("data", "firing order", "elevations")  # RangeImage.ring_source: where its rings came from
+
+
 def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.ndarray:
     """(N,) int64 ring id per point (0 = top ring present) of a scan xyz (N, 3) metres: the
     order-based rings (`estimate_rings`) where the firing order gives them, else the elevation
-    beams (`elevation_rings`). `elevation_rad` (N,): the points' elevations, rad, if already known.
+    beams (`elevation_rings`); `scan_rings_from` also says which."""
+    return scan_rings_from(xyz, elevation_rad)[0]
+
+
+def scan_rings_from(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+    """(rings as `scan_rings`, "firing order" or "elevations": which gave them) of a scan xyz
+    (N, 3) metres. `elevation_rad` (N,): the points' elevations, rad, if already known.
 
     When the elevations fall into separate beams, those beams are the rows of the range image,
     and the order-based rings are kept only if they agree with them: they pass
@@ -160,16 +169,42 @@ def scan_rings(xyz: np.ndarray, elevation_rad: np.ndarray | None = None) -> np.n
     xyz = np.asarray(xyz[:, :3], np.float64)
     order = estimate_rings(xyz)
     if len(xyz) == 0:
-        return order
+        return order, "firing order"
     beam = elevation_rings(xyz, elevation_rad=elevation_rad)
     if beam is None:
-        return order
+        return order, "firing order"
     agree = (
         rings_look_valid(order, len(xyz))
         and int(order.max()) <= int(beam.max())
         and ring_impurity(order, beam) <= MAX_IMPURITY
     )
-    return order if agree else beam
+    return (order, "firing order") if agree else (beam, "elevations")
+
+
+def data_rings(ring: np.ndarray, elevation_rad: np.ndarray) -> np.ndarray:
+    """(N,) int64 ring ids 0..R-1, 0 = the top ring, of ring ids as a sensor's data gives them
+    (ring (N,) any whole numbers: a Velodyne driver counts from the bottom beam, nuScenes and
+    Ouster rows from the top, a decimated scan skips ids), ranked by their median elevation
+    (elevation_rad (N,)): the range image's rows, whatever the sensor's numbering."""
+    ring = np.asarray(ring, np.int64)
+    if len(ring) == 0:
+        return ring
+    ids, dense = np.unique(ring, return_inverse=True)
+    med = group_median(elevation_rad, dense, len(ids))
+    rank = np.empty(len(ids), np.int64)
+    rank[np.argsort(-med, kind="stable")] = np.arange(len(ids))
+    return rank[dense]
+
+
+def ring_major(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(order (N,), its rings (N,)): the points xyz (N, 3) with data ring ids ring (N,) sorted
+    ring by ring (`data_rings`, top first) and by azimuth within a ring, as a spinning sensor
+    fires them, and their `data_rings` in that order. A column-major cloud (nuScenes) is stored
+    the other way round."""
+    xyz = np.asarray(xyz[:, :3], np.float64)
+    ring = data_rings(ring, elevation(xyz))
+    order = np.lexsort((azimuth(xyz), ring))
+    return order, ring[order]
 
 
 def candidate_triangles(
@@ -205,11 +240,12 @@ def rings_look_valid(ring: np.ndarray, n: int) -> bool:
 
 @dataclass
 class RangeImage:
-    """A scan (N, 3) metres, seen as the sensor sees it (rings from `scan_rings` by default:
-    the firing order, or the elevations where the order does not give rings).
+    """A scan (N, 3) metres, seen as the sensor sees it: rings from the data where it gives
+    them (`data_rings`), else from `scan_rings` (the firing order, or the elevations where the
+    order does not give rings).
 
     ring (N,) int64, azimuth (N,) rad in [0, 2 pi), elevation (N,) rad, range (N,) metres;
-    ring_elevation (R,) median elevation per ring, rad.
+    ring_elevation (R,) median elevation per ring, rad; ring_source: one of RING_SOURCES.
     """
 
     xyz: np.ndarray
@@ -218,14 +254,21 @@ class RangeImage:
     elevation: np.ndarray
     range: np.ndarray
     ring_elevation: np.ndarray
+    ring_source: str = "firing order"
 
     @staticmethod
     def from_points(xyz: np.ndarray, ring: np.ndarray | None = None) -> RangeImage:
+        """The range image of xyz (N, >=3) metres; ring (N,): ring ids from the data (any whole
+        numbers, ranked by elevation: `data_rings`), None to find them (`scan_rings_from`)."""
         xyz = np.asarray(xyz[:, :3], np.float64)
         el = elevation(xyz)
-        ring = scan_rings(xyz, el) if ring is None else ring
+        if ring is None:
+            ring, source = scan_rings_from(xyz, el)
+        else:
+            ring, source = data_rings(ring, el), "data"
         rng = np.linalg.norm(xyz, axis=1)
-        return RangeImage(xyz, ring, azimuth(xyz), el, rng, group_median(el, ring, int(ring.max()) + 1))
+        med = group_median(el, ring, int(ring.max()) + 1)
+        return RangeImage(xyz, ring, azimuth(xyz), el, rng, med, source)
 
     @property
     def order(self) -> np.ndarray:

@@ -105,17 +105,23 @@ def make_episode(
     rng: np.random.Generator,
     count: int,
     tests: TriangleTests,
+    ring: np.ndarray | None = None,
 ) -> Episode | None:
     """A decimated version of a full scan (N, 3) in scan order, with up to `count` labelled seeds.
     caster: anything with an open3d RaycastingScene `.scene` over the true surface in the frame
-    of scan + origin (a simulator's Raycaster, or a MeshDistance over the scan's own surface)."""
+    of scan + origin (a simulator's Raycaster, or a MeshDistance over the scan's own surface).
+    ring (N,): the scan's rings where known (the data's, or its elevations'), else the firing order's."""
     import open3d as o3d
 
     from pipeline.method.rangeimage import estimate_rings
 
-    ring = estimate_rings(scan_xyz)
-    sparse = scan_xyz[decimate(scan_xyz, how, rng, ring)]
-    img = RangeImage.from_points(sparse)
+    given = ring is not None
+    ring = ring if given else estimate_rings(scan_xyz)
+    keep = decimate(scan_xyz, how, rng, ring)
+    sparse = scan_xyz[keep]
+    if len(sparse) < 16:  # nothing left to triangulate
+        return None
+    img = RangeImage.from_points(sparse, ring[keep] if given else None)
     if not rings_look_valid(img.ring, len(sparse)):
         return None
     T = surface_triangles(img, tests)
@@ -145,25 +151,40 @@ def make_episode(
 
 
 def scan_episodes(
-    xyz: np.ndarray, cfg: ScanTrainConfig, rng: np.random.Generator, tests: TriangleTests, repeats: int
+    xyz: np.ndarray,
+    cfg: ScanTrainConfig,
+    rng: np.random.Generator,
+    tests: TriangleTests,
+    repeats: int,
+    rings: np.ndarray | None = None,
 ) -> list[Episode]:
-    """Episodes of one full-resolution scan xyz (N, 3) metres in firing order, labelled by its own
-    zipper surface (in-range points, 2-50 m): `repeats` of each decimation. None when the scan is
-    not a spinning scan in firing order (its rings do not look valid) or has no surface."""
-    from pipeline.bench.lidar import build_gt_mesh
+    """Episodes of one full-resolution scan xyz (N, 3) metres, labelled by its own zipper surface
+    (in-range points, 2-50 m): `repeats` of each decimation. rings (N,): from the data (a ring
+    field, an organised cloud's rows; the points are then taken ring by ring, whatever their
+    order), else the scan's own (`scan_rings`: the firing order, or the elevations). None when
+    the scan is no spinning scan (its rings do not look valid) or has no surface."""
+    from pipeline.bench.lidar import build_gt_mesh, in_range
     from pipeline.bench.metrics import MeshDistance
-    from pipeline.method.rangeimage import estimate_rings
+    from pipeline.method.rangeimage import ring_major, scan_rings
 
-    if len(xyz) < 64 or not rings_look_valid(estimate_rings(xyz), len(xyz)):
+    if len(xyz) < 64:
         return []
-    V, T = build_gt_mesh(xyz)  # the in-range points (2-50 m) and their surface
+    if rings is None:
+        ring = scan_rings(xyz)
+    else:
+        order, ring = ring_major(xyz, rings)
+        xyz = xyz[order]
+    if not rings_look_valid(ring, len(xyz)):
+        return []
+    V, T = build_gt_mesh(xyz, ring)  # the in-range points (2-50 m) and their surface
+    ring = ring[in_range(xyz)]
     if len(T) == 0:
         return []
     labels = MeshDistance(V, T)  # its RaycastingScene gives the closest points
     eps = []
     for how in cfg.decimations:
         for _ in range(repeats):
-            ep = make_episode(V, np.zeros(3), labels, how, rng, cfg.seeds_per_episode, tests)
+            ep = make_episode(V, np.zeros(3), labels, how, rng, cfg.seeds_per_episode, tests, ring)
             if ep is not None:
                 eps.append(ep)
     return eps
@@ -184,14 +205,14 @@ def build_episodes(cfg: ScanTrainConfig, log=print) -> tuple[list[Episode], list
             n_frames = len(pick(len(src), cfg.scan_frames))
             repeats = max(1, round(cfg.scan_repeats / n_frames))
             before, used = len(scan_eps), 0
-            for _, xyz in frames_of(src, cfg.scan_frames):
-                got = scan_episodes(xyz, cfg, rng, tests, repeats)
+            for _, xyz, rings in frames_of(src, cfg.scan_frames):
+                got = scan_episodes(xyz, cfg, rng, tests, repeats, rings)
                 used += bool(got)
                 scan_eps += got
             if len(scan_eps) == before:
                 raise InputError(
                     f"--scans {name}: no frame gave a training episode (not full-resolution "
-                    "spinning-LiDAR scans in firing order?)"
+                    "spinning-LiDAR scans: no rings in the data, the firing order or the elevations?)"
                 )
             log(f"{name}: {used}/{n_frames} frames, {len(scan_eps) - before} episodes")
     street_eps: list[Episode] = []

@@ -1,0 +1,129 @@
+"""Scan files written byte for byte as their published layouts say, with numpy alone (not with
+the product's readers), for the format tests and scripts/sensor_files.py.
+
+* nuScenes LIDAR_TOP `.pcd.bin`: 5 little-endian float32 a point, x, y, z, intensity 0-255,
+  ring index, stored column by column (nuscenes-devkit LidarPointCloud.from_file reads
+  np.fromfile(dtype=float32).reshape(-1, 5));
+* PCD v0.7 as PCL's pcl::PCDWriter writes it: the header lines in PCL's order, then `DATA ascii`
+  (one line a point, fields separated by a space) or `DATA binary` (the points' fields packed,
+  no padding, little-endian);
+* sensor_msgs/PointCloud2 of the ROS 2 Velodyne driver (velodyne_pointcloud PointXYZIRT):
+  x, y, z, intensity FLOAT32 at 0, 4, 8, 12, ring UINT16 at 16, time FLOAT32 at 18, point_step 22.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from replay.simulate import Drive
+
+
+def column_major(pts: np.ndarray, laser: np.ndarray, azimuth_step_deg: float) -> np.ndarray:
+    """Indices of a laser-by-laser scan (pts (N, >=3), laser (N,)) in nuScenes' order: firing
+    column by firing column (azimuth), the lasers of a column together."""
+    col = np.round((np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) % 360.0) / azimuth_step_deg).astype(np.int64)
+    return np.lexsort((laser, col))
+
+
+def velodyne_ring(laser: np.ndarray, beams: int) -> np.ndarray:
+    """The ring a Velodyne driver gives laser (0 = the top one): it counts from the bottom beam."""
+    return beams - 1 - laser
+
+
+def simulated_sweep(sensor, seed: int = 5, frame: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(scan (N, 4) float32 laser by laser, laser (N,) int64) of a simulated drive's frame."""
+    return Drive(n_frames=3, seed=seed, sensor=sensor).sweep(frame)
+
+
+def write_nuscenes(path: Path, xyz: np.ndarray, intensity_255: np.ndarray, ring: np.ndarray) -> None:
+    """A nuScenes .pcd.bin: x, y, z, intensity (0-255), ring, float32 little-endian, as given."""
+    np.column_stack([xyz, intensity_255, ring]).astype("<f4").tofile(path)
+
+
+PCD_TYPES = {"f4": ("F", 4), "f8": ("F", 8), "u1": ("U", 1), "u2": ("U", 2), "u4": ("U", 4), "i2": ("I", 2)}
+
+
+def pcd_header(names, dtypes, width: int, height: int, data: str) -> bytes:
+    """PCL's PCD v0.7 header (pcl::PCDWriter::generateHeader's lines and order)."""
+    types = [PCD_TYPES[np.dtype(t).str[1:]] for t in dtypes]
+    lines = [
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION 0.7",
+        "FIELDS " + " ".join(names),
+        "SIZE " + " ".join(str(s) for _, s in types),
+        "TYPE " + " ".join(t for t, _ in types),
+        "COUNT " + " ".join("1" for _ in names),
+        f"WIDTH {width}",
+        f"HEIGHT {height}",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        f"POINTS {width * height}",
+        f"DATA {data}",
+    ]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def write_pcd(path: Path, columns: dict[str, np.ndarray], data: str = "binary", height: int = 1) -> None:
+    """A PCD file of named columns (name -> (N,) array, its dtype the field's type), ascii or
+    binary, organised with `height` rows when > 1 (N = height * width, row-major)."""
+    names = list(columns)
+    n = len(columns[names[0]])
+    rec = np.zeros(n, dtype=[(k, np.asarray(v).dtype.newbyteorder("<")) for k, v in columns.items()])
+    for k, v in columns.items():
+        rec[k] = v
+    head = pcd_header(names, [rec.dtype[k] for k in names], n // height, height, data)
+    if data == "binary":
+        body = rec.tobytes()
+    else:
+        body = b"".join(
+            (" ".join(_ascii(rec[k][i]) for k in names) + "\n").encode("ascii") for i in range(n)
+        )  # a test-sized file: a loop is fine here
+    Path(path).write_bytes(head + body)
+
+
+def _ascii(v) -> str:
+    return repr(float(v)) if np.issubdtype(type(v), np.floating) else str(int(v))
+
+
+VELODYNE_PC2 = (("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7))
+
+
+def velodyne_pc2_data(xyz: np.ndarray, intensity: np.ndarray, ring: np.ndarray, time_s: np.ndarray) -> bytes:
+    """The data of a Velodyne driver's PointCloud2 (VELODYNE_PC2 layout, point_step 22)."""
+    rec = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2"), ("t", "<f4")])
+    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rec["i"], rec["r"], rec["t"] = intensity, ring, time_s
+    assert rec.dtype.itemsize == 22
+    return rec.tobytes()
+
+
+def write_velodyne_bag(path: Path, clouds, topic: str = "/velodyne_points", height: int = 1) -> None:
+    """A rosbag2 (MCAP) bag of Velodyne-layout PointCloud2 messages, clouds: [(stamp_ns, data bytes)]."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import StoragePlugin
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection(topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
+        for stamp, data in clouds:
+            n = len(data) // 22
+            msg = T["sensor_msgs/msg/PointCloud2"](
+                header=T["std_msgs/msg/Header"](
+                    stamp=T["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9),
+                    frame_id="velodyne",
+                ),
+                height=height,
+                width=n // height,
+                fields=[
+                    T["sensor_msgs/msg/PointField"](name=k, offset=o, datatype=d, count=1) for k, o, d in VELODYNE_PC2
+                ],
+                is_bigendian=False,
+                point_step=22,
+                row_step=22 * (n // height),
+                data=np.frombuffer(data, np.uint8),
+                is_dense=True,
+            )
+            w.write(conn, stamp, ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))

@@ -1,0 +1,288 @@
+"""Any spinning LiDAR's files (issue 24): nuScenes .pcd.bin (column-major, ring column), PCD with
+any fields (ascii, binary, binary_compressed), organised clouds (rows are beams), Velodyne-driver
+bags (ring, time), each written byte for byte as its published layout says (tests/format_writers.py),
+read through the one dataset interface, upsampled with their rings; and every file that does not
+fit its format refused with one line through the real CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from format_writers import (
+    column_major,
+    simulated_sweep,
+    velodyne_pc2_data,
+    velodyne_ring,
+    write_nuscenes,
+    write_pcd,
+    write_velodyne_bag,
+)
+
+from pipeline.errors import InputError
+from pipeline.method.config import ScanConfig
+from pipeline.method.rangeimage import RangeImage, data_rings, elevation, scan_rings
+from replay.datasets import Bag, BinFile, open_one
+from replay.scanfiles import read_scan, scale_intensity
+from replay.sensors import SENSORS, sensor_profile
+
+REPO = Path(__file__).resolve().parents[1]
+BEAMS = 32
+
+
+def sapcu(*args, timeout=600):
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    """A simulated HDL-32E sweep (1 deg steps: ~10k points), laser by laser, and each point's laser."""
+    return simulated_sweep(sensor_profile("hdl32e", azimuth_step_deg=1.0))
+
+
+@pytest.fixture(scope="module")
+def nuscenes(sweep, tmp_path_factory):
+    """The sweep as nuScenes stores it: column-major, intensity 0-255, rings counted from the bottom."""
+    pts, laser = sweep
+    order = column_major(pts, laser, 1.0)
+    path = tmp_path_factory.mktemp("nus") / "sweep.pcd.bin"
+    write_nuscenes(path, pts[order, :3], np.round(pts[order, 3] * 255), velodyne_ring(laser[order], BEAMS))
+    return path, order
+
+
+def test_nuscenes_sweep_reads_with_its_ring_column(sweep, nuscenes):
+    pts, laser = sweep
+    path, order = nuscenes
+    ds = open_one(path)
+    assert isinstance(ds, BinFile) and len(ds) == 1
+    frame = ds.frame(0)
+    assert frame.fields == ("x", "y", "z", "intensity", "ring") and frame.rings_from == "ring field"
+    np.testing.assert_array_equal(frame.points[:, :3], pts[order, :3])  # column-major order kept
+    np.testing.assert_allclose(frame.scan()[:, 3], np.round(pts[order, 3] * 255) / 255, atol=1e-6)  # 0..1
+    np.testing.assert_array_equal(frame.rings(), BEAMS - 1 - laser[order])
+
+
+def test_data_rings_rank_any_numbering_top_first(sweep):
+    pts, laser = sweep
+    xyz = pts[:, :3].astype(np.float64)
+    bottom_first_sparse = 3 * (BEAMS - 1 - laser) + 7  # a driver's numbering, with gaps
+    np.testing.assert_array_equal(data_rings(bottom_first_sparse, elevation(xyz)), laser)
+    img = RangeImage.from_points(xyz, bottom_first_sparse)
+    assert img.ring_source == "data"
+    np.testing.assert_array_equal(img.ring, laser)
+    assert RangeImage.from_points(xyz).ring_source == "firing order"
+
+
+def test_column_major_sweep_with_rings_upsamples_as_the_firing_order_scan(sweep, nuscenes):
+    """The column-major file, its ring column given, gives the same points as the same sweep in
+    firing order (rings from the order): exact counts, the same new points."""
+    from pipeline.method.lidar import load_scan_projector, upsample_scan
+
+    pts, _ = sweep
+    cfg = ScanConfig(rate=4.0)
+    projector = load_scan_projector(cfg)
+    frame = open_one(nuscenes[0]).frame(0)
+    given = upsample_scan(frame.scan(), cfg, projector, frame.rings())
+    ordered = upsample_scan(np.column_stack([pts[:, :3], frame.scan()[np.argsort(nuscenes[1]), 3]]), cfg, projector)
+    n = given.kept_input
+    assert len(given.points) == int(np.floor(4.0 * n)) == len(ordered.points)
+    assert (given.ring_source, ordered.ring_source) == ("data", "firing order")
+    a, b = (np.unique(r.points, axis=0) for r in (given, ordered))
+    np.testing.assert_array_equal(a, b)  # the same points, in another order
+
+
+PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "time")
+
+
+def _pcd_columns(pts, laser):
+    n = len(pts)
+    return {
+        "x": pts[:, 0].astype(np.float32),
+        "y": pts[:, 1].astype(np.float32),
+        "z": pts[:, 2].astype(np.float32),
+        "intensity": np.round(pts[:, 3] * 255).astype(np.float32),  # a Velodyne driver's 0-255
+        "ring": velodyne_ring(laser, BEAMS).astype(np.uint16),
+        "time": (np.arange(n) * 1e-6).astype(np.float32),
+    }
+
+
+@pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])
+def test_pcd_with_ring_and_time_in_each_encoding(tmp_path, sweep, data):
+    pts, laser = sweep
+    cols = _pcd_columns(pts, laser)
+    path = tmp_path / f"scan_{data}.pcd"
+    if data == "binary_compressed":  # LZF: written by pypcd4 (PCL's own compression)
+        from pypcd4 import Encoding, PointCloud
+
+        rec = np.column_stack([cols[k].astype(np.float64) for k in PCD_FIELDS])
+        types = (np.float32,) * 4 + (np.uint16, np.float32)
+        PointCloud.from_points(rec, PCD_FIELDS, types).save(path, encoding=Encoding.BINARY_COMPRESSED)
+    else:
+        write_pcd(path, cols, data)
+    scan = read_scan(path)
+    assert scan.fields == PCD_FIELDS and scan.rings_from == "ring field"
+    np.testing.assert_array_equal(scan.points[:, :3], pts[:, :3])
+    np.testing.assert_allclose(scan.points[:, 3], cols["intensity"] / 255, atol=1e-6)
+    np.testing.assert_array_equal(scan.points[:, 4], cols["ring"])
+    np.testing.assert_array_equal(scan.points[:, 5], cols["time"])
+
+
+def test_pcd_header_is_pcl_s(tmp_path, sweep):
+    pts, laser = sweep
+    path = tmp_path / "scan.pcd"
+    write_pcd(path, _pcd_columns(pts[:3], laser[:3]), "binary")
+    head = path.read_bytes().split(b"DATA binary\n")[0].decode()
+    assert head.splitlines()[1:6] == [
+        "VERSION 0.7",
+        "FIELDS x y z intensity ring time",
+        "SIZE 4 4 4 4 2 4",
+        "TYPE F F F F U F",
+        "COUNT 1 1 1 1 1 1",
+    ]
+    assert path.stat().st_size == len(head) + len("DATA binary\n") + 3 * 22  # packed: 22 bytes a point
+
+
+def organised(pts, laser, beams: int, step_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(H*W, 4) float32 grid (row = laser, column = azimuth step; NaN where no return), and the
+    grid index of each point of pts."""
+    width = int(round(360.0 / step_deg))
+    col = np.round((np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) % 360.0) / step_deg).astype(np.int64) % width
+    grid = np.full((beams * width, 4), np.nan, np.float32)
+    cell = laser * width + col
+    grid[cell] = pts
+    return grid, cell
+
+
+def test_organised_cloud_rows_are_its_rings(tmp_path, sweep):
+    """An Ouster-like organised PCD (HEIGHT = beams, no ring field): row r is ring r; pixels
+    without a return are dropped after their rows gave the rings."""
+    pts, laser = sweep
+    grid, cell = organised(pts, laser, BEAMS, 1.0)
+    path = tmp_path / "os.pcd"
+    inten = np.nan_to_num(grid[:, 3] * 65535).astype(np.uint16)  # Ouster's 16-bit signal
+    write_pcd(path, {"x": grid[:, 0], "y": grid[:, 1], "z": grid[:, 2], "intensity": inten}, "binary", height=BEAMS)
+    frame = open_one(path).frame(0)
+    assert frame.rings_from == "rows" and frame.fields == ("x", "y", "z", "intensity", "ring")
+    keep = np.sort(cell)
+    np.testing.assert_array_equal(frame.points[:, :3], grid[keep, :3])
+    np.testing.assert_array_equal(frame.rings(), keep // (len(grid) // BEAMS))
+    np.testing.assert_allclose(frame.scan()[:, 3], inten[keep] / 65535, atol=1e-6)
+
+
+def test_velodyne_driver_bag_keeps_ring_and_time(tmp_path, sweep):
+    pts, laser = sweep
+    ring = velodyne_ring(laser, BEAMS)
+    t = np.linspace(0, 0.1, len(pts))
+    data = velodyne_pc2_data(pts[:, :3], np.round(pts[:, 3] * 255), ring, t)
+    path = tmp_path / "velodyne_bag"
+    write_velodyne_bag(path, [(1_000_000_000, data), (1_100_000_000, data)])
+    ds = open_one(path)
+    assert isinstance(ds, Bag) and len(ds) == 2
+    frame = ds.frame(1)
+    assert frame.fields == PCD_FIELDS and frame.rings_from == "ring field"
+    np.testing.assert_array_equal(frame.points[:, :3], pts[:, :3])
+    np.testing.assert_array_equal(frame.rings(), ring)
+    np.testing.assert_allclose(frame.points[:, 5], t.astype(np.float32))
+    assert 0 <= frame.scan()[:, 3].min() and frame.scan()[:, 3].max() <= 1
+
+
+def test_intensity_scale_is_the_format_s():
+    np.testing.assert_allclose(scale_intensity(np.array([0.0, 0.5, 1.0])), [0, 0.5, 1])  # KITTI: kept
+    np.testing.assert_allclose(scale_intensity(np.array([0.0, 51.0, 255.0])), [0, 0.2, 1])  # Velodyne 0-255
+    np.testing.assert_allclose(scale_intensity(np.array([0.0, 51.0]), 255.0), [0, 0.2])  # nuScenes: its scale
+
+
+@pytest.mark.parametrize("name", list(SENSORS))
+def test_each_sensor_profile_simulates_its_beams(name):
+    sensor = sensor_profile(name, azimuth_step_deg=2.0)
+    pts, laser = simulated_sweep(sensor)
+    beams = len(SENSORS[name]["elevations_deg"])
+    assert laser.max() + 1 == beams
+    ring = scan_rings(pts[:, :3].astype(np.float64))
+    assert int(ring.max()) + 1 <= beams and np.unique(ring).size >= beams - 2  # a beam may see only sky
+
+
+def test_train_scan_takes_a_column_major_sweep(tmp_path, nuscenes):
+    """Issue 24's failing command: train-scan on a 32-beam column-major sweep (with its rings)."""
+    r = sapcu(
+        "train-scan", "--scenes", "0", "--scans", nuscenes[0], "--init", "pipeline/models/sapcu_scan.pt",
+        "--steps", "3", "--out", tmp_path / "nus",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "1/1 frames" in r.stdout and (tmp_path / "nus" / "model.pt").is_file()
+
+
+def test_upsample_scan_cli_on_a_nuscenes_sweep(tmp_path, nuscenes):
+    out = tmp_path / "out.bin"
+    r = sapcu("upsample-scan", nuscenes[0], "-r", "4", "-o", out)
+    assert r.returncode == 0, r.stderr
+    n = len(np.fromfile(nuscenes[0], "<f4")) // 5
+    assert len(np.fromfile(out, "<f4")) // 4 == 4 * n  # every point in range: floor(4 n)
+    assert "rings from data (ring field)" in r.stdout
+
+
+def _bad_files(tmp: Path, sweep) -> dict[str, tuple[Path, str]]:
+    pts, laser = sweep
+    cols = _pcd_columns(pts[:50], laser[:50])
+    out = {}
+    p = tmp / "short.pcd.bin"
+    p.write_bytes(b"\0" * 21)
+    out["nuscenes_size"] = (p, "not a whole number of nuScenes (.pcd.bin) points (20 bytes each)")
+    p = tmp / "kitti_as_nus.pcd.bin"  # a KITTI scan renamed: 20 x 16 bytes, a fit in size only
+    pts[:20].astype("<f4").tofile(p)
+    out["nuscenes_layout"] = (p, "kitti_as_nus.pcd.bin: ")
+    p = tmp / "short.bin"
+    p.write_bytes(b"\0" * 17)
+    out["kitti_size"] = (p, "not a whole number of KITTI points (16 bytes each)")
+    p = tmp / "no_x.pcd"
+    write_pcd(p, {k: v for k, v in cols.items() if k != "x"})
+    out["pcd_missing_x"] = (p, "no x field")
+    p = tmp / "int_x.pcd"
+    write_pcd(p, {**cols, "x": cols["x"].astype(np.uint8)})
+    out["pcd_type"] = (p, "field x is uint8, expected a float type")
+    p = tmp / "fraction_ring.pcd"
+    write_pcd(p, {**cols, "ring": cols["ring"] + np.float32(0.5)})
+    out["pcd_ring"] = (p, "are not beam indices")
+    p = tmp / "truncated.pcd"
+    write_pcd(p, cols)
+    p.write_bytes(p.read_bytes()[:-22])
+    out["pcd_truncated"] = (p, "truncated.pcd: ")
+    p = tmp / "garbage.pcd"
+    p.write_bytes(b"not a pcd\n1 2 3\n")
+    out["pcd_garbage"] = (p, "not a readable PCD file")
+    return out
+
+
+BAD = ["nuscenes_size", "nuscenes_layout", "kitti_size", "pcd_missing_x", "pcd_type", "pcd_ring", "pcd_truncated"]
+
+
+@pytest.mark.parametrize("case", [*BAD, "pcd_garbage"])
+def test_bad_files_are_refused_in_one_line_by_each_reader(tmp_path, sweep, case):
+    path, message = _bad_files(tmp_path, sweep)[case]
+    with pytest.raises(InputError) as err:
+        read_scan(path)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("command", ["upsample-scan", "train-scan"])
+def test_bad_files_through_the_cli(tmp_path, sweep, command):
+    """The real CLI: one line on stderr, exit 2, no traceback, for every bad file."""
+    cases = _bad_files(tmp_path, sweep)
+    if command == "train-scan":  # the same readers: one of each kind of fault is enough
+        cases = {k: cases[k] for k in ("nuscenes_layout", "pcd_missing_x", "pcd_truncated")}
+    for case, (path, message) in cases.items():
+        if command == "upsample-scan":
+            r = sapcu("upsample-scan", path, "-r", "4", "-o", tmp_path / "o.bin")
+        else:
+            r = sapcu("train-scan", "--scenes", "0", "--scans", path, "--steps", "1", "--out", tmp_path / case)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], (case, r.returncode, r.stderr)
