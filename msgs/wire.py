@@ -26,12 +26,20 @@ from pipeline.errors import InputError
 SCHEMA = "sapcu.pointcloud2"
 STATS_SCHEMA = "sapcu.stats"
 END_SCHEMA = "sapcu.end"
-VERSION = 1
+VERSION = 1  # stats and end-of-stream messages; point clouds: 1, or 2 with OPTIONAL_FIELDS
+CLOUD_VERSIONS = (1, 2)
 
-# PointCloud2 datatype codes (sensor_msgs/msg/PointField). Only FLOAT32 is carried today; the
+# PointCloud2 datatype codes (sensor_msgs/msg/PointField). Version 1 carries FLOAT32 only; the
 # others are listed so an error can name what it got.
 DATATYPES = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32", 7: "FLOAT32", 8: "FLOAT64"}
 FLOAT32 = 7
+UINT16 = 4
+SIZES = {UINT16: 2, FLOAT32: 4}  # bytes of the datatypes carried
+# Version 2: the fields a spinning LiDAR's driver adds (ROS 2 Velodyne / Ouster PointCloud2),
+# with the datatype they must have; every other field is FLOAT32. Fields are packed in order,
+# each at the previous one's offset + size (the Velodyne driver's x, y, z, intensity, ring, time
+# at 0, 4, 8, 12, 16, 18, point_step 22). docs/wire_format.md, "Version 2".
+OPTIONAL_FIELDS = {"ring": UINT16, "time": FLOAT32}
 DEFAULT_FIELDS = ("x", "y", "z", "intensity")
 
 # Default topics (ROS-style names); a subscriber must compare the topic frame exactly, because
@@ -95,7 +103,8 @@ class WireError(InputError):
 class Cloud:
     """A decoded point-cloud message.
 
-    points: (N, C) float32, a read-only view on the received buffer (no copy); x, y, z in metres.
+    points: (N, C) float32, a read-only view on the received buffer (no copy; version 2 with a
+    UINT16 field: a float32 copy, the ring ids exact); x, y, z in metres. version: the header's.
     """
 
     topic: str
@@ -105,6 +114,7 @@ class Cloud:
     fields: tuple[str, ...]
     points: np.ndarray
     height: int = 1
+    version: int = 1
 
     @property
     def n_points(self) -> int:
@@ -120,11 +130,14 @@ def encode(
     frame_id: str = "velodyne",
     fields: tuple[str, ...] | list[str] = DEFAULT_FIELDS,
     height: int = 1,
+    version: int | None = None,
 ) -> list[bytes | memoryview]:
-    """Encode an (N, C) float32 array (C == len(fields)) as the 3-frame message.
+    """Encode an (N, C) float32 array (C == len(fields)) as the 3-frame message: version 2 when
+    a field of OPTIONAL_FIELDS has a datatype other than FLOAT32 (`ring`: UINT16, whole numbers
+    0..65535), else version 1 (`version` forces one; 1 writes every field as FLOAT32).
 
-    The data frame is a memoryview on the (contiguous, little-endian) array: no copy when the
-    input already is float32 C-contiguous.
+    Version 1's data frame is a memoryview on the (contiguous, little-endian) array: no copy
+    when the input already is float32 C-contiguous.
     """
     pts = np.ascontiguousarray(points, dtype="<f4")
     fields = tuple(fields)
@@ -137,21 +150,56 @@ def encode(
         raise WireError(f"{n} points do not fill {height} rows")
     if not np.isfinite(pts).all():  # receivers reject them; fail at the source instead
         raise WireError("points hold NaN or infinite values")
-    header = _header(seq, stamp_ns, frame_id, fields, n // height, height, True)
-    return [topic.encode("utf-8"), header, memoryview(pts).cast("B")]
+    types = datatypes(fields, version)
+    version = 2 if any(t != FLOAT32 for t in types) else 1
+    header = _header(seq, stamp_ns, frame_id, fields, types, n // height, height, True, version)
+    return [topic.encode("utf-8"), header, pack(pts, types) if version == 2 else memoryview(pts).cast("B")]
 
 
-def _header(seq, stamp_ns, frame_id, fields, width, height, dense) -> bytes:
-    step = 4 * len(fields)
+def datatypes(fields, version: int | None = None) -> tuple[int, ...]:
+    """The datatype of each field in a cloud of this version (None: 2 where OPTIONAL_FIELDS asks)."""
+    if version == 1:
+        return (FLOAT32,) * len(fields)
+    return tuple(OPTIONAL_FIELDS.get(f, FLOAT32) for f in fields)
+
+
+def offsets(types) -> tuple[list[int], int]:
+    """(each field's byte offset, point_step) of fields of these datatypes, packed in order."""
+    sizes = [SIZES[t] for t in types]
+    return [int(o) for o in np.cumsum([0, *sizes[:-1]])], int(sum(sizes))
+
+
+def _record_dtype(types) -> np.dtype:
+    offs, step = offsets(types)
+    codes = {FLOAT32: "<f4", UINT16: "<u2"}
+    return np.dtype({"names": [f"f{i}" for i in range(len(types))], "formats": [codes[t] for t in types],
+                     "offsets": offs, "itemsize": step})  # fmt: skip
+
+
+def pack(points: np.ndarray, types) -> bytes:
+    """The data frame of (N, C) float32 points whose fields have these datatypes (packed records)."""
+    rec = np.zeros(len(points), _record_dtype(types))
+    for i, t in enumerate(types):
+        col = points[:, i]
+        if t == UINT16 and (col.min(initial=0) < 0 or col.max(initial=0) > 65535 or not np.all(col == np.round(col))):
+            raise WireError(f"field {i} is UINT16: its values must be whole numbers 0..65535")
+        rec[f"f{i}"] = col
+    return rec.tobytes()
+
+
+def _header(seq, stamp_ns, frame_id, fields, types, width, height, dense, version=1) -> bytes:
+    offs, step = offsets(types)
     head = {
         "schema": SCHEMA,
-        "version": VERSION,
+        "version": version,
         "seq": int(seq),
         "stamp_ns": int(stamp_ns),
         "frame_id": str(frame_id),
         "height": int(height),
         "width": int(width),
-        "fields": [{"name": f, "offset": 4 * i, "datatype": FLOAT32, "count": 1} for i, f in enumerate(fields)],
+        "fields": [
+            {"name": f, "offset": o, "datatype": t, "count": 1} for f, o, t in zip(fields, offs, types, strict=True)
+        ],
         "point_step": step,
         "row_step": step * int(width),
         "is_bigendian": False,
@@ -203,8 +251,8 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
         raise WireError("header is not a JSON object")
     if head.get("schema") != SCHEMA:
         raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}", "schema")
-    if not _is_uint(head.get("version")) or head["version"] != VERSION:  # true == 1 in Python
-        raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})", "version")
+    if not _is_uint(head.get("version")) or head["version"] not in CLOUD_VERSIONS:  # true == 1 in Python
+        raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads 1, 2)", "version")
     missing = [k for k in HEADER_KEYS if k not in head]
     if missing:
         raise WireError(f"header lacks {', '.join(missing)}")
@@ -219,26 +267,31 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
         raise WireError("header is_bigendian and is_dense must be booleans")
     if head["is_bigendian"]:
         raise WireError("big-endian point data is not supported", "layout")
-    names = _check_fields(head["fields"], head["point_step"])
+    names, types = _check_fields(head["fields"], head["point_step"], head["version"])
     width, height, step = head["width"], head["height"], head["point_step"]
     if head["row_step"] != width * step:
         raise WireError(f"row_step {head['row_step']} != width {width} * point_step {step}", "layout")
     expected = width * height * step
     if len(data) != expected:
         raise WireError(f"data frame is {len(data)} bytes, header says {width}x{height}x{step} = {expected}", "size")
-    points = np.frombuffer(data, dtype="<f4").reshape(width * height, len(names))
+    if all(t == FLOAT32 for t in types):
+        points = np.frombuffer(data, dtype="<f4").reshape(width * height, len(names))
+    else:  # version 2 with a UINT16 field: float32 columns (ring ids up to 65535 are exact)
+        rec = np.frombuffer(data, dtype=_record_dtype(types))
+        points = np.column_stack([rec[f"f{i}"] for i in range(len(types))]).astype(np.float32).reshape(-1, len(names))
     points.flags.writeable = False  # the receive buffer may be shared: never mutate it in place
     if require_finite and not np.isfinite(points).all():
         raise WireError("point data holds NaN or infinite values", "non_finite")
-    return Cloud(topic, head["seq"], head["stamp_ns"], head["frame_id"], names, points, height)
+    return Cloud(topic, head["seq"], head["stamp_ns"], head["frame_id"], names, points, height, head["version"])
 
 
 def _is_uint(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def _check_fields(fields, point_step) -> tuple[str, ...]:
-    """Accept exactly the layout encode() writes: count-1 FLOAT32 fields packed at 4*i."""
+def _check_fields(fields, point_step, version: int = 1) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """(names, datatypes) of exactly the layout encode() writes: count-1 fields packed in order,
+    FLOAT32 (version 1), or (version 2) each of OPTIONAL_FIELDS with its datatype, the rest FLOAT32."""
     if not isinstance(fields, list) or not fields:
         raise WireError("header fields must be a non-empty list", "layout")
     names = []
@@ -247,21 +300,28 @@ def _check_fields(fields, point_step) -> tuple[str, ...]:
             raise WireError(f"field {i} must have {', '.join(_FIELD_KEYS)}", "layout")
         if not isinstance(f["name"], str) or not f["name"]:
             raise WireError(f"field {i} name must be a non-empty string", "layout")
-        if not _is_uint(f["datatype"]) or f["datatype"] != FLOAT32:
+        want = OPTIONAL_FIELDS.get(f["name"], FLOAT32) if version == 2 else FLOAT32
+        if not _is_uint(f["datatype"]) or f["datatype"] != want:
             got = DATATYPES.get(f["datatype"], repr(f["datatype"])) if _is_uint(f["datatype"]) else repr(f["datatype"])
-            raise WireError(f"field {f['name']!r} has datatype {got}; only FLOAT32 (7) is supported", "layout")
+            raise WireError(
+                f"field {f['name']!r} has datatype {got}; version {version} needs {DATATYPES[want]} ({want})", "layout"
+            )
         if not _is_uint(f["count"]) or f["count"] != 1:
             raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported", "layout")
-        if not _is_uint(f["offset"]) or f["offset"] != 4 * i:
-            raise WireError(
-                f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index", "layout"
-            )
         names.append(f["name"])
+    types = tuple(f["datatype"] for f in fields)
+    offs, step = offsets(types)
+    for f, o in zip(fields, offs, strict=True):
+        if not _is_uint(f["offset"]) or f["offset"] != o:
+            raise WireError(
+                f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed in order (expected {o})",
+                "layout",
+            )
     if len(set(names)) != len(names):
         raise WireError(f"duplicate field names {names}", "layout")
-    if point_step != 4 * len(names):
-        raise WireError(f"point_step {point_step} != 4 * {len(names)} fields", "layout")
-    return tuple(names)
+    if point_step != step:
+        raise WireError(f"point_step {point_step} != {step}, the {len(names)} fields' bytes", "layout")
+    return tuple(names), types
 
 
 def scan_columns(points: np.ndarray, fields) -> np.ndarray:

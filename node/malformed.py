@@ -29,7 +29,7 @@ NODE_ONLY = ("empty", "too_many_points", "fields")
 
 def _template(n: int = N_POINTS, fields=wire.DEFAULT_FIELDS, seed: int = 0):
     pts = np.random.default_rng(seed).normal(size=(n, len(fields))).astype(np.float32)
-    _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields)
+    _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields, version=1)  # FLOAT32 all
     return json.loads(bytes(h)), bytes(d)
 
 
@@ -109,7 +109,7 @@ def _version(r: random.Random):
     if r.random() < 0.2:
         del head["version"]
     else:
-        head["version"] = r.choice([0, 2, 3, 99, 2**40, True, 1.0, "1", None, -1])
+        head["version"] = r.choice([0, 3, 99, 2**40, True, 1.0, "1", None, -1])  # 1 and 2 are the cloud versions
     return _msg(head, data)
 
 

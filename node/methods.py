@@ -19,7 +19,9 @@ METHODS = ("sapcu", "midpoint")
 
 
 def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""):
-    """A callable scan (N, 4) float32 (x, y, z metres, reflectance) -> ((M, 4) float32, {stage: s}).
+    """A callable (scan (N, 4) float32 (x, y, z metres, reflectance), rings (N,) from the data or
+    None) -> ((M, 4) float32, {stage: s}); `sapcu`'s also keeps `ring_source`, where the last
+    scan's rings came from.
 
     Raises InputError (the node counts it as rejected) for a scan the method cannot take.
     """
@@ -29,9 +31,12 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
         if projector is None:  # load once, not per scan
             projector = load_scan_projector(cfg, model or None)
 
-        def sapcu(scan):
-            res = upsample_scan(scan, cfg, projector)
+        def sapcu(scan, rings=None):
+            res = upsample_scan(scan, cfg, projector, rings)
+            sapcu.ring_source = res.ring_source
             return res.points, {k: v for k, v in res.timings.items() if k != "total"}
+
+        sapcu.ring_source = ""
 
         return sapcu
     if method == "midpoint":
@@ -40,7 +45,7 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
         import pipeline.method.baselines  # noqa: F401  (import now: not inside the first scan's latency)
         import pipeline.method.lidar  # noqa: F401
 
-        return lambda scan: midpoint_scan(scan, cfg)
+        return lambda scan, rings=None: midpoint_scan(scan, cfg)  # kNN midpoints: no rings
     raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
 
 

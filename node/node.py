@@ -129,6 +129,7 @@ class Counters:
             queue_peak=0,
         )
         self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
+        self.rings_from: dict[str, int] = {}  # upsampled scans by where their rings came from
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
         self.last: dict[str, float] = {}
@@ -153,6 +154,11 @@ class Counters:
             self.total["rejected"] += 1
             self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
+    def rings(self, source: str) -> None:
+        """Count a scan whose rings came from source (pipeline.method.rangeimage.RING_SOURCES)."""
+        with self.lock:
+            self.rings_from[source] = self.rings_from.get(source, 0) + 1
+
     def sample(self, latencies_ms: dict[str, float]) -> None:
         with self.lock:
             self.samples.append(latencies_ms)
@@ -168,6 +174,7 @@ class Counters:
             self.t_period = now
             totals = dict(self.total)
             reasons = dict(self.reasons)
+            rings_from = dict(self.rings_from)
         keys = list(dict.fromkeys(k for s in samples for k in s))
         mean = {k: float(np.mean([s[k] for s in samples if k in s])) for k in keys}
         peak = {k: float(np.max([s[k] for s in samples if k in s])) for k in keys}
@@ -178,6 +185,7 @@ class Counters:
             "period_s": round(dt, 3),
             **totals,
             "rejected_by_reason": reasons,
+            "rings_from": rings_from,  # scans by the source of their rings: data, firing order, elevations
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
             "points_per_s_out": period["points_out"] / dt,
@@ -188,18 +196,32 @@ class Counters:
 
 
 def scan_array(cloud: wire.Cloud) -> np.ndarray:
-    """(N, 4) float32 x, y, z, reflectance from a decoded cloud; InputError for other layouts."""
-    if cloud.fields[:3] != ("x", "y", "z") or len(cloud.fields) not in (3, 4):
-        raise wire.WireError(f"fields {list(cloud.fields)} are not x, y, z[, intensity]", "fields")
-    if len(cloud.fields) == 3:  # no reflectance channel: carry zeros
-        return np.concatenate([cloud.points, np.zeros((cloud.n_points, 1), np.float32)], 1)
-    return cloud.points
+    """(N, 4) float32 x, y, z, reflectance from a decoded cloud whose fields are x, y, z, an
+    optional reflectance (the 4th, e.g. intensity), then (version 2) any of wire.OPTIONAL_FIELDS
+    (ring, time); WireError("fields") for other layouts."""
+    f = cloud.fields
+    optional = wire.OPTIONAL_FIELDS if cloud.version >= 2 else {}  # version 1: x, y, z[, intensity] only
+    refl = len(f) > 3 and f[3] not in optional
+    if f[:3] != ("x", "y", "z") or any(k not in optional for k in f[3 + refl :]):
+        raise wire.WireError(f"fields {list(f)} are not x, y, z[, intensity][, ring][, time]", "fields")
+    if len(f) == 4 and refl:
+        return cloud.points
+    r = cloud.points[:, 3] if refl else np.zeros(cloud.n_points, np.float32)  # none: carry zeros
+    return np.column_stack([cloud.points[:, :3], r]).astype(np.float32)
+
+
+def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
+    """The fields of the upsampled cloud of an input cloud: x, y, z and the input's reflectance
+    name (intensity by default). No ring: the range image's new points lie on the triangles
+    between two rings, on no beam of the sensor (docs/wire_format.md, "Version 2")."""
+    f = cloud.fields
+    return f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
 
 
 def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
     """Decode and vet one input message; WireError(reason) for anything a node will not take:
     the wire format's checks, then the topic (exact), emptiness, max_points (0 = no limit) and
-    the x, y, z[, intensity] layout."""
+    the x, y, z[, intensity][, ring][, time] layout (`scan_array`)."""
     got = wire.topic_of(frames)
     if got != topic:  # e.g. a longer topic sharing the subscription prefix
         raise wire.WireError(f"unexpected topic {got[:80]!r}", "topic")
@@ -208,7 +230,7 @@ def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
         raise wire.WireError("empty cloud", "empty")
     if max_points and cloud.n_points > max_points:
         raise wire.WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
-    scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity]
+    scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity] (+ version 2's ring, time)
     return cloud
 
 
@@ -350,7 +372,7 @@ class UpsamplerNode:
         t0 = time.perf_counter()
         lat = {"decode": decode_ms, "queue": (t0 - t_recv) * 1e3 - decode_ms}
         try:
-            points, timings = upsample(scan_array(cloud))
+            points, timings = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
         except InputError as exc:
             self.counters.reject("upsampler")
             self.rejects.log("rejected scan seq %d (upsampler): %s", cloud.seq, exc)
@@ -362,7 +384,10 @@ class UpsamplerNode:
         t1 = time.perf_counter()
         lat.update({k: v * 1e3 for k, v in timings.items()})
         lat["upsample"] = (t1 - t0) * 1e3
-        fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
+        if source := getattr(upsample, "ring_source", ""):
+            self.counters.rings(source)
+            log.debug("seq %d: rings from %s", cloud.seq, source)
+        fields = output_fields(cloud)
         try:
             msg = wire.encode(
                 self.p.output_topic,

@@ -43,7 +43,7 @@ import zmq
 
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog
-from node.node import NodeParams, check_input, scan_array
+from node.node import NodeParams, check_input, output_fields, scan_array
 
 log = logging.getLogger("sapcu.scaleout")
 
@@ -230,17 +230,21 @@ def _work(frames, n: NodeParams, upsample, rejects):
 
     try:
         cloud = check_input(frames, n.input_topic, n.max_points)
-        points, _ = upsample(scan_array(cloud))
+        points, _ = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
     except InputError as exc:  # WireError included
         rejects.log("rejected job (%s): %s", getattr(exc, "reason", "upsampler"), exc)
         return b"rejected"
     except Exception as exc:  # a bug must not stop the worker
         log.error("job failed: %s: %s", type(exc).__name__, exc)
         return b"failed"
-    fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
     try:
         return wire.encode(
-            n.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, fields=fields
+            n.output_topic,
+            points,
+            seq=cloud.seq,
+            stamp_ns=cloud.stamp_ns,
+            frame_id=cloud.frame_id,
+            fields=output_fields(cloud),
         )
     except wire.WireError as exc:
         log.error("output of seq %d not publishable: %s", cloud.seq, exc)

@@ -150,11 +150,13 @@ class BagRecorder:
         header = T["std_msgs/msg/Header"](
             stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id=cloud.frame_id
         )
+        types = wire.datatypes(cloud.fields, cloud.version)  # the layout it came in (version 2: ring UINT16)
+        offs, step = wire.offsets(types)
         fields = [
-            T["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=wire.FLOAT32, count=1)
-            for i, n in enumerate(cloud.fields)
+            T["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=t, count=1)
+            for n, o, t in zip(cloud.fields, offs, types, strict=True)
         ]
-        step = 4 * len(cloud.fields)
+        packed = cloud.points.view(np.uint8).reshape(-1) if cloud.version == 1 else wire.pack(cloud.points, types)
         width = cloud.n_points // cloud.height
         msg = T[PC2_TYPE](
             header=header,
@@ -164,7 +166,7 @@ class BagRecorder:
             is_bigendian=False,
             point_step=step,
             row_step=step * width,
-            data=cloud.points.view(np.uint8).reshape(-1),
+            data=np.frombuffer(packed, np.uint8) if isinstance(packed, bytes) else packed,
             is_dense=True,
         )
         return self.ts.serialize_cdr(msg, PC2_TYPE)

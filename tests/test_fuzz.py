@@ -25,7 +25,7 @@ N_GOOD = 64  # points of the template cloud
 
 def _template(n=N_GOOD, fields=wire.DEFAULT_FIELDS):
     pts = np.random.default_rng(n).normal(size=(n, len(fields))).astype(np.float32)
-    t, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields)
+    t, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields, version=1)
     return json.loads(h), bytes(d)
 
 
@@ -85,7 +85,7 @@ def mutated_header(draw):
         head[key] = draw(json_values.filter(lambda v: v != wire.SCHEMA))
     elif key == "version":  # unknown versions, and values that are not integers
         head[key] = draw(
-            st.integers(2, 2**40) | st.just(0) | st.just(True) | st.floats(allow_nan=False) | st.text(max_size=3)
+            st.integers(3, 2**40) | st.just(0) | st.just(True) | st.floats(allow_nan=False) | st.text(max_size=3)
         )
     elif key in ("height", "width", "point_step", "row_step"):
         head[key] = draw(json_values.filter(lambda v: v != head[key] or type(v) is not int))
@@ -156,7 +156,7 @@ def unexpected_topic_or_fields(draw):
         )
         head, data = _template(fields=tuple(names))
         return _msg(head, data)
-    head, data = _template(fields=("x", "y", "z", "intensity", "ring"))  # 5 fields: not a scan layout
+    head, data = _template(fields=("x", "y", "z", "intensity", "ring"))  # a FLOAT32 ring: version 1 has no ring
     return _msg(head, data)
 
 

@@ -6,6 +6,7 @@ fit its format refused with one line through the real CLI."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -286,3 +287,114 @@ def test_bad_files_through_the_cli(tmp_path, sweep, command):
             r = sapcu("train-scan", "--scenes", "0", "--scans", path, "--steps", "1", "--out", tmp_path / case)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and message in lines[0], (case, r.returncode, r.stderr)
+
+
+# --- wire version 2: ring and time --------------------------------------------------------------
+
+
+def test_wire_version_2_is_the_velodyne_driver_s_layout(sweep):
+    from msgs import wire
+
+    pts, laser = sweep
+    ring, t = velodyne_ring(laser, BEAMS), np.linspace(0, 0.1, len(pts))
+    cols = np.column_stack([pts, ring, t]).astype(np.float32)
+    topic, head, data = wire.encode(wire.TOPIC_POINTS, cols, seq=3, stamp_ns=5, fields=PCD_FIELDS)
+    h = json.loads(bytes(head))
+    assert h["version"] == 2 and h["point_step"] == 22
+    assert [(f["name"], f["offset"], f["datatype"]) for f in h["fields"]] == [
+        ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)
+    ]  # fmt: skip
+    assert bytes(data) == velodyne_pc2_data(pts[:, :3], pts[:, 3], ring, t)  # byte for byte
+    cloud = wire.decode([topic, head, data])
+    np.testing.assert_array_equal(cloud.points, cols)
+    assert cloud.version == 2 and [bytes(f) for f in wire.encode(topic.decode(), cloud.points, seq=3, stamp_ns=5, fields=cloud.fields)] == [topic, head, bytes(data)]  # fmt: skip
+    # version 1 is unchanged: no ring field, version 1, FLOAT32 at 4 i
+    _, head1, _ = wire.encode(wire.TOPIC_POINTS, cols[:, :4], seq=3, stamp_ns=5)
+    assert json.loads(bytes(head1))["version"] == 1
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"version": 1}, "version 1 needs FLOAT32"),  # a UINT16 ring in a version-1 header
+        ({"ring_type": 7}, "version 2 needs UINT16"),  # ring as FLOAT32 in version 2
+        ({"ring_offset": 20}, "packed in order"),
+        ({"point_step": 24}, "point_step 24"),
+    ],
+)
+def test_wire_version_2_layout_faults_are_rejected(change, message):
+    from msgs import wire
+
+    cols = np.column_stack([np.ones((4, 4)), np.arange(4)]).astype(np.float32)
+    topic, head, data = wire.encode(
+        wire.TOPIC_POINTS, cols, seq=0, stamp_ns=0, fields=("x", "y", "z", "intensity", "ring")
+    )
+    h = json.loads(bytes(head))
+    h["version"] = change.get("version", 2)
+    h["fields"][4]["datatype"] = change.get("ring_type", 4)
+    h["fields"][4]["offset"] = change.get("ring_offset", 16)
+    h["point_step"] = change.get("point_step", 18)
+    h["row_step"] = h["point_step"] * h["width"]
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([topic, json.dumps(h).encode(), bytes(data) + b"\0" * (h["row_step"] - len(bytes(data)))])
+    assert message in str(err.value) and err.value.reason in ("layout", "size")
+
+
+def test_wire_ring_must_be_beam_ids():
+    from msgs import wire
+
+    cols = np.column_stack([np.ones((2, 4)), [0.5, 1]]).astype(np.float32)
+    with pytest.raises(wire.WireError, match="whole numbers 0..65535"):
+        wire.encode(wire.TOPIC_POINTS, cols, seq=0, stamp_ns=0, fields=("x", "y", "z", "intensity", "ring"))
+
+
+def test_nuscenes_folder_replay_node_uses_the_ring_field(tmp_path, nuscenes):
+    """file -> replay (version 2, ring UINT16) -> node -> subscriber: the node's rings came from
+    the data (stats rings_from), exact counts; a version-1 sender's scan beside it still works."""
+    import shutil
+    import threading
+
+    from stream_helpers import Background, endpoint, free_port, require_model
+
+    from msgs import sockets, wire
+    from node.node import NodeParams, UpsamplerNode
+    from replay.datasets import BinFolder
+    from replay.replay import ReplayOptions, replay
+
+    folder = tmp_path / "sweeps"
+    folder.mkdir()
+    shutil.copy(nuscenes[0], folder / "000000.pcd.bin")
+    open_one(nuscenes[0]).frame(0).scan().astype("<f4").tofile(folder / "000001.bin")  # KITTI layout: version 1
+    ds = BinFolder(str(folder))
+    a, b, credit = (endpoint(free_port()) for _ in range(3))
+    p = NodeParams(input=a, output=b, credit=credit, stats_period=0.3, scan=ScanConfig(rate=4.0), model=require_model(),
+                   wait_subscribers=1, max_frames=2)  # fmt: skip
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop, stop_rep = threading.Event(), threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    opts = ReplayOptions(endpoint=a, pace="pull", credit_endpoint=credit, wait_subscribers=1, wait_timeout_s=60)
+    rep = Background(replay, ds, opts, stop_rep)
+    clouds, stats = [], []
+    try:
+        import time
+
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not (len(clouds) >= 2 and stats and stats[-1]["frames_out"] >= 2):
+            frames = sockets.recv_frames(sub, 100)
+            if frames is None:
+                continue
+            if wire.topic_of(frames) == wire.TOPIC_STATS:
+                stats.append(wire.decode_stats(frames)[1])
+            elif wire.topic_of(frames) == wire.TOPIC_UPSAMPLED:
+                clouds.append(wire.decode(frames))
+    finally:
+        stop.set()
+        stop_rep.set()
+        node.join(20)
+        rep.join(10)
+        sub.close(0)
+    assert node.error is None and rep.error is None, (node.error, rep.error)
+    n = len(np.fromfile(nuscenes[0], "<f4")) // 5
+    assert [c.n_points for c in clouds] == [4 * n, 4 * n] and clouds[0].fields == wire.DEFAULT_FIELDS
+    assert stats[-1]["rings_from"] == {"data": 1, "elevations": 1}  # the KITTI copy is column-major too
+    assert stats[-1]["rejected"] == 0

@@ -63,7 +63,7 @@ def _header(**changes):
         ([b"/t", b"{}"], "expected 3 frames"),
         ([b"/t", b"not json", b""], "not utf-8 JSON"),
         ([b"/t", b"[1]", b""], "not a JSON object"),
-        (_header(version=2), "unsupported schema version"),
+        (_header(version=3), "unsupported schema version"),
         (_header(schema="other"), "schema"),
         (_header(seq=-1), "seq must be a non-negative integer"),
         (_header(stamp_ns=1.5), "stamp_ns must be a non-negative integer"),
