@@ -70,7 +70,7 @@ def register(subparsers) -> None:
         "--sensor",
         default="hdl64e",
         choices=list(SENSORS),
-        help="sensor profile: elevations and azimuth step (replay/simulate.py SENSORS; vlp32c: non-uniform beams)",
+        help="sensor profile: elevations and azimuth step (replay/sensors.py SENSORS; vlp32c: non-uniform beams)",
     )
     g.add_argument(
         "--beams", type=int, default=0, help="lasers, spread over the profile's elevation range (0: the profile's own)"

@@ -308,7 +308,7 @@ def open_dataset(args) -> Dataset:
 
 
 def sim_sensor(args):
-    """The simulator's Sensor from CLI options: the --sensor profile (replay.simulate.SENSORS),
+    """The simulator's Sensor from CLI options: the --sensor profile (replay.sensors.SENSORS),
     --beams lasers spread over its elevation range (0: the profile's own), --azimuth-step
     (0: the profile's), the azimuth window and max range."""
     from replay.sensors import SENSORS, sensor_profile

@@ -36,6 +36,8 @@ SENSORS = {
     "hdl32e": {"elevations_deg": _uniform(10.67, -30.67, 32), "azimuth_step_deg": 1 / 3, "rate_hz": 20.0},
     "vlp16": {"elevations_deg": _uniform(15.0, -15.0, 16), "azimuth_step_deg": 0.2},  # 2 deg apart
     "os1-64": {"elevations_deg": _uniform(16.6, -16.6, 64), "azimuth_step_deg": 360.0 / 1024},  # 1024 columns
+    # OS1-128 (rev 6): 45 deg vertical field, 128 beams 0.35 deg apart, 1024 columns (~131k pixels)
+    "os1-128": {"elevations_deg": _uniform(22.5, -22.5, 128), "azimuth_step_deg": 360.0 / 1024},
     "vlp32c": {"elevations_deg": _VLP32C, "azimuth_step_deg": 0.2},  # non-uniform beam spacing
 }
 

@@ -1,7 +1,8 @@
 """Simulated drive: a spinning LiDAR ray-cast into a procedural street (the embedded default).
 
-The sensor is an HDL-64E by default; `SENSORS` holds the profiles of other spinning LiDARs
-(HDL-32E, VLP-16, OS1-64, and the VLP-32C's non-uniform beam spacing), `sensor_profile(name)`.
+The sensor is an HDL-64E by default; replay/sensors.py `SENSORS` holds the profiles of other
+spinning LiDARs (HDL-32E, VLP-16, OS1-64, OS1-128, and the VLP-32C's non-uniform beam spacing),
+`sensor_profile(name)`.
 
 The street mesh is `pipeline.synthetic.shapes.street_scene(seed)`, a pure function of the seed, so a
 benchmark can rebuild it (`drive_from_meta`) or read `scene.ply`, and score exact

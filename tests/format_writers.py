@@ -8,7 +8,8 @@ the product's readers), for the format tests and scripts/sensor_files.py.
   (one line a point, fields separated by a space) or `DATA binary` (the points' fields packed,
   no padding, little-endian);
 * sensor_msgs/PointCloud2 of the ROS 2 Velodyne driver (velodyne_pointcloud PointXYZIRT):
-  x, y, z, intensity FLOAT32 at 0, 4, 8, 12, ring UINT16 at 16, time FLOAT32 at 18, point_step 22.
+  x, y, z, intensity FLOAT32 at 0, 4, 8, 12, ring UINT16 at 16, time FLOAT32 at 18, point_step 22;
+  and of the ROS 2 Ouster driver (ouster-ros ouster_ros::Point, organised, point_step 48).
 """
 
 from __future__ import annotations
@@ -87,19 +88,40 @@ def _ascii(v) -> str:
 
 
 VELODYNE_PC2 = (("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7))
+VELODYNE_STEP = 22
+# ouster-ros (ROS 2) os_point.h ouster_ros::Point, EIGEN_ALIGN16: x, y, z FLOAT32 and 4 bytes of
+# padding, intensity FLOAT32 (signal photons), t UINT32 (ns into the sweep), reflectivity, ring,
+# ambient UINT16, range UINT32 (mm); point_step 48. The cloud is organised: one row a beam.
+OUSTER_PC2 = (
+    ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 16, 7), ("t", 20, 6),
+    ("reflectivity", 24, 4), ("ring", 26, 4), ("ambient", 28, 4), ("range", 32, 6),
+)  # fmt: skip
+OUSTER_STEP = 48
+_PC2_NP = {4: "<u2", 6: "<u4", 7: "<f4"}  # PointField datatypes used above -> numpy
+
+
+def pc2_data(layout, step: int, columns: dict[str, np.ndarray]) -> bytes:
+    """A PointCloud2's data: columns (name -> (N,)) packed at the layout's offsets and types
+    ((name, offset, datatype) rows), point_step bytes a point, zeros in the padding."""
+    n = len(next(iter(columns.values())))
+    names = [k for k, _, _ in layout]
+    rec = np.zeros(n, dtype={"names": names, "formats": [_PC2_NP[d] for _, _, d in layout],
+                             "offsets": [o for _, o, _ in layout], "itemsize": step})  # fmt: skip
+    for k in names:
+        rec[k] = columns.get(k, 0)
+    return rec.tobytes()
 
 
 def velodyne_pc2_data(xyz: np.ndarray, intensity: np.ndarray, ring: np.ndarray, time_s: np.ndarray) -> bytes:
     """The data of a Velodyne driver's PointCloud2 (VELODYNE_PC2 layout, point_step 22)."""
-    rec = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4"), ("r", "<u2"), ("t", "<f4")])
-    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    rec["i"], rec["r"], rec["t"] = intensity, ring, time_s
-    assert rec.dtype.itemsize == 22
-    return rec.tobytes()
+    cols = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": intensity, "ring": ring, "time": time_s}
+    return pc2_data(VELODYNE_PC2, VELODYNE_STEP, cols)
 
 
-def write_velodyne_bag(path: Path, clouds, topic: str = "/velodyne_points", height: int = 1) -> None:
-    """A rosbag2 (MCAP) bag of Velodyne-layout PointCloud2 messages, clouds: [(stamp_ns, data bytes)]."""
+def write_pc2_bag(path: Path, clouds, layout=VELODYNE_PC2, step: int = VELODYNE_STEP, height: int = 1,
+                  topic: str = "/velodyne_points") -> None:  # fmt: skip
+    """A rosbag2 (MCAP) bag of PointCloud2 messages of one layout ((name, offset, datatype)
+    rows, point_step `step`), `height` rows each; clouds: [(stamp_ns, data bytes)]."""
     from rosbags.rosbag2 import Writer
     from rosbags.rosbag2.enums import StoragePlugin
     from rosbags.typesys import Stores, get_typestore
@@ -109,21 +131,19 @@ def write_velodyne_bag(path: Path, clouds, topic: str = "/velodyne_points", heig
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         conn = w.add_connection(topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
         for stamp, data in clouds:
-            n = len(data) // 22
+            width = len(data) // step // height
             msg = T["sensor_msgs/msg/PointCloud2"](
                 header=T["std_msgs/msg/Header"](
                     stamp=T["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9),
-                    frame_id="velodyne",
+                    frame_id="lidar",
                 ),
                 height=height,
-                width=n // height,
-                fields=[
-                    T["sensor_msgs/msg/PointField"](name=k, offset=o, datatype=d, count=1) for k, o, d in VELODYNE_PC2
-                ],
+                width=width,
+                fields=[T["sensor_msgs/msg/PointField"](name=k, offset=o, datatype=d, count=1) for k, o, d in layout],
                 is_bigendian=False,
-                point_step=22,
-                row_step=22 * (n // height),
+                point_step=step,
+                row_step=step * width,
                 data=np.frombuffer(data, np.uint8),
-                is_dense=True,
+                is_dense=False,
             )
             w.write(conn, stamp, ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))

@@ -14,13 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from format_writers import (
+    OUSTER_PC2,
+    OUSTER_STEP,
     column_major,
+    pc2_data,
     simulated_sweep,
     velodyne_pc2_data,
     velodyne_ring,
     write_nuscenes,
+    write_pc2_bag,
     write_pcd,
-    write_velodyne_bag,
 )
 
 from pipeline.errors import InputError
@@ -104,14 +107,14 @@ def test_column_major_sweep_with_rings_upsamples_as_the_firing_order_scan(sweep,
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "time")
 
 
-def _pcd_columns(pts, laser):
+def _pcd_columns(pts, laser, beams: int = BEAMS):
     n = len(pts)
     return {
         "x": pts[:, 0].astype(np.float32),
         "y": pts[:, 1].astype(np.float32),
         "z": pts[:, 2].astype(np.float32),
         "intensity": np.round(pts[:, 3] * 255).astype(np.float32),  # a Velodyne driver's 0-255
-        "ring": velodyne_ring(laser, BEAMS).astype(np.uint16),
+        "ring": velodyne_ring(laser, beams).astype(np.uint16),
         "time": (np.arange(n) * 1e-6).astype(np.float32),
     }
 
@@ -185,7 +188,7 @@ def test_velodyne_driver_bag_keeps_ring_and_time(tmp_path, sweep):
     t = np.linspace(0, 0.1, len(pts))
     data = velodyne_pc2_data(pts[:, :3], np.round(pts[:, 3] * 255), ring, t)
     path = tmp_path / "velodyne_bag"
-    write_velodyne_bag(path, [(1_000_000_000, data), (1_100_000_000, data)])
+    write_pc2_bag(path, [(1_000_000_000, data), (1_100_000_000, data)])
     ds = open_one(path)
     assert isinstance(ds, Bag) and len(ds) == 2
     frame = ds.frame(1)
@@ -194,6 +197,37 @@ def test_velodyne_driver_bag_keeps_ring_and_time(tmp_path, sweep):
     np.testing.assert_array_equal(frame.rings(), ring)
     np.testing.assert_allclose(frame.points[:, 5], t.astype(np.float32))
     assert 0 <= frame.scan()[:, 3].min() and frame.scan()[:, 3].max() <= 1
+
+
+@pytest.fixture(scope="module")
+def os128():
+    """A simulated OS1-128 sweep at 2 deg columns (180 x 128 pixels), laser by laser, and its lasers."""
+    return simulated_sweep(sensor_profile("os1-128", azimuth_step_deg=2.0))
+
+
+def test_ouster_driver_bag_organised_with_padding(tmp_path, os128):
+    """ouster-ros's organised PointCloud2 (point_step 48, padding after z, t UINT32 ns, ring
+    UINT16, no-return pixels at the origin): rings from its ring field, t in seconds, signal
+    photons (float, > 255) scaled to 0..1, the pixels without a return dropped."""
+    pts, laser = os128
+    grid, cell = organised(pts, laser, 128, 2.0)
+    width = len(grid) // 128
+    hit = np.isfinite(grid[:, 0])
+    cols = {k: np.nan_to_num(grid[:, i]) for i, k in enumerate("xyz")}  # the driver's 0, 0, 0: no return
+    cols["intensity"] = np.nan_to_num(grid[:, 3]) * 3000.0  # signal photons
+    cols["t"] = np.tile(np.arange(width, dtype=np.uint32) * 48_828, 128)  # ns, one column every 1/2048 s
+    cols["ring"] = np.repeat(np.arange(128, dtype=np.uint16), width)
+    cols["range"] = (np.linalg.norm(np.nan_to_num(grid[:, :3]), axis=1) * 1000).astype(np.uint32)
+    path = tmp_path / "ouster_bag"
+    write_pc2_bag(path, [(1_000_000_000, pc2_data(OUSTER_PC2, OUSTER_STEP, cols))], OUSTER_PC2, OUSTER_STEP,
+                  height=128, topic="/ouster/points")  # fmt: skip
+    frame = open_one(path).frame(0)
+    assert frame.fields == ("x", "y", "z", "intensity", "ring", "time") and frame.rings_from == "ring field"
+    keep = np.flatnonzero(hit)
+    np.testing.assert_array_equal(frame.points[:, :3], grid[keep, :3])
+    np.testing.assert_array_equal(frame.rings(), keep // width)
+    np.testing.assert_allclose(frame.points[:, 5], cols["t"][keep] * 1e-9, rtol=1e-6)
+    np.testing.assert_allclose(frame.scan()[:, 3], cols["intensity"][keep] / 65535, atol=1e-6)
 
 
 def test_intensity_scale_is_the_format_s():
@@ -229,6 +263,26 @@ def test_upsample_scan_cli_on_a_nuscenes_sweep(tmp_path, nuscenes):
     n = len(np.fromfile(nuscenes[0], "<f4")) // 5
     assert len(np.fromfile(out, "<f4")) // 4 == 4 * n  # every point in range: floor(4 n)
     assert "rings from data (ring field)" in r.stdout
+
+
+@pytest.mark.parametrize("sensor", ["vlp16", "os1-128", "vlp32c"])
+def test_upsample_scan_cli_on_pcd_files_of_each_sensor(tmp_path, sensor, os128):
+    """A VLP-16 PCD with a Velodyne ring field, an OS1-128 organised PCD (no ring field: rows),
+    a VLP-32C (non-uniform beams) ring field: exact counts floor(4 n) at 4x, rings from the data."""
+    if sensor == "os1-128":
+        pts, laser = os128
+        grid, _ = organised(pts, laser, 128, 2.0)
+        cols = {k: grid[:, i] for i, k in enumerate("xyz")}  # NaN: no return, as PCL writes it
+        write_pcd(tmp_path / "scan.pcd", cols, "binary", height=128)
+        n, note = int(np.isfinite(grid[:, 0]).sum()), "rings from data (rows)"
+    else:
+        pts, laser = simulated_sweep(sensor_profile(sensor, azimuth_step_deg=1.0))
+        write_pcd(tmp_path / "scan.pcd", _pcd_columns(pts, laser, len(SENSORS[sensor]["elevations_deg"])))
+        n, note = len(pts), "rings from data (ring field)"
+    out = tmp_path / "out.bin"
+    r = sapcu("upsample-scan", tmp_path / "scan.pcd", "-r", "4", "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert len(np.fromfile(out, "<f4")) // 4 == 4 * n and note in r.stdout, r.stdout
 
 
 def _bad_files(tmp: Path, sweep) -> dict[str, tuple[Path, str]]:
@@ -348,9 +402,10 @@ def test_wire_ring_must_be_beam_ids():
         wire.encode(wire.TOPIC_POINTS, cols, seq=0, stamp_ns=0, fields=("x", "y", "z", "intensity", "ring"))
 
 
-def test_nuscenes_folder_replay_node_uses_the_ring_field(tmp_path, nuscenes):
-    """file -> replay (version 2, ring UINT16) -> node -> subscriber: the node's rings came from
-    the data (stats rings_from), exact counts; a version-1 sender's scan beside it still works."""
+def test_scan_folder_replay_node_uses_the_rings_of_the_data(tmp_path, nuscenes, os128):
+    """files -> replay (version 2, ring UINT16) -> node -> subscriber: a nuScenes sweep and an
+    organised OS1-128 PCD, the node's rings from the data (stats rings_from), exact counts; a
+    version-1 sender's scan (KITTI layout) beside them still works."""
     import shutil
     import threading
 
@@ -365,10 +420,12 @@ def test_nuscenes_folder_replay_node_uses_the_ring_field(tmp_path, nuscenes):
     folder.mkdir()
     shutil.copy(nuscenes[0], folder / "000000.pcd.bin")
     open_one(nuscenes[0]).frame(0).scan().astype("<f4").tofile(folder / "000001.bin")  # KITTI layout: version 1
+    grid, _ = organised(*os128, 128, 2.0)
+    write_pcd(folder / "000002.pcd", {k: grid[:, i] for i, k in enumerate("xyz")}, "binary", height=128)
     ds = BinFolder(str(folder))
     a, b, credit = (endpoint(free_port()) for _ in range(3))
     p = NodeParams(input=a, output=b, credit=credit, stats_period=0.3, scan=ScanConfig(rate=4.0), model=require_model(),
-                   wait_subscribers=1, max_frames=2)  # fmt: skip
+                   wait_subscribers=1, max_frames=3)  # fmt: skip
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop, stop_rep = threading.Event(), threading.Event()
     node = Background(UpsamplerNode(p).run, stop)
@@ -379,7 +436,7 @@ def test_nuscenes_folder_replay_node_uses_the_ring_field(tmp_path, nuscenes):
         import time
 
         deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and not (len(clouds) >= 2 and stats and stats[-1]["frames_out"] >= 2):
+        while time.monotonic() < deadline and not (len(clouds) >= 3 and stats and stats[-1]["frames_out"] >= 3):
             frames = sockets.recv_frames(sub, 100)
             if frames is None:
                 continue
@@ -395,6 +452,7 @@ def test_nuscenes_folder_replay_node_uses_the_ring_field(tmp_path, nuscenes):
         sub.close(0)
     assert node.error is None and rep.error is None, (node.error, rep.error)
     n = len(np.fromfile(nuscenes[0], "<f4")) // 5
-    assert [c.n_points for c in clouds] == [4 * n, 4 * n] and clouds[0].fields == wire.DEFAULT_FIELDS
-    assert stats[-1]["rings_from"] == {"data": 1, "elevations": 1}  # the KITTI copy is column-major too
+    n_os = int(np.isfinite(grid[:, 0]).sum())
+    assert [c.n_points for c in clouds] == [4 * n, 4 * n, 4 * n_os] and clouds[0].fields == wire.DEFAULT_FIELDS
+    assert stats[-1]["rings_from"] == {"data": 2, "elevations": 1}  # the KITTI copy is column-major too
     assert stats[-1]["rejected"] == 0

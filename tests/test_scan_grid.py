@@ -25,13 +25,15 @@ SCENE = Union(
 TOP, BOTTOM, RINGS = 2.0, -24.0, 14
 
 
-def scan_of(elevations_deg, step_deg: float = 0.4) -> np.ndarray:
-    """(N, 4) float32 scan of SCENE by a sensor with these beams, reflectance by height."""
+def scan_of(elevations_deg, step_deg: float = 0.4, lasers: bool = False):
+    """(N, 4) float32 scan of SCENE by a sensor with these beams, reflectance by height (and,
+    with lasers, each point's laser (N,), 0 = the top one)."""
     dirs = Sensor(elevations_deg=list(elevations_deg), azimuth_step_deg=step_deg).directions()
     t, _ = Raycaster(SCENE.mesh()).cast(np.zeros(3, np.float32), dirs)
     ok = np.isfinite(t) & (t < 30)
     pts = SCENE.closest_point(dirs[ok] * t[ok, None])
-    return np.hstack([pts, np.clip(0.1 + 0.2 * (pts[:, 2] + 1.73), 0, 1)[:, None]]).astype(np.float32)
+    scan = np.hstack([pts, np.clip(0.1 + 0.2 * (pts[:, 2] + 1.73), 0, 1)[:, None]]).astype(np.float32)
+    return (scan, np.flatnonzero(ok) // (len(dirs) // len(elevations_deg))) if lasers else scan
 
 
 def elevation_deg(xyz):
@@ -104,6 +106,27 @@ def test_a_hole_in_a_ring_is_filled_from_the_ring_above():
     per_beam = in_gap.sum() / 3
     assert per_beam > 0.8 * (30 / 0.4)  # each of the 3 virtual beams across the 30 deg middle
     assert np.median(SCENE.distance(out[in_gap, :3])) < 1e-3
+
+
+def test_non_uniform_beams_get_three_virtual_beams_in_each_gap_of_its_own_size():
+    """VLP-32C's beams below -1 deg (0.33 deg apart near the horizon, 4.3 and 9.4 deg apart at
+    the bottom), its rings given as data: each gap gets 3 virtual beams at a quarter of its own
+    size apart (the top ring's gap above it, too), not at one step for the whole sensor."""
+    from replay.sensors import SENSORS
+
+    el = np.array([e for e in SENSORS["vlp32c"]["elevations_deg"] if e <= -1.0])
+    assert np.ptp(np.diff(el)) > 5.0  # non-uniform: gaps from 0.33 to 9.4 deg
+    scan, laser = scan_of(el, lasers=True)
+    res = upsample_scan(scan, ScanConfig(rate=4, seeding="grid"), OracleScanProjector(SCENE), rings=laser)
+    assert res.points.shape == (4 * len(scan), 4) and res.ring_source == "data"
+    quarter = np.array([0.25, 0.5, 0.75])[None]
+    virtual = np.concatenate([(el[1:, None] + (el[:-1] - el[1:])[:, None] * quarter).ravel(),
+                              el[0] + (el[0] - el[1]) * quarter.ravel()])  # fmt: skip
+    new = res.points[len(scan) :, :3]
+    off = np.abs(elevation_deg(new)[:, None] - virtual[None]).min(1)
+    assert np.mean(off < 0.01) > 0.99  # the smallest gap's virtual beams are 0.083 deg apart
+    wide = (elevation_deg(new) < el[-2]) & (elevation_deg(new) > el[-1])  # the 9.4 deg bottom gap
+    assert wide.sum() > 0.9 * 3 * np.sum(laser == len(el) - 1)  # filled: 3 points per bottom-ring point
 
 
 @pytest.mark.parametrize("rate", [1.0, 2.5])
