@@ -273,3 +273,55 @@ def test_viewer_writes_pngs_and_summary_headless(tmp_path):
     assert summary["frames"] == 3 and summary["pngs"] == ["frame_000000.png", "frame_000002.png"]
     assert summary["mean_points_per_frame"] == 4000 and summary["last_node_stats"]["node"] == "t"
     assert (tmp_path / "frame_000002.png").stat().st_size > 10_000
+
+
+def test_vlp16_launch_turns_16_beams_into_64():
+    """launch/vlp16_to_64.toml, its commands parsed by the real CLI: a simulated VLP-16 (16
+    lasers) into a node at 4x grid seeding; that node's config on that sensor's scan gives the
+    scan of 64 beams: the 16 rings and 3 virtual beams above each (the top one's at its gap's
+    spacing)."""
+    import numpy as np
+
+    from node.commands import node_params
+    from node.launch import load_launch
+    from pipeline.app.cli import build_parser
+    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    from replay.datasets import sim_sensor
+    from replay.simulate import Drive
+
+    require_model()
+    specs = {s.name: s for s in load_launch(str(REPO / "launch/vlp16_to_64.toml"), ["azimuth_step:=2.0"])}
+    parser = build_parser()
+    sensor = sim_sensor(parser.parse_args(specs["replay"].argv))
+    assert len(sensor.elevations_deg) == 16 and sensor.azimuth_step_deg == 2.0
+    cfg = node_params(parser.parse_args(specs["upsampler"].argv)).scan
+    assert (cfg.rate, cfg.seeding) == (4.0, "grid")
+    scan = Drive(n_frames=2, seed=0, sensor=sensor).scan(0)
+    out = upsample_scan(scan, cfg, load_scan_projector(cfg)).points
+    assert len(out) == 4 * len(scan)
+    el = np.degrees(np.arctan2(out[:, 2], np.linalg.norm(out[:, :2], axis=1)))
+    el = np.sort(el)
+    cut = np.flatnonzero(np.diff(el) > 0.1) + 1  # beams 0.5 deg apart, each at one elevation
+    sizes = np.diff(np.concatenate([[0], cut, [len(el)]]))
+    assert np.sum(sizes > 20) == 64, sizes
+
+
+def test_vlp16_launch_runs_to_the_end_with_4x_the_points(tmp_path):
+    """The launch itself, on a coarse VLP-16 (2 deg columns, 2 frames): ends by itself, nothing
+    dropped or rejected, every output exactly 4x its scan."""
+    model = require_model()
+    out = tmp_path / "view"
+    proc = sapcu("launch", "launch/vlp16_to_64.toml", "frames:=2", "azimuth_step:=2.0", "threads:=1",
+                 f"model:={model}", f"out:={out}", *_ports())  # fmt: skip
+    try:
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "every process finished" in log and "Traceback" not in log, log
+    stopped = next(line for line in log.splitlines() if "upsampler stopped:" in line)
+    counts = dict(kv.split("=") for kv in stopped.split("stopped: ")[1].split())
+    assert counts["frames_out"] == "2" and counts["dropped"] == "0" and counts["rejected"] == "0", stopped
+    assert int(counts["points_out"]) == 4 * int(counts["points_in"]) > 0, stopped
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 2 and summary["ended"] and summary["missed"] == 0
