@@ -1,5 +1,5 @@
 """Scan files written byte for byte as their published layouts say, with numpy alone (not with
-the product's readers), for the format tests and scripts/sensor_files.py.
+the product's readers), for the format tests.
 
 * nuScenes LIDAR_TOP `.pcd.bin`: 5 little-endian float32 a point, x, y, z, intensity 0-255,
   ring index, stored column by column (nuscenes-devkit LidarPointCloud.from_file reads

@@ -285,6 +285,21 @@ def test_upsample_scan_cli_on_pcd_files_of_each_sensor(tmp_path, sensor, os128):
     assert len(np.fromfile(out, "<f4")) // 4 == 4 * n and note in r.stdout, r.stdout
 
 
+def test_bench_speed_times_a_nuscenes_sweep_with_its_rings(tmp_path, nuscenes):
+    """`sapcu bench speed --scans` reads the file by its format (not as KITTI rows) and times it
+    with its ring column; a bad --sensor is one line, exit 2."""
+    from pipeline.app import cli
+
+    js = tmp_path / "speed.json"
+    args = ["bench", "speed", "--scans", str(nuscenes[0]), "--rate", "4", "--repeat", "1", "--no-midpoint"]
+    assert cli.main([*args, "--json", str(js)]) == 0
+    row = json.loads(js.read_text())["rows"][0]
+    assert row["scan"].endswith("/sweep") and row["rings_from"] == "data" and row["n_out"] == 4 * row["n_in"]
+    assert row["surface_mean"] < 0.05  # the ring-major mesh of the column-major sweep: metres
+    r = sapcu("bench", "speed", "--sensor", "no-such", "--repeat", "1")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "unknown sensor 'no-such'" in r.stderr
+
+
 def _bad_files(tmp: Path, sweep) -> dict[str, tuple[Path, str]]:
     pts, laser = sweep
     cols = _pcd_columns(pts[:50], laser[:50])

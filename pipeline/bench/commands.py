@@ -133,7 +133,11 @@ def register(subparsers) -> None:
         "--scans",
         nargs="+",
         default=None,
-        help="KITTI .bin files (default: the dev scans of --data, or a simulated HDL-64E scan without them)",
+        help="scan files of any format: KITTI .bin, nuScenes .pcd.bin, PCD, with the rings their data carries "
+        "(default: the dev scans of --data, or a simulated HDL-64E scan without them)",
+    )
+    sp.add_argument(
+        "--sensor", default="", help="time a simulated scan of this sensor profile instead (replay/sensors.py SENSORS)"
     )
     sp.add_argument("--rate", type=float, default=ScanConfig.rate)
     sp.add_argument("--repeat", type=int, default=3, help="timed runs per scan after one warm-up (mean reported)")
@@ -317,6 +321,8 @@ def cmd_speed(args) -> int:
 
     if args.repeat < 1 or not args.rate >= 1:
         raise InputError("--repeat must be >= 1 and --rate >= 1")
+    if args.sensor and args.scans:
+        raise InputError("give --scans or --sensor, not both")
     apply_threads(args.threads)
     res = speed.run_speed(
         args.scans,
@@ -327,6 +333,7 @@ def cmd_speed(args) -> int:
         args.model,
         args.device,
         midpoint=not args.no_midpoint,
+        sensor=args.sensor,
     )
     print()
     print(speed.format_table(res))

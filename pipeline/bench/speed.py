@@ -6,6 +6,11 @@ midpoint baseline (BENCHMARK.md's, FPS-thinned) runs on the same points in the s
 the table gives sapcu's time as a ratio of it, and how far sapcu's new points are from the
 scan's own surface (the zipper mesh of its full-resolution rings). Without ../shared a simulated full HDL-64E scan
 (64 beams, 0.1728 deg) stands in, so the benchmark runs on a fresh machine too.
+
+--scans takes scan files of any format (replay/scanfiles.py: KITTI .bin, nuScenes .pcd.bin, PCD),
+timed with the rings their data carries, as upsample-scan and the node run them; --sensor NAME
+times a simulated scan of that profile (replay/sensors.py) with its lasers as the data's rings,
+as a driver's ring field gives them.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import numpy as np
 from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan, scan_files
 from pipeline.bench.metrics import MeshDistance
 from pipeline.errors import InputError
+from pipeline.method.rangeimage import ring_major
 
 
 def _rss_mib() -> float:
@@ -31,8 +37,28 @@ def default_scans(data: str) -> list[tuple[str, np.ndarray]]:
     except InputError:  # no dev scans here (a fresh machine): the simulated one stands in
         from replay.simulate import Drive
 
-        return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0))]
-    return [(f"{f.parent.name}/{f.stem}", load_scan(f)) for f in files]
+        return [("simulated/hdl64e", Drive(n_frames=1, seed=0).scan(0), None)]
+    return [(f"{f.parent.name}/{f.stem}", load_scan(f), None) for f in files]
+
+
+def file_scan(path) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """(name, scan (N, 4) float32, rings (N,) from the data or None) of a scan file of any format."""
+    from replay.datasets import scan_frame
+    from replay.scanfiles import scan_suffix
+
+    frame = scan_frame(str(path), 0, 0)
+    stem = path.name[: -len(scan_suffix(path))]  # scan_frame took it: it has a scan suffix
+    return f"{path.parent.name}/{stem}", frame.scan(), frame.rings()
+
+
+def sensor_scan(name: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """(name, scan (N, 4) float32, its lasers (N,)) of a simulated drive's first scan by the
+    sensor profile `name` at its full resolution."""
+    from replay.sensors import sensor_profile
+    from replay.simulate import Drive
+
+    scan, laser = Drive(n_frames=1, seed=0, sensor=sensor_profile(name)).sweep(0)
+    return f"simulated/{name}", scan, laser
 
 
 def run_speed(
@@ -45,25 +71,27 @@ def run_speed(
     device: str,
     midpoint: bool = True,
     log=print,
+    sensor: str = "",
 ) -> dict:
     from pipeline.method.baselines import lidar_midpoint
     from pipeline.method.config import ScanConfig
     from pipeline.method.lidar import load_scan_projector, upsample_scan
 
-    items = (
-        [(f"{p.parent.name}/{p.stem}", load_scan(p)) for p in scan_files(data, scans, ())]
-        if scans
-        else default_scans(data)
-    )
+    if sensor:
+        items = [sensor_scan(sensor)]
+    elif scans:
+        items = [file_scan(p) for p in scan_files(data, scans, ())]
+    else:
+        items = default_scans(data)
     cfg = ScanConfig(rate=rate, min_range=R_MIN, max_range=R_MAX, seeding=seeding)
     cfg.upsample = cfg.upsample.replace(device=device)
     projector = load_scan_projector(cfg, model)
     rows = []
-    for name, scan in items:
-        upsample_scan(scan, cfg, projector)  # warm-up
+    for name, scan, rings in items:
+        upsample_scan(scan, cfg, projector, rings)  # warm-up
         runs = []
         for _ in range(repeat):
-            res = upsample_scan(scan, cfg, projector)
+            res = upsample_scan(scan, cfg, projector, rings)
             runs.append(res.timings)
         stages = {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
         row = dict(
@@ -72,12 +100,15 @@ def run_speed(
             n_out=len(res.points),
             seeds=res.seeds,
             seconds=stages["total"],
+            rings_from=res.ring_source,
             stages=stages,
             peak_rss_mib=_rss_mib(),
         )
         # Where the new points land: distance to the scan's own surface (its full-resolution
         # zipper mesh, BENCHMARK.md's "GT mesh"), metres.
-        V, T = build_gt_mesh(scan[:, :3].astype(np.float64))
+        # The mesh reads rings from the order: a column-major scan with data rings goes ring by ring.
+        xyz = scan[:, :3] if rings is None else scan[ring_major(scan, rings)[0], :3]
+        V, T = build_gt_mesh(xyz.astype(np.float64))
         dist = MeshDistance(V, T)(res.points[res.kept_input :, :3])
         row.update(surface_mean=float(dist.mean()), surface_p95=float(np.percentile(dist, 95)))
         if midpoint and float(rate).is_integer():
@@ -89,7 +120,7 @@ def run_speed(
             row["ratio"] = row["seconds"] / row["midpoint_seconds"]
         rows.append(row)
         log(
-            f"{name}: {row['n_in']} -> {row['n_out']} in {row['seconds']:.3f} s"
+            f"{name}: {row['n_in']} -> {row['n_out']} in {row['seconds']:.3f} s (rings from {row['rings_from']})"
             + (f" (midpoint {row['midpoint_seconds']:.3f} s)" if "midpoint_seconds" in row else "")
         )
     return dict(rate=rate, seeding=seeding, repeat=repeat, device=str(getattr(projector, "device", device)), rows=rows)
