@@ -300,6 +300,14 @@ def test_bench_speed_times_a_nuscenes_sweep_with_its_rings(tmp_path, nuscenes):
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "unknown sensor 'no-such'" in r.stderr
 
 
+def test_an_output_named_pcd_bin_is_refused_not_written_as_kitti(tmp_path):
+    from pipeline.method.io import write_points
+
+    with pytest.raises(InputError, match="nuScenes' 5-column sweep layout; write .bin, .pcd or .npy"):
+        write_points(tmp_path / "out.pcd.bin", np.zeros((4, 4), np.float32))
+    assert not (tmp_path / "out.pcd.bin").exists()
+
+
 def _bad_files(tmp: Path, sweep) -> dict[str, tuple[Path, str]]:
     pts, laser = sweep
     cols = _pcd_columns(pts[:50], laser[:50])

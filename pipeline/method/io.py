@@ -20,8 +20,10 @@ from pipeline.errors import InputError
 FORMATS = (".xyz", ".txt", ".npy", ".bin", ".ply", ".pcd")
 
 
-def _suffix(path: Path) -> str:
+def _suffix(path: Path, writing: bool = False) -> str:
     if path.name.lower().endswith(".pcd.bin"):  # 5 float32 a point: not a KITTI .bin (replay/scanfiles.py)
+        if writing:  # an output has no ring column to fill nuScenes' fifth one
+            raise InputError(f"{path}: .pcd.bin is nuScenes' 5-column sweep layout; write .bin, .pcd or .npy")
         raise InputError(f"{path}: a nuScenes sweep (.pcd.bin) is a scan: use sapcu upsample-scan")
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
@@ -108,7 +110,7 @@ def _with_channels(pts: np.ndarray, channels: int) -> np.ndarray:
 def write_points(path: str | os.PathLike, pts: np.ndarray) -> None:
     """Write (N, 3|4) points; .bin always gets 4 float32 columns (reflectance 0 if absent)."""
     path = Path(path)
-    suffix = _suffix(path)
+    suffix = _suffix(path, writing=True)
     if path.parent and not path.parent.exists():
         raise InputError(f"{path}: output folder {path.parent} does not exist")
     pts = np.asarray(pts, dtype=np.float32)
