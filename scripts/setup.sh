@@ -13,7 +13,7 @@ fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 # ray: the optional [ray] extra (--engine ray, issue 12), installed here so its tests run
-if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest, ray, foxglove, websockets" && [ -x .venv/bin/ruff ]; } 2>/dev/null; then
+if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest, ray, foxglove, websockets, pypcd4" && [ -x .venv/bin/ruff ]; } 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
   # torch first and pinned, so nothing later pulls a CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0"
