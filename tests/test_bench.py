@@ -194,7 +194,8 @@ def test_bench_objects_midpoint_on_a_fake_split(fake_pugan, tmp_path, capsys):
     )
     assert code == 0
     table = capsys.readouterr().out
-    assert "| 4x | midpoint |" in table and "(BENCHMARK.md, not run here)" in table
+    # the reference file has no shape 'ball': no Grad-PU row rather than the 14 shapes' figures
+    assert "| 4x | midpoint |" in table and "| ball |" in table and "Grad-PU" not in table
     pred = np.loadtxt(out / "midpoint_4x" / "ball.xyz")
     assert pred.shape == (8192, 3)
     res = json.loads(js.read_text())["runs"]["midpoint_4x"]
@@ -210,6 +211,53 @@ def test_bench_objects_midpoint_on_a_fake_split(fake_pugan, tmp_path, capsys):
         MeshDistance.from_file(p / "meshes" / "ball.off"),
     )
     assert 0 < shape["CD"] < 0.9 * sparse["CD"]
+
+
+def test_reference_rows_are_the_means_over_the_shapes_asked(tmp_path):
+    ref = tmp_path / "reference.json"
+    per = {"a": dict(CD=1e-4, HD=1e-3, P2F=2e-3), "b": dict(CD=3e-4, HD=3e-3, P2F=4e-3)}
+    ref.write_text(json.dumps({"runs": {"gradpu_4x": {"per_shape": per}}}))
+    rows = objects.reference_rows(["a", "b"], ref)
+    assert set(rows) == {"gradpu_4x"}  # no 16x figures in this file, and not the 14 shapes
+    assert np.allclose([rows["gradpu_4x"][k] for k in ("CD", "HD", "P2F")], [0.2, 2.0, 3.0])
+    assert rows["gradpu_4x"]["per_shape"] == per
+    assert objects.reference_rows(["a", "c"], ref) == {}  # 'c' not covered: no row at all
+    fourteen = [f"s{i}" for i in range(14)]  # no per-shape figures: BENCHMARK.md's own rows
+    assert objects.reference_rows(fourteen, ref)["gradpu_16x"]["CD"] == objects.GRADPU_ROWS[16]["CD"]
+
+
+@pytest.mark.skipif(not (SHARED / "data" / "pugan").is_dir(), reason="needs ../shared")
+def test_splits_partition_the_dev_shapes_and_the_reference_file_covers_them():
+    root = objects.pugan_dir(SHARED / "data")
+    tune, report = objects.split_shapes(root, "tune"), objects.split_shapes(root, "report")
+    assert not set(tune) & set(report) and sorted(tune + report) == objects.dev_shapes(root)
+    # over all 14 the per-shape file gives BENCHMARK.md's table rows back
+    rows = objects.reference_rows(objects.split_shapes(root, "all"))
+    for rate, g in objects.GRADPU_ROWS.items():
+        assert all(abs(rows[f"gradpu_{rate}x"][k] - g[k]) < 1.5e-3 for k in ("CD", "HD", "P2F"))
+    assert len(objects.reference_rows(report)["gradpu_4x"]["per_shape"]) == 7
+
+
+def test_split_or_set_the_data_cannot_serve_is_one_line_and_exit_2(fake_pugan, capsys):
+    base = ["bench", "objects", "--data", str(fake_pugan), "--rates", "4", "--methods", "midpoint"]
+    for extra, needle in (
+        (["--split", "report"], "split report needs shape(s) camel"),
+        (["--set", "no_such=1"], "scalar UpsampleConfig field"),
+        (["--set", "band=1"], "scalar UpsampleConfig field"),  # a tuple field
+        (["--set", "oversample=lots"], "not a float"),
+        (["--set", "with_input=maybe"], "not a bool"),
+    ):
+        assert cli.main(base + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err, err
+
+
+def test_config_overrides_cast_to_each_fields_type():
+    from pipeline.bench.commands import config_overrides
+
+    got = config_overrides(["plane_tau=0.3", "outlier_k=12", "with_input=false", "thinning=fps"])
+    assert got == dict(plane_tau=0.3, outlier_k=12, with_input=False, thinning="fps")
+    assert type(got["outlier_k"]) is int
 
 
 def test_wrong_point_count_is_flagged(fake_pugan, tmp_path):

@@ -45,7 +45,15 @@ def register(subparsers) -> None:
 
     o = sub.add_parser("objects", help="PU-GAN meshes, 4x / 16x: CD, HD, P2F (x1e-3)")
     o.add_argument("--rates", type=int, nargs="+", default=[4, 16], choices=[4, 16])
-    o.add_argument("--shapes", nargs="+", default=None, help="dev shape names (default: all)")
+    which = o.add_mutually_exclusive_group()
+    which.add_argument("--shapes", nargs="+", default=None, help="dev shape names (default: the split's)")
+    which.add_argument(
+        "--split",
+        default="all",
+        choices=["all", "tune", "report"],
+        help="tune: the 7 shapes settings are chosen on; report: the 7 they are reported on, each "
+        "kind of geometry on both sides (pipeline/bench/objects.py SPLITS); all: the 14 (default)",
+    )
     o.add_argument(
         "--methods",
         nargs="+",
@@ -53,6 +61,14 @@ def register(subparsers) -> None:
         choices=OBJECT_METHODS,
         help="sapcu: the default object method (UpsampleConfig.method); sapcu_paper: the paper's "
         "voxel seeds and per-seed networks (models/sapcu_default.pt; --model applies to sapcu only)",
+    )
+    o.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override UpsampleConfig fields of the sapcu methods (pipeline/method/config.py), "
+        "e.g. --set plane_tau=0.3 oversample=2",
     )
     o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
     _common(o)
@@ -151,6 +167,29 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=UpsampleConfig.device, help="torch device of the sapcu method: auto, cpu, cuda")
 
 
+def config_overrides(items: list[str]) -> dict:
+    """{field: value} from FIELD=VALUE strings naming scalar UpsampleConfig fields, each value
+    cast to the field's type; one InputError line for an unknown field or a bad value."""
+    defaults = UpsampleConfig()
+    out = {}
+    for item in items:
+        name, eq, text = item.partition("=")
+        default = getattr(defaults, name, None)
+        if not eq or name.startswith("_") or not isinstance(default, (bool, int, float, str)):
+            raise InputError(f"--set wants FIELD=VALUE with a scalar UpsampleConfig field, got {item!r}")
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value = text.lower() in ("true", "1")
+            else:
+                value = type(default)(text)
+        except ValueError:
+            raise InputError(f"--set {name}: {text!r} is not a {type(default).__name__}") from None
+        out[name] = value
+    return out
+
+
 def _check_data(data: str) -> None:
     if not Path(data).is_dir():
         raise InputError(f"data dir {data} does not exist (give --data DIR holding pugan/ and kitti/)")
@@ -190,11 +229,14 @@ def cmd_objects(args) -> int:
     from pipeline.method import baselines
 
     _check_data(args.data)
-    objects.pugan_dir(args.data)  # fail on a bad data dir before loading a model
+    root = objects.pugan_dir(args.data)  # fail on a bad data dir or split before loading a model
+    if not args.shapes:
+        objects.split_shapes(root, args.split)
+    overrides = config_overrides(args.set)
     methods = {}
     for m in args.methods:
         if m in ("sapcu", "sapcu_paper"):
-            cfg = UpsampleConfig(device=args.device)
+            cfg = UpsampleConfig(device=args.device).replace(**overrides)
             if m == "sapcu_paper":
                 cfg = cfg.replace(method="paper")
             upsample, projector = _object_parts(cfg.method, args.model if m == "sapcu" else None, args.device)
@@ -208,12 +250,14 @@ def cmd_objects(args) -> int:
             methods[m] = (lambda fn: lambda x, r: (fn(x, r), {}))(baselines.OBJECT_BASELINES[m])
     with tempfile.TemporaryDirectory(prefix="sapcu_bench_") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
-        res = objects.run_objects(args.data, args.rates, methods, out, shapes=args.shapes)
+        res = objects.run_objects(args.data, args.rates, methods, out, shapes=args.shapes, split=args.split)
+        res["config_overrides"] = overrides
         if not args.out:
             for run in res["runs"].values():
                 run["out_dir"] = None  # the temporary dir is gone after this
     print()
     print(objects.format_table(res))
+    print(objects.format_per_shape(res))
     if args.json:
         _write_json(args.json, res)
     # like the reference scorer: exit 3 when any point count is wrong

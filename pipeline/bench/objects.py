@@ -9,6 +9,7 @@ the same figures.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
@@ -29,7 +30,27 @@ GRADPU_ROWS = {
     4: dict(CD=0.258, HD=2.568, P2F=1.864, seconds=4.8),
     16: dict(CD=0.119, HD=2.545, P2F=2.086, seconds=29.9),
 }
-GRADPU_LABEL = "Grad-PU, pretrained, 14 dev shapes (BENCHMARK.md, not run here)"
+GRADPU_LABEL = "Grad-PU, pretrained, the same {n} shapes (BENCHMARK.md, not run here)"
+
+# Grad-PU's and midpoint's per-shape figures (BENCHMARK.md's rows, shape by shape), read when
+# present so a split's reference rows are that split's means.
+REFERENCE_JSON = Path(__file__).resolve().parents[2].parent / "shared" / "bench" / "objects" / "reference_dev.json"
+
+# The honest loop (issue 27): every setting of the object path is chosen on "tune" and reported
+# on "report", so a gain measured on "report" is one on shapes the choice never saw. The 14 dev
+# shapes are split by kind of geometry, each kind on both sides, decided from the shapes alone
+# (before any per-shape score was looked at):
+#   thin / limbed (legs, fingers, fins): tune cow, m329 (hand), m60 (fish, fins);
+#                                        report camel, m88 (dog), m333 (hand, thumb up)
+#   smooth / blobby:                     tune duck, m32 (bird: thin tail sheet, feet);
+#                                        report kitten, m355 (head)
+#   sharp / mechanical and holed:        tune casting (CAD, thin walls, a hole), eight (genus 2);
+#                                        report fandisk (CAD, creases), genus3 (genus 3, rims)
+SPLITS = {
+    "tune": ("cow", "m329", "m60", "duck", "m32", "casting", "eight"),
+    "report": ("camel", "m88", "m333", "kitten", "m355", "fandisk", "genus3"),
+}
+SPLIT_NAMES = ("all", *SPLITS)
 
 Method = Callable[[np.ndarray, int], tuple[np.ndarray, dict]]
 
@@ -47,6 +68,38 @@ def pugan_dir(data: str | os.PathLike) -> Path:
 
 def dev_shapes(root: Path) -> list[str]:
     return sorted(f[:-4] for f in os.listdir(root / "meshes") if f.endswith(".off"))
+
+
+def split_shapes(root: Path, split: str) -> list[str]:
+    """The shapes of a split ("all": every mesh in root/meshes); InputError if the data lack one."""
+    known = dev_shapes(root)
+    if split == "all":
+        return known
+    if split not in SPLITS:
+        raise InputError(f"split must be one of {', '.join(SPLIT_NAMES)}, got {split!r}")
+    missing = [s for s in SPLITS[split] if s not in known]
+    if missing:
+        raise InputError(f"split {split} needs shape(s) {' '.join(missing)}, which {root / 'meshes'} lacks")
+    return list(SPLITS[split])
+
+
+def reference_rows(shapes: list[str], path: Path = REFERENCE_JSON) -> dict:
+    """{"gradpu_<r>x": {CD, HD, P2F (x1e-3), seconds, per_shape}} over `shapes`: from the per-shape
+    reference file when it covers them all (P2F the mean of per-shape means: equal counts), else
+    BENCHMARK.md's 14-shape rows when `shapes` are those 14, else {}."""
+    out = {}
+    try:
+        runs = json.loads(Path(path).read_text())["runs"]
+    except (OSError, ValueError, KeyError):
+        runs = {}
+    for rate, row in GRADPU_ROWS.items():
+        per = runs.get(f"gradpu_{rate}x", {}).get("per_shape", {})
+        if all(s in per for s in shapes):
+            mean = {k: float(np.mean([per[s][k] for s in shapes])) * 1e3 for k in ("CD", "HD", "P2F")}
+            out[f"gradpu_{rate}x"] = dict(mean, seconds=row["seconds"], per_shape={s: per[s] for s in shapes})
+        elif len(shapes) == 14:
+            out[f"gradpu_{rate}x"] = dict(row, per_shape={})
+    return out
 
 
 def load_xyz(path: str | os.PathLike) -> np.ndarray:
@@ -67,8 +120,9 @@ def run_objects(
     out_dir: Path,
     shapes: list[str] | None = None,
     log: Callable[[str], None] = print,
+    split: str = "all",
 ) -> dict:
-    """Run and score every (rate, method) on the chosen shapes.
+    """Run and score every (rate, method) on the chosen shapes (`shapes`, else the split's).
 
     methods: name -> f(points (2048,3) float64, rate) -> (points (M,3), stage timings dict).
     Each method runs once on the first shape before anything is timed (a warm-up).
@@ -76,7 +130,7 @@ def run_objects(
     """
     root = pugan_dir(data)
     known = dev_shapes(root)
-    names = list(shapes) if shapes else known
+    names = list(shapes) if shapes else split_shapes(root, split)
     unknown = sorted(set(names) - set(known))
     if unknown:
         raise InputError(f"unknown shape(s) {' '.join(unknown)}; {root / 'meshes'} has: {' '.join(known)}")
@@ -131,25 +185,31 @@ def run_objects(
                 mean=mean,
                 stage_seconds_per_shape=stages,
             )
+    refs = reference_rows(names)
     return dict(
         data=str(root.resolve()),
+        split=split if not shapes else "shapes",
         shapes=names,
         runs=runs,
         convention="CD/HD: squared NN distances, pred and gt each in their own unit sphere; "
         "P2F: Euclidean point-to-mesh distance in the mesh frame; CD/HD averaged over "
         "shapes, P2F pooled over all points; raw values (tables x1e-3)",
-        reference_rows={f"gradpu_{r}x": dict(label=GRADPU_LABEL, rate=r, x1e3=v) for r, v in GRADPU_ROWS.items()},
+        reference_rows={
+            k: dict(label=GRADPU_LABEL.format(n=len(names)), rate=int(k[7:-1]), x1e3=v) for k, v in refs.items()
+        },
     )
 
 
 def format_table(res: dict) -> str:
     """Markdown table, one row per rate and method, values x1e-3."""
     L = [
-        f"Objects, {len(res['shapes'])} shapes (x1e-3; s/shape = the method call only)",
+        f"Objects, {len(res['shapes'])} shapes, split {res.get('split', 'all')} "
+        "(x1e-3; s/shape = the method call only)",
         "",
         "| rate | method | CD | HD | P2F | s/shape | counts |",
         "|---|---|---|---|---|---|---|",
     ]
+    refs = res.get("reference_rows", {})
     rates = sorted({r["rate"] for r in res["runs"].values()})
     for rate in rates:
         for run in (r for r in res["runs"].values() if r["rate"] == rate):
@@ -159,10 +219,11 @@ def format_table(res: dict) -> str:
                 f"{m['P2F'] * 1e3:.3f} | {m['seconds_per_shape']:.2f} | "
                 f"{'ok' if m['all_counts_ok'] else 'WRONG'} |"
             )
-        if rate in GRADPU_ROWS:
-            g = GRADPU_ROWS[rate]
+        ref = refs.get(f"gradpu_{rate}x")
+        if ref:
+            g = ref["x1e3"]
             L.append(
-                f"| {rate}x | {GRADPU_LABEL} | {g['CD']:.3f} | {g['HD']:.3f} | {g['P2F']:.3f} | "
+                f"| {rate}x | {ref['label']} | {g['CD']:.3f} | {g['HD']:.3f} | {g['P2F']:.3f} | "
                 f"{g['seconds']:.1f} | – |"
             )
     for run in res["runs"].values():
@@ -172,4 +233,23 @@ def format_table(res: dict) -> str:
                 f"\nWRONG POINT COUNT in {run['method']} {run['rate']}x "
                 f"(expected {run['expected_points']}): {' '.join(bad)}"
             )
+    return "\n".join(L)
+
+
+def format_per_shape(res: dict) -> str:
+    """Markdown table per rate: CD / HD (x1e-3) of each shape for every method (and Grad-PU's
+    where the reference file has it)."""
+    L = []
+    refs = res.get("reference_rows", {})
+    for rate in sorted({r["rate"] for r in res["runs"].values()}):
+        runs = [r for r in res["runs"].values() if r["rate"] == rate]
+        ref = refs.get(f"gradpu_{rate}x", {}).get("x1e3", {}).get("per_shape") or {}
+        cols = [r["method"] for r in runs] + (["Grad-PU"] if ref else [])
+        L += ["", f"{rate}x, CD / HD per shape (x1e-3)", "", "| shape | " + " | ".join(cols) + " |"]
+        L.append("|---" * (len(cols) + 1) + "|")
+        for s in res["shapes"]:
+            cells = [f"{r['per_shape'][s]['CD'] * 1e3:.3f} / {r['per_shape'][s]['HD'] * 1e3:.3f}" for r in runs]
+            if ref:
+                cells.append(f"{ref[s]['CD'] * 1e3:.3f} / {ref[s]['HD'] * 1e3:.3f}")
+            L.append(f"| {s} | " + " | ".join(cells) + " |")
     return "\n".join(L)
