@@ -246,3 +246,57 @@ def test_cli_upsample_either_method_exact_count(tmp_path, sphere, method, capsys
     assert cli.main(args) == 0
     assert len(np.loadtxt(dst)) == 5120
     assert f"({method}:" in capsys.readouterr().out
+
+
+def _plate_and_fin(rng, gap):
+    """Candidates (3m, 3) on a 1 x 1 plate at z = 0 (x in [0, 1]) and a thin fin beside it: two
+    1 x 1 sheets gap apart (x in [1, 2], z = 0 and z = gap), m uniform points per unit square,
+    all with the normal +z. The fin has two sides, so per unit area it should get the plate's share."""
+    m = 4000
+    sheets = [(0.0, 0.0), (1.0, 0.0), (1.0, gap)]
+    pts = np.vstack([np.c_[rng.uniform(x0, x0 + 1, m), rng.uniform(0, 1, m), np.full(m, z)] for x0, z in sheets])
+    return pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+
+
+def test_plane_test_keeps_a_thin_parts_two_sides_as_dense_as_one_sheet():
+    from pipeline.method.upsample import eliminate
+
+    rng = np.random.default_rng(0)
+    target, area = 3000, 3.0
+    r = math.sqrt(0.8 * area / (2 * math.sqrt(3) * target))  # eliminate's radius
+    pts, nrm = _plate_and_fin(rng, gap=r)
+
+    def fin_share(tau):
+        out = eliminate(pts, target, 0.8 * area, nrm, tau)
+        assert len(out) == target
+        return (out[:, 0] >= 1).sum() / 2 / (out[:, 0] < 1).sum()  # per fin side / plate
+
+    assert fin_share(0.0) < 0.85  # the two sides thin each other: the fin comes out sparse
+    assert 0.9 < fin_share(0.5) < 1.1
+    # on one flat sheet every offset lies in the plane: the test drops nothing
+    flat = pts[:4000]
+    assert np.array_equal(eliminate(flat, 1000, 0.8, nrm[:4000], 0.5), eliminate(flat, 1000, 0.8))
+
+
+def test_plane_tau_reaches_the_graph_methods_elimination(sphere):
+    """A cube with a thin plate below it (0.008 thick): with the plane test the plate keeps more
+    of the output; on a smooth shape thicker than the radius (a sphere) it changes nothing."""
+    from pipeline.synthetic.surfaces import Box, Union
+
+    shape = Union((Box(half=(0.3, 0.3, 0.3)), Box(half=(0.3, 0.3, 0.004), centre=(0.0, 0.0, -0.6))))
+    x = shape.sample_poisson(2048, seed=1)
+    proj = OracleGraphProjector(shape)
+
+    def plate_share(tau):
+        out = upsample(x, ObjectConfig(4, UpsampleConfig(plane_tau=tau)), proj).points
+        assert len(out) == 4 * len(x)
+        return (out[:, 2] < -0.45).mean()
+
+    assert plate_share(0.5) > plate_share(0.0) + 0.01
+    proj = OracleGraphProjector(Sphere())
+    for with_input in (True, False):
+        a, b = (
+            upsample(sphere, ObjectConfig(4, UpsampleConfig(plane_tau=t, with_input=with_input)), proj).points
+            for t in (0.5, 0.0)
+        )
+        assert np.array_equal(a, b)

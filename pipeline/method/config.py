@@ -23,6 +23,10 @@ class UpsampleConfig:
     # local input spacing h, the RMS distance to 16 neighbours).
     oversample: float = 1.5
     graph_max_error: float = 0.25
+    # graph: sample elimination ignores candidate pairs with near-parallel normals whose offset
+    # leaves both tangent planes by more than plane_tau of its length (the two sides of a thin
+    # part, object_kernels.drop_across); 0 = off (every pair within the radius counts).
+    plane_tau: float = 0.0
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

@@ -198,6 +198,32 @@ def eliminate_graph(nb, dist, n_out, r_max, r_min, alpha):
 
 
 @numba.njit(cache=True)
+def drop_across(points, normals, nb, dist, tau, parallel):
+    """Set dist to inf (in place) for each neighbour pair (i, j = nb[i, a]) of points (M, 3)
+    with unit normals (M, 3) (sign free) that are near parallel (|n_i . n_j| > parallel: not a
+    crease) and whose offset d leaves both tangent planes by more than tau of its length
+    (|n . d| > tau |d|): on a part thinner than the elimination radius the points of the far
+    side are not neighbours, so the part is not thinned as if its two sides were one."""
+    m, k = nb.shape
+    for i in range(m):
+        for a in range(k):
+            j = nb[i, a]
+            if j >= m or not np.isfinite(dist[i, a]):
+                continue
+            di = 0.0
+            dj = 0.0
+            nn = 0.0
+            for c in range(3):
+                t = points[j, c] - points[i, c]
+                di += normals[i, c] * t
+                dj += normals[j, c] * t
+                nn += normals[i, c] * normals[j, c]
+            lim = tau * dist[i, a]
+            if abs(nn) > parallel and abs(di) > lim and abs(dj) > lim:
+                dist[i, a] = np.inf
+
+
+@numba.njit(cache=True)
 def _lower_bound(a, x):
     """First index i with a[i] >= x in the ascending array a."""
     lo, hi = 0, len(a)

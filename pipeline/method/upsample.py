@@ -31,6 +31,7 @@ from pipeline.method.seeds import sample_seeds
 from pipeline.method.timing import StageTimer
 
 MAX_TRIES = 5
+PARALLEL = 0.7  # plane test: normals closer than acos(0.7) = 46 deg are one sheet's two sides, not a crease
 METHODS = ("graph", "paper")
 
 
@@ -108,31 +109,46 @@ def _check(points: np.ndarray, rate: float, cfg: UpsampleConfig, min_points: int
     return points
 
 
-def eliminate(candidates: np.ndarray, target: int, area: float) -> np.ndarray:
+def eliminate(
+    candidates: np.ndarray, target: int, area: float, normals: np.ndarray | None = None, plane_tau: float = 0.0
+) -> np.ndarray:
     """`target` of candidates (C, 3) float64 as (target, 3) float64 by weighted sample
     elimination with open3d's parameters (alpha 8, r_max = 2 sqrt(A / (2 sqrt(3) N)), r_min =
     r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (object_kernels): linear
     time, ~3x faster than open3d's KD-tree version at 11k candidates, same figures on the oracle
-    shapes. `area` as for poisson_eliminate (pass an under-estimate)."""
-    from pipeline.method.object_kernels import eliminate_graph, radius_neighbours
+    shapes. `area` as for poisson_eliminate (pass an under-estimate). With normals (C, 3) and
+    plane_tau > 0, pairs across a thin part are not neighbours (object_kernels.drop_across)."""
+    from pipeline.method.object_kernels import drop_across, eliminate_graph, radius_neighbours
 
     pts = np.ascontiguousarray(candidates[:, :3], np.float64)
     if target >= len(pts):
         return pts
     r = math.sqrt(area / (2 * math.sqrt(3) * target))  # Yuksel's r_max; open3d's is 2r
     nb, dist = radius_neighbours(pts, 2 * r, 12)
+    if normals is not None and plane_tau > 0:
+        if normals.shape != pts.shape:
+            raise ValueError(f"normals {normals.shape} for candidates {pts.shape}")
+        drop_across(pts, np.ascontiguousarray(normals, np.float64), nb, dist, plane_tau, PARALLEL)
     r_min = r * (1 - (target / len(pts)) ** 1.5)
     keep = eliminate_graph(nb, dist, target, r, r_min, 8.0)
     return pts[keep]
 
 
-def thin(candidates: np.ndarray, target: int, cfg: UpsampleConfig, area: float, fast: bool = False) -> np.ndarray:
+def thin(
+    candidates: np.ndarray,
+    target: int,
+    cfg: UpsampleConfig,
+    area: float,
+    fast: bool = False,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """Exactly `target` of candidates (C, 3) float64 (C >= target) as (target, 3) float32:
     sample elimination (cfg.thinning "poisson"; `area` the input's surface area, of which 0.8 is
-    passed as a safe under-estimate, see poisson_eliminate; `fast`: the grid version, `eliminate`)
-    or FPS from a seeded random start."""
+    passed as a safe under-estimate, see poisson_eliminate; `fast`: the grid version, `eliminate`,
+    which reads the candidates' normals (C, 3) when cfg.plane_tau > 0) or FPS from a seeded
+    random start."""
     if cfg.thinning == "poisson" and fast:
-        return eliminate(candidates, target, 0.8 * area).astype(np.float32)
+        return eliminate(candidates, target, 0.8 * area, normals, cfg.plane_tau).astype(np.float32)
     if cfg.thinning == "poisson":
         return poisson_eliminate(candidates, target, 0.8 * area).astype(np.float32)
     start = np.random.default_rng(cfg.seed).integers(len(candidates))
@@ -245,5 +261,12 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
             # the input's area from the graph's own 10th-neighbour distances (estimate_area's k)
             k = min(10, g.nb.shape[1])
             kth = np.linalg.norm(g.points[g.nb[:, k - 1]] - g.points, axis=1)
-            out = thin(world, target, cfg, float(point_areas(kth, k).sum()) * frame.scale**2, fast=True)
+            normals = None
+            if cfg.plane_tau > 0:  # a projection's normal: its nearest input's (the graph's frames)
+                normals = g.frames[g.tree.query(kept, 1)[1], 2]
+                if cfg.with_input:
+                    normals = np.vstack([g.frames[:, 2], normals])
+            out = thin(
+                world, target, cfg, float(point_areas(kth, k).sum()) * frame.scale**2, fast=True, normals=normals
+            )
     return UpsampleResult(out, timer.seconds, seeds=len(seeds), voxel=0.0, tries=1)
