@@ -25,8 +25,10 @@ class UpsampleConfig:
     graph_max_error: float = 0.25
     # graph: sample elimination ignores candidate pairs with near-parallel normals whose offset
     # leaves both tangent planes by more than plane_tau of its length (the two sides of a thin
-    # part, object_kernels.drop_across); 0 = off (every pair within the radius counts).
-    plane_tau: float = 0.0
+    # sheet, object_kernels.drop_across; normals only where the inputs are locally flat,
+    # upsample.PLANAR); 0 = off, every pair within the radius counts (issue 27: 0.5 chosen on the
+    # tune split; docs/object_experiments.md).
+    plane_tau: float = 0.5
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

@@ -31,6 +31,7 @@ from pipeline.method.seeds import sample_seeds
 from pipeline.method.timing import StageTimer
 
 MAX_TRIES = 5
+PLANAR = 0.1  # plane test: an input is on a sheet when its neighbours lie this flat (see upsample_graph)
 PARALLEL = 0.7  # plane test: normals closer than acos(0.7) = 46 deg are one sheet's two sides, not a crease
 METHODS = ("graph", "paper")
 
@@ -263,9 +264,15 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
             kth = np.linalg.norm(g.points[g.nb[:, k - 1]] - g.points, axis=1)
             normals = None
             if cfg.plane_tau > 0:  # a projection's normal: its nearest input's (the graph's frames)
-                normals = g.frames[g.tree.query(kept, 1)[1], 2]
+                # a PCA normal is trusted only where the inputs are flat (mean squared neighbour
+                # offset along it < PLANAR of all; a sheet, both sides included):
+                # on a limb thinner than the neighbourhood the normal can lie along the limb
+                var = (g.point_off**2).mean(1)
+                flat = var[:, 2] / var.sum(1) < PLANAR
+                nrm = g.frames[:, 2] * flat[:, None]  # 0: never across
+                normals = nrm[g.tree.query(kept, 1)[1]]
                 if cfg.with_input:
-                    normals = np.vstack([g.frames[:, 2], normals])
+                    normals = np.vstack([nrm, normals])
             out = thin(
                 world, target, cfg, float(point_areas(kth, k).sum()) * frame.scale**2, fast=True, normals=normals
             )
