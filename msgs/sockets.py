@@ -184,6 +184,10 @@ class Publisher:
         t = topic.encode("utf-8")
         return sum(n for prefix, n in self.subscriptions.items() if t.startswith(prefix))
 
+    def subscribed_topics(self) -> list[str]:
+        """The topic prefixes subscribed to now, sorted ("" is a subscription to everything)."""
+        return sorted(t.decode("utf-8", "replace") for t, n in self.subscriptions.items() if n > 0)
+
     def wait_for_subscribers(self, topic: str, n: int, timeout_s: float | None = None, stop=None) -> bool:
         """Block until n subscriptions cover topic; False on timeout or when stop() is true."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s

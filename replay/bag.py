@@ -287,13 +287,18 @@ def _custom_data(reader) -> dict:
     return dict(getattr(meta, "custom", None) or {})
 
 
-def bag_index(path: str | Path, topics: list[str] | None = None) -> tuple[int, dict[str, list[int]]]:
-    """(number of PointCloud2 messages on topics, {topic: recorded seqs}) without reading data."""
+def bag_index(path: str | Path, topics: list[str] | None = None) -> tuple[dict[str, int], dict[str, list[int]]]:
+    """({topic: PointCloud2 messages} of the topics holding any, {topic: recorded seqs}) of the
+    bag's PointCloud2 topics (only those in topics when given), without reading data."""
     with _open(path) as reader:
         custom = _custom_data(reader)
         conns = _pc2_connections(reader, topics)
+        counts: dict[str, int] = {}
+        for c in conns:
+            if c.msgcount:
+                counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
         seqs = {c.topic: _unruns(custom.get(SEQ_KEY + c.topic, "")) for c in conns}
-        return sum(c.msgcount for c in conns), seqs
+        return counts, seqs
 
 
 def iter_bag(path: str | Path, topics: list[str] | None = None, start: int = 0, stop: int | None = None):

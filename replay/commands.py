@@ -27,9 +27,16 @@ def register(subparsers) -> None:
     p.add_argument("--date", default="", help="KITTI raw date, e.g. 2011_09_26")
     p.add_argument("--drive", default="", help="KITTI raw drive number, e.g. 0001")
     p.add_argument("--sequence", default="", help="KITTI odometry sequence, e.g. 00")
-    p.add_argument("--bag-topics", nargs="*", default=None, help="bag topics to publish (default: all PointCloud2)")
+    p.add_argument(
+        "--bag-topics", nargs="*", default=None, help="the bag topic to publish (default: its one PointCloud2 topic)"
+    )
     p.add_argument("--bind", default=d.endpoint, help="endpoint to publish on")
-    p.add_argument("--topic", default=d.topic)
+    p.add_argument(
+        "--topic",
+        default=d.topic,
+        help="topic of every frame and of the end of stream: a bag's recorded topic remapped (like ros2 bag play "
+        f"--remap); default: a bag's recorded topic, else {wire.TOPIC_POINTS} (the node's default --input-topic)",
+    )
     p.add_argument("--frame-id", default=d.frame_id)
     p.add_argument(
         "--rate",
@@ -55,7 +62,7 @@ def register(subparsers) -> None:
         "--wait-timeout",
         type=float,
         default=d.wait_timeout_s,
-        help="seconds to wait for them; then exit 1 with one line (0 = forever)",
+        help="seconds to wait for them; then exit 1 with one line naming the topic a node needs (0 = forever)",
     )
     p.add_argument(
         "--end-timeout",

@@ -32,9 +32,14 @@ RAW_DRIVE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_(sync|extract)$")
 
 
 class Dataset:
-    """Base: subclasses set self.n and implement frame(i)."""
+    """Base: subclasses set self.n and implement frame(i).
+
+    recorded_topics: the topics the source recorded its frames on (a bag's PointCloud2 topics);
+    () for sources without one. `sapcu replay` publishes on the one of them unless --topic is
+    given (replay.replay.publish_topic)."""
 
     n: int = 0
+    recorded_topics: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return self.n
@@ -173,7 +178,8 @@ class Bag(Dataset):
         from replay.bag import bag_index
 
         self.path, self.topics = path, topics
-        self.n, _ = bag_index(path, topics)
+        counts, _ = bag_index(path, topics)
+        self.n, self.recorded_topics = sum(counts.values()), tuple(sorted(counts))
         if self.n == 0:
             raise InputError(f"{path} holds no PointCloud2 messages" + (f" on {topics}" if topics else ""))
 

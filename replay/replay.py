@@ -6,6 +6,10 @@ Pacing:
   pull     - one frame per credit a consumer PUSHes to the credit endpoint, i.e. as fast as the
              subscriber takes them, without loss (docs/wire_format.md, "Flow control").
 Before the first frame it can wait for N subscribers on its XPUB socket (no lost first frames).
+
+Every frame and the end of stream go out on one topic (`publish_topic`): --topic when given (a
+bag's recorded topic remapped, like `ros2 bag play --remap`), else a bag's recorded topic, else
+wire.TOPIC_POINTS, the node's default --input-topic.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ log = logging.getLogger("sapcu.replay")
 @dataclass
 class ReplayOptions:
     endpoint: str = wire.EP_POINTS
-    topic: str = wire.TOPIC_POINTS
+    topic: str | None = None  # None: the source's recorded topic, else wire.TOPIC_POINTS (publish_topic)
     frame_id: str = "velodyne"
     pace: str = "recorded"  # recorded | fixed | pull
     rate_hz: float = 10.0  # for pace "fixed"
@@ -38,7 +42,7 @@ class ReplayOptions:
     start: int = 0
     stop: int | None = None  # exclusive frame index
     wait_subscribers: int = 0  # subscribers on topic to wait for before the first frame
-    wait_timeout_s: float = 0.0  # 0 = wait as long as it takes
+    wait_timeout_s: float = 60.0  # then StreamTimeout naming the topic a node needs; 0 = as long as it takes
     end_timeout_s: float = 30.0  # pull: s to wait for the consumer's "end" acknowledgement
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
@@ -55,6 +59,25 @@ class ReplayStats:
     end_acked: bool = False  # pull: the consumer acknowledged it
     last_seq: int | None = None
     send_times_ns: dict = field(default_factory=dict)  # seq -> time.time_ns() at send (benchmarks)
+
+
+def publish_topic(ds: Dataset, topic: str | None) -> str:
+    """The one topic a replay of ds publishes its frames and its end of stream on: topic when
+    given, else the topic ds recorded them on (a bag's), else wire.TOPIC_POINTS. A bag with
+    clouds on several topics is a one-line InputError: their seqs and stamps would interleave
+    on one topic, so one of them is picked with --bag-topics."""
+    recorded = ds.recorded_topics
+    if len(recorded) > 1:
+        raise InputError(
+            f"the source holds point clouds on {len(recorded)} topics ({', '.join(recorded)}); "
+            f"a replay publishes one: pick it with --bag-topics {recorded[0]}"
+        )
+    return topic or (recorded[0] if recorded else wire.TOPIC_POINTS)
+
+
+def _node_hint(topic: str) -> str:
+    """What a node needs to read topic (wire.TOPIC_POINTS is node.node.NodeParams.input_topic)."""
+    return f"a node needs --input-topic {topic}" + (" (its default)" if topic == wire.TOPIC_POINTS else "")
 
 
 class _Credits:
@@ -132,9 +155,11 @@ def replay(
 ) -> ReplayStats:
     """Publish ds[start:stop] (looping if asked) until done or stop is set; returns counts.
 
-    When the source runs out (not when stopped) the end of stream is announced on the topic
-    (docs/wire_format.md); with pace "pull" the replay then waits up to end_timeout_s for the
-    consumer's acknowledgement, answering its retries, and raises StreamTimeout without one.
+    Frames and, when the source runs out (not when stopped), the end of stream go out on
+    publish_topic(ds, opts.topic) (docs/wire_format.md); with pace "pull" the replay then waits
+    up to end_timeout_s for the consumer's acknowledgement, answering its retries, and raises
+    StreamTimeout without one. A subscriber wait that runs out raises StreamTimeout naming the
+    topic, what a node needs and what was subscribed instead.
     on_sent(seq, frames) is called after each send (the benchmark uses it for timestamps);
     stats, when given, is filled in place (its counts stay readable after a StreamTimeout).
     """
@@ -142,6 +167,7 @@ def replay(
         raise InputError(f"unknown pace {opts.pace!r}; use recorded, fixed or pull")
     if opts.pace == "fixed" and not opts.rate_hz > 0:
         raise InputError(f"--rate must be > 0 Hz, got {opts.rate_hz}")
+    topic = publish_topic(ds, opts.topic)
     pub = sockets.make_pub(opts.endpoint, opts=opts.socket)
     try:
         sink = sockets.make_credit_sink(opts.credit_endpoint, opts=opts.socket) if opts.pace == "pull" else None
@@ -151,14 +177,13 @@ def replay(
     stats = ReplayStats() if stats is None else stats
     credits = _Credits(sink, pub, stats) if sink is not None else None
     try:
+        log.info("publishing on %s at %s; %s", topic, pub.endpoint, _node_hint(topic))
         if opts.wait_subscribers > 0:
-            log.info("waiting for %d subscriber(s) of %s on %s", opts.wait_subscribers, opts.topic, opts.endpoint)
-            ok = pub.wait_for_subscribers(opts.topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
+            log.info("waiting for %d subscriber(s) of %s", opts.wait_subscribers, topic)
+            ok = pub.wait_for_subscribers(topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
             if not ok:
                 if not stop.is_set():
-                    raise StreamTimeout(
-                        f"no subscriber on {opts.topic} at {opts.endpoint} within {opts.wait_timeout_s:g} s"
-                    )
+                    raise StreamTimeout(_no_subscriber(topic, pub, opts))
                 return stats
         seq = 0
         clock = _Clock(opts.pace, opts.rate_hz)
@@ -175,7 +200,7 @@ def replay(
                     clock.wait(frame.pace_ns, stop)
                 frame_seq = seq if frame.seq is None else frame.seq
                 msg = wire.encode(
-                    frame.topic or opts.topic,
+                    topic,
                     frame.points,
                     seq=frame_seq,
                     stamp_ns=frame.stamp_ns,
@@ -197,7 +222,7 @@ def replay(
                 stats.loops += 1
                 if opts.loop:
                     continue
-                _announce_end(pub, credits, opts, stats, stop)
+                _announce_end(pub, credits, topic, opts, stats, stop)
             break
         log.info(
             "replay done: %d frames sent (%d sent again on retries), %d loop(s)%s",
@@ -213,10 +238,24 @@ def replay(
             sink.close(0)
 
 
-def _announce_end(pub, credits, opts: ReplayOptions, stats: ReplayStats, stop: threading.Event) -> None:
-    """Publish the end of stream after the last frame; in pull mode wait (bounded) for the
-    consumer's acknowledgement, re-sending what its retries ask for."""
-    end = wire.encode_end(opts.topic, stats.last_seq, stats.sent)
+def _no_subscriber(topic: str, pub: sockets.Publisher, opts: ReplayOptions) -> str:
+    """The one line of a subscriber wait that ran out: the topic published, what a node needs
+    to read it, and what subscribers there asked for instead (a node left on another topic)."""
+    have = pub.subscribers(topic)
+    others = [t for t in pub.subscribed_topics() if not topic.startswith(t)]
+    head = "no subscriber" if have == 0 else f"only {have} of {opts.wait_subscribers} subscribers"
+    line = f"{head} on {topic} at {pub.endpoint} within {opts.wait_timeout_s:g} s (--wait-timeout); {_node_hint(topic)}"
+    if others:
+        line += f"; subscribed there instead: {', '.join(others)}"
+        if len(others) == 1:
+            line += f" (or give this replay --topic {others[0]})"
+    return line
+
+
+def _announce_end(pub, credits, topic: str, opts: ReplayOptions, stats: ReplayStats, stop: threading.Event) -> None:
+    """Publish the end of stream on topic after the last frame; in pull mode wait (bounded) for
+    the consumer's acknowledgement, re-sending what its retries ask for."""
+    end = wire.encode_end(topic, stats.last_seq, stats.sent)
     pub.send(end)
     stats.ended = True
     if credits is None:
