@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import threading
 import time
@@ -159,20 +160,78 @@ def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
 
 
 def test_params_file_and_command_line_use_the_same_names(tmp_path):
+    """ROS 2's rule, decided by whether an option was given, not by its value: a flag given on
+    the command line wins over the file even when it equals the default; the file wins over a
+    default; neither gives the default."""
     from msgs.params import parse_with_params
     from node.commands import node_params
     from pipeline.app.cli import build_parser
+    from pipeline.method.config import ScanConfig
 
     f = tmp_path / "p.toml"
-    f.write_text("rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\n")
+    f.write_text('rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\nmethod = "midpoint"\n')
     parser = build_parser()
-    args = parser.parse_args(["node", "--params", str(f), "--rate", "4"])
-    p = node_params(parse_with_params(args._parser, args, "node"))
-    assert p.scan.rate == 4.0 and p.scan.max_range == 30.0 and p.scan.upsample.batch_size == 1024
+
+    def params(*argv):
+        args = parser.parse_args(["node", *argv])
+        return node_params(parse_with_params(args._parser, args, "node"))
+
+    assert ScanConfig.rate != 2.0 and ScanConfig.max_range != 30.0
+    p = params("--params", str(f), "--rate", str(ScanConfig.rate))  # given, equal to the default
+    assert p.scan.rate == ScanConfig.rate  # ... and still wins
+    assert p.scan.max_range == 30.0 and p.scan.upsample.batch_size == 1024 and p.method == "midpoint"  # file
+    p = params("--params", str(f), "--rate", "4", "--method", "sapcu")
+    assert (p.scan.rate, p.method) == (4.0, "sapcu")
+    p = params("--params", str(f))  # not given: the file wins
+    assert (p.scan.rate, p.method) == (2.0, "midpoint")
+    p = params()  # neither: the defaults
+    assert (p.scan.rate, p.scan.max_range, p.method) == (ScanConfig.rate, ScanConfig.max_range, "sapcu")
+    f.write_text("[node]\nrate = 3\n[view]\nevery = 3\n")  # a table per command; TOML 3 -> float 3.0
+    assert params("--params", str(f)).scan.rate == 3.0
     f.write_text("no_such_param = 1\n")
     args = parser.parse_args(["node", "--params", str(f)])
     with pytest.raises(wire.InputError, match="unknown parameter"):
         parse_with_params(args._parser, args, "node")
+
+
+@pytest.mark.parametrize(
+    "line, needle",
+    [
+        ('rate = "fast"', "rate = 'fast': invalid float value"),
+        ("rate = true", "rate = True: expected a float"),
+        ("max_points = 4.5", "max_points = 4.5: invalid int value"),
+        ('method = "fast"', "method = 'fast': not one of sapcu, midpoint"),
+        ('seeding = "voxels"', "seeding = 'voxels': not one of"),
+        ("fov = [10.0]", "fov = [10.0]: expected 2 values, got 1"),
+        ("keep_running = 1", "keep_running = 1: expected true or false"),
+        ("input = 5", "input = 5: expected a string"),
+    ],
+)
+def test_a_params_file_value_goes_through_its_options_type_and_choices(tmp_path, line, needle):
+    from msgs.params import parse_with_params
+    from pipeline.app.cli import build_parser
+
+    f = tmp_path / "bad.toml"
+    f.write_text(line + "\n")
+    args = build_parser().parse_args(["node", "--params", str(f)])
+    with pytest.raises(wire.InputError, match=re.escape(needle)):
+        parse_with_params(args._parser, args, "node")
+
+
+def test_a_bad_params_file_value_is_one_line_and_exit_2_on_the_command_line(tmp_path):
+    """The real CLI: a bad type and a bad choice in the file, and a value the node's own checks
+    refuse (the file's value reaches them), each one line on stderr and exit status 2."""
+    f = tmp_path / "bad.toml"
+    for line, needle in (
+        ('rate = "fast"', "rate = 'fast': invalid float value"),
+        ('method = "fast"', "method = 'fast': not one of sapcu, midpoint"),
+        ("rate = -1", "--rate must be > 0, got -1.0"),
+    ):
+        f.write_text(line + "\n")
+        proc = sapcu("node", "--params", str(f))
+        log, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 2, log
+        assert log.count("\n") == 1 and log.startswith("sapcu node: error: ") and needle in log, log
 
 
 def test_selection_parameters_reach_the_scan_config_and_bad_ones_are_refused(tmp_path):

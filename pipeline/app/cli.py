@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 
+from msgs.params import CommandParser
 from pipeline.errors import InputError
 
 # Modules that add subcommands; each has register(subparsers) -> None.
@@ -21,7 +22,7 @@ COMMAND_MODULES = ["pipeline.app.commands", "pipeline.bench.commands", "node.com
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sapcu", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=CommandParser)
     sub.required = True
     for name in COMMAND_MODULES:
         try:
