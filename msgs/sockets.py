@@ -339,13 +339,15 @@ def write_keypair(folder: str, name: str) -> tuple[Path, Path]:
 
 
 class ConnectionGuard:
-    """Re-connects what ZeroMQ gives up on. A connection dropped for a protocol error (a message
-    over ZMQ_MAXMSGSIZE, a broken or hostile peer) is not retried by ZeroMQ, unlike one dropped
-    because the peer went away (then ZeroMQ reports CONNECT_RETRIED and reconnects by itself,
-    and nothing must be touched: a disconnect() would discard messages still queued). The guard
-    watches the socket's events and connects an endpoint again when a DISCONNECTED is not
-    followed by a CONNECTED within grace_s (once per drop; where the peer is simply gone, the new
-    connect() retries like the old one). Use it from the socket's thread.
+    """Re-connects what ZeroMQ gives up on, and tells a connection that broke from a peer that left.
+
+    A connection dropped for a protocol error (a message over ZMQ_MAXMSGSIZE, a broken or hostile
+    peer) is not retried by ZeroMQ; one whose peer went away (closed, exited, killed, restarted)
+    is: ZeroMQ then reports CONNECT_RETRIED and reconnects by itself. The guard watches the
+    socket's events and connects an endpoint again when a DISCONNECTED is not followed by a
+    CONNECTED within grace_s (once per drop; where the peer is simply gone, the new connect()
+    retries like the old one). Such a drop counts as broken, unless ZeroMQ was retrying it
+    (CONNECT_RETRIED seen since): then the peer left. Use it from the socket's thread.
     """
 
     def __init__(self, sock: zmq.Socket, endpoints: str | list[str], grace_s: float = 1.0):
@@ -353,10 +355,12 @@ class ConnectionGuard:
         self.endpoints = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self.mon = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED | zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_CONNECTED)
         self.pending: dict[str, float] = {}  # endpoint -> when it was dropped without a retry (yet)
+        self.retried: set[str] = set()  # pending endpoints ZeroMQ is retrying: their peer left
         self.drops = 0
 
-    def check(self) -> int:
-        """Handle pending events; returns the connections made again since the last call."""
+    def check(self) -> tuple[int, int]:
+        """Handle pending events; returns (connections that broke and were made again, peers
+        that left) since the last call."""
         from zmq.utils.monitor import recv_monitor_message
 
         now = time.monotonic()
@@ -365,31 +369,41 @@ class ConnectionGuard:
             ep = ev["endpoint"].decode("utf-8", "replace")
             if ev["event"] == zmq.EVENT_DISCONNECTED:
                 self.pending[ep] = now
+                self.retried.discard(ep)
             elif ev["event"] == zmq.EVENT_CONNECTED:  # up again: nothing to do
                 self.pending.pop(ep, None)
+                self.retried.discard(ep)
+            elif ep in self.pending:  # CONNECT_RETRIED: ZeroMQ reconnects by itself, the peer is gone
+                self.retried.add(ep)
             # CONNECT_RETRIED is no proof of recovery: counting it as one left the stream stopped
             # for good after a message over --maxmsgsize in 1 of 4 runs beside a CPU-bound process
-            # (tests/test_security.py); waiting for CONNECTED, 0 of 5.
-        redone = 0
+            # (tests/test_security.py); waiting for CONNECTED, 0 of 5. So both kinds are connected again.
+        broke = left = 0
         for ep, t in list(self.pending.items()):
             if now - t < self.grace:
                 continue
             del self.pending[ep]
+            gone = ep in self.retried
+            self.retried.discard(ep)
             for target in [ep] if ep in self.endpoints else self.endpoints:
                 try:
                     self.sock.disconnect(target)
                 except zmq.ZMQError:
                     pass  # not connected any more
                 self.sock.connect(target)
-            redone += 1
-            log.info(
-                "connection to %s dropped and not made again by ZeroMQ within %g s (the peer left, sent a "
-                "message over --maxmsgsize, or broke the protocol): connecting again",
-                ep,
-                self.grace,
-            )
-        self.drops += redone
-        return redone
+            if gone:
+                left += 1
+                log.info("the peer at %s left (ZeroMQ retries it): connecting again", ep)
+            else:
+                broke += 1
+                log.info(
+                    "connection to %s dropped and not made again by ZeroMQ within %g s (a message over "
+                    "--maxmsgsize, or a peer that broke the protocol): connecting again",
+                    ep,
+                    self.grace,
+                )
+        self.drops += broke
+        return broke, left
 
     def close(self) -> None:
         try:

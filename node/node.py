@@ -124,6 +124,7 @@ class Counters:
             send_dropped=0,
             seq_gaps=0,
             connections_dropped=0,
+            connections_left=0,
             duplicates=0,
             retries=0,
             queue_peak=0,
@@ -236,8 +237,9 @@ class UpsamplerNode:
         try:
             while not stop.is_set():
                 frames = sockets.recv_frames(sub, 100)
-                if dropped := guard.check():
-                    self.counters.add(connections_dropped=dropped)
+                broke, left = guard.check()
+                if broke or left:
+                    self.counters.add(connections_dropped=broke, connections_left=left)
                 if frames is not None:
                     self.t_input = time.monotonic()
                     self._take(frames)

@@ -79,7 +79,17 @@ class DistributorParams:
 def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
     """Hand out scans to ready workers until stop is set; returns the final counts."""
     epoch = os.urandom(8)
-    counts = dict(frames_in=0, dispatched=0, dropped=0, rejected=0, workers=0, connections_dropped=0)
+    counts = dict(
+        frames_in=0,
+        dispatched=0,
+        dropped=0,
+        rejected=0,
+        seq_gaps=0,
+        workers=0,
+        connections_dropped=0,
+        connections_left=0,
+    )
+    last_seq = None  # seq of the latest scan taken (seq_gaps)
     reasons: dict[str, int] = {}
     rejects, unreachable = RateLimitedLog(log), RateLimitedLog(log, per_s=1)
     # Guarded before it connects: reconnects after a message over --maxmsgsize.
@@ -123,7 +133,9 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
     log.info("distributor: %s -> workers on %s, results to %s", p.input, p.work, p.results)
     try:
         while not stop.is_set():
-            counts["connections_dropped"] += guard.check()
+            broke, left = guard.check()
+            counts["connections_dropped"] += broke
+            counts["connections_left"] += left
             for sock, _ in poller.poll(100):
                 if sock is router:
                     msg = router.recv_multipart()

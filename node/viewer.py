@@ -123,6 +123,7 @@ class Viewer:
         self.missed = 0  # frames the node published that never reached us (seq gaps, end count)
         self.end: wire.End | None = None
         self.connections_dropped = 0
+        self.connections_left = 0
         self._last_seq: int | None = None
         self._logged: tuple = (None, 0.0)
 
@@ -142,7 +143,9 @@ class Viewer:
         try:
             while not stop.is_set():
                 frames = sockets.recv_frames(sub, 100)
-                self.connections_dropped += guard.check()
+                broke, left = guard.check()
+                self.connections_dropped += broke
+                self.connections_left += left
                 if frames is None:
                     if p.timeout_s and time.monotonic() - last_msg > p.timeout_s:
                         raise StreamTimeout(f"no frame on {p.topic} from {p.connect} for {p.timeout_s:g} s (--timeout)")
@@ -242,6 +245,7 @@ class Viewer:
             "rejected": self.rejected,
             "missed": self.missed,
             "connections_dropped": self.connections_dropped,
+            "connections_left": self.connections_left,
             "ended": self.end is not None,
             "mean_points_per_frame": float(np.mean(self.points)) if self.points else 0.0,
             "wall_s": round(wall_s, 3),

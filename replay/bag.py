@@ -411,6 +411,7 @@ def record(
         "ended": False,
         "end_timed_out": False,
         "connections_dropped": 0,
+        "connections_left": 0,
     }
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
     ends: dict[str, wire.End] = {}
@@ -448,7 +449,9 @@ def record(
                         )
                     break
                 frames = sockets.recv_frames(sub, 100)
-                counts["connections_dropped"] += guard.check()
+                broke, left = guard.check()
+                counts["connections_dropped"] += broke
+                counts["connections_left"] += left
                 if frames is None:
                     continue
                 counts["received"] += 1

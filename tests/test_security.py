@@ -190,6 +190,43 @@ def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
     assert clouds and {c[0] for c in clouds} == {2}  # the oversized scan never reached the upsampler
     assert stats[-1]["points_in"] % 200 == 0 and stats[-1]["rejected"] == 0
     assert stats[-1]["connections_dropped"] >= 1  # ZeroMQ cut the sender off; the node connected again
+    assert stats[-1]["connections_left"] == 0  # the sender never left
+
+
+def test_a_publisher_that_leaves_is_counted_apart_from_a_connection_that_broke():
+    """connections_dropped is for a connection ZeroMQ cut (and the node made again); a publisher
+    that simply closed (ZeroMQ retries it by itself) counts as connections_left, and a new
+    publisher on the same endpoint is received again."""
+    p = NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.1,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+        socket=sockets.SocketOptions(reconnect_ivl_ms=50, reconnect_ivl_max_ms=100),
+    )
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    pub = sockets.make_pub(p.input)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        pub.close()  # leaves
+        _, stats = recv_until(sub, lambda c, s: s and s[-1]["connections_left"] >= 1, 20)
+        pub = sockets.make_pub(p.input)  # a new one on the same endpoint
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        clouds = []
+        while not clouds and pub.subscribers(wire.TOPIC_POINTS):
+            pub.send(_scan(3))
+            clouds, more = recv_until(sub, lambda c, s: c, 0.5)
+            stats += more
+    finally:
+        stop.set()
+        node.join(10)
+        pub.close()
+        sub.close(0)
+    assert node.error is None and clouds and clouds[0][0] == 3
+    assert stats[-1]["connections_left"] == 1 and stats[-1]["connections_dropped"] == 0, stats[-1]
 
 
 def _until(cond, timeout_s: float, step=None) -> bool:
