@@ -47,21 +47,35 @@ EP_CREDIT = "tcp://127.0.0.1:5559"  # replay binds it in pull mode; the node sen
 EP_WORK = "tcp://127.0.0.1:5560"  # scale-out: distributor -> workers
 EP_RESULTS = "tcp://127.0.0.1:5561"  # scale-out: workers -> merger
 
-HEADER_KEYS = (
-    "schema",
-    "version",
-    "seq",
-    "stamp_ns",
-    "frame_id",
-    "height",
-    "width",
-    "fields",
-    "point_step",
-    "row_step",
-    "is_bigendian",
-    "is_dense",
-)
-_FIELD_KEYS = ("name", "offset", "datatype", "count")
+# --- the rules of docs/wire_format.md "Validation", as tables -------------------------------------
+# decode() and check() read them; node/malformed.py derives its fuzz cases from them. A later
+# version adds to them (e.g. a datatype of its own, optional scan fields).
+
+UINT = "uint"  # a JSON integer >= 0: not a float (1.0), not a boolean (true == 1 in Python)
+# Header keys, in wire order -> the JSON type each must have (rule 3; schema and version: rule 2).
+HEADER_TYPES = {
+    "schema": str,
+    "version": UINT,
+    "seq": UINT,
+    "stamp_ns": UINT,
+    "frame_id": str,
+    "height": UINT,
+    "width": UINT,
+    "fields": list,
+    "point_step": UINT,
+    "row_step": UINT,
+    "is_bigendian": bool,
+    "is_dense": bool,
+}
+HEADER_KEYS = tuple(HEADER_TYPES)
+# Keys of each element of "fields" -> JSON type (rule 4).
+FIELD_TYPES = {"name": str, "offset": UINT, "datatype": UINT, "count": UINT}
+# Datatypes this version carries -> bytes per value; count is always 1, fields packed in order.
+DATATYPE_BYTES = {FLOAT32: 4}
+# What a scan receiver (node, distributor) takes: these fields first, in this order, then any of
+# SCAN_OPTIONAL_FIELDS, each at most once and in that order.
+SCAN_FIELDS = ("x", "y", "z")
+SCAN_OPTIONAL_FIELDS = ("intensity",)
 MAX_HEADER_BYTES = 65536
 
 
@@ -165,10 +179,19 @@ def _reject_constant(name):
     raise ValueError(f"{name} is not a JSON value")
 
 
+def _unique(pairs) -> dict:
+    """json.loads hook: an object naming a key twice is ambiguous (RFC 8259: names SHOULD be
+    unique; parsers keep the first or the last); refuse it."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise ValueError("duplicate key")
+    return out
+
+
 def _json(buf, what: str, reason: str = "header"):
     """Strict UTF-8 JSON of a frame: WireError(reason) for anything else."""
     try:
-        return json.loads(bytes(buf).decode("utf-8"), parse_constant=_reject_constant)
+        return json.loads(bytes(buf).decode("utf-8"), parse_constant=_reject_constant, object_pairs_hook=_unique)
     except (
         UnicodeDecodeError,
         ValueError,
@@ -183,8 +206,41 @@ def _frame_bytes(frame) -> memoryview:
     return memoryview(buf).cast("B") if not isinstance(buf, memoryview) or buf.format != "B" else buf
 
 
+def check(frames, topics=None, *, scan: bool = False, max_points: int = 0) -> Cloud:
+    """The one check of a received point-cloud message (docs/wire_format.md "Validation"), the
+    same for node, distributor, worker and recorder: the topic is exactly one of `topics` (a str
+    or a collection; None: any), then every rule of the page (decode); scan=True adds a scan
+    receiver's rules: not empty, at most max_points points (0 = no limit), fields SCAN_FIELDS then
+    SCAN_OPTIONAL_FIELDS. Raises WireError(one-line reason, REASONS entry)."""
+    if topics is not None:
+        got = topic_of(frames)
+        if got != topics if isinstance(topics, str) else got not in topics:  # e.g. a longer one sharing the prefix
+            raise WireError(f"unexpected topic {got[:80]!r}", "topic")
+    cloud = decode(frames)
+    if scan:
+        if cloud.n_points == 0:
+            raise WireError("empty cloud", "empty")
+        if max_points and cloud.n_points > max_points:
+            raise WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
+        if not is_scan_layout(cloud.fields):
+            want = ", ".join(SCAN_FIELDS) + "".join(f"[, {f}]" for f in SCAN_OPTIONAL_FIELDS)
+            raise WireError(f"fields {list(cloud.fields)} are not {want}", "fields")
+    return cloud
+
+
+def is_scan_layout(names) -> bool:
+    """True for SCAN_FIELDS followed by optional fields, each at most once, in their order."""
+    names = tuple(names)
+    rest = names[len(SCAN_FIELDS) :]
+    if names[: len(SCAN_FIELDS)] != SCAN_FIELDS or not set(rest) <= set(SCAN_OPTIONAL_FIELDS):
+        return False
+    order = [SCAN_OPTIONAL_FIELDS.index(n) for n in rest]
+    return order == sorted(set(order))
+
+
 def decode(frames, *, require_finite: bool = True) -> Cloud:
-    """Validate and decode a received 3-frame message into a Cloud (zero-copy view).
+    """Validate and decode a received 3-frame message into a Cloud (zero-copy view): rules 1-6 of
+    the page, in their order (a message breaking one rule is rejected under that rule's reason).
 
     frames: list of zmq.Frame (from recv_multipart(copy=False)), bytes or memoryviews.
     Raises WireError with a one-line reason for anything that does not follow the spec.
@@ -203,20 +259,16 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
         raise WireError("header is not a JSON object")
     if head.get("schema") != SCHEMA:
         raise WireError(f"header schema is {head.get('schema')!r}, expected {SCHEMA!r}", "schema")
-    if not _is_uint(head.get("version")) or head["version"] != VERSION:  # true == 1 in Python
+    if not _is_uint(head.get("version")) or head["version"] != VERSION:
         raise WireError(f"unsupported schema version {head.get('version')!r} (this build reads {VERSION})", "version")
     missing = [k for k in HEADER_KEYS if k not in head]
     if missing:
         raise WireError(f"header lacks {', '.join(missing)}")
-    for key in ("seq", "stamp_ns", "height", "width", "point_step", "row_step"):
-        if not _is_uint(head[key]):
-            raise WireError(f"header {key} must be a non-negative integer, got {head[key]!r}")
+    for key, kind in HEADER_TYPES.items():
+        if not _has_type(head[key], kind):
+            raise WireError(f"header {key} must be {_TYPE_NAMES[kind]}, got {head[key]!r:.80}")
     if head["height"] < 1:
         raise WireError(f"header height must be >= 1, got {head['height']}")
-    if not isinstance(head["frame_id"], str):
-        raise WireError("header frame_id must be a string")
-    if not isinstance(head["is_bigendian"], bool) or not isinstance(head["is_dense"], bool):
-        raise WireError("header is_bigendian and is_dense must be booleans")
     if head["is_bigendian"]:
         raise WireError("big-endian point data is not supported", "layout")
     names = _check_fields(head["fields"], head["point_step"])
@@ -233,34 +285,48 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
     return Cloud(topic, head["seq"], head["stamp_ns"], head["frame_id"], names, points, height)
 
 
+_TYPE_NAMES = {UINT: "a non-negative integer", str: "a string", bool: "a boolean", list: "a list"}
+
+
+def _has_type(v, kind) -> bool:
+    return _is_uint(v) if kind == UINT else isinstance(v, kind)
+
+
 def _is_uint(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def _check_fields(fields, point_step) -> tuple[str, ...]:
-    """Accept exactly the layout encode() writes: count-1 FLOAT32 fields packed at 4*i."""
-    if not isinstance(fields, list) or not fields:
+    """Accept exactly the layout encode() writes: count-1 fields of DATATYPE_BYTES packed in order
+    (FLOAT32 at 4*i in version 1), distinct non-empty names, point_step their total size."""
+    if not fields:
         raise WireError("header fields must be a non-empty list", "layout")
-    names = []
+    names, offset = [], 0
     for i, f in enumerate(fields):
-        if not isinstance(f, dict) or any(k not in f for k in _FIELD_KEYS):
-            raise WireError(f"field {i} must have {', '.join(_FIELD_KEYS)}", "layout")
-        if not isinstance(f["name"], str) or not f["name"]:
-            raise WireError(f"field {i} name must be a non-empty string", "layout")
-        if not _is_uint(f["datatype"]) or f["datatype"] != FLOAT32:
-            got = DATATYPES.get(f["datatype"], repr(f["datatype"])) if _is_uint(f["datatype"]) else repr(f["datatype"])
-            raise WireError(f"field {f['name']!r} has datatype {got}; only FLOAT32 (7) is supported", "layout")
-        if not _is_uint(f["count"]) or f["count"] != 1:
-            raise WireError(f"field {f['name']!r} has count {f['count']!r}; only 1 is supported", "layout")
-        if not _is_uint(f["offset"]) or f["offset"] != 4 * i:
+        if not isinstance(f, dict) or any(k not in f for k in FIELD_TYPES):
+            raise WireError(f"field {i} must be an object with {', '.join(FIELD_TYPES)}", "layout")
+        bad = [k for k, kind in FIELD_TYPES.items() if not _has_type(f[k], kind)]
+        if bad:
             raise WireError(
-                f"field {f['name']!r} at offset {f['offset']!r}; fields must be packed at 4*index", "layout"
+                f"field {i} {bad[0]} must be {_TYPE_NAMES[FIELD_TYPES[bad[0]]]}, got {f[bad[0]]!r:.80}", "layout"
+            )
+        if not f["name"]:
+            raise WireError(f"field {i} name must be a non-empty string", "layout")
+        if f["datatype"] not in DATATYPE_BYTES:
+            got = DATATYPES.get(f["datatype"], repr(f["datatype"]))
+            raise WireError(f"field {f['name']!r:.40} has datatype {got}; only FLOAT32 (7) is supported", "layout")
+        if f["count"] != 1:
+            raise WireError(f"field {f['name']!r:.40} has count {f['count']}; only 1 is supported", "layout")
+        if f["offset"] != offset:
+            raise WireError(
+                f"field {f['name']!r:.40} at offset {f['offset']}; fields must be packed at {offset}", "layout"
             )
         names.append(f["name"])
+        offset += DATATYPE_BYTES[f["datatype"]]
     if len(set(names)) != len(names):
-        raise WireError(f"duplicate field names {names}", "layout")
-    if point_step != 4 * len(names):
-        raise WireError(f"point_step {point_step} != 4 * {len(names)} fields", "layout")
+        raise WireError(f"duplicate field names {names}"[:200], "layout")
+    if point_step != offset:
+        raise WireError(f"point_step {point_step} != {offset}, the size of {len(names)} fields", "layout")
     return tuple(names)
 
 

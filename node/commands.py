@@ -191,6 +191,17 @@ def register(subparsers) -> None:
         "--max-frames", type=int, default=md.max_frames, help="exit after this many outputs (0 = until stopped)"
     )
     m.add_argument("--name", default=md.name)
+    m.add_argument(
+        "--keep-running",
+        action="store_true",
+        help="after forwarding an end of stream, wait for the next stream instead of exiting",
+    )
+    m.add_argument(
+        "--end-timeout",
+        type=float,
+        default=md.end_timeout,
+        help="seconds to wait for room at every subscriber to deliver the end of stream",
+    )
     sockets.add_socket_args(m)
     m.set_defaults(func=run_merger, _parser=m)
 
@@ -392,7 +403,7 @@ def run_merger(args) -> int:
     from node.scaleout import run_merger as run
 
     args = parse_with_params(args._parser, args, "merger")
-    _positive(window=args.window, timeout=args.timeout, stats_period=args.stats_period)
+    _positive(window=args.window, timeout=args.timeout, stats_period=args.stats_period, end_timeout=args.end_timeout)
     if args.max_frames < 0 or args.wait_subscribers < 0:
         raise InputError("--max-frames and --wait-subscribers must be >= 0")
     run(
@@ -407,6 +418,8 @@ def run_merger(args) -> int:
             wait_subscribers=args.wait_subscribers,
             max_frames=args.max_frames,
             name=args.name,
+            exit_on_end=not args.keep_running,
+            end_timeout=args.end_timeout,
             socket=sockets.socket_options(args),
         ),
         stop,

@@ -1,22 +1,31 @@
-"""Malformed messages for every rule of docs/wire_format.md, for the fuzz benchmark
-(scripts/bench_fuzz.py) and its CI run (tests/test_fuzz.py).
+"""Malformed messages derived from the rules of docs/wire_format.md (the tables of msgs.wire:
+HEADER_TYPES, FIELD_TYPES, DATATYPE_BYTES, SCAN_FIELDS, ...), as hypothesis strategies, for the
+fuzz benchmark (scripts/bench_fuzz.py) and its CI runs (tests/test_fuzz.py).
 
-`generate(n, seed)` yields (category, expected_reason, frames) with frames a list of bytes. A
-category names the rule broken; expected_reason is the `msgs.wire.REASONS` entry a node (or the
-scale-out distributor) must count it under, or None where several are right (random bytes).
-Every message reaches a subscriber of `/sapcu/points` (its first frame starts with that prefix)
-and none is valid for a node. NODE_ONLY categories are valid on the wire (a recorder stores them)
-but not for a node: an empty cloud, more points than --max-points, fields other than
-x, y, z[, intensity].
+Each case breaks exactly one rule of a valid template message, so the reason a receiver must count
+it under is known: each header key missing, or of each JSON type it must not have; each field's
+name, datatype, count and offset, and their permutations; each size mismatch; each topic near-miss
+(ZeroMQ delivers any topic that starts with the subscribed one); the JSON rules (UTF-8, an object,
+the size limit, NaN, duplicate keys); malformed ends of stream; plus hand-picked cases and random
+bytes. `CATEGORIES` maps a category to (reason or None, strategy of (reason, frames)); `messages()`
+draws (category, reason, frames) over the categories; `generate(n, seed)` lists n of them.
+Hypothesis never draws a case twice, so a category with few distinct cases gets each of them once
+(10,000 at seed 25: empty 2, hand 8, too_many_points 50, end 54, header 131, the rest 660-2,260).
+
+NODE_ONLY reasons (and categories) are valid on the wire (a recorder stores them) but not for a scan receiver:
+an empty cloud, more than MAX_POINTS points, fields other than x, y, z[, intensity].
+Needs hypothesis (a test dependency, not the product's).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import random
 
 import numpy as np
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import seed as hypothesis_seed
+from hypothesis import strategies as st
 
 from msgs import wire
 
@@ -27,222 +36,347 @@ N_POINTS = 64  # points of the template cloud
 NODE_ONLY = ("empty", "too_many_points", "fields")
 
 
-def _template(n: int = N_POINTS, fields=wire.DEFAULT_FIELDS, seed: int = 0):
+def template(n: int = N_POINTS, fields=wire.DEFAULT_FIELDS, seed: int = 0) -> tuple[dict, bytes]:
+    """A valid message's header (as a dict) and data frame: the cloud every case breaks."""
     pts = np.random.default_rng(seed).normal(size=(n, len(fields))).astype(np.float32)
     _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields)
     return json.loads(bytes(h)), bytes(d)
 
 
-def _msg(head, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
+def message(head, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
     body = head if isinstance(head, bytes) else json.dumps(head, separators=(",", ":")).encode()
     return [topic, body, data]
 
 
-_NOT_UINT = [-1, -(2**40), 1.0, 2.5, "1", None, True, False, [], {}]
-_HEADER_INT_KEYS = ("seq", "stamp_ns", "height", "width", "point_step", "row_step")
-_HEADER_KEYS = wire.HEADER_KEYS  # the page's header keys, in wire order
-
-
-def _frames(r: random.Random):
-    """Rule 1: exactly 3 frames (a 2-frame message on the topic is not a cloud, nor an end)."""
-    head, data = _template()
-    good = _msg(head, data)
-    k = r.choice([1, 2, 4, 5, 6])
-    if k == 1:
-        return [TOPIC]
-    if k == 2:
-        return [TOPIC, r.choice([good[1], good[2], b"", r.randbytes(r.randint(1, 40))])]
-    return good + [r.randbytes(r.randint(0, 16)) for _ in range(k - 3)]
-
-
-def _topic(r: random.Random):
-    """Exact topic: a longer topic sharing the subscribed prefix, or one that is not UTF-8."""
-    head, data = _template()
-    tail = r.choice([b"_upsampled", b"2", b"/extra", b"\xff\xfe", r.randbytes(r.randint(1, 12))])
-    return _msg(head, data, TOPIC + tail)
-
-
-def _header(r: random.Random):
-    """Rules 2-3: UTF-8 JSON object <= 65536 bytes, every key present with its type."""
-    head, data = _template()
-    what = r.randrange(9)
-    if what == 0:
-        return _msg(r.randbytes(r.randint(0, 200)) + b"\xff", data)  # not UTF-8 (0xff never is)
-    if what == 1:
-        return _msg(r.choice([b"{not json", b"", b"{", b'{"a":}', b"nul", b"[1,2", b'"x']), data)
-    if what == 2:
-        return _msg(json.dumps(r.choice([[1, 2], "s", 3, None, 1.5, [head]])).encode(), data)  # not an object
-    if what == 3:  # over the limit: valid JSON padded with a long unknown key
-        return _msg(json.dumps({**head, "pad": "x" * (wire.MAX_HEADER_BYTES + r.randint(0, 100))}).encode(), data)
-    if what == 4:  # NaN / Infinity are not JSON
-        text = json.dumps({**head, "extra": 0}, separators=(",", ":"))
-        text = text.replace('"extra":0', '"extra":' + r.choice(["NaN", "Infinity", "-Infinity"]))
-        assert 'extra":0' not in text
-        return _msg(text.encode(), data)
-    if what == 5:  # a required key missing (not schema/version: those have their own reasons)
-        del head[r.choice(_HEADER_KEYS[2:])]
-        return _msg(head, data)
-    if what == 6:  # an integer key with another type, a negative value, or height 0
-        key = r.choice(_HEADER_INT_KEYS)
-        head[key] = 0 if key == "height" and r.random() < 0.3 else r.choice(_NOT_UINT)
-        return _msg(head, data)
-    if what == 7:
-        head["frame_id"] = r.choice([1, None, [], {}, True])
-        return _msg(head, data)
-    head[r.choice(["is_bigendian", "is_dense"])] = r.choice([0, 1, "false", None, [], "true"])
-    return _msg(head, data)
-
-
-def _schema(r: random.Random):
-    head, data = _template()
-    if r.random() < 0.2:
-        del head["schema"]
-    else:
-        head["schema"] = r.choice(
-            ["sapcu.pointcloud", "ros.pointcloud2", "", 1, None, "SAPCU.POINTCLOUD2", [], wire.STATS_SCHEMA]
-        )
-    return _msg(head, data)
-
-
-def _version(r: random.Random):
-    head, data = _template()
-    if r.random() < 0.2:
-        del head["version"]
-    else:
-        head["version"] = r.choice([0, 2, 3, 99, 2**40, True, 1.0, "1", None, -1])
-    return _msg(head, data)
-
-
-def _layout(r: random.Random):
-    """Rule 4: little-endian, FLOAT32 count-1 fields at 4*i with distinct non-empty names, steps."""
-    head, data = _template()
-    i = r.randrange(4)
-    what = r.randrange(10)
-    f = head["fields"]
-    if what == 0:
-        head["is_bigendian"] = True
-    elif what == 1:
-        f[i]["datatype"] = r.choice([1, 2, 3, 4, 5, 6, 8, 9, 0, -1, "7", 7.0, None])
-    elif what == 2:
-        f[i]["count"] = r.choice([0, 2, 3, 16, "1", 1.0, None, -1])
-    elif what == 3:
-        f[i]["offset"] = r.choice([o for o in (-4, 1, 2, 3, 5, 8, 12, 16, 64, 4 * i + 1) if o != 4 * i] + ["0", None])
-    elif what == 4:
-        f[i]["name"] = r.choice(["", 5, None, [], f[(i + 1) % 4]["name"]])
-    elif what == 5:
-        head["fields"] = r.choice([[], {}, "xyz", None, 4, [1, 2, 3, 4]])
-    elif what == 6:
-        del f[i][r.choice(["name", "offset", "datatype", "count"])]
-    elif what == 7:
-        head["point_step"] = r.choice([s for s in (0, 4, 12, 20, 32) if s != 16])
-        head["row_step"] = head["point_step"] * head["width"]
-    else:
-        head["row_step"] = head["row_step"] + r.choice([-16, -1, 1, 16, 1000])
-    return _msg(head, data)
-
-
-def _size(r: random.Random):
-    """Rule 5: len(data) == width * height * point_step."""
-    head, data = _template()
-    cut = r.choice([-len(data), -17, -16, -4, -1, 1, 3, 4, 16, 1000])
-    return _msg(head, data[:cut] if cut < 0 else data + r.randbytes(cut))
-
-
-def _non_finite(r: random.Random):
-    """Rule 6: every value finite."""
-    head, data = _template()
-    pts = np.frombuffer(data, "<f4").copy()
-    idx = [r.randrange(len(pts)) for _ in range(r.randint(1, 5))]
-    pts[idx] = r.choice([math.nan, math.inf, -math.inf])
-    return _msg(head, pts.tobytes())
-
-
-def _empty(r: random.Random):
-    head, _ = _template(1)
-    head.update(width=0, row_step=0, height=r.choice([1, 1, 3]))
-    return _msg(head, b"")
-
-
-def _too_many(r: random.Random):
-    head, data = _template(r.randint(MAX_POINTS + 1, MAX_POINTS + 50), seed=r.randrange(1000))
-    return _msg(head, data)
-
-
-def _fields(r: random.Random):
-    if r.random() < 0.5:
-        names = r.choice(
-            [
-                ("a", "b", "c", "d"),
-                ("y", "x", "z", "i"),
-                ("x", "y", "i", "z"),
-                ("x", "y"),
-                ("x",),
-                ("x", "y", "z", "intensity", "ring"),
-                ("intensity", "x", "y", "z"),
-            ]
-        )
-    else:
-        names = tuple(f"f{j}" for j in range(r.randint(1, 6)))
-    head, data = _template(fields=names)
-    return _msg(head, data)
-
-
-def _end(r: random.Random):
-    """A message that claims to be an end of stream (2 frames, schema sapcu.end) but breaks its rules."""
-    body = {"schema": wire.END_SCHEMA, "version": 1, "last_seq": 3, "frames": 4, "counts": {}}
-    what = r.randrange(5)
-    if what == 0:
-        body["version"] = r.choice([0, 2, True, "1", None])
-        reason = "version"
-    elif what == 1:
-        del body[r.choice(["last_seq", "frames", "counts"])]
-        reason = "header"
-    elif what == 2:
-        body["last_seq"] = r.choice([-1, 1.5, "3", True, []])
-        reason = "header"
-    elif what == 3:
-        body["frames"] = r.choice([-1, None, 2.0, "4"])
-        reason = "header"
-    else:
-        body["counts"] = r.choice([None, [], 3, "x"])
-        reason = "header"
-    return reason, [TOPIC, json.dumps(body).encode()]
-
-
-def _random(r: random.Random):
-    """Random bytes behind the topic prefix (the only part that must match to be delivered)."""
-    topic = TOPIC if r.random() < 0.7 else TOPIC + r.randbytes(r.randint(1, 8))
-    return [topic] + [r.randbytes(r.randint(0, 300)) for _ in range(r.randint(0, 4))]
-
-
-# category -> (expected reason (None: any), generator)
-CATEGORIES = {
-    "frames": ("frames", _frames),
-    "topic": ("topic", _topic),
-    "header": ("header", _header),
-    "schema": ("schema", _schema),
-    "version": ("version", _version),
-    "layout": ("layout", _layout),
-    "size": ("size", _size),
-    "non_finite": ("non_finite", _non_finite),
-    "empty": ("empty", _empty),
-    "too_many_points": ("too_many_points", _too_many),
-    "fields": ("fields", _fields),
-    "end": (None, _end),  # reason given per message
-    "random": (None, _random),
+# One value of each JSON kind: a key of the wrong type gets each one its type is not.
+JSON_KINDS = {
+    "null": None,
+    "true": True,
+    "false": False,
+    "zero": 0,
+    "one": 1,
+    "negative": -1,
+    "huge negative": -(2**70),
+    "float": 2.5,
+    "integral float": 1.0,
+    "string": "1",
+    "empty string": "",
+    "list": [1],
+    "empty list": [],
+    "object": {"a": 1},
 }
 
 
-def generate(n: int, seed: int = 0, categories=None):
-    """n malformed messages, cycling through the categories (each gets n / len of them), in a
-    seeded random order: yields (category, expected reason or None, frames)."""
-    r = random.Random(seed)
+def _is(value, kind) -> bool:
+    """value has the rule's type (msgs.wire's UINT, str, bool, list), by the page's JSON types."""
+    if kind == wire.UINT:
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    return isinstance(value, kind)
+
+
+def wrong_values(kind) -> list:
+    """The JSON values that break a type rule (for UINT: also floats, booleans, negatives)."""
+    return [v for v in JSON_KINDS.values() if not _is(v, kind)]
+
+
+# --- point-cloud cases, one strategy per rule ----------------------------------------------------
+
+
+@st.composite
+def _frames(draw):
+    """Rule 1: exactly 3 frames (a 2-frame message on the topic is neither a cloud nor an end)."""
+    head, data = template()
+    good = message(head, data)
+    k = draw(st.sampled_from([1, 2, 4, 5, 6]))
+    if k == 1:
+        return "frames", [TOPIC]
+    if k == 2:
+        return "frames", [TOPIC, draw(st.sampled_from([good[1], good[2], b""]) | st.binary(max_size=40))]
+    return "frames", good + draw(st.lists(st.binary(max_size=16), min_size=k - 3, max_size=k - 3))
+
+
+# Near-misses of the topic that ZeroMQ still delivers to a subscriber of /sapcu/points.
+TOPIC_SUFFIXES = [b"_upsampled", b"2", b"/", b"/extra", b" ", b"\x00", b"\n", b"s", b"\xff\xfe", b"\xc3"]
+
+
+@st.composite
+def _topic(draw):
+    """Rule 1: the topic is exactly the receiver's: a longer one sharing the prefix, or not UTF-8."""
+    head, data = template()
+    tail = draw(st.sampled_from(TOPIC_SUFFIXES) | st.binary(min_size=1, max_size=12))
+    return "topic", message(head, data, TOPIC + tail)
+
+
+@st.composite
+def _json_rules(draw):
+    """Rule 2: UTF-8 JSON (no NaN / Infinity, no key twice), an object, at most 65536 bytes."""
+    head, data = template()
+    what = draw(st.sampled_from(["utf8", "syntax", "not object", "too long", "constant", "duplicate"]))
+    text = json.dumps(head, separators=(",", ":"))
+    if what == "utf8":  # 0xff is never UTF-8
+        return "header", message(draw(st.binary(max_size=200)) + b"\xff" + text.encode(), data)
+    if what == "syntax":
+        cut = draw(st.integers(0, len(text) - 1))  # a valid header cut short is never valid JSON
+        # never valid: the outer object is left open, closed by "]", or by a trailing comma
+        return "header", message(text[:cut].encode() + draw(st.sampled_from([b"", b",}", b"]"])), data)
+    if what == "not object":
+        value = draw(st.sampled_from([v for v in JSON_KINDS.values() if not isinstance(v, dict)] + [[head]]))
+        return "header", message(json.dumps(value).encode(), data)
+    if what == "too long":  # valid JSON padded with an unknown key past the limit
+        pad = "x" * (wire.MAX_HEADER_BYTES + draw(st.integers(0, 100)))
+        return "header", message(json.dumps({**head, "pad": pad}).encode(), data)
+    if what == "constant":
+        const = draw(st.sampled_from(["NaN", "Infinity", "-Infinity"]))
+        return "header", message((text[:-1] + ',"extra":' + const + "}").encode(), data)
+    key = draw(st.sampled_from(wire.HEADER_KEYS))  # the same key again, same or other value
+    again = json.dumps(draw(st.sampled_from([head[key], *JSON_KINDS.values()])))
+    return "header", message((text[:-1] + f',"{key}":{again}' + "}").encode(), data)
+
+
+@st.composite
+def _schema(draw):
+    """Rule 2: schema == "sapcu.pointcloud2" (missing, another string, another type)."""
+    head, data = template()
+    if draw(st.booleans()):
+        del head["schema"]
+    else:
+        near = [wire.SCHEMA.upper(), wire.SCHEMA[:-1], wire.SCHEMA + " ", wire.STATS_SCHEMA, wire.END_SCHEMA]
+        head["schema"] = draw(
+            st.sampled_from(near + list(JSON_KINDS.values())) | st.text(max_size=20).filter(lambda t: t != wire.SCHEMA)
+        )
+    return "schema", message(head, data)
+
+
+@st.composite
+def _version(draw):
+    """Rule 2: version == 1 (missing, another integer, another type: true and 1.0 are not 1)."""
+    head, data = template()
+    if draw(st.booleans()):
+        del head["version"]
+    else:
+        head["version"] = draw(
+            st.sampled_from(wrong_values(wire.UINT)) | st.integers(2, 2**70) | st.just(0) | st.just(wire.VERSION + 1)
+        )
+    return "version", message(head, data)
+
+
+_RULE3_KEYS = [k for k in wire.HEADER_KEYS if k not in ("schema", "version")]  # those have their own reasons
+
+
+@st.composite
+def _header_key(draw):
+    """Rule 3: each header key missing, or with each JSON type it must not have; height >= 1."""
+    head, data = template()
+    key = draw(st.sampled_from(_RULE3_KEYS))
+    what = draw(st.sampled_from(["missing", "type", "height 0"] if key == "height" else ["missing", "type"]))
+    if what == "missing":
+        del head[key]
+    elif what == "type":
+        head[key] = draw(st.sampled_from(wrong_values(wire.HEADER_TYPES[key])))
+    else:
+        head["height"] = 0
+    return "header", message(head, data)
+
+
+@st.composite
+def _layout(draw):
+    """Rule 4: little-endian; fields of the version's datatypes, count 1, packed at their offsets,
+    distinct non-empty names (each field's each key missing or of a wrong type or value, offsets
+    permuted); point_step and row_step."""
+    head, data = template()
+    f = head["fields"]
+    i = draw(st.integers(0, len(f) - 1))
+    what = draw(
+        st.sampled_from(
+            ["bigendian", "key missing", "key type", "datatype", "count", "offset", "offsets permuted", "name"]
+            + ["not objects", "empty", "point_step", "row_step"]
+        )
+    )
+    if what == "bigendian":
+        head["is_bigendian"] = True
+    elif what == "key missing":
+        del f[i][draw(st.sampled_from(list(wire.FIELD_TYPES)))]
+    elif what == "key type":
+        key = draw(st.sampled_from(list(wire.FIELD_TYPES)))
+        f[i][key] = draw(st.sampled_from(wrong_values(wire.FIELD_TYPES[key])))
+    elif what == "datatype":  # every PointField code this version does not carry, and unknown ones
+        f[i]["datatype"] = draw(
+            st.sampled_from([d for d in list(wire.DATATYPES) + [0, 9, 255] if d not in wire.DATATYPE_BYTES])
+        )
+    elif what == "count":
+        f[i]["count"] = draw(st.integers(0, 2**40).filter(lambda c: c != 1))
+    elif what == "offset":
+        f[i]["offset"] = draw(st.integers(0, 2**40).filter(lambda o: o != 4 * i))
+    elif what == "offsets permuted":
+        offsets = draw(st.permutations([x["offset"] for x in f]).filter(lambda p: p != [x["offset"] for x in f]))
+        for x, o in zip(f, offsets, strict=True):
+            x["offset"] = o
+    elif what == "name":
+        f[i]["name"] = draw(st.sampled_from(["", f[(i + 1) % len(f)]["name"]]))  # empty, or a duplicate
+    elif what == "not objects":
+        f[i] = draw(st.sampled_from([v for v in JSON_KINDS.values() if not isinstance(v, dict)]))
+    elif what == "empty":
+        head["fields"] = []
+    elif what == "point_step":
+        head["point_step"] = draw(st.integers(0, 2**20).filter(lambda s: s != 16))
+        head["row_step"] = head["point_step"] * head["width"]  # consistent: only point_step is wrong
+    else:
+        head["row_step"] = draw(st.integers(0, 2**40).filter(lambda s: s != head["row_step"]))
+    return "layout", message(head, data)
+
+
+@st.composite
+def _size(draw):
+    """Rule 5: len(data) == width * height * point_step (short, long, or a header naming more)."""
+    head, data = template()
+    what = draw(st.sampled_from(["cut", "extra", "width", "height"]))
+    if what == "cut":
+        data = data[: draw(st.integers(0, len(data) - 1))]
+    elif what == "extra":
+        data += draw(st.binary(min_size=1, max_size=300))
+    elif what == "width":
+        head["width"] = draw(st.integers(0, 2**20).filter(lambda w: w != N_POINTS))
+        head["row_step"] = head["width"] * head["point_step"]
+    else:
+        head["height"] = draw(st.integers(2, 64))  # rows of the same width: more bytes than sent
+    return "size", message(head, data)
+
+
+@st.composite
+def _non_finite(draw):
+    """Rule 6: every value finite."""
+    head, data = template()
+    pts = np.frombuffer(data, "<f4").copy()
+    idx = draw(st.lists(st.integers(0, len(pts) - 1), min_size=1, max_size=5))
+    pts[idx] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    return "non_finite", message(head, pts.tobytes())
+
+
+@st.composite
+def _empty(draw):
+    head, _ = template(1)
+    head.update(width=0, row_step=0, height=draw(st.sampled_from([1, 3])))
+    return "empty", message(head, b"")
+
+
+@st.composite
+def _too_many(draw):
+    head, data = template(draw(st.integers(MAX_POINTS + 1, MAX_POINTS + 50)))
+    return "too_many_points", message(head, data)
+
+
+# Field names a scan layout is made of, and near-misses of them.
+FIELD_NAMES = [*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS, "rgb", "rgba", "ring", "time", "i", "X", "x ", "z2"]
+
+
+@st.composite
+def _fields(draw):
+    """Scan receivers: fields other than x, y, z[, intensity] (every permutation of those, others
+    beside or in place of them, too few, too many), each layout valid on the wire."""
+    names = draw(
+        st.lists(st.sampled_from(FIELD_NAMES) | st.text(min_size=1, max_size=6), min_size=1, max_size=6, unique=True)
+        | st.permutations([*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS])
+    )
+    names = tuple(names)
+    if wire.is_scan_layout(names):  # a valid scan: break it by appending a name
+        names = (*names, "rgb")
+    head, data = template(fields=names)
+    return "fields", message(head, data)
+
+
+@st.composite
+def _end(draw):
+    """A message that claims to be an end of stream (2 frames, schema sapcu.end) but breaks its rules."""
+    body = {"schema": wire.END_SCHEMA, "version": 1, "last_seq": 3, "frames": 4, "counts": {}}
+    key = draw(st.sampled_from(list(body)[1:]))
+    if draw(st.booleans()):
+        del body[key]
+    elif key == "version":
+        body[key] = draw(st.sampled_from(wrong_values(wire.UINT) + [0, 2]))
+    elif key == "last_seq":
+        body[key] = draw(st.sampled_from([v for v in wrong_values(wire.UINT) if v is not None]))
+    elif key == "frames":
+        body[key] = draw(st.sampled_from(wrong_values(wire.UINT)))
+    else:
+        body[key] = draw(st.sampled_from([v for v in JSON_KINDS.values() if not isinstance(v, dict)]))
+    return ("version" if key == "version" else "header"), [TOPIC, json.dumps(body).encode()]
+
+
+@st.composite
+def _random(draw):
+    """Random bytes behind the topic prefix (the only part that must match to be delivered)."""
+    topic = TOPIC + draw(st.just(b"") | st.binary(min_size=1, max_size=8))
+    return None, [topic, *draw(st.lists(st.binary(max_size=300), max_size=4))]
+
+
+# Cases picked by hand (a client bug seen in the wild, or a corner the strategies reach rarely).
+HAND = [
+    ("fields", message(*template(fields=("x", "y", "z", "rgb")))),  # issue 25: taken as scans before
+    ("fields", message(*template(fields=("y", "x", "z", "intensity")))),
+    ("fields", message(*template(fields=("x", "y", "z", "intensity", "ring")))),
+    ("fields", message(*template(fields=("x", "y")))),
+    (
+        "layout",
+        message({**template()[0], "fields": [{**f, "datatype": 8} for f in template()[0]["fields"]]}, template()[1]),
+    ),
+    ("header", message(b'{"schema":"sapcu.pointcloud2","version":1}', b"")),
+    ("version", message({**template()[0], "version": True}, template()[1])),
+    ("topic", message(*template(), topic=TOPIC + b"_upsampled")),
+]
+
+
+@st.composite
+def _hand(draw):
+    return draw(st.sampled_from(HAND))
+
+
+# category -> (reason a receiver must count it under, None: any; strategy of (reason, frames))
+CATEGORIES = {
+    "frames": ("frames", _frames()),
+    "topic": ("topic", _topic()),
+    "json": ("header", _json_rules()),
+    "header": ("header", _header_key()),
+    "schema": ("schema", _schema()),
+    "version": ("version", _version()),
+    "layout": ("layout", _layout()),
+    "size": ("size", _size()),
+    "non_finite": ("non_finite", _non_finite()),
+    "empty": ("empty", _empty()),
+    "too_many_points": ("too_many_points", _too_many()),
+    "fields": ("fields", _fields()),
+    "end": (None, _end()),  # version or header: the strategy says which
+    "hand": (None, _hand()),  # per case
+    "random": (None, _random()),  # any reason
+}
+
+
+def messages(categories=None):
+    """Strategy of (category, reason or None, frames), a category drawn uniformly for each."""
     cats = list(categories or CATEGORIES)
-    order = [cats[i % len(cats)] for i in range(n)]
-    r.shuffle(order)
-    for cat in order:
-        reason, gen = CATEGORIES[cat]
-        out = gen(r)
-        if cat == "end":
-            reason, out = out
-        yield cat, reason, out
+    return st.sampled_from(cats).flatmap(lambda c: CATEGORIES[c][1].map(lambda rf: (c, rf[0], rf[1])))
+
+
+def generate(n: int, seed: int = 0, categories=None) -> list:
+    """n drawn cases (category, reason or None, frames), reproducible by seed: hypothesis's
+    generation phase run once (no shrinking, no example database)."""
+    out: list = []
+
+    @hypothesis_seed(seed)
+    @settings(
+        max_examples=n,
+        phases=[Phase.generate],
+        database=None,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+    )
+    @given(messages(categories))
+    def draw(case):
+        if len(out) < n:
+            out.append(case)
+
+    while len(out) < n:  # hypothesis may stop a little early (duplicates): draw again
+        before = len(out)
+        draw()
+        if len(out) == before:
+            break
+    return out

@@ -1,7 +1,7 @@
 """The upsampler node: SUB input scans -> upsampler (node.methods: sapcu or midpoint) -> PUB upsampled clouds.
 
 Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
-  receiver  - SUB: receives, validates (msgs.wire.decode) and puts the scan into a 1-slot queue;
+  receiver  - SUB: receives, validates (msgs.wire.check) and puts the scan into a 1-slot queue;
               a scan still waiting when a newer one arrives is dropped and counted (newest wins),
               so a slow upsampler always works on the freshest scan and latency stays bounded;
   worker    - the calling thread: takes the newest scan, upsamples, hands the encoded cloud on;
@@ -189,28 +189,30 @@ class Counters:
 
 
 def scan_array(cloud: wire.Cloud) -> np.ndarray:
-    """(N, 4) float32 x, y, z, reflectance from a decoded cloud; InputError for other layouts."""
-    if cloud.fields[:3] != ("x", "y", "z") or len(cloud.fields) not in (3, 4):
-        raise wire.WireError(f"fields {list(cloud.fields)} are not x, y, z[, intensity]", "fields")
+    """(N, 4) float32 x, y, z, reflectance from a cloud that passed wire.check(scan=True)."""
     if len(cloud.fields) == 3:  # no reflectance channel: carry zeros
         return np.concatenate([cloud.points, np.zeros((cloud.n_points, 1), np.float32)], 1)
     return cloud.points
 
 
-def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
-    """Decode and vet one input message; WireError(reason) for anything a node will not take:
-    the wire format's checks, then the topic (exact), emptiness, max_points (0 = no limit) and
-    the x, y, z[, intensity] layout."""
-    got = wire.topic_of(frames)
-    if got != topic:  # e.g. a longer topic sharing the subscription prefix
-        raise wire.WireError(f"unexpected topic {got[:80]!r}", "topic")
-    cloud = wire.decode(frames)
-    if cloud.n_points == 0:
-        raise wire.WireError("empty cloud", "empty")
-    if max_points and cloud.n_points > max_points:
-        raise wire.WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
-    scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity]
-    return cloud
+def deliver_end(pub, msg, topic: str, timeout_s: float) -> None:
+    """Send an end of stream to every subscriber: a PUB drops a message for a subscriber whose
+    queue is full (one that reads slowly), so this one waits, up to timeout_s, until every queue
+    has room (XPUB_NODROP), then goes out lossy with a warning."""
+    pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not pub.send(msg):
+            if time.monotonic() > deadline:
+                log.warning(
+                    "a subscriber of %s took nothing for %g s: the end of stream may not reach it", topic, timeout_s
+                )
+                pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+                pub.send(msg)
+                break
+            time.sleep(0.01)  # a poll: no event tells when a subscriber's queue has room
+    finally:
+        pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
 
 
 class UpsamplerNode:
@@ -262,7 +264,7 @@ class UpsamplerNode:
                 self.end = end
                 self.slot.refund(0)  # wake the worker
                 return
-            cloud = check_input(frames, self.p.input_topic, self.p.max_points)
+            cloud = wire.check(frames, self.p.input_topic, scan=True, max_points=self.p.max_points)
         except wire.WireError as exc:
             self.counters.reject(exc.reason)
             self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
@@ -317,33 +319,15 @@ class UpsamplerNode:
                 return
 
     def _send_end(self, pub, end: wire.End) -> None:
-        """Forward the end of stream (our output topic, the seq of our last output, our counts)
-        to every subscriber: a PUB drops a message for a subscriber whose queue is full (one that
-        reads slowly), so this one waits, up to end_timeout, until every queue has room
-        (XPUB_NODROP), then goes out lossy with a warning."""
+        """Forward the end of stream (our output topic, the seq of our last output, our counts)."""
         t = dict(self.counters.total)
-        end = wire.encode_end(
+        msg = wire.encode_end(
             self.p.output_topic,
             self.last_out,
             t["frames_out"],
             {"node": self.p.name, **t, "input_last_seq": end.last_seq, "input_frames": end.frames},
         )
-        pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
-        deadline = time.monotonic() + self.p.end_timeout
-        try:
-            while not pub.send(end):
-                if time.monotonic() > deadline:
-                    log.warning(
-                        "a subscriber of %s took nothing for %g s: the end of stream may not reach it",
-                        self.p.output_topic,
-                        self.p.end_timeout,
-                    )
-                    pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
-                    pub.send(end)
-                    break
-                time.sleep(0.01)
-        finally:
-            pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+        deliver_end(pub, msg, self.p.output_topic, self.p.end_timeout)
         self.ended = True
 
     # -- worker ------------------------------------------------------------------------------

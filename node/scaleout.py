@@ -2,9 +2,10 @@
 
     replay --PUB/SUB--> distributor --ROUTER/DEALER--> worker x N --PUSH/PULL--> merger --PUB--> subscribers
 
-distributor  SUB on the scans; validates them (node.node.check_input: bad ones are rejected and
+distributor  SUB on the scans; validates them (msgs.wire.check, as the node: bad ones are rejected and
              counted, never sent on) and numbers the good ones with a job id (contiguous, so the
-             merger knows what to wait for). It binds a ROUTER: each worker asks for work with a
+             merger knows what to wait for), counting seq numbers that never arrived (seq_gaps:
+             lost in transport, e.g. at a high-water mark). It binds a ROUTER: each worker asks for work with a
              "ready" message and gets exactly one job (ZeroMQ's load-balancing broker pattern), so
              a slow worker is never given a queue. With no worker free, the newest scan waits in a
              1-slot queue (newest wins: the replaced one is dropped, counted, and reported to the
@@ -15,7 +16,11 @@ merger       binds a PULL for results and an XPUB for output; publishes in job o
              than `timeout_s` (a worker died with it), is given up and counted. Its stats message
              (the node's stats topic) carries the distributor's counts too, so one subscriber sees
 
-                 frames published by the replay = frames_out + dropped + rejected + failed + gave_up.
+                 published by the replay = frames_out + dropped + rejected + failed + gave_up + seq_gaps.
+
+             An end of stream the distributor receives reaches the merger behind every job before
+             it; the merger forwards it on its output topic once those are out (or given up),
+             after its final stats, as a node does.
 
 Every socket comes from msgs.sockets (CURVE, reconnect, heartbeat, HWM, max message size), so
 the three roles can run on different machines (docs/scale_out.md).
@@ -28,6 +33,7 @@ Messages (multipart; job = 8-byte little-endian id, epoch = 8 bytes, new per dis
   distributor -> merger   [b"sent", epoch, job]                      (job handed to a worker)
                           [b"skip", epoch, job, b"dropped"]           (replaced in the 1-slot queue)
                           [b"dstats", epoch, JSON counts]             (every stats period)
+                          [b"end", epoch, job, end JSON]              (the input's end: jobs < job came before it)
 """
 
 from __future__ import annotations
@@ -43,11 +49,11 @@ import zmq
 
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog
-from node.node import NodeParams, check_input, scan_array
+from node.node import NodeParams, deliver_end, scan_array
 
 log = logging.getLogger("sapcu.scaleout")
 
-READY, DONE, SKIP, SENT, DSTATS = b"ready", b"done", b"skip", b"sent", b"dstats"
+READY, DONE, SKIP, SENT, DSTATS, END = b"ready", b"done", b"skip", b"sent", b"dstats", b"end"
 WORK = wire.EP_WORK  # distributor's ROUTER (bound)
 RESULTS = wire.EP_RESULTS  # merger's PULL (bound)
 
@@ -115,6 +121,13 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
         except zmq.Again:  # 10000 queued: the merger is gone; its reorder timeout covers the gap
             unreachable.log("merger unreachable: control message dropped")
 
+    def count_gaps(seq: int | None) -> None:
+        """Seq numbers skipped before seq (an end's last_seq counts the frames lost at the end)."""
+        nonlocal last_seq
+        if seq is not None and last_seq is not None and seq > last_seq + 1:
+            counts["seq_gaps"] += seq - last_seq - 1
+        last_seq = seq if seq is not None else last_seq
+
     def dispatch() -> None:
         nonlocal pending
         while pending is not None and ready:
@@ -152,14 +165,21 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
                         end = wire.decode_end(frames)  # valid: the stream ended (not a rejection)
                         counts["ends"] = counts.get("ends", 0) + 1
                         log.info("end of stream on %s after seq %s", p.input_topic, end.last_seq)
+                        count_gaps(None if end.last_seq is None else end.last_seq + 1)  # named, never came
+                        last_seq = None  # a next stream starts its own numbering
+                        body = {"last_seq": end.last_seq, "frames": end.frames, "counts": end.counts}
+                        # its counts first: the merger's end carries them, seq_gaps at the end included
+                        control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
+                        control(END, epoch, _job(next_job), json.dumps(body).encode())
                         continue
-                    check_input(frames, p.input_topic, p.max_points)
+                    cloud = wire.check(frames, p.input_topic, scan=True, max_points=p.max_points)
                 except wire.WireError as exc:
                     counts["rejected"] += 1
                     reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
                     rejects.log("rejected message on %s (%s): %s", p.input_topic, exc.reason, exc)
                     continue
                 counts["frames_in"] += 1
+                count_gaps(cloud.seq)
                 if pending is not None:  # newest wins: tell the merger not to wait for it
                     counts["dropped"] += 1
                     control(SKIP, epoch, _job(pending[0]), b"dropped")
@@ -241,7 +261,7 @@ def _work(frames, n: NodeParams, upsample, rejects):
     from pipeline.errors import InputError
 
     try:
-        cloud = check_input(frames, n.input_topic, n.max_points)
+        cloud = wire.check(frames, n.input_topic, scan=True, max_points=n.max_points)
         points, _ = upsample(scan_array(cloud))
     except InputError as exc:  # WireError included
         rejects.log("rejected job (%s): %s", getattr(exc, "reason", "upsampler"), exc)
@@ -271,6 +291,8 @@ class MergerParams:
     output_topic: str = wire.TOPIC_UPSAMPLED
     max_frames: int = 0
     name: str = "merger"
+    exit_on_end: bool = True  # finish after forwarding the end of stream (as a node)
+    end_timeout: float = 30.0  # s to wait for room at every subscriber to deliver the end
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
@@ -312,6 +334,19 @@ class Reorder:
         self.held[job] = (now, item)
         return True
 
+    def released(self, job: int) -> bool:
+        """True when every job before `job` has been released (or given up)."""
+        return (self.next is None and not self.held) or (self.next is not None and self.next >= job)
+
+    def finish(self, job: int) -> list:
+        """The stream ended before `job`: the held items before it, in order; every other job
+        before it that never came is given up (counted)."""
+        first = self.next if self.next is not None else min(self.held, default=job)
+        before = sorted(j for j in self.held if j < job)
+        self.gave_up += max(0, job - first - len(before))
+        self.next = max(job, first)
+        return [x for x in (self.held.pop(j)[1] for j in before) if x is not None]
+
     def release(self, now: float) -> list:
         out = []
         while self.held and self.next is not None:
@@ -346,6 +381,8 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
     dist: dict = {}
     reorder = Reorder(p.window, p.timeout_s)
     epoch = None
+    end = None  # (job the end follows, its JSON, when it came): forwarded once jobs < job are out
+    last_out = None  # seq of the latest cloud published (the end's last_seq)
     t_start = time.monotonic()
     next_stats = t_start + p.stats_period
 
@@ -360,6 +397,7 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
             "rejected_by_workers": counts["rejected"],
             "dropped": dist.get("dropped", 0),
             "gave_up": reorder.gave_up,
+            "seq_gaps": dist.get("seq_gaps", 0),
             "late": reorder.late,
             "frames_in": dist.get("frames_in", 0),
             "workers": dist.get("workers", 0),
@@ -382,7 +420,7 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
                         dist = json.loads(msg[2].bytes)
                     except ValueError:
                         pass
-                elif kind in (DONE, SKIP, SENT) and not _bad([m.bytes for m in msg[:3]]):
+                elif kind in (DONE, SKIP, SENT, END) and not _bad([m.bytes for m in msg[:3]]):
                     if msg[1].bytes != epoch:  # a new distributor run: flush, restart the numbering
                         out += reorder.reset()
                         epoch = msg[1].bytes
@@ -390,6 +428,8 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
                         reorder.add(_num(msg[2].bytes), msg[3:], now)
                     elif kind == SENT:
                         reorder.expect(_num(msg[2].bytes))
+                    elif kind == END and len(msg) == 4:
+                        end = (_num(msg[2].bytes), msg[3].bytes, now)
                     elif kind == SKIP:
                         reason = msg[3].bytes if len(msg) > 3 else b""
                         if reorder.add(_num(msg[2].bytes), None, now, ordered=reason == b"dropped") and reason in (
@@ -398,12 +438,31 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
                         ):
                             counts[reason.decode()] += 1
             out += reorder.release(now)
+            forward = end is not None and (reorder.released(end[0]) or now - end[2] >= p.timeout_s)
+            if forward:  # jobs before the end still missing after timeout_s: a worker died with them
+                out += reorder.finish(end[0])
             for frames in out:
+                last_out = json.loads(bytes(frames[1]))["seq"]
                 if pub.send(frames):
                     counts["frames_out"] += 1
                     counts["points_out"] += len(frames[2]) // 16  # x, y, z, intensity float32
                 else:
                     counts["send_dropped"] += 1
+            if forward:  # everything before the end is out (or given up): final stats, then the end
+                pub.send(stats())
+                body = json.loads(end[1])
+                totals = {k: v for k, v in json.loads(stats()[1]).items() if k not in ("schema", "version")}
+                totals.update(input_last_seq=body.get("last_seq"), input_frames=body.get("frames"))
+                deliver_end(
+                    pub,
+                    wire.encode_end(p.output_topic, last_out, counts["frames_out"], totals),
+                    p.output_topic,
+                    p.end_timeout,
+                )
+                log.info("%s: end of stream forwarded after seq %s", p.name, last_out)
+                end = None
+                if p.exit_on_end:
+                    break
             pub.poll_subscriptions(0)
             if time.monotonic() >= next_stats:
                 pub.send(stats())

@@ -133,7 +133,7 @@ class BagRecorder:
             self._flush()
             self.count += 1
             return
-        cloud = wire.decode(frames)
+        cloud = wire.check(frames)  # the receivers' one check (the record loop vetted the topic)
         self._kind(cloud.topic, "cloud")
         self.writer.write(self._connection(cloud.topic, PC2_TYPE), log_time_ns, self._pc2_cdr(cloud))
         self._flush()

@@ -1,12 +1,13 @@
 #!/usr/bin/env python
-"""Fuzz benchmark: N generated malformed messages (node/malformed.py: every rule of
-docs/wire_format.md, every rejection reason, malformed ends of stream, random bytes, other topics
-that share the prefix) thrown over loopback at a real node, a real scale-out distributor (with
+"""Fuzz benchmark: N generated malformed messages (node/malformed.py: cases derived with hypothesis
+from every rule of docs/wire_format.md, every rejection reason, malformed ends of stream, hand
+cases, random bytes, other topics that share the prefix) thrown over loopback at a real node, a real scale-out distributor (with
 a worker and a merger behind it) and a real recorder, all at once. Exact counts per receiver:
 published must be 0 and rejected must equal sent, per reason where the reason is fixed.
 
     .venv/bin/python scripts/bench_fuzz.py                  # 10,000 messages
     .venv/bin/python scripts/bench_fuzz.py -n 600 --seed 3  # the CI run (tests/test_fuzz.py)
+    .venv/bin/python scripts/bench_fuzz.py --node-process --seed 25   # a real `sapcu node` process
 
 Messages valid on the wire but not for a node (empty cloud, more than --max-points, fields other
 than x, y, z[, intensity]) go to the node and the distributor only, on a second publisher: a
@@ -102,9 +103,9 @@ def nres_reasons(watch: _Watch) -> dict:
 
 def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
     """Throw n malformed messages (seed) at a node, a distributor and a recorder; the report."""
-    msgs = list(malformed.generate(n, seed))
-    node_only = [m for m in msgs if m[0] in malformed.NODE_ONLY]
-    wire_rules = [m for m in msgs if m[0] not in malformed.NODE_ONLY]
+    msgs = malformed.generate(n, seed)
+    node_only = [m for m in msgs if m[1] in malformed.NODE_ONLY]  # by reason: hand cases have them too
+    wire_rules = [m for m in msgs if m[1] not in malformed.NODE_ONLY]
     pub_all, pub_node = (sockets.make_pub(_port(), opts=sockets.SocketOptions(sndhwm=HWM)) for _ in range(2))
     eps = {k: _port() for k in ("node_out", "work", "results", "merged")}
     opts = sockets.SocketOptions(rcvhwm=HWM, sndhwm=HWM)
@@ -183,7 +184,7 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
             pub_all.send(frames)
         pub_all.send(wire.encode_end(wire.TOPIC_POINTS, None, 0))  # valid: node and recorder finish on it
         watch.until(
-            lambda: watch.ends and watch.get("merger", "rejected") >= n,
+            lambda: {e.counts.get("node") for e in watch.ends} >= {"upsampler", "merger"},
             timeout_s,
             "every message counted and the node's end",
             threads,
@@ -201,7 +202,7 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
         pub_node.close()
         watch.sub.close(0)
     expected = collections.Counter(r for _, r, _ in msgs if r is not None)
-    free = sum(1 for _, r, _ in msgs if r is None and _ != "end")  # random bytes: any reason
+    free = sum(1 for _, r, _ in msgs if r is None)  # random bytes: any reason
     errors = {k: repr(t.error) for k, t in threads.items() if t.error is not None}
     nres, rec = threads["node"].result or {}, threads["recorder"].result or {}
     dist = watch.stats.get("merger", {}).get("distributor", {})
@@ -245,6 +246,7 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
         "receivers": rows,
         "node_finished_on_end": bool(nres) and not threads["node"].is_alive(),
         "recorder_finished_on_end": bool(rec.get("ended")),
+        "merger_forwarded_end": any(e.counts.get("node") == "merger" for e in watch.ends),
         "send_and_count_s": round(t_done - t_send, 2),
         "wall_s": round(time.monotonic() - t0, 2),
         "errors": errors,
@@ -255,8 +257,74 @@ def run(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
         and out["clouds_published_downstream"] == 0
         and out["node_finished_on_end"]
         and out["recorder_finished_on_end"]
+        and out["merger_forwarded_end"]
     )
     return out
+
+
+def run_node_process(n: int, seed: int = 0, timeout_s: float = 300.0) -> dict:
+    """An independent fuzz of a real `sapcu node` process (the CLI, its own sockets): n cases
+    drawn with another seed, sent on one PUB, then a valid end of stream; the node's counts come
+    from its last stats message and its end (which it forwards after them). Exact: nothing taken
+    as a scan (frames_in 0), nothing published, every case counted under its reason."""
+    import subprocess
+
+    msgs = malformed.generate(n, seed)
+    pub = sockets.make_pub(_port(), opts=sockets.SocketOptions(sndhwm=HWM))
+    out = _port()
+    watch = _Watch([out])
+    cmd = [sys.executable, "-m", "pipeline.app.cli", "node", "--input", pub.endpoint, "--output", out]
+    cmd += ["--method", "midpoint", "--rate", "4", "--max-points", str(malformed.MAX_POINTS)]
+    cmd += ["--stats-period", "0.2", "--rcvhwm", str(HWM), "--sndhwm", str(HWM), "--wait-subscribers", "1"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    t0 = time.monotonic()
+    try:
+        if not pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=120):
+            raise TimeoutError("sapcu node never subscribed within 120 s")
+        watch.until(lambda: "upsampler" in watch.stats, 120, "the node's first stats")
+        t_send = time.monotonic()
+        for _, _, frames in msgs:
+            pub.send(frames)
+        pub.send(wire.encode_end(wire.TOPIC_POINTS, None, 0))
+        watch.until(lambda: watch.ends, timeout_s, "the node's end of stream")  # the only sender here
+        t_done = time.monotonic()
+        log, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        pub.close()
+        watch.sub.close(0)
+    s = watch.stats["upsampler"]
+    expected = collections.Counter(r for _, r, _ in msgs if r is not None)
+    got = collections.Counter(s.get("rejected_by_reason", {}))
+    free = sum(1 for _, r, _ in msgs if r is None)
+    under_reason = all(got[k] >= v for k, v in expected.items()) and sum((got - expected).values()) == free
+    res = {
+        "messages": n,
+        "seed": seed,
+        "by_category": dict(sorted(collections.Counter(c for c, _, _ in msgs).items())),
+        "expected_by_reason": dict(sorted(expected.items())),
+        "any_reason": free,
+        "node": {k: s.get(k) for k in ("frames_in", "frames_out", "rejected", "failed", "dropped")},
+        "rejected_by_reason": dict(sorted(got.items())),
+        "published": sum(watch.published.values()),
+        "node_exit": proc.returncode,
+        "traceback_in_log": "Traceback" in log,
+        "send_and_count_s": round(t_done - t_send, 2),
+        "wall_s": round(time.monotonic() - t0, 2),
+    }
+    res["exact"] = (
+        s.get("frames_in") == 0
+        and s.get("frames_out") == 0
+        and res["published"] == 0
+        and s.get("rejected") == n
+        and sum(got.values()) == n
+        and under_reason
+        and proc.returncode == 0
+        and not res["traceback_in_log"]
+    )
+    return res
 
 
 def main() -> int:
@@ -264,9 +332,12 @@ def main() -> int:
     ap.add_argument("-n", type=int, default=10_000, help="malformed messages")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds for the whole count")
+    ap.add_argument(
+        "--node-process", action="store_true", help="an independent fuzz of a `sapcu node` process (the CLI) alone"
+    )
     args = ap.parse_args()
     try:
-        res = run(args.n, args.seed, args.timeout)
+        res = (run_node_process if args.node_process else run)(args.n, args.seed, args.timeout)
     except TimeoutError as exc:
         print(f"bench_fuzz: error: {exc}", file=sys.stderr)
         return 1

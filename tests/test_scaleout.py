@@ -1,6 +1,7 @@
 """Scale-out over loopback: distributor -> N workers -> merger. Outputs come in seq order, every
-scan is accounted for (published = out + dropped + rejected + failed + gave_up), all workers
-share the work, and a worker killed with SIGKILL costs at most the job it held."""
+scan is accounted for (published = out + dropped + rejected + failed + gave_up + seq_gaps), also
+when frames are lost in transport, the end of stream comes out of the merger after the last
+output, all workers share the work, and a worker killed with SIGKILL costs at most the job it held."""
 
 from __future__ import annotations
 
@@ -94,7 +95,51 @@ def _collect(sub, until, timeout_s):
 
 
 def _balanced(s, sent):
-    return s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["gave_up"] == sent
+    return s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["gave_up"] + s["seq_gaps"] == sent
+
+
+def test_frames_lost_in_transport_are_counted_and_the_end_comes_out_of_the_merger():
+    """A publisher that skips seq numbers (frames lost before the distributor, also the last
+    ones, which only the end names): the distributor counts them as seq_gaps, the merger forwards
+    the end of stream after its last output, and the identity holds exactly on the end's counts."""
+    eps, sub, stop, threads = _pipeline(2)
+    ds = MemoryDrive(3, seed=6)
+    n, lost = 30, {3, 4, 11, 20, 28, 29}  # 28, 29: lost at the end, after the last frame that came
+    pub = sockets.make_pub(eps["input"], opts=sockets.SocketOptions(sndhwm=1000))
+    end, clouds = None, []
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        _, ready = _collect(sub, lambda c, s: s["workers"] == 2, 30)
+        assert ready and ready["workers"] == 2, ready
+        for seq in range(n):
+            if seq not in lost:
+                pub.send(wire.encode(wire.TOPIC_POINTS, ds.frame(seq % 3).points, seq=seq, stamp_ns=seq))
+            if seq == 7:
+                pub.send([wire.TOPIC_POINTS.encode(), b"{bad header", b""])
+        pub.send(wire.encode_end(wire.TOPIC_POINTS, n - 1, n))
+        deadline = time.monotonic() + 60
+        while end is None and time.monotonic() < deadline:
+            frames = sockets.recv_frames(sub, 50)
+            if frames is None or wire.topic_of(frames) != wire.TOPIC_UPSAMPLED:
+                continue
+            if wire.is_end(frames):
+                end = wire.decode_end(frames)
+            else:
+                clouds.append(wire.decode(frames).seq)
+        threads[0].join(10)  # the merger finishes on the end
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)
+        pub.close()
+        sub.close(0)
+    assert all(t.error is None for t in threads), [t.error for t in threads]
+    assert end is not None, "no end of stream from the merger"
+    c = end.counts
+    assert c["seq_gaps"] == len(lost) and c["rejected"] == 1 and c["frames_in"] == n - len(lost)
+    assert _balanced(c, n + 1), c  # published by the source: n frames + 1 malformed message
+    assert c["frames_out"] == len(clouds) == end.frames and clouds == sorted(clouds) and not lost & set(clouds)
+    assert end.last_seq == clouds[-1] and c["input_last_seq"] == n - 1 and c["input_frames"] == n
 
 
 def test_two_workers_share_the_work_in_seq_order_and_every_scan_is_accounted_for():

@@ -83,6 +83,48 @@ def test_decode_rejects_with_one_line_reason(frames, reason):
     assert isinstance(err.value, wire.InputError)
 
 
+@pytest.mark.parametrize(
+    "fields, scan",
+    [
+        (("x", "y", "z"), True),
+        (("x", "y", "z", "intensity"), True),
+        (("x", "y", "z", "rgb"), False),  # issue 25: taken as a scan before (only x, y, z were checked)
+        (("y", "x", "z", "intensity"), False),
+        (("x", "y", "z", "intensity", "rgb"), False),
+        (("x", "y"), False),
+        (("intensity", "x", "y", "z"), False),
+    ],
+)
+def test_one_check_takes_a_scan_layout_only_where_the_page_allows_it(fields, scan):
+    """wire.check: a scan receiver (node, distributor) takes x, y, z[, intensity] only; a recorder
+    (scan=False) stores any layout valid on the wire."""
+    frames = [bytes(f) for f in wire.encode("/p", _cloud(10, len(fields)), seq=0, stamp_ns=0, fields=fields)]
+    assert wire.check(frames, "/p").fields == fields
+    assert wire.is_scan_layout(fields) == scan
+    if scan:
+        assert wire.check(frames, "/p", scan=True).fields == fields
+    else:
+        with pytest.raises(wire.WireError, match="are not x, y, z") as err:
+            wire.check(frames, "/p", scan=True)
+        assert err.value.reason == "fields"
+    with pytest.raises(wire.WireError, match="unexpected topic") as err:
+        wire.check(frames, "/p2")  # a longer topic sharing the prefix
+    assert err.value.reason == "topic" and wire.check(frames, {"/a", "/p"}).topic == "/p"
+
+
+def test_a_header_naming_a_key_twice_or_fields_of_another_type_is_rejected():
+    frames = [bytes(f) for f in wire.encode("/p", _cloud(3), seq=0, stamp_ns=0)]
+    twice = frames[1][:-1] + b',"width":4}'  # parsers disagree on which one counts
+    with pytest.raises(wire.WireError, match="not utf-8 JSON") as err:
+        wire.decode([frames[0], twice, frames[2]])
+    assert err.value.reason == "header"
+    head = json.loads(frames[1])
+    for bad in ("xyz", None, {}, 4):
+        with pytest.raises(wire.WireError, match="header fields must be a list") as err:
+            wire.decode([frames[0], json.dumps({**head, "fields": bad}).encode(), frames[2]])
+        assert err.value.reason == "header"
+
+
 def test_non_finite_values_are_rejected_both_ways():
     pts = _cloud(10)
     frames = [bytes(f) for f in wire.encode("/t", pts, seq=0, stamp_ns=0)]
