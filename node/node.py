@@ -135,6 +135,9 @@ class Counters:
         self.last: dict[str, float] = {}
         self.t_period = time.monotonic()
         self.t_start = self.t_period
+        # start-up (s): warmup_s = the warm-up scan (kernels compiled or loaded, node.startup);
+        # ready_s = process start -> ready to take a frame (None: unknown)
+        self.startup: dict = dict(warmup_s=None, ready_s=None)
 
     def add(self, **counts) -> None:
         with self.lock:
@@ -178,6 +181,7 @@ class Counters:
             "uptime_s": round(now - self.t_start, 3),
             "period_s": round(dt, 3),
             **totals,
+            **self.startup,
             "rejected_by_reason": reasons,
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
@@ -403,9 +407,19 @@ class UpsamplerNode:
         been forwarded; returns the final counters. Raises StreamTimeout when a bounded wait
         (wait_timeout, input_timeout) runs out."""
         from node.methods import make_upsampler
+        from node.startup import process_age_s, warm_up
 
         p = self.p
         upsample = make_upsampler(p.method, p.scan, self.projector, p.model)
+        # Before any socket: a publisher waiting for subscribers waits for us; no frame pays it.
+        warmup_s = warm_up(upsample)
+        self.counters.startup.update(warmup_s=round(warmup_s, 3), ready_s=process_age_s())
+        log.info(
+            "%s: ready in %s s after the process started (warm-up scan %.2f s)",
+            p.name,
+            self.counters.startup["ready_s"],
+            warmup_s,
+        )
         sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
         try:
             pub = sockets.make_pub(p.output, opts=p.socket)

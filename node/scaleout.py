@@ -213,9 +213,12 @@ class WorkerParams:
 def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
     """Take jobs from the distributor, upsample, send results to the merger; returns counts."""
     from node.methods import make_upsampler
+    from node.startup import process_age_s, warm_up
 
     n = p.node
     upsample = make_upsampler(n.method, n.scan, projector, n.model)
+    warmup_s = warm_up(upsample)  # before the first "ready": no job pays the kernels' compile
+    log.info("%s: ready in %s s after the process started (warm-up scan %.2f s)", n.name, process_age_s(), warmup_s)
     counts = dict(jobs=0, done=0, rejected=0, failed=0)
     dealer = sockets.make_socket(zmq.DEALER, p.work, bind=False, opts=n.socket)
     push = sockets.make_socket(

@@ -19,3 +19,7 @@ if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch,
   .venv/bin/python -m pip install -q "torch==2.13.0"
   .venv/bin/python -m pip install -q -e ".[test,ray]"
 fi
+# Compile the numba kernels now (pipeline/method/__pycache__, kept while their sources are
+# unchanged), so that no node, worker or scan pays the compile (~50 s here) when it starts
+# (issue 25); where that folder is read-only later, pipeline.method.kernel_cache copies them on.
+.venv/bin/python -m node.startup

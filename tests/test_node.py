@@ -145,9 +145,10 @@ def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=90), "node never subscribed"
         assert sub.poll(60_000), "node never published stats"
         pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=3, stamp_ns=4))
-        _, stats = _drain(sub, lambda c, s: s and s[-1]["frames_in"] == 1, timeout_s=30)
-        proc.send_signal(signal.SIGTERM)  # while upsampling the scan
-        clouds, _ = _drain(sub, lambda c, s: c, timeout_s=120)
+        clouds, stats = _drain(sub, lambda c, s: s and s[-1]["frames_in"] == 1, timeout_s=30)
+        proc.send_signal(signal.SIGTERM)  # while upsampling the scan (or just after: kernels warmed at start-up)
+        if not clouds:
+            clouds, _ = _drain(sub, lambda c, s: c, timeout_s=120)
         log, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

@@ -12,6 +12,10 @@ import heapq
 import numba
 import numpy as np
 
+from pipeline.method import kernel_cache
+
+kernel_cache.ensure()  # before the kernels are defined: where their cache is (read-only installs)
+
 
 @numba.njit(cache=True)
 def seed_neighbours(points, nb, anchors, seeds, k):

@@ -23,6 +23,10 @@ import functools
 import numpy as np
 from numba import config, njit, prange
 
+from pipeline.method import kernel_cache
+
+kernel_cache.ensure()  # before the kernels are defined: where their cache is (read-only installs)
+
 # OpenMP (libgomp, a declared system dependency): numba's TBB layer needs a newer TBB than the
 # one open3d brings, and its default search warns about that on every first parallel call.
 config.THREADING_LAYER = "omp"
