@@ -98,11 +98,14 @@ REASONS = (
 
 class WireError(InputError):
     """A message that does not follow docs/wire_format.md; the text is a one-line reason and
-    `reason` one of REASONS (what a receiver counts it under)."""
+    `reason` one of REASONS (what a receiver counts it under). `seq`: the message's seq number
+    where its header passed every header rule (the stream's frame, broken in its points or layout),
+    so that a receiver counting seq gaps does not count it again as lost; else None."""
 
-    def __init__(self, message: str, reason: str = "header"):
+    def __init__(self, message: str, reason: str = "header", seq: int | None = None):
         super().__init__(message)
         self.reason = reason
+        self.seq = seq
 
 
 @dataclass(frozen=True)
@@ -219,12 +222,14 @@ def check(frames, topics=None, *, scan: bool = False, max_points: int = 0) -> Cl
     cloud = decode(frames)
     if scan:
         if cloud.n_points == 0:
-            raise WireError("empty cloud", "empty")
+            raise WireError("empty cloud", "empty", cloud.seq)
         if max_points and cloud.n_points > max_points:
-            raise WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
+            raise WireError(
+                f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points", cloud.seq
+            )
         if not is_scan_layout(cloud.fields):
             want = ", ".join(SCAN_FIELDS) + "".join(f"[, {f}]" for f in SCAN_OPTIONAL_FIELDS)
-            raise WireError(f"fields {list(cloud.fields)} are not {want}", "fields")
+            raise WireError(f"fields {list(cloud.fields)} are not {want}", "fields", cloud.seq)
     return cloud
 
 
@@ -269,6 +274,15 @@ def decode(frames, *, require_finite: bool = True) -> Cloud:
             raise WireError(f"header {key} must be {_TYPE_NAMES[kind]}, got {head[key]!r:.80}")
     if head["height"] < 1:
         raise WireError(f"header height must be >= 1, got {head['height']}")
+    try:
+        return _points(topic, head, data, require_finite)
+    except WireError as exc:  # a numbered frame of the stream: receivers count it as rejected, not lost
+        exc.seq = head["seq"]
+        raise
+
+
+def _points(topic: str, head: dict, data, require_finite: bool) -> Cloud:
+    """Rules 4-6 on a header that passed rules 1-3."""
     if head["is_bigendian"]:
         raise WireError("big-endian point data is not supported", "layout")
     names = _check_fields(head["fields"], head["point_step"])

@@ -274,6 +274,9 @@ class UpsamplerNode:
             self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
             if exc.reason != "topic" and len(frames) == 3:  # our producer spent a credit on it
                 self.slot.refund()
+            if exc.seq is not None:  # a numbered frame, rejected: not lost, and not a gap after it
+                self._count_gap(exc.seq)
+                self.last_seq, self.last_stamp = exc.seq, None
             return
         if self.p.credit and (cloud.seq, cloud.stamp_ns) == (self.last_seq, self.last_stamp):
             self.counters.add(duplicates=1)  # a retry crossed the scan it asked for: have it already
@@ -281,15 +284,19 @@ class UpsamplerNode:
         end, lo = self.end, -1 if self.last_seq is None else self.last_seq
         if end is not None and not (end.last_seq is not None and lo < cloud.seq <= end.last_seq):
             self.end = None  # not a frame the end promised: a new stream (a restarted replay)
-        last = self.last_seq
-        if last is not None and cloud.seq > last + 1:  # lost before us (upstream HWM, restarts)
-            self.counters.add(seq_gaps=cloud.seq - last - 1)
+        self._count_gap(cloud.seq)
         self.last_seq, self.last_stamp = cloud.seq, cloud.stamp_ns
         self.counters.add(frames_in=1, points_in=cloud.n_points)
         decode_ms = (time.perf_counter() - t_recv) * 1e3
         if self.slot.put((cloud, frames, t_recv, decode_ms)):
             self.counters.add(dropped=1)
         self.counters.maximum(queue_peak=self.slot.peak)
+
+    def _count_gap(self, seq: int) -> None:
+        """Seq numbers skipped between the latest frame received (taken or rejected) and seq:
+        lost before us (upstream HWM, restarts)."""
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.counters.add(seq_gaps=seq - self.last_seq - 1)
 
     def _publish(self, done: threading.Event, pub) -> None:
         next_stats = time.monotonic() + self.p.stats_period

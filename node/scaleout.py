@@ -177,6 +177,7 @@ def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
                     counts["rejected"] += 1
                     reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
                     rejects.log("rejected message on %s (%s): %s", p.input_topic, exc.reason, exc)
+                    count_gaps(exc.seq)  # a numbered frame rejected is no gap (None: not one of the stream's)
                     continue
                 counts["frames_in"] += 1
                 count_gaps(cloud.seq)

@@ -294,3 +294,40 @@ def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
     assert pts[:, 3].min() >= scan[:, 3].min() - 1e-6 and pts[:, 3].max() <= scan[:, 3].max() + 1e-6
     with pytest.raises(wire.InputError, match="midpoint needs"):
         make_upsampler("midpoint", p.scan)(scan[:5])
+
+
+def test_a_rejected_numbered_frame_is_counted_once_not_also_as_a_gap():
+    """published = frames_in + rejected + seq_gaps: a frame of the stream that is rejected (NaN
+    in its points) advances the seq the node expects, so only frames that never came are gaps."""
+    from node.startup import warm_scan
+
+    p = NodeParams(
+        input=endpoint(free_port()),
+        output=endpoint(free_port()),
+        stats_period=0.05,
+        scan=ScanConfig(rate=4.0),
+        method="midpoint",
+    )
+    pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    scan, bad = np.array(warm_scan()), np.array(warm_scan())
+    bad[3, 0] = np.nan
+    sent = {0: scan, 1: scan, 2: bad, 3: scan, 6: scan}  # 4, 5: lost; 2: rejected
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20)
+        for i, (seq, pts) in enumerate(sent.items()):
+            frames = list(wire.encode(wire.TOPIC_POINTS, scan, seq=seq, stamp_ns=seq))
+            pub.send(frames[:2] + [pts.astype("<f4").tobytes()])  # encode() refuses NaN: the data frame swapped
+            # one at a time: a scan replaced in the 1-slot queue would count as dropped
+            _drain(sub, lambda c, s, n=i + 1: s and s[-1]["frames_in"] + s[-1]["rejected"] >= n)
+        _, stats = _drain(sub, lambda c, s: s and s[-1]["frames_out"] + s[-1]["dropped"] >= 4, timeout_s=30)
+    finally:
+        stop.set()
+        node.join(10)
+        pub.close()
+        sub.close(0)
+    s = stats[-1]
+    assert node.error is None and s["rejected_by_reason"] == {"non_finite": 1}
+    assert (s["frames_in"], s["rejected"], s["seq_gaps"]) == (4, 1, 2), s

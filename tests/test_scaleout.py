@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 
+import numpy as np
 from stream_helpers import REPO, Background, MemoryDrive, endpoint, free_port, sapcu
 
 from msgs import sockets, wire
@@ -112,7 +113,10 @@ def test_frames_lost_in_transport_are_counted_and_the_end_comes_out_of_the_merge
         _, ready = _collect(sub, lambda c, s: s["workers"] == 2, 30)
         assert ready and ready["workers"] == 2, ready
         for seq in range(n):
-            if seq not in lost:
+            if seq == 15:  # a numbered frame the distributor rejects (NaN): rejected, not also a gap
+                frames = list(wire.encode(wire.TOPIC_POINTS, ds.frame(0).points, seq=seq, stamp_ns=seq))
+                pub.send(frames[:2] + [np.full(len(frames[2]) // 4, np.nan, "<f4").tobytes()])
+            elif seq not in lost:
                 pub.send(wire.encode(wire.TOPIC_POINTS, ds.frame(seq % 3).points, seq=seq, stamp_ns=seq))
             if seq == 7:
                 pub.send([wire.TOPIC_POINTS.encode(), b"{bad header", b""])
@@ -136,9 +140,9 @@ def test_frames_lost_in_transport_are_counted_and_the_end_comes_out_of_the_merge
     assert all(t.error is None for t in threads), [t.error for t in threads]
     assert end is not None, "no end of stream from the merger"
     c = end.counts
-    assert c["seq_gaps"] == len(lost) and c["rejected"] == 1 and c["frames_in"] == n - len(lost)
+    assert c["seq_gaps"] == len(lost) and c["rejected"] == 2 and c["frames_in"] == n - len(lost) - 1
     assert _balanced(c, n + 1), c  # published by the source: n frames + 1 malformed message
-    assert c["frames_out"] == len(clouds) == end.frames and clouds == sorted(clouds) and not lost & set(clouds)
+    assert c["frames_out"] == len(clouds) == end.frames and clouds == sorted(clouds) and not (lost | {15}) & set(clouds)
     assert end.last_seq == clouds[-1] and c["input_last_seq"] == n - 1 and c["input_frames"] == n
 
 

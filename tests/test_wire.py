@@ -217,3 +217,29 @@ def test_page_subscriber_decodes_replayed_simulated_drive():
         assert m["stamp_ns"] == ds.drive.stamp_ns(i)
         np.testing.assert_array_equal(m["points"], ds.frame(i).points)
         assert 500 < len(m["points"]) < 6000
+
+
+def test_a_rejection_names_the_seq_only_of_a_frame_whose_header_passed():
+    """WireError.seq: set where the header followed every header rule (the stream's numbered frame,
+    broken in its points, layout or, for a scan receiver, its fields), None otherwise."""
+    frames = [bytes(f) for f in wire.encode("/p", _cloud(4), seq=41, stamp_ns=0)]
+    nan = np.frombuffer(frames[2], "<f4").copy()
+    nan[1] = np.nan
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([frames[0], frames[1], nan.tobytes()])
+    assert (err.value.reason, err.value.seq) == ("non_finite", 41)
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([frames[0], frames[1], frames[2][:-4]])
+    assert (err.value.reason, err.value.seq) == ("size", 41)
+    rgb = [bytes(f) for f in wire.encode("/p", _cloud(4), seq=42, stamp_ns=0, fields=("x", "y", "z", "rgb"))]
+    with pytest.raises(wire.WireError) as err:
+        wire.check(rgb, "/p", scan=True)
+    assert (err.value.reason, err.value.seq) == ("fields", 42)
+    head = json.loads(frames[1])
+    for broken in ({**head, "schema": "x"}, {**head, "width": -1}, {k: v for k, v in head.items() if k != "seq"}):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode([frames[0], json.dumps(broken).encode(), frames[2]])
+        assert err.value.seq is None
+    with pytest.raises(wire.WireError) as err:
+        wire.check(frames, "/p2")
+    assert err.value.seq is None  # another topic: not this stream's frame
