@@ -22,4 +22,11 @@ fi
 # Compile the numba kernels now (pipeline/method/__pycache__, kept while their sources are
 # unchanged), so that no node, worker or scan pays the compile (~50 s here) when it starts
 # (issue 25); where that folder is read-only later, pipeline.method.kernel_cache copies them on.
-.venv/bin/python -m node.startup
+# Skipped (it costs ~6 s even with the cache filled) while the method's sources and the pinned
+# versions are those of the last warm-up: the stamp lives in the cache folder, gone with it.
+stamp=pipeline/method/__pycache__/sapcu-warm-up.sha256
+sum=$(cat pipeline/method/*.py node/startup.py pyproject.toml | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
+  .venv/bin/python -m node.startup
+  echo "$sum" > "$stamp" 2>/dev/null || true
+fi
