@@ -1,5 +1,5 @@
 """Malformed messages derived from the rules of docs/wire_format.md (the tables of msgs.wire:
-HEADER_TYPES, FIELD_TYPES, DATATYPE_BYTES, SCAN_FIELDS, ...), as hypothesis strategies, for the
+HEADER_TYPES, FIELD_TYPES, field_datatype, SCAN_FIELDS, ...), as hypothesis strategies, for the
 fuzz benchmark (scripts/bench_fuzz.py) and its CI runs (tests/test_fuzz.py).
 
 Each case breaks exactly one rule of a valid template message, so the reason a receiver must count
@@ -10,7 +10,7 @@ the size limit, NaN, duplicate keys); malformed ends of stream; plus hand-picked
 bytes. `CATEGORIES` maps a category to (reason or None, strategy of (reason, frames)); `messages()`
 draws (category, reason, frames) over the categories; `generate(n, seed)` lists n of them.
 Hypothesis never draws a case twice, so a category with few distinct cases gets each of them once
-(10,000 at seed 25: empty 2, hand 8, too_many_points 50, end 54, header 131, the rest 660-2,260).
+(10,000 at seed 25: empty 2, hand 8, too_many_points 50, end 54, header 131, the rest 660-2,280).
 
 NODE_ONLY reasons (and categories) are valid on the wire (a recorder stores them) but not for a scan receiver:
 an empty cloud, more than MAX_POINTS points, fields other than x, y, z[, intensity].
@@ -39,8 +39,21 @@ NODE_ONLY = ("empty", "too_many_points", "fields")
 def template(n: int = N_POINTS, fields=wire.DEFAULT_FIELDS, seed: int = 0) -> tuple[dict, bytes]:
     """A valid message's header (as a dict) and data frame: the cloud every case breaks."""
     pts = np.random.default_rng(seed).normal(size=(n, len(fields))).astype(np.float32)
-    _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields)
+    _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=fields, version=1)  # FLOAT32 all
     return json.loads(bytes(h)), bytes(d)
+
+
+V2_FIELDS = ("x", "y", "z", "intensity", *wire.OPTIONAL_FIELDS)  # the Velodyne driver's layout
+
+
+def template_v2(n: int = N_POINTS, seed: int = 0) -> tuple[dict, bytes]:
+    """A valid version-2 message (x, y, z, intensity, ring UINT16, time), header dict and data."""
+    pts = np.random.default_rng(seed).normal(size=(n, len(V2_FIELDS))).astype(np.float32)
+    pts[:, V2_FIELDS.index("ring")] = np.arange(n) % 16
+    _, h, d = wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=2, fields=V2_FIELDS)
+    head = json.loads(bytes(h))
+    assert head["version"] == 2
+    return head, bytes(d)
 
 
 def message(head, data: bytes, topic: bytes = TOPIC) -> list[bytes]:
@@ -155,7 +168,7 @@ def _version(draw):
         del head["version"]
     else:
         head["version"] = draw(
-            st.sampled_from(wrong_values(wire.UINT)) | st.integers(2, 2**70) | st.just(0) | st.just(wire.VERSION + 1)
+            st.sampled_from(wrong_values(wire.UINT)) | st.integers(max(wire.CLOUD_VERSIONS) + 1, 2**70) | st.just(0)
         )
     return "version", message(head, data)
 
@@ -182,17 +195,26 @@ def _header_key(draw):
 def _layout(draw):
     """Rule 4: little-endian; fields of the version's datatypes, count 1, packed at their offsets,
     distinct non-empty names (each field's each key missing or of a wrong type or value, offsets
-    permuted); point_step and row_step."""
-    head, data = template()
+    permuted); point_step and row_step; of a version-1 or a version-2 template (there also: the
+    header saying version 1, which has no UINT16 ring, and fields packed at 4*i as in version 1)."""
+    head, data = template() if draw(st.booleans()) else template_v2()
     f = head["fields"]
     i = draw(st.integers(0, len(f) - 1))
+    v2 = ["as version 1", "packed as version 1"] if head["version"] == 2 else []
     what = draw(
         st.sampled_from(
             ["bigendian", "key missing", "key type", "datatype", "count", "offset", "offsets permuted", "name"]
-            + ["not objects", "empty", "point_step", "row_step"]
+            + ["not objects", "empty", "point_step", "row_step", *v2]
         )
     )
-    if what == "bigendian":
+    if what == "as version 1":
+        head["version"] = 1
+    elif what == "packed as version 1":
+        for j, x in enumerate(f):
+            x["offset"] = 4 * j
+        head["point_step"] = 4 * len(f)
+        head["row_step"] = head["point_step"] * head["width"]
+    elif what == "bigendian":
         head["is_bigendian"] = True
     elif what == "key missing":
         del f[i][draw(st.sampled_from(list(wire.FIELD_TYPES)))]
@@ -201,12 +223,14 @@ def _layout(draw):
         f[i][key] = draw(st.sampled_from(wrong_values(wire.FIELD_TYPES[key])))
     elif what == "datatype":  # every PointField code this version does not carry, and unknown ones
         f[i]["datatype"] = draw(
-            st.sampled_from([d for d in list(wire.DATATYPES) + [0, 9, 255] if d not in wire.DATATYPE_BYTES])
+            st.sampled_from(
+                [d for d in [*wire.DATATYPES, 0, 9, 255] if d != wire.field_datatype(f[i]["name"], head["version"])]
+            )
         )
     elif what == "count":
         f[i]["count"] = draw(st.integers(0, 2**40).filter(lambda c: c != 1))
     elif what == "offset":
-        f[i]["offset"] = draw(st.integers(0, 2**40).filter(lambda o: o != 4 * i))
+        f[i]["offset"] = draw(st.integers(0, 2**40).filter(lambda o: o != f[i]["offset"]))
     elif what == "offsets permuted":
         offsets = draw(st.permutations([x["offset"] for x in f]).filter(lambda p: p != [x["offset"] for x in f]))
         for x, o in zip(f, offsets, strict=True):
@@ -218,7 +242,7 @@ def _layout(draw):
     elif what == "empty":
         head["fields"] = []
     elif what == "point_step":
-        head["point_step"] = draw(st.integers(0, 2**20).filter(lambda s: s != 16))
+        head["point_step"] = draw(st.integers(0, 2**20).filter(lambda s: s != head["point_step"]))
         head["row_step"] = head["point_step"] * head["width"]  # consistent: only point_step is wrong
     else:
         head["row_step"] = draw(st.integers(0, 2**40).filter(lambda s: s != head["row_step"]))
@@ -266,7 +290,7 @@ def _too_many(draw):
 
 
 # Field names a scan layout is made of, and near-misses of them.
-FIELD_NAMES = [*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS, "rgb", "rgba", "ring", "time", "i", "X", "x ", "z2"]
+FIELD_NAMES = [*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS[2], "rgb", "rgba", "ring", "time", "i", "X", "x ", "z2"]
 
 
 @st.composite
@@ -275,7 +299,7 @@ def _fields(draw):
     beside or in place of them, too few, too many), each layout valid on the wire."""
     names = draw(
         st.lists(st.sampled_from(FIELD_NAMES) | st.text(min_size=1, max_size=6), min_size=1, max_size=6, unique=True)
-        | st.permutations([*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS])
+        | st.permutations([*wire.SCAN_FIELDS, *wire.SCAN_OPTIONAL_FIELDS[1]])
     )
     names = tuple(names)
     if wire.is_scan_layout(names):  # a valid scan: break it by appending a name

@@ -130,6 +130,7 @@ class Counters:
             queue_peak=0,
         )
         self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
+        self.rings_from: dict[str, int] = {}  # upsampled scans by where their rings came from
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
         self.last: dict[str, float] = {}
@@ -157,6 +158,11 @@ class Counters:
             self.total["rejected"] += 1
             self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
+    def rings(self, source: str) -> None:
+        """Count a scan whose rings came from source (pipeline.method.rangeimage.RING_SOURCES)."""
+        with self.lock:
+            self.rings_from[source] = self.rings_from.get(source, 0) + 1
+
     def sample(self, latencies_ms: dict[str, float]) -> None:
         with self.lock:
             self.samples.append(latencies_ms)
@@ -172,6 +178,7 @@ class Counters:
             self.t_period = now
             totals = dict(self.total)
             reasons = dict(self.reasons)
+            rings_from = dict(self.rings_from)
         keys = list(dict.fromkeys(k for s in samples for k in s))
         mean = {k: float(np.mean([s[k] for s in samples if k in s])) for k in keys}
         peak = {k: float(np.max([s[k] for s in samples if k in s])) for k in keys}
@@ -183,6 +190,7 @@ class Counters:
             **totals,
             **self.startup,
             "rejected_by_reason": reasons,
+            "rings_from": rings_from,  # scans by the source of their rings: data, firing order, elevations
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
             "points_per_s_out": period["points_out"] / dt,
@@ -193,10 +201,17 @@ class Counters:
 
 
 def scan_array(cloud: wire.Cloud) -> np.ndarray:
-    """(N, 4) float32 x, y, z, reflectance from a cloud that passed wire.check(scan=True)."""
-    if len(cloud.fields) == 3:  # no reflectance channel: carry zeros
-        return np.concatenate([cloud.points, np.zeros((cloud.n_points, 1), np.float32)], 1)
-    return cloud.points
+    """(N, 4) float32 x, y, z, reflectance of a cloud that passed wire.check(scan=True) (x, y, z,
+    an optional intensity, then, version 2, any of wire.OPTIONAL_FIELDS: ring, time)."""
+    return wire.scan_columns(cloud.points, cloud.fields)
+
+
+def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
+    """The fields of the upsampled cloud of an input cloud: x, y, z and the input's reflectance
+    name (intensity by default). No ring: the range image's new points lie on the triangles
+    between two rings, on no beam of the sensor (docs/wire_format.md, "Version 2")."""
+    f = cloud.fields
+    return f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
 
 
 def deliver_end(pub, msg, topic: str, timeout_s: float) -> None:
@@ -347,7 +362,7 @@ class UpsamplerNode:
         t0 = time.perf_counter()
         lat = {"decode": decode_ms, "queue": (t0 - t_recv) * 1e3 - decode_ms}
         try:
-            points, timings = upsample(scan_array(cloud))
+            points, timings = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
         except InputError as exc:
             self.counters.reject("upsampler")
             self.rejects.log("rejected scan seq %d (upsampler): %s", cloud.seq, exc)
@@ -359,7 +374,10 @@ class UpsamplerNode:
         t1 = time.perf_counter()
         lat.update({k: v * 1e3 for k, v in timings.items()})
         lat["upsample"] = (t1 - t0) * 1e3
-        fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
+        if source := getattr(upsample, "ring_source", ""):
+            self.counters.rings(source)
+            log.debug("seq %d: rings from %s", cloud.seq, source)
+        fields = output_fields(cloud)
         try:
             msg = wire.encode(
                 self.p.output_topic,

@@ -49,7 +49,7 @@ import zmq
 
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog
-from node.node import NodeParams, deliver_end, scan_array
+from node.node import NodeParams, deliver_end, output_fields, scan_array
 
 log = logging.getLogger("sapcu.scaleout")
 
@@ -266,17 +266,21 @@ def _work(frames, n: NodeParams, upsample, rejects):
 
     try:
         cloud = wire.check(frames, n.input_topic, scan=True, max_points=n.max_points)
-        points, _ = upsample(scan_array(cloud))
+        points, _ = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
     except InputError as exc:  # WireError included
         rejects.log("rejected job (%s): %s", getattr(exc, "reason", "upsampler"), exc)
         return b"rejected"
     except Exception as exc:  # a bug must not stop the worker
         log.error("job failed: %s: %s", type(exc).__name__, exc)
         return b"failed"
-    fields = cloud.fields if len(cloud.fields) == 4 else wire.DEFAULT_FIELDS
     try:
         return wire.encode(
-            n.output_topic, points, seq=cloud.seq, stamp_ns=cloud.stamp_ns, frame_id=cloud.frame_id, fields=fields
+            n.output_topic,
+            points,
+            seq=cloud.seq,
+            stamp_ns=cloud.stamp_ns,
+            frame_id=cloud.frame_id,
+            fields=output_fields(cloud),
         )
     except wire.WireError as exc:
         log.error("output of seq %d not publishable: %s", cloud.seq, exc)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -40,16 +41,20 @@ def warm_scan(beams: int = BEAMS, azimuth_step_deg: float = AZIMUTH_STEP_DEG) ->
     return pts
 
 
-def warm_up(upsample, scan: np.ndarray | None = None) -> float:
-    """Run upsample (node.methods.make_upsampler's callable) on warm_scan(); returns seconds.
-    A scan the method refuses (InputError) still compiled what it reached: logged, not raised."""
+def warm_up(upsample) -> float:
+    """Run upsample (node.methods.make_upsampler's callable) on warm_scan(), once finding its
+    rings and once with them given (a version-2 input's ring field); returns seconds. A scan
+    the method refuses (InputError) still compiled what it reached: logged, not raised."""
     from pipeline.errors import InputError
 
+    scan = warm_scan()
+    rings = np.repeat(np.arange(BEAMS), len(scan) // BEAMS)  # beam of each point, top first
     t0 = time.perf_counter()
-    try:
-        upsample(warm_scan() if scan is None else scan)
-    except InputError as exc:
-        log.warning("warm-up scan refused (%s): the first frame may compile what it missed", exc)
+    for given in (None, rings):
+        try:
+            upsample(scan, given)
+        except InputError as exc:
+            log.warning("warm-up scan refused (%s): the first frame may compile what it missed", exc)
     return time.perf_counter() - t0
 
 
@@ -66,11 +71,16 @@ def process_age_s() -> float | None:
 def main() -> int:
     """Fill the kernel cache for the shipped configurations (scripts/setup.sh); prints seconds."""
     from node.methods import make_upsampler
+    from pipeline.errors import InputError
     from pipeline.method import kernel_cache
 
     where = kernel_cache.ensure() or "next to the sources (pipeline/method/__pycache__)"
     for seeding in ("rangeimage", "grid"):
-        s = warm_up(make_upsampler("sapcu", ScanConfig(seeding=seeding)))
+        try:
+            s = warm_up(make_upsampler("sapcu", ScanConfig(seeding=seeding)))
+        except InputError as exc:  # e.g. no shipped model: nodes then warm up at their own start
+            print(f"sapcu kernels not warmed: {exc}", file=sys.stderr)
+            return 1
         print(f"sapcu kernels for --seeding {seeding}: ready in {s:.1f} s (cache: {where})")
     return 0
 

@@ -13,7 +13,7 @@ fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 # ray: the optional [ray] extra (--engine ray, issue 12), installed here so its tests run
-if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest, ray, foxglove, websockets" && [ -x .venv/bin/ruff ]; } 2>/dev/null; then
+if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch, open3d, zmq, pykitti, fpsample, rosbags, numba, pytest, ray, foxglove, websockets, pypcd4" && [ -x .venv/bin/ruff ]; } 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
   # torch first and pinned, so nothing later pulls a CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0"
@@ -27,6 +27,6 @@ fi
 stamp=pipeline/method/__pycache__/sapcu-warm-up.sha256
 sum=$(cat pipeline/method/*.py node/startup.py pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
-  .venv/bin/python -m node.startup
-  echo "$sum" > "$stamp" 2>/dev/null || true
+  # a failure (e.g. no shipped model yet) is one line; set-up goes on and nodes warm at their start
+  if .venv/bin/python -m node.startup; then echo "$sum" > "$stamp" 2>/dev/null || true; fi
 fi

@@ -36,10 +36,13 @@ def _kernels():
     }
 
 
-@pytest.mark.parametrize("fields", [("x", "y", "z", "intensity"), ("x", "y", "z")])
+@pytest.mark.parametrize(
+    "fields", [("x", "y", "z", "intensity"), ("x", "y", "z"), ("x", "y", "z", "intensity", "ring")]
+)
 def test_after_the_warm_up_a_real_scan_compiles_no_kernel(fields):
-    """The first frame from the wire (read-only, either layout) finds every kernel signature it
-    needs compiled by node.startup.warm_up: nothing is compiled on the first frame."""
+    """The first frame from the wire (read-only, each layout, version 2's ring included) finds
+    every kernel signature it needs compiled by node.startup.warm_up: nothing is compiled on
+    the first frame."""
     from node.methods import make_upsampler
     from node.startup import warm_up
     from replay.simulate import Drive
@@ -48,12 +51,19 @@ def test_after_the_warm_up_a_real_scan_compiles_no_kernel(fields):
     upsample = make_upsampler("sapcu", ScanConfig(rate=8.0), model=model)
     warm_up(upsample)
     before = {k: len(d.signatures) for k, d in _kernels().items()}
-    pts = Drive(n_frames=1, seed=3, sensor=small_sensor()).scan(0)[:, : len(fields)]
+    sensor = small_sensor()
+    pts = Drive(n_frames=1, seed=3, sensor=sensor).scan(0)
+    if "ring" in fields:  # each point's beam, by its elevation
+        el = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])))
+        ring = np.abs(el[:, None] - np.asarray(sensor.elevations_deg)[None]).argmin(1)
+        pts = np.column_stack([pts, ring]).astype(np.float32)
+    pts = pts[:, : len(fields)]
     cloud = wire.check(
         [bytes(f) for f in wire.encode(wire.TOPIC_POINTS, pts, seq=0, stamp_ns=0, fields=fields)],
         scan=True,
     )
-    out, _ = upsample(scan_array(cloud))
+    assert cloud.version == (2 if "ring" in fields else 1)
+    out, _ = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
     assert len(out) > len(pts)
     after = {k: len(d.signatures) for k, d in _kernels().items()}
     assert after == before, {k: (before[k], after[k]) for k in after if after[k] != before[k]}
@@ -82,7 +92,7 @@ def test_the_cache_moves_to_a_user_folder_when_the_package_folder_is_not_writabl
 def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(tmp_path):
     """What a read-only install does: the package's cache files (filled at set-up) copied into a
     user folder, where a fresh process loads each kernel the warm-up needs (0 cache misses)."""
-    require_model()
+    model = require_model()
     shipped = kernel_cache.PACKAGE_DIR / "__pycache__"
     if not list(shipped.glob("scan_kernels.*.nbi")):
         pytest.skip("no kernel cache in the package yet (scripts/setup.sh fills it)")
@@ -91,7 +101,8 @@ def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(tm
     code = (
         "import json; from node.methods import make_upsampler; from node.startup import warm_up;"
         "from pipeline.method.config import ScanConfig; from pipeline.method import scan_kernels as s;"
-        "from numba.core.registry import CPUDispatcher; warm_up(make_upsampler('sapcu', ScanConfig()));"
+        "from numba.core.registry import CPUDispatcher; "
+        f"warm_up(make_upsampler('sapcu', ScanConfig(), model={model!r}));"
         "d = [v for v in vars(s).values() if isinstance(v, CPUDispatcher) and v.signatures];"
         "print(json.dumps([len(d), sum(sum(v.stats.cache_misses.values()) for v in d),"
         " sorted({str(v.stats.cache_path) for v in d})]))"

@@ -63,7 +63,7 @@ def _header(**changes):
         ([b"/t", b"{}"], "expected 3 frames"),
         ([b"/t", b"not json", b""], "not utf-8 JSON"),
         ([b"/t", b"[1]", b""], "not a JSON object"),
-        (_header(version=2), "unsupported schema version"),
+        (_header(version=3), "unsupported schema version"),
         (_header(schema="other"), "schema"),
         (_header(seq=-1), "seq must be a non-negative integer"),
         (_header(stamp_ns=1.5), "stamp_ns must be a non-negative integer"),
@@ -93,14 +93,22 @@ def test_decode_rejects_with_one_line_reason(frames, reason):
         (("x", "y", "z", "intensity", "rgb"), False),
         (("x", "y"), False),
         (("intensity", "x", "y", "z"), False),
+        (("x", "y", "z", "intensity", "ring", "time"), True),  # version 2: the Velodyne driver's layout
+        (("x", "y", "z", "ring"), True),
+        (("x", "y", "z", "ring", "intensity"), False),  # out of order
+        (("x", "y", "z", "intensity", "time", "ring"), False),
     ],
 )
 def test_one_check_takes_a_scan_layout_only_where_the_page_allows_it(fields, scan):
-    """wire.check: a scan receiver (node, distributor) takes x, y, z[, intensity] only; a recorder
-    (scan=False) stores any layout valid on the wire."""
-    frames = [bytes(f) for f in wire.encode("/p", _cloud(10, len(fields)), seq=0, stamp_ns=0, fields=fields)]
-    assert wire.check(frames, "/p").fields == fields
-    assert wire.is_scan_layout(fields) == scan
+    """wire.check: a scan receiver (node, distributor) takes x, y, z[, intensity] (version 2:
+    then ring, time) only; a recorder (scan=False) stores any layout valid on the wire."""
+    pts = _cloud(10, len(fields))
+    if "ring" in fields:  # UINT16: whole numbers
+        pts[:, fields.index("ring")] = np.arange(10) % 4
+    frames = [bytes(f) for f in wire.encode("/p", pts, seq=0, stamp_ns=0, fields=fields)]
+    cloud = wire.check(frames, "/p")
+    assert cloud.fields == fields and cloud.version == (2 if "ring" in fields else 1)
+    assert wire.is_scan_layout(fields, cloud.version) == scan
     if scan:
         assert wire.check(frames, "/p", scan=True).fields == fields
     else:

@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.errors import InputError
 from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
 from pipeline.method.options import (
@@ -148,6 +150,14 @@ def register(sub) -> None:
     add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
 
+    p = sub.add_parser(
+        "train-context",
+        help="train the scene-context range model (a CNN over the range image, queried per seed) on "
+        "the user's own raw scans and/or simulated streets (self-supervised: dropped rows and points)",
+    )
+    add_train_context_options(p)
+    p.set_defaults(func=cmd_train_context)
+
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("-r", "--rate", type=float, default=ObjectConfig.rate)
@@ -193,7 +203,7 @@ def cmd_upsample(args) -> int:
 
 
 def cmd_upsample_scan(args) -> int:
-    from pipeline.method.io import read_points, write_points
+    from pipeline.method.io import write_points
 
     cfg = scan_config(args, _upsample_config(args, ScanConfig().upsample))
     apply_threads(args.threads)
@@ -204,12 +214,33 @@ def cmd_upsample_scan(args) -> int:
         return cmd_dataset(args, cfg)
     if args.engine != "local":
         raise InputError(f"--engine {args.engine} runs datasets; {args.input} is one scan file")
-    scan = read_points(args.input, channels=4)
-    res = ScanUpsampler(cfg, args.model).upsample(scan)
+    scan, rings, rings_from = read_scan_input(args.input)
+    res = ScanUpsampler(cfg, args.model).upsample(scan, rings)
     write_points(args.output, res.points)
     print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
-    print(format_timings(res.timings))
+    print(format_timings(res.timings) + ring_note(res.ring_source, rings_from))
     return 0
+
+
+def read_scan_input(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """(scan (N, 4) float32, rings from the data (N,) or None, where they came from) of one
+    scan file: the scan formats through replay/scanfiles.py (KITTI .bin, nuScenes .pcd.bin,
+    PCD with any fields), the other point-cloud files through pipeline.method.io."""
+    from pipeline.method.io import read_points
+    from replay.datasets import scan_frame
+    from replay.scanfiles import scan_suffix
+
+    if scan_suffix(path) is None:
+        return read_points(path, channels=4), None, ""
+    frame = scan_frame(path, 0, 0)
+    return frame.scan(), frame.rings(), frame.rings_from
+
+
+def ring_note(ring_source: str, rings_from: str = "") -> str:
+    """' | rings from ...' for a stage line: where the range image's rings came from."""
+    if not ring_source:
+        return ""
+    return f" | rings from {ring_source}" + (f" ({rings_from})" if ring_source == "data" and rings_from else "")
 
 
 def cmd_train(args) -> int:
@@ -270,6 +301,54 @@ def cmd_train_scan(args) -> int:
     from pipeline.training.scan_train import cmd_train_scan as run
 
     return run(args)
+
+
+def cmd_train_context(args) -> int:
+    from pipeline.training.config import ContextTrainConfig
+    from pipeline.training.context_train import train_context
+
+    keys = (
+        "out",
+        "scans",
+        "scan_frames",
+        "scenes",
+        "frames",
+        "mix",
+        "steps",
+        "lr",
+        "queries",
+        "seed",
+        "threads",
+        "init",
+    )
+    train_context(ContextTrainConfig(**{k: getattr(args, k) for k in keys}))
+    return 0
+
+
+def add_train_context_options(p) -> None:
+    """`sapcu train-context`'s options (defaults: pipeline.training.config.ContextTrainConfig)."""
+    from pipeline.training.config import ContextTrainConfig
+
+    d = ContextTrainConfig.__dataclass_fields__
+    p.add_argument("--out", default=d["out"].default, help="run folder: model.pt, loss.csv, config.json")
+    p.add_argument(
+        "--scans",
+        nargs="*",
+        default=[],
+        metavar="PATH",
+        help="full-resolution scans whose decimations they label: KITTI .bin files, .bin folders, "
+        "KITTI raw drives or odometry sequences, bags",
+    )
+    p.add_argument("--scan-frames", type=int, default=d["scan_frames"].default, help="frames per dataset (0 = all)")
+    p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
+    p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
+    p.add_argument("--mix", type=float, default=d["mix"].default, help="share of steps on --scans")
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--queries", type=int, default=d["queries"].default, help="labelled rays per step")
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--threads", type=int, default=d["threads"].default, help="torch CPU threads (0 = all cores)")
+    p.add_argument("--init", default=None, help="a context model to fine-tune")
 
 
 def cmd_demo(args) -> int:

@@ -43,12 +43,14 @@ from pipeline.method.merge import merge_patches
 from pipeline.method.neighbours import build_tree, knn
 from pipeline.method.outliers import outlier_mask
 from pipeline.method.patches import split_patches
-from pipeline.method.rangeimage import RangeImage, group_median, rings_look_valid
+from pipeline.method.rangeimage import RangeImage, group_median, ring_major, rings_look_valid
 from pipeline.method.sampling import fps, point_areas
 from pipeline.method.scan_seeds import select, surface_triangles, triangle_seeds
 from pipeline.method.seeds import sample_seeds
 from pipeline.method.timing import StageTimer
 from pipeline.method.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
+
+SEED_CAP = 16  # seeds per new point at most, whatever the outlier test keeps
 
 if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
     from pipeline.method.scan_net import SeedProjector
@@ -61,6 +63,7 @@ class ScanResult:
     kept_input: int = 0  # input points in the region of interest
     seeds: int = 0
     patches: int = 0  # patches (voxel path) or surface triangles (range image)
+    ring_source: str = ""  # range-image paths: where the rings came from (rangeimage.RING_SOURCES)
 
 
 def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
@@ -95,20 +98,28 @@ SEEDINGS = ("rangeimage", "grid", "voxel")
 
 
 def load_scan_projector(cfg: ScanConfig, model: str | None = None):
-    """The projector the configured seeding reads: the encode-once scan networks for
-    "rangeimage", the paper's per-seed networks for "voxel" (`model` overrides the shipped file)."""
+    """The projector the configured seeding reads: for "rangeimage" and "grid", the scene-context
+    range model (pipeline.method.scan_context, models/sapcu_context.pt) by default, or the file
+    `model` names, whichever kind it holds (a context model, or the encode-once per-seed
+    networks of pipeline.method.scan_net, e.g. models/sapcu_scan.pt); for "voxel" the paper's
+    per-seed networks."""
     if cfg.seeding == "voxel":
         from pipeline.method.projector import load_projector
 
         return load_projector(model or None, device=cfg.upsample.device)
-    from pipeline.method.scan_net import load_scan_projector as load
+    from pipeline.method import scan_context, scan_net
+    from pipeline.method.networks import model_format
 
-    return load(model or None, device=cfg.upsample.device)
+    if model and model_format(model) == scan_net.FORMAT:
+        return scan_net.load_scan_projector(model, device=cfg.upsample.device)
+    return scan_context.load_context_projector(model or None, device=cfg.upsample.device)
 
 
-def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None) -> ScanResult:
+def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None, rings=None) -> ScanResult:
     """Upsample a scan (N, 4) float32 (x, y, z metres, reflectance) to (floor(r * n), 4), n the
-    points in the region of interest. `projector` defaults to the shipped model of cfg.seeding."""
+    points in the region of interest. `projector` defaults to the shipped model of cfg.seeding.
+    rings (N,): ring ids from the data (a ring field, an organised cloud's rows), None to find
+    them; with them the points are taken ring by ring (`rangeimage.ring_major`), in any order."""
     cfg = cfg or ScanConfig()
     if cfg.seeding not in SEEDINGS:
         raise InputError(f"seeding must be one of {', '.join(SEEDINGS)}, got {cfg.seeding!r}")
@@ -126,7 +137,11 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
     timer = StageTimer()
     t_start = time.perf_counter()
     with timer.stage("region"):
-        pts = scan[region_mask(scan, cfg)]
+        keep = region_mask(scan, cfg)
+        pts = scan[keep]
+        if rings is not None:
+            order, rings = ring_major(pts, np.asarray(rings)[keep])
+            pts = pts[order]
         n = len(pts)
         if n < cfg.upsample.tri_neighbours + 2:
             raise InputError(
@@ -134,20 +149,21 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             )
         target_new = target_count(n, cfg.rate) - n
     path = {"rangeimage": upsample_rangeimage, "grid": upsample_grid, "voxel": upsample_voxel}[cfg.seeding]
-    res = path(pts, target_new, cfg, projector, timer)
+    res = path(pts, target_new, cfg, projector, timer, rings)
     res.timings["total"] = time.perf_counter() - t_start
     return res
 
 
 def upsample_rangeimage(
-    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer, rings=None
 ) -> ScanResult:
-    """The default path on the points of the region of interest pts (n, 4), in firing order."""
+    """The default path on the points of the region of interest pts (n, 4), in firing order
+    (rings (n,): their rings from the data, or None)."""
     from pipeline.method.scan_kernels import assemble
 
     n = len(pts)
     with timer.stage("rings"):
-        img = _range_image(pts)
+        img = _range_image(pts, rings)
     with timer.stage("triangles"):
         T = surface_triangles(img, cfg.tests)
         if len(T) == 0 and target_new > 0:
@@ -169,25 +185,35 @@ def upsample_rangeimage(
         else:
             seeds, projected, error = seeds.concat(more), np.concatenate([projected, p]), np.concatenate([error, e])
         with timer.stage("outliers"):
-            keep = np.flatnonzero(error <= cfg.max_error)
+            # inf: the model expects no return there (a scan-context projector's absence)
+            keep = np.flatnonzero(np.isfinite(error) & (error <= cfg.max_error))
         if len(keep) >= target_new:
             break
-        count *= 1.1 * target_new / max(len(keep), 1)
-    else:
-        raise InputError(f"scan: only {len(keep)} new points after {MAX_TRIES} tries, {target_new} needed")
+        grown = min(count * min(4.0, 1.1 * target_new / max(len(keep), 1)), SEED_CAP * max(target_new, 1))
+        if grown <= count:
+            break
+        count = grown
+    if len(keep) < target_new:
+        # Short even at the seed cap (a model unsure of most of a sparse scan): the surest of the
+        # other seeds fill the count, so the count stays exact.
+        if len(error) < target_new:
+            raise InputError(f"scan: only {len(error)} seeds after {MAX_TRIES} tries, {target_new} needed")
+        rest = np.setdiff1d(np.arange(len(error)), keep)
+        keep = np.sort(np.r_[keep, rest[np.argsort(error[rest], kind="stable")[: target_new - len(keep)]]])
     with timer.stage("thin"):
         # The smallest keys: the same fraction of every triangle, less where f_d is unsure of its
         # seeds (key + confidence x expected error / max_error); in seed order (a mask, not a
         # sort: linear time), so the gathers below run in memory order.
-        key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / cfg.max_error
+        scale = cfg.max_error if np.isfinite(cfg.max_error) else 1.0
+        key = seeds.key[keep] + cfg.confidence * np.maximum(error[keep], 0) / scale
         mask = np.zeros(len(error), bool)
         mask[keep[select(key, target_new)]] = True
         out = assemble(pts, projected, np.flatnonzero(mask), seeds.corners, seeds.bary)  # + reflectance
-    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.xyz), patches=len(T))
+    return ScanResult(out, timer.seconds, n, len(seeds.xyz), len(T), img.ring_source)
 
 
 def upsample_grid(
-    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer, rings=None
 ) -> ScanResult:
     """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
     virtual beams per ring, one point per input point and beam. No outlier test: a denser
@@ -197,12 +223,14 @@ def upsample_grid(
 
     n = len(pts)
     with timer.stage("rings"):
-        img = _range_image(pts)
+        img = _range_image(pts, rings)
     with timer.stage("seeds"):
         seeds = grid_seeds(img, cfg.rate)
         chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
         tri, bary, ray, start, hole = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start, seeds.hole))
-        on = np.flatnonzero(~hole)  # seeds between two rings; a hole's seeds stay where they start
+        # seeds between two rings; a hole's seeds stay where they start, unless the projector
+        # sees the scene around them (pipeline.method.scan_context)
+        on = np.arange(len(hole)) if getattr(projector, "sees_context", False) else np.flatnonzero(~hole)
     with timer.stage("encode"):
         feats = projector.encode(img)
     with timer.stage("f_n+f_d"):
@@ -213,13 +241,14 @@ def upsample_grid(
         projected[on] = p
     with timer.stage("thin"):  # the name the other paths give their last stage
         out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
-    return ScanResult(out, timer.seconds, kept_input=n, seeds=len(seeds.key), patches=len(img.ring_elevation))
+    return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source)
 
 
-def _range_image(pts: np.ndarray) -> RangeImage:
-    """The range image of the region's points pts (n, >=3), or one clear InputError when they
-    hold no rings (not a spinning scan in firing order, nor elevation beams)."""
-    img = RangeImage.from_points(pts[:, :3])
+def _range_image(pts: np.ndarray, rings=None) -> RangeImage:
+    """The range image of the region's points pts (n, >=3) (rings (n,) from the data, or None),
+    or one clear InputError when they hold no rings (not a spinning scan in firing order, nor
+    elevation beams)."""
+    img = RangeImage.from_points(pts[:, :3], rings)
     if not rings_look_valid(img.ring, len(pts)):
         raise InputError(
             f"scan: {int(img.ring.max()) + 1} rings found in {len(pts)} points: not a spinning "
@@ -228,8 +257,11 @@ def _range_image(pts: np.ndarray) -> RangeImage:
     return img
 
 
-def upsample_voxel(pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer) -> ScanResult:
-    """The paper's seeding over patches (the reference) on the region's points pts (n, 4)."""
+def upsample_voxel(
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer, rings=None
+) -> ScanResult:
+    """The paper's seeding over patches (the reference) on the region's points pts (n, 4); it
+    reads no rings (`rings` is ignored)."""
     ucfg = cfg.upsample
     n = len(pts)
     with timer.stage("patches"):
