@@ -35,6 +35,7 @@ def _port() -> int:
 def start_once(args, timeout_s: float) -> dict:
     """One node process: seconds to its ready line; then SIGTERM."""
     cmd = [sys.executable, "-m", "pipeline.app.cli", "node", "--method", args.method]
+    cmd += ["--model", args.model] if args.model else []
     cmd += ["--input", f"tcp://127.0.0.1:{_port()}", "--output", f"tcp://127.0.0.1:{_port()}"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     t0 = time.monotonic()
@@ -66,6 +67,7 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--method", default="sapcu", choices=["sapcu", "midpoint"])
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds a start may take")
+    ap.add_argument("--model", default="", help="the node's --model (default: the shipped one)")
     args = ap.parse_args()
     try:
         runs = [start_once(args, args.timeout) for _ in range(args.runs)]
