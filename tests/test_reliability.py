@@ -43,7 +43,7 @@ def test_every_kind_of_bad_input_is_logged_once_and_counted_by_reason(caplog):
         "frames": [good[0], good[1]],
         "header": [good[0], b"{not json", good[2]],
         "schema": with_head(schema="ros.pointcloud"),
-        "version": with_head(version=2),
+        "version": with_head(version=3),  # 1 and 2 are the cloud versions
         "size": [good[0], good[1], good[2][:-16]],
         "layout": with_head(fields=[{**f, "datatype": 8} for f in head["fields"]]),
         "non_finite": [good[0], good[1], nan.tobytes()],
