@@ -1,7 +1,7 @@
 """The upsampler node: SUB input scans -> upsampler (node.methods: sapcu or midpoint) -> PUB upsampled clouds.
 
 Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
-  receiver  - SUB: receives, validates (msgs.wire.decode) and puts the scan into a 1-slot queue;
+  receiver  - SUB: receives, validates (msgs.wire.check) and puts the scan into a 1-slot queue;
               a scan still waiting when a newer one arrives is dropped and counted (newest wins),
               so a slow upsampler always works on the freshest scan and latency stays bounded;
   worker    - the calling thread: takes the newest scan, upsamples, hands the encoded cloud on;
@@ -124,6 +124,7 @@ class Counters:
             send_dropped=0,
             seq_gaps=0,
             connections_dropped=0,
+            connections_left=0,
             duplicates=0,
             retries=0,
             queue_peak=0,
@@ -135,6 +136,9 @@ class Counters:
         self.last: dict[str, float] = {}
         self.t_period = time.monotonic()
         self.t_start = self.t_period
+        # start-up (s): warmup_s = the warm-up scan (kernels compiled or loaded, node.startup);
+        # ready_s = process start -> ready to take a frame (None: unknown)
+        self.startup: dict = dict(warmup_s=None, ready_s=None)
 
     def add(self, **counts) -> None:
         with self.lock:
@@ -184,6 +188,7 @@ class Counters:
             "uptime_s": round(now - self.t_start, 3),
             "period_s": round(dt, 3),
             **totals,
+            **self.startup,
             "rejected_by_reason": reasons,
             "rings_from": rings_from,  # scans by the source of their rings: data, firing order, elevations
             "fps_out": period["frames_out"] / dt,
@@ -196,18 +201,9 @@ class Counters:
 
 
 def scan_array(cloud: wire.Cloud) -> np.ndarray:
-    """(N, 4) float32 x, y, z, reflectance from a decoded cloud whose fields are x, y, z, an
-    optional reflectance (the 4th, e.g. intensity), then (version 2) any of wire.OPTIONAL_FIELDS
-    (ring, time); WireError("fields") for other layouts."""
-    f = cloud.fields
-    optional = wire.OPTIONAL_FIELDS if cloud.version >= 2 else {}  # version 1: x, y, z[, intensity] only
-    refl = len(f) > 3 and f[3] not in optional
-    if f[:3] != ("x", "y", "z") or any(k not in optional for k in f[3 + refl :]):
-        raise wire.WireError(f"fields {list(f)} are not x, y, z[, intensity][, ring][, time]", "fields")
-    if len(f) == 4 and refl:
-        return cloud.points
-    r = cloud.points[:, 3] if refl else np.zeros(cloud.n_points, np.float32)  # none: carry zeros
-    return np.column_stack([cloud.points[:, :3], r]).astype(np.float32)
+    """(N, 4) float32 x, y, z, reflectance of a cloud that passed wire.check(scan=True) (x, y, z,
+    an optional intensity, then, version 2, any of wire.OPTIONAL_FIELDS: ring, time)."""
+    return wire.scan_columns(cloud.points, cloud.fields)
 
 
 def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
@@ -218,20 +214,24 @@ def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
     return f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
 
 
-def check_input(frames, topic: str, max_points: int = 0) -> wire.Cloud:
-    """Decode and vet one input message; WireError(reason) for anything a node will not take:
-    the wire format's checks, then the topic (exact), emptiness, max_points (0 = no limit) and
-    the x, y, z[, intensity][, ring][, time] layout (`scan_array`)."""
-    got = wire.topic_of(frames)
-    if got != topic:  # e.g. a longer topic sharing the subscription prefix
-        raise wire.WireError(f"unexpected topic {got[:80]!r}", "topic")
-    cloud = wire.decode(frames)
-    if cloud.n_points == 0:
-        raise wire.WireError("empty cloud", "empty")
-    if max_points and cloud.n_points > max_points:
-        raise wire.WireError(f"{cloud.n_points} points, more than --max-points {max_points}", "too_many_points")
-    scan_array(cloud)  # the layout check only (cheap): x, y, z[, intensity] (+ version 2's ring, time)
-    return cloud
+def deliver_end(pub, msg, topic: str, timeout_s: float) -> None:
+    """Send an end of stream to every subscriber: a PUB drops a message for a subscriber whose
+    queue is full (one that reads slowly), so this one waits, up to timeout_s, until every queue
+    has room (XPUB_NODROP), then goes out lossy with a warning."""
+    pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not pub.send(msg):
+            if time.monotonic() > deadline:
+                log.warning(
+                    "a subscriber of %s took nothing for %g s: the end of stream may not reach it", topic, timeout_s
+                )
+                pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+                pub.send(msg)
+                break
+            time.sleep(0.01)  # a poll: no event tells when a subscriber's queue has room
+    finally:
+        pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
 
 
 class UpsamplerNode:
@@ -258,8 +258,9 @@ class UpsamplerNode:
         try:
             while not stop.is_set():
                 frames = sockets.recv_frames(sub, 100)
-                if dropped := guard.check():
-                    self.counters.add(connections_dropped=dropped)
+                broke, left = guard.check()
+                if broke or left:
+                    self.counters.add(connections_dropped=broke, connections_left=left)
                 if frames is not None:
                     self.t_input = time.monotonic()
                     self._take(frames)
@@ -282,12 +283,15 @@ class UpsamplerNode:
                 self.end = end
                 self.slot.refund(0)  # wake the worker
                 return
-            cloud = check_input(frames, self.p.input_topic, self.p.max_points)
+            cloud = wire.check(frames, self.p.input_topic, scan=True, max_points=self.p.max_points)
         except wire.WireError as exc:
             self.counters.reject(exc.reason)
             self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
             if exc.reason != "topic" and len(frames) == 3:  # our producer spent a credit on it
                 self.slot.refund()
+            if exc.seq is not None:  # a numbered frame, rejected: not lost, and not a gap after it
+                self._count_gap(exc.seq)
+                self.last_seq, self.last_stamp = exc.seq, None
             return
         if self.p.credit and (cloud.seq, cloud.stamp_ns) == (self.last_seq, self.last_stamp):
             self.counters.add(duplicates=1)  # a retry crossed the scan it asked for: have it already
@@ -295,15 +299,19 @@ class UpsamplerNode:
         end, lo = self.end, -1 if self.last_seq is None else self.last_seq
         if end is not None and not (end.last_seq is not None and lo < cloud.seq <= end.last_seq):
             self.end = None  # not a frame the end promised: a new stream (a restarted replay)
-        last = self.last_seq
-        if last is not None and cloud.seq > last + 1:  # lost before us (upstream HWM, restarts)
-            self.counters.add(seq_gaps=cloud.seq - last - 1)
+        self._count_gap(cloud.seq)
         self.last_seq, self.last_stamp = cloud.seq, cloud.stamp_ns
         self.counters.add(frames_in=1, points_in=cloud.n_points)
         decode_ms = (time.perf_counter() - t_recv) * 1e3
         if self.slot.put((cloud, frames, t_recv, decode_ms)):
             self.counters.add(dropped=1)
         self.counters.maximum(queue_peak=self.slot.peak)
+
+    def _count_gap(self, seq: int) -> None:
+        """Seq numbers skipped between the latest frame received (taken or rejected) and seq:
+        lost before us (upstream HWM, restarts)."""
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.counters.add(seq_gaps=seq - self.last_seq - 1)
 
     def _publish(self, done: threading.Event, pub) -> None:
         next_stats = time.monotonic() + self.p.stats_period
@@ -337,33 +345,15 @@ class UpsamplerNode:
                 return
 
     def _send_end(self, pub, end: wire.End) -> None:
-        """Forward the end of stream (our output topic, the seq of our last output, our counts)
-        to every subscriber: a PUB drops a message for a subscriber whose queue is full (one that
-        reads slowly), so this one waits, up to end_timeout, until every queue has room
-        (XPUB_NODROP), then goes out lossy with a warning."""
+        """Forward the end of stream (our output topic, the seq of our last output, our counts)."""
         t = dict(self.counters.total)
-        end = wire.encode_end(
+        msg = wire.encode_end(
             self.p.output_topic,
             self.last_out,
             t["frames_out"],
             {"node": self.p.name, **t, "input_last_seq": end.last_seq, "input_frames": end.frames},
         )
-        pub.sock.setsockopt(zmq.XPUB_NODROP, 1)
-        deadline = time.monotonic() + self.p.end_timeout
-        try:
-            while not pub.send(end):
-                if time.monotonic() > deadline:
-                    log.warning(
-                        "a subscriber of %s took nothing for %g s: the end of stream may not reach it",
-                        self.p.output_topic,
-                        self.p.end_timeout,
-                    )
-                    pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
-                    pub.send(end)
-                    break
-                time.sleep(0.01)
-        finally:
-            pub.sock.setsockopt(zmq.XPUB_NODROP, 0)
+        deliver_end(pub, msg, self.p.output_topic, self.p.end_timeout)
         self.ended = True
 
     # -- worker ------------------------------------------------------------------------------
@@ -442,9 +432,19 @@ class UpsamplerNode:
         been forwarded; returns the final counters. Raises StreamTimeout when a bounded wait
         (wait_timeout, input_timeout) runs out."""
         from node.methods import make_upsampler
+        from node.startup import process_age_s, warm_up
 
         p = self.p
         upsample = make_upsampler(p.method, p.scan, self.projector, p.model)
+        # Before any socket: a publisher waiting for subscribers waits for us; no frame pays it.
+        warmup_s = warm_up(upsample)
+        self.counters.startup.update(warmup_s=round(warmup_s, 3), ready_s=process_age_s())
+        log.info(
+            "%s: ready in %s s after the process started (warm-up scan %.2f s)",
+            p.name,
+            self.counters.startup["ready_s"],
+            warmup_s,
+        )
         sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
         try:
             pub = sockets.make_pub(p.output, opts=p.socket)

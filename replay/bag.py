@@ -134,7 +134,7 @@ class BagRecorder:
             self._flush()
             self.count += 1
             return
-        cloud = wire.decode(frames)
+        cloud = wire.check(frames)  # the receivers' one check (the record loop vetted the topic)
         self._kind(cloud.topic, "cloud")
         self.writer.write(self._connection(cloud.topic, PC2_TYPE), log_time_ns, self._pc2_cdr(cloud))
         self._flush()
@@ -422,6 +422,7 @@ def record(
         "ended": False,
         "end_timed_out": False,
         "connections_dropped": 0,
+        "connections_left": 0,
     }
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
     ends: dict[str, wire.End] = {}
@@ -459,7 +460,9 @@ def record(
                         )
                     break
                 frames = sockets.recv_frames(sub, 100)
-                counts["connections_dropped"] += guard.check()
+                broke, left = guard.check()
+                counts["connections_dropped"] += broke
+                counts["connections_left"] += left
                 if frames is None:
                     continue
                 counts["received"] += 1

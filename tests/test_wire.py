@@ -83,6 +83,56 @@ def test_decode_rejects_with_one_line_reason(frames, reason):
     assert isinstance(err.value, wire.InputError)
 
 
+@pytest.mark.parametrize(
+    "fields, scan",
+    [
+        (("x", "y", "z"), True),
+        (("x", "y", "z", "intensity"), True),
+        (("x", "y", "z", "rgb"), False),  # issue 25: taken as a scan before (only x, y, z were checked)
+        (("y", "x", "z", "intensity"), False),
+        (("x", "y", "z", "intensity", "rgb"), False),
+        (("x", "y"), False),
+        (("intensity", "x", "y", "z"), False),
+        (("x", "y", "z", "intensity", "ring", "time"), True),  # version 2: the Velodyne driver's layout
+        (("x", "y", "z", "ring"), True),
+        (("x", "y", "z", "ring", "intensity"), False),  # out of order
+        (("x", "y", "z", "intensity", "time", "ring"), False),
+    ],
+)
+def test_one_check_takes_a_scan_layout_only_where_the_page_allows_it(fields, scan):
+    """wire.check: a scan receiver (node, distributor) takes x, y, z[, intensity] (version 2:
+    then ring, time) only; a recorder (scan=False) stores any layout valid on the wire."""
+    pts = _cloud(10, len(fields))
+    if "ring" in fields:  # UINT16: whole numbers
+        pts[:, fields.index("ring")] = np.arange(10) % 4
+    frames = [bytes(f) for f in wire.encode("/p", pts, seq=0, stamp_ns=0, fields=fields)]
+    cloud = wire.check(frames, "/p")
+    assert cloud.fields == fields and cloud.version == (2 if "ring" in fields else 1)
+    assert wire.is_scan_layout(fields, cloud.version) == scan
+    if scan:
+        assert wire.check(frames, "/p", scan=True).fields == fields
+    else:
+        with pytest.raises(wire.WireError, match="are not x, y, z") as err:
+            wire.check(frames, "/p", scan=True)
+        assert err.value.reason == "fields"
+    with pytest.raises(wire.WireError, match="unexpected topic") as err:
+        wire.check(frames, "/p2")  # a longer topic sharing the prefix
+    assert err.value.reason == "topic" and wire.check(frames, {"/a", "/p"}).topic == "/p"
+
+
+def test_a_header_naming_a_key_twice_or_fields_of_another_type_is_rejected():
+    frames = [bytes(f) for f in wire.encode("/p", _cloud(3), seq=0, stamp_ns=0)]
+    twice = frames[1][:-1] + b',"width":4}'  # parsers disagree on which one counts
+    with pytest.raises(wire.WireError, match="not utf-8 JSON") as err:
+        wire.decode([frames[0], twice, frames[2]])
+    assert err.value.reason == "header"
+    head = json.loads(frames[1])
+    for bad in ("xyz", None, {}, 4):
+        with pytest.raises(wire.WireError, match="header fields must be a list") as err:
+            wire.decode([frames[0], json.dumps({**head, "fields": bad}).encode(), frames[2]])
+        assert err.value.reason == "header"
+
+
 def test_non_finite_values_are_rejected_both_ways():
     pts = _cloud(10)
     frames = [bytes(f) for f in wire.encode("/t", pts, seq=0, stamp_ns=0)]
@@ -175,3 +225,29 @@ def test_page_subscriber_decodes_replayed_simulated_drive():
         assert m["stamp_ns"] == ds.drive.stamp_ns(i)
         np.testing.assert_array_equal(m["points"], ds.frame(i).points)
         assert 500 < len(m["points"]) < 6000
+
+
+def test_a_rejection_names_the_seq_only_of_a_frame_whose_header_passed():
+    """WireError.seq: set where the header followed every header rule (the stream's numbered frame,
+    broken in its points, layout or, for a scan receiver, its fields), None otherwise."""
+    frames = [bytes(f) for f in wire.encode("/p", _cloud(4), seq=41, stamp_ns=0)]
+    nan = np.frombuffer(frames[2], "<f4").copy()
+    nan[1] = np.nan
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([frames[0], frames[1], nan.tobytes()])
+    assert (err.value.reason, err.value.seq) == ("non_finite", 41)
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([frames[0], frames[1], frames[2][:-4]])
+    assert (err.value.reason, err.value.seq) == ("size", 41)
+    rgb = [bytes(f) for f in wire.encode("/p", _cloud(4), seq=42, stamp_ns=0, fields=("x", "y", "z", "rgb"))]
+    with pytest.raises(wire.WireError) as err:
+        wire.check(rgb, "/p", scan=True)
+    assert (err.value.reason, err.value.seq) == ("fields", 42)
+    head = json.loads(frames[1])
+    for broken in ({**head, "schema": "x"}, {**head, "width": -1}, {k: v for k, v in head.items() if k != "seq"}):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode([frames[0], json.dumps(broken).encode(), frames[2]])
+        assert err.value.seq is None
+    with pytest.raises(wire.WireError) as err:
+        wire.check(frames, "/p2")
+    assert err.value.seq is None  # another topic: not this stream's frame

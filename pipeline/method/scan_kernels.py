@@ -23,6 +23,10 @@ import functools
 import numpy as np
 from numba import config, njit, prange
 
+from pipeline.method import kernel_cache
+
+kernel_cache.ensure()  # before the kernels are defined: where their cache is (read-only installs)
+
 # OpenMP (libgomp, a declared system dependency): numba's TBB layer needs a newer TBB than the
 # one open3d brings, and its default search warns about that on every first parallel call.
 config.THREADING_LAYER = "omp"
@@ -568,7 +572,15 @@ def context_places(rays, el_img, logr, valid, width, col0, wrap):
     has = np.empty(S, np.bool_)
     for i in prange(S):
         r, c, b, h = _context_place(
-            np.float64(rays[i, 0]), np.float64(rays[i, 1]), np.float64(rays[i, 2]), el_img, logr, valid, width, col0, wrap
+            np.float64(rays[i, 0]),
+            np.float64(rays[i, 1]),
+            np.float64(rays[i, 2]),
+            el_img,
+            logr,
+            valid,
+            width,
+            col0,
+            wrap,
         )
         row[i], col[i], base[i], has[i] = r, c, b, h > 0.0
     return row, col, base, has
