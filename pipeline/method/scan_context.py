@@ -59,6 +59,9 @@ class ContextSpec:
     dilations: list = field(default_factory=lambda: [[1, 1], [1, 2], [2, 4], [2, 8], [4, 16], [1, 32], [1, 1]])
     head: int = 64  # hidden 1x1 layer of the output head
     sub_rows: int = 8  # outputs per pixel and gap between rings (the query interpolates them)
+    # The range residual is residual_scale x the head's output: the chord is right to a few cm
+    # on most surfaces, and at scale 1 the optimiser's noise alone moved every range ~1 %.
+    residual_scale: float = 0.1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -188,6 +191,10 @@ class ContextNet(nn.Module):
         self.blocks = nn.ModuleList(nn.Conv2d(C, C, 3, dilation=tuple(d)) for d in self.spec.dilations)
         self.norms = nn.ModuleList(nn.GroupNorm(4, C) for _ in self.spec.dilations)
         self.head = nn.Sequential(nn.Conv2d(C, self.spec.head, 1), nn.ReLU(), nn.Conv2d(self.spec.head, 6 * K, 1))
+        with torch.no_grad():  # an untrained model answers the chord: it learns corrections to it
+            out = self.head[-1]
+            out.weight.view(2, K, 3, -1)[:, :, 0].zero_()
+            out.bias.view(2, K, 3)[:, :, 0].zero_()
 
     @staticmethod
     def _pad(x: torch.Tensor, dr: int, dc: int, wrap: bool) -> torch.Tensor:
@@ -206,7 +213,8 @@ class ContextNet(nn.Module):
         out = self.head(h)[0].reshape(2, K, 3, R, C)  # (below | above, sub-row, value, R, C)
         below = out[0].permute(2, 0, 3, 1).reshape(R * K, C, 3)  # sub-row g below ring i: i K + g
         above = out[1][:, :, 0].permute(0, 2, 1)  # (K, C, 3): the top ring's gap above it
-        return torch.cat([above, below])
+        grid = torch.cat([above, below])
+        return torch.cat([grid[..., :1] * self.spec.residual_scale, grid[..., 1:]], -1)
 
     @staticmethod
     def lookup(grid: torch.Tensor, row: torch.Tensor, col: torch.Tensor, wrap: bool, sub_rows: int):
@@ -281,5 +289,7 @@ def load_context_projector(path: str | Path | None = None, device: str = "auto")
     path = Path(path) if path else CONTEXT_MODEL
     if not path.is_file():
         raise InputError(f"{path}: no scan context model file (train one with `sapcu train-context`)")
-    net, meta = load_model_file(path, FORMAT, lambda spec: ContextNet(ContextSpec(**spec)), "scan context model")
+    net, meta = load_model_file(
+        path, FORMAT, lambda spec: ContextNet(ContextSpec(**{"residual_scale": 1.0, **spec})), "scan context model"
+    )
     return ContextProjector(net, device=device, meta=meta)

@@ -44,17 +44,19 @@ class FullScan:
     xyz: np.ndarray
     img: RangeImage
     cim: ContextImage
+    rings: np.ndarray | None  # (N,) the data's ring ids, None where the firing order gives them
 
     @staticmethod
-    def of(name: str, xyz: np.ndarray, cfg: ContextTrainConfig) -> FullScan | None:
+    def of(name: str, xyz: np.ndarray, cfg: ContextTrainConfig, rings: np.ndarray | None = None) -> FullScan | None:
         r = np.linalg.norm(xyz, axis=1)
-        xyz = xyz[(r >= cfg.min_range) & (r <= cfg.max_range)]
+        inside = (r >= cfg.min_range) & (r <= cfg.max_range)
+        xyz, rings = xyz[inside], None if rings is None else rings[inside]
         if len(xyz) < 256:
             return None
-        img = RangeImage.from_points(xyz)
+        img = RangeImage.from_points(xyz, rings)
         if not rings_look_valid(img.ring, len(xyz)) or int(img.ring.max()) < 7:
             return None
-        return FullScan(name, xyz, img, context_image(img, margin=0))
+        return FullScan(name, xyz, img, context_image(img, margin=0), rings)
 
 
 @dataclass
@@ -123,7 +125,7 @@ def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig
     sparse = scan.xyz[keep]
     if len(sparse) < 64:
         return None
-    img = RangeImage.from_points(sparse)
+    img = RangeImage.from_points(sparse, None if scan.rings is None else scan.rings[keep])  # as the scan path reads it
     if not rings_look_valid(img.ring, len(sparse)) or int(img.ring.max()) < 1:
         return None
     cim = context_image(img)
@@ -149,8 +151,11 @@ def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig
 
 
 def batch_loss(net: ContextNet, b: Batch, cfg: ContextTrainConfig) -> tuple[torch.Tensor, dict]:
-    """Laplace negative log-likelihood of the range (metres) on rays with a return, plus the
-    return / no-return cross-entropy on all labelled rays."""
+    """On rays with a return: the range's absolute error in metres (the benchmarks' MAE: an
+    occlusion edge costs what it costs) and the Laplace negative log-likelihood of that error
+    under the expected error, which trains only the expected error (a shared NLL lets the model
+    shrug off the hard rays by claiming a large error). On all labelled rays: the return /
+    no-return cross-entropy."""
     grid = net(torch.from_numpy(b.x[None]), b.wrap)
     v = ContextNet.lookup(grid, torch.from_numpy(b.row), torch.from_numpy(b.col), b.wrap, net.spec.sub_rows)
     lr, logit, log_b = torch.from_numpy(b.base) + v[:, 0], v[:, 1], v[:, 2]
@@ -158,14 +163,16 @@ def batch_loss(net: ContextNet, b: Batch, cfg: ContextTrainConfig) -> tuple[torc
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, has.float())
     if has.any():
         pred = torch.exp(lr[has] + LOG_R0)
-        true = torch.from_numpy(b.target)[has]
+        abs_err = (pred - torch.from_numpy(b.target)[has]).abs()
         log_b = log_b[has].clamp(math.log(0.003), math.log(20.0))
-        abs_err = (pred - true).abs()
-        nll = (abs_err / log_b.exp() + log_b).mean()
-        mae = float(abs_err.detach().mean())
+        l1 = abs_err.mean()
+        nll = (abs_err.detach() / log_b.exp() + log_b).mean()
+        mae = float(l1.detach())
     else:
-        nll, mae = torch.zeros(()), 0.0
-    return nll + cfg.absent_weight * bce, {"nll": float(nll.detach()), "bce": float(bce.detach()), "mae": mae}
+        l1 = nll = torch.zeros(())
+        mae = 0.0
+    loss = l1 + nll + cfg.absent_weight * bce
+    return loss, {"nll": float(nll.detach()), "bce": float(bce.detach()), "mae": mae}
 
 
 def load_full_scans(cfg: ContextTrainConfig, log=print) -> tuple[list[FullScan], list[FullScan]]:
@@ -177,8 +184,8 @@ def load_full_scans(cfg: ContextTrainConfig, log=print) -> tuple[list[FullScan],
     for path in cfg.scans:
         for name, src in open_sources(path):
             before = len(real)
-            for i, xyz in frames_of(src, cfg.scan_frames):
-                s = FullScan.of(f"{name}[{i}]", xyz, cfg)
+            for i, xyz, rings in frames_of(src, cfg.scan_frames):
+                s = FullScan.of(f"{name}[{i}]", xyz, cfg, rings)
                 if s is not None:
                     real.append(s)
             if len(real) == before:
