@@ -193,8 +193,10 @@ def test_model_files_of_either_kind_load_by_their_format(tmp_path, tiny_model):
     assert isinstance(load_scan_projector(ScanConfig(), str(tmp_path / "points.pt")), ScanProjector)
     assert isinstance(load_scan_projector(ScanConfig(), str(tiny_model)), ContextProjector)
     (tmp_path / "junk.pt").write_bytes(b"not a model")
-    with pytest.raises(InputError, match="not a sapcu scan context model"):
+    with pytest.raises(InputError, match="junk.pt"):
         load_scan_projector(ScanConfig(), str(tmp_path / "junk.pt"))
+    # no file named: the per-seed networks stay the default (the context model does not beat them yet)
+    assert isinstance(load_scan_projector(ScanConfig()), ScanProjector)
 
 
 def test_train_context_on_a_scan_file_writes_a_model_the_scan_path_loads(tmp_path):

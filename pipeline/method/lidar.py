@@ -98,11 +98,11 @@ SEEDINGS = ("rangeimage", "grid", "voxel")
 
 
 def load_scan_projector(cfg: ScanConfig, model: str | None = None):
-    """The projector the configured seeding reads: for "rangeimage" and "grid", the scene-context
-    range model (pipeline.method.scan_context, models/sapcu_context.pt) by default, or the file
-    `model` names, whichever kind it holds (a context model, or the encode-once per-seed
-    networks of pipeline.method.scan_net, e.g. models/sapcu_scan.pt); for "voxel" the paper's
-    per-seed networks."""
+    """The projector the configured seeding reads: for "rangeimage" and "grid", the encode-once
+    per-seed networks of pipeline.method.scan_net (models/sapcu_scan.pt) by default, or the file
+    `model` names, whichever kind it holds (those networks, or a scene-context range model of
+    pipeline.method.scan_context, e.g. models/sapcu_context.pt: not the default, as it does not
+    yet beat them, docs/scan_context.md); for "voxel" the paper's per-seed networks."""
     if cfg.seeding == "voxel":
         from pipeline.method.projector import load_projector
 
@@ -110,9 +110,9 @@ def load_scan_projector(cfg: ScanConfig, model: str | None = None):
     from pipeline.method import scan_context, scan_net
     from pipeline.method.networks import model_format
 
-    if model and model_format(model) == scan_net.FORMAT:
-        return scan_net.load_scan_projector(model, device=cfg.upsample.device)
-    return scan_context.load_context_projector(model or None, device=cfg.upsample.device)
+    if model and model_format(model) == scan_context.FORMAT:
+        return scan_context.load_context_projector(model, device=cfg.upsample.device)
+    return scan_net.load_scan_projector(model or None, device=cfg.upsample.device)
 
 
 def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None, rings=None) -> ScanResult:
