@@ -20,6 +20,7 @@ from pipeline.method.scan_context import (
     ContextSpec,
     _occupied_arc,
     context_image,
+    image_width,
 )
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
@@ -145,7 +146,9 @@ def test_the_chord_between_two_rings_lies_on_a_flat_ground_and_one_ring_stands_i
     logr = np.log(np.repeat(r[:, None], 2, 1)) - LOG_R0
     valid = np.array([[True, True], [True, False]])  # ring 1 has no return in column 1
     cim = ContextImage(
-        logr.astype(np.float32), valid, np.repeat(el[:, None], 2, 1).astype(np.float32), el, 2, 0, False, np.arange(2)
+        *(logr.astype(np.float32), valid, np.repeat(el[:, None], 2, 1).astype(np.float32)),
+        *(logr.astype(np.float32), valid),  # the chord's: no hole filled
+        *(el, 2, 0, False, np.arange(2)),
     )
     e = -0.15
     ray = lambda az: np.array([[np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]])  # noqa: E731
@@ -265,3 +268,20 @@ def test_numba_query_kernel_matches_the_torch_reference(tiny_model):
         finite = np.isfinite(ref_err)
         np.testing.assert_array_equal(np.isfinite(fast_err), finite)
         np.testing.assert_allclose(fast_err[finite], ref_err[finite], rtol=2e-4)
+
+
+def test_a_random_subset_keeps_the_sensor_s_columns_and_its_chord_bridges_the_short_holes(scan):
+    """A random 1/4 of a scan: the image keeps the sensor's along-ring resolution (not 4x
+    coarser), its holes stay holes for the network, and the chord lerps along the ring over the
+    holes the zipper triangles would bridge, so it matches the full scan's ranges as closely."""
+    full = RangeImage.from_points(scan[:, :3])
+    keep = np.random.default_rng(0).random(len(scan)) < 0.25
+    img = RangeImage.from_points(scan[keep, :3])
+    assert abs(image_width(img) - image_width(full)) <= 16
+    cim = context_image(img)
+    assert cim.valid.mean() < 0.4 < cim.chord_valid.mean()
+    assert not (cim.chord_valid & ~cim.valid).all()  # the long holes (the sky) stay open
+    dropped = scan[~keep, :3]
+    _, _, base, has = cim.places(dropped)
+    err = np.abs(np.exp(base + LOG_R0) - np.linalg.norm(dropped, axis=1))
+    assert has.mean() > 0.95 and np.median(err) < 0.02  # metres: the ground and walls between returns

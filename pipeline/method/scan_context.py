@@ -45,7 +45,7 @@ from pipeline.method.networks import load_model_file
 from pipeline.method.rangeimage import RangeImage
 
 CONTEXT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_context.pt"
-FORMAT = "sapcu-scan-context-2"  # 2: per-pixel elevations, residual over the chord
+FORMAT = "sapcu-scan-context-3"  # 3: native columns, the chord over ring holes
 LOG_R0 = math.log(10.0)  # log ranges are stored relative to 10 m
 EL_SCALE, GAP_SCALE = 5.0, 20.0  # elevation / ring gaps (rad) scaled to ~unit inputs
 IN_CHANNELS = 5
@@ -73,7 +73,9 @@ class ContextImage:
     2 pi / width rad, cropped to the occupied arc (`col0` the first bin, `wrap` for 360 degrees).
 
     logr (R, C) float32 log(range / 10 m), 0 where empty; valid (R, C) bool; el (R, C) float32
-    each pixel's elevation, rad (its return's; where empty, lerped along the ring); row_el (R,)
+    each pixel's elevation, rad (its return's; where empty, lerped along the ring); chord_logr /
+    chord_valid (R, C): logr lerped along each ring over the holes the zipper triangles would
+    bridge (`fill_columns`), what the chord reads; row_el (R,)
     the rings' median elevations; row_of_ring (rings,) int64: the image row of each ring id of
     the RangeImage.
     """
@@ -81,6 +83,8 @@ class ContextImage:
     logr: np.ndarray
     valid: np.ndarray
     el: np.ndarray
+    chord_logr: np.ndarray
+    chord_valid: np.ndarray
     row_el: np.ndarray
     width: int
     col0: int
@@ -103,17 +107,30 @@ class ContextImage:
         from pipeline.method.scan_kernels import context_places
 
         rays = np.ascontiguousarray(xyz, np.float32)
-        return context_places(rays, self.el, self.logr, self.valid, self.width, self.col0, self.wrap)
+        return context_places(rays, self.el, self.chord_logr, self.chord_valid, self.width, self.col0, self.wrap)
 
 
 def image_width(img: RangeImage) -> int:
-    """Azimuth bins over 360 degrees: one per median along-ring step of the input (a multiple of
-    8), so a point in every pixel of a ring at the input's own density."""
+    """Azimuth bins over 360 degrees at the sensor's own along-ring step, a multiple of 8: a
+    random subset of a scan keeps some neighbouring returns, so a sparse input keeps the
+    sensor's resolution and its holes, not a coarser image that blurs every range across several
+    steps. The step: the median of the input's steps up to twice their 10th percentile (KITTI
+    fires ~20 % of its steps at half its 0.18 deg: the percentile alone would double the image)."""
+    ring, az = img.ring[img.order], img.azimuth[img.order]
+    d = np.diff(az)[ring[1:] == ring[:-1]]
+    d = d[d > 1e-5]
+    step = float(np.median(d[d <= 2.05 * np.percentile(d, 10)])) if len(d) else 2 * np.pi / 64
+    return int(max(MIN_COLUMNS, min(8192, 8 * round(2 * np.pi / step / 8))))
+
+
+def fill_columns(img: RangeImage, width: int) -> int:
+    """Holes along a ring the chord lerps over, pixels: what the zipper triangles bridge (8 x
+    the input's median along-ring step, scan_seeds.TriangleTests.gap_factor)."""
     from pipeline.method.scan_seeds import along_ring_step
 
     step = along_ring_step(img)
-    step = float(np.median(step[step > 0])) if (step > 0).any() else 2 * np.pi / 64
-    return int(max(MIN_COLUMNS, min(8192, 8 * round(2 * np.pi / step / 8))))
+    step = float(np.median(step[step > 0])) if (step > 0).any() else 2 * np.pi / width
+    return int(max(2, round(8 * step * width / (2 * np.pi))))
 
 
 def context_image(img: RangeImage, width: int | None = None, margin: int = 8) -> ContextImage:
@@ -141,21 +158,45 @@ def context_image(img: RangeImage, width: int | None = None, margin: int = 8) ->
     elev = np.zeros((R, n_cols), np.float32)
     elev.reshape(-1)[flat] = np.arctan2(img.xyz[far_first, 2], np.hypot(img.xyz[far_first, 0], img.xyz[far_first, 1]))
     _fill_along_rings(elev, valid, wrap)
+    chord_logr, chord_valid = logr.copy(), valid.copy()
+    _fill_along_rings(chord_logr, valid, wrap, chord_valid, fill_columns(img, W))
     # Strictly descending down every column, so a ray's rows are found by bisection, whatever a
     # stray ring of a few points says.
     eps = np.float32(1e-5) * np.arange(R, dtype=np.float32)[:, None]
     elev = np.minimum.accumulate(elev + eps, axis=0) - eps
-    return ContextImage(logr, valid, elev, img.ring_elevation[rings].astype(np.float64), W, col0, wrap, row_of_ring)
+    return ContextImage(
+        logr,
+        valid,
+        elev,
+        chord_logr,
+        chord_valid,
+        img.ring_elevation[rings].astype(np.float64),
+        W,
+        col0,
+        wrap,
+        row_of_ring,
+    )
 
 
-def _fill_along_rings(el: np.ndarray, valid: np.ndarray, wrap: bool) -> None:
-    """Empty pixels of el (R, C) get their ring's elevation lerped between its returns either
-    side (rings wander smoothly in elevation along azimuth); one loop step per ring."""
-    cols = np.arange(el.shape[1], dtype=np.float64)
-    for i in range(len(el)):
+def _fill_along_rings(
+    a: np.ndarray, valid: np.ndarray, wrap: bool, filled: np.ndarray | None = None, max_gap: int | None = None
+) -> None:
+    """Empty pixels of a (R, C) get their ring's value lerped between its returns either side
+    (rings wander smoothly in elevation along azimuth; a surface's range runs on across missing
+    returns); with max_gap only in holes of up to that many pixels, marked in filled (R, C)
+    bool. One loop step per ring."""
+    C = a.shape[1]
+    cols = np.arange(C, dtype=np.float64)
+    for i in range(len(a)):
         have = np.flatnonzero(valid[i])
-        if len(have) and len(have) < len(cols):
-            el[i] = np.interp(cols, have, el[i, have], period=len(cols) if wrap else None)
+        if len(have) == 0 or len(have) == C:
+            continue
+        a[i] = np.where(valid[i], a[i], np.interp(cols, have, a[i, have], period=C if wrap else None))
+        if filled is not None:  # the hole's length: from the return before it to the one after
+            nxt = np.searchsorted(have, cols)
+            after = np.where(nxt < len(have), have[np.minimum(nxt, len(have) - 1)], have[0] + C if wrap else np.inf)
+            before = np.where(nxt > 0, have[np.maximum(nxt - 1, 0)], have[-1] - C if wrap else -np.inf)
+            filled[i] |= after - before - 1 <= max_gap
 
 
 def _occupied_arc(occupied: np.ndarray, margin: int) -> tuple[int, int, bool]:
@@ -263,7 +304,9 @@ class ContextProjector:
             from pipeline.method.scan_kernels import context_query
 
             g = np.ascontiguousarray(grid.numpy())
-            return context_query(seed_xyz, cim.el, cim.logr, cim.valid, cim.width, cim.col0, cim.wrap, g, self.sub_rows)
+            return context_query(
+                seed_xyz, cim.el, cim.chord_logr, cim.chord_valid, cim.width, cim.col0, cim.wrap, g, self.sub_rows
+            )
         return self.project_torch(cim, grid, seed_xyz)
 
     def project_torch(self, cim: ContextImage, grid: torch.Tensor, seed_xyz: np.ndarray):
