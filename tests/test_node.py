@@ -47,7 +47,14 @@ def _drain(sub, until, timeout_s=60.0):
     return clouds, stats
 
 
-def test_replay_node_subscriber_every_frame_in_order_8x(model):
+@pytest.mark.parametrize("kind", ["default", "scan-context"])
+def test_replay_node_subscriber_every_frame_in_order_8x(model, kind):
+    if kind == "scan-context":  # the selectable scene-context model (issue 23) through the node
+        from pipeline.method.scan_context import CONTEXT_MODEL
+
+        if not CONTEXT_MODEL.is_file():
+            pytest.skip(f"no {CONTEXT_MODEL}")
+        model = str(CONTEXT_MODEL)
     n = 2
     ds = SimDrive(Drive(n_frames=n, seed=7, sensor=small_sensor()))
     credit = endpoint(free_port())
