@@ -285,3 +285,26 @@ def test_a_random_subset_keeps_the_sensor_s_columns_and_its_chord_bridges_the_sh
     _, _, base, has = cim.places(dropped)
     err = np.abs(np.exp(base + LOG_R0) - np.linalg.norm(dropped, axis=1))
     assert has.mean() > 0.95 and np.median(err) < 0.02  # metres: the ground and walls between returns
+
+
+def test_the_elevation_bin_pretext_keeps_every_other_row_of_a_uniform_image_not_whole_rings(scan):
+    """--bins-p: the range-image protocol's input (every k-th row of a uniform-elevation image)
+    as a pretext. On a scan tilted 1.5 deg the kept rows hold pieces of several rings."""
+    from pipeline.training.config import ContextTrainConfig
+    from pipeline.training.context_train import FullScan, decimation
+
+    t = np.radians(1.5)
+    xyz = scan[:, :3].astype(np.float64).copy()
+    xyz[:, 1], xyz[:, 2] = (
+        np.cos(t) * scan[:, 1] - np.sin(t) * scan[:, 2],
+        np.sin(t) * scan[:, 1] + np.cos(t) * scan[:, 2],
+    )
+    cfg = ContextTrainConfig(beams=(2,), beams_p=1.0, bins_p=1.0, block_p=0.0, min_range=0.5)
+    full = FullScan.of("tilted", xyz, cfg)
+    keep, label_rows = decimation(full, np.ones(len(full.xyz), bool), np.random.default_rng(0), cfg)
+    height = np.median(-np.diff(full.cim.row_el))
+    bins = np.round((full.img.elevation - full.img.elevation.min()) / height).astype(int)
+    assert len(np.unique(bins[keep] % 2)) == 1 and 0.3 < keep.mean() < 0.7
+    rings_cut = [r for r in np.unique(full.img.ring) if 0 < keep[full.img.ring == r].mean() < 1]
+    assert len(rings_cut) >= len(BEAMS) // 2  # rings split between kept and dropped rows
+    assert label_rows.all()  # every row's absences are labels (no ring is wholly dropped)

@@ -314,6 +314,7 @@ def cmd_train_context(args) -> int:
         "scenes",
         "frames",
         "mix",
+        "bins_p",
         "steps",
         "lr",
         "queries",
@@ -343,6 +344,13 @@ def add_train_context_options(p) -> None:
     p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
     p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
     p.add_argument("--mix", type=float, default=d["mix"].default, help="share of steps on --scans")
+    p.add_argument(
+        "--bins-p",
+        type=float,
+        default=d["bins_p"].default,
+        help="share of the ring decimations that keep rows of a uniform-elevation image instead "
+        "(the range-image protocol's input)",
+    )
     p.add_argument("--steps", type=int, default=d["steps"].default)
     p.add_argument("--lr", type=float, default=d["lr"].default)
     p.add_argument("--queries", type=int, default=d["queries"].default, help="labelled rays per step")

@@ -103,6 +103,7 @@ class ContextTrainConfig:
     beams: tuple = (2, 3, 4, 5, 6, 7, 8)
     random: tuple = (2, 4, 8)
     beams_p: float = 0.65  # share of beams decimations (the rest random)
+    bins_p: float = 0.0  # share of those on uniform elevation bins instead of rings
     block_p: float = 0.3
     arc_deg: tuple = (60.0, 180.0)  # azimuth crop of 360-degree scans
     full_p: float = 0.1  # share of 360-degree scans kept whole (circular padding)

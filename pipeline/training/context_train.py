@@ -6,6 +6,8 @@ dataloaders, or a simulated HDL-64E street scan), crops it to a random arc of az
 crops as they come), and drops part of it the ways users' scans are sparse:
 
 * `beams:k`: keep one ring in k (k = 2..8, any phase): the 16 -> 64 beam task and its kin;
+  a share `bins_p` of them keeps one row in k of a uniform-elevation image instead (what the
+  range-image protocol keeps: rows of 0.42 deg hold pieces of several wandering rings);
 * `random:m`: keep a random 1/m of the points;
 * with probability `block_p`, also drop 1-3 azimuth blocks of 2-15 degrees from what is kept
   (missing returns: black cars, glass, sky holes).
@@ -87,7 +89,17 @@ def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: C
     and the full image's rows whose empty pixels are labels of no return."""
     row = scan.cim.row_of_ring[scan.img.ring]
     n_rows = len(scan.cim.row_el)
-    if rng.random() < cfg.beams_p:
+    beams = rng.random() < cfg.beams_p
+    if beams and cfg.bins_p > 0 and rng.random() < cfg.bins_p:  # (no draw at bins_p 0: the same runs as before)
+        # every k-th row of a uniform-elevation range image (the range-image protocol's 16 of 64):
+        # the rows hold pieces of several rings where rings wander in elevation
+        k = int(rng.choice(cfg.beams))
+        el = scan.img.elevation
+        height = float(np.median(-np.diff(scan.cim.row_el))) if n_rows > 1 else 1.0
+        bins = np.round((el - el.min()) / max(height, 1e-6)).astype(np.int64)
+        keep = arc & (bins % k == rng.integers(k))
+        label_rows = np.ones(n_rows, bool)
+    elif beams:
         k = int(rng.choice(cfg.beams))
         kept_rows = (np.arange(n_rows) % k) == rng.integers(k)
         keep = arc & kept_rows[row]
