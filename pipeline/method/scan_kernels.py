@@ -487,6 +487,18 @@ def assemble(pts, projected, chosen, corners, bary):
 
 
 @njit(fastmath=True, cache=True)
+def _column_pair(col, C, wrap):
+    """The two columns around fractional column col of a C-column image (wrapping for 360
+    degrees, else clamped) and the weight of the second."""
+    jf = np.floor(col)
+    wc = min(max(col - jf, 0.0), 1.0)
+    j0, j1 = int(jf), int(jf) + 1
+    if wrap:
+        return j0 % C, j1 % C, wc
+    return min(max(j0, 0), C - 1), min(max(j1, 0), C - 1), wc
+
+
+@njit(fastmath=True, cache=True)
 def _context_place(x, y, z, el_img, logr, valid, width, col0, wrap):
     """One ray's place in a scan-context image (pipeline.method.scan_context.ContextImage):
     (fractional row, fractional column, chord log range / 10 m, 1 if the chord had a return).
@@ -507,13 +519,7 @@ def _context_place(x, y, z, el_img, logr, valid, width, col0, wrap):
     if not wrap and col > (width + C) / 2:
         col -= width  # before the crop's first column
     col -= 0.5
-    jf = np.floor(col)
-    wc = min(max(col - jf, 0.0), 1.0)
-    j0, j1 = int(jf), int(jf) + 1
-    if wrap:
-        j0, j1 = j0 % C, j1 % C
-    else:
-        j0, j1 = min(max(j0, 0), C - 1), min(max(j1, 0), C - 1)
+    j0, j1, wc = _column_pair(col, C, wrap)
     # rows: the last ring at or above the ray (descending elevations, binary search)
     e_first = el_img[0, j0] * (1.0 - wc) + el_img[0, j1] * wc
     e_last = el_img[R - 1, j0] * (1.0 - wc) + el_img[R - 1, j1] * wc
@@ -604,13 +610,7 @@ def context_query(seeds, el_img, logr, valid, width, col0, wrap, grid, sub_rows)
         u = (row + 1.0) * sub_rows - 0.5
         s0 = min(max(np.floor(u), 0.0), G - 2.0)
         wu = min(max(u - s0, 0.0), 1.0)
-        jf = np.floor(col)
-        wc = min(max(col - jf, 0.0), 1.0)
-        j0, j1 = int(jf), int(jf) + 1
-        if wrap:
-            j0, j1 = j0 % C, j1 % C
-        else:
-            j0, j1 = min(max(j0, 0), C - 1), min(max(j1, 0), C - 1)
+        j0, j1, wc = _column_pair(col, C, wrap)
         a = int(s0)
         v = np.zeros(3)
         for k in range(3):
