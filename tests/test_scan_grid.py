@@ -9,7 +9,7 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 from pipeline.method.lidar import upsample_scan
-from pipeline.method.scan_grid import onto_rays
+from pipeline.method.scan_grid import choose, onto_rays
 from pipeline.method.scan_kernels import grid_fill
 from pipeline.method.scan_net import OracleScanProjector
 from pipeline.synthetic.surfaces import Box, Plane, Union
@@ -190,3 +190,21 @@ def test_cli_grid_seeding_and_a_bad_rate(tmp_path, scan):
     assert np.median(SCENE.distance(got[len(scan) :, :3])) < 0.02  # the learned networks, not the oracle
     r = run("-r", "2.5")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "whole number" in r.stderr
+
+
+@pytest.mark.parametrize("n", [0, 150, 600, 1000])
+def test_the_exact_count_takes_seeds_on_rays_without_a_return_last(n):
+    """choose: n seeds (all of them when n exceeds them), the smallest keys first, and a seed the
+    model expects no return on only once every other seed is taken."""
+    rng = np.random.default_rng(n)
+    key = rng.random(1000) * 2
+    err = np.where(rng.random(1000) < 0.3, np.inf, rng.random(1000))
+    got = choose(key, n, err)
+    assert len(got) == min(n, 1000) and np.all(np.diff(got) > 0)
+    finite = np.flatnonzero(np.isfinite(err))
+    if n <= len(finite):
+        assert set(got) == set(finite[np.argsort(key[finite])[:n]])
+    else:
+        empty = np.flatnonzero(~np.isfinite(err))
+        assert set(got) == set(finite) | set(empty[np.argsort(key[empty])[: n - len(finite)]])
+    assert set(choose(key, n)) == set(np.argsort(key)[:n])  # no errors: the keys alone

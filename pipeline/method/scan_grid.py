@@ -30,10 +30,11 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.method.rangeimage import RangeImage
 from pipeline.method.scan_kernels import grid_fill
-from pipeline.method.scan_seeds import along_ring_step
+from pipeline.method.scan_seeds import along_ring_step, select
 
 GOLDEN = 0.6180339887498949
 HOLE_STEPS = 8.0  # the other ring's nearest point farther than this many along-ring steps: a hole
+NEAR_STEPS = 1.5  # ... farther than this: no point of that ring at this azimuth (a short hole)
 MAX_RANGE_CHANGE = 2.0  # a projection may change the seed's range by this factor at most
 
 
@@ -64,11 +65,17 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     step = np.maximum(along_ring_step(img)[img.ring], 1e-4)  # (N,) rad, each point's ring's
     above = _present(img, nb[:, 4], ~top, step)[order]
     below = _present(img, nb[:, 6], ~bottom, step)[order]
+    below_here = _present(img, nb[:, 6], ~bottom, step, NEAR_STEPS)[order]
     nb_up, nb_down = nb[order][:, 4:6], nb[order][:, 6:8]  # in range-image order, as the seeds
     up = _spawn(img, order, nb_up, above, nb_down, below, beams, upward=True)
     # Downward seeds only above the holes of the ring below (elsewhere that gap holds the ring
     # below's upward seeds), and none below the bottom ring: the extra beams lie between or above.
-    spawns = ~below & ~bottom[order]
+    # A short hole (the ring below has points within HOLE_STEPS, none at this azimuth) gets
+    # chord seeds on the triangle with them: the ring below's seeds spawn at its own points'
+    # azimuths only, so above its short holes the denser image stayed empty (16 -> 64 beams,
+    # held-out full/000001: 88 % of the missing rows' empty pixels with a return in the full
+    # scan lay above a hole of the kept row below, and had no seed).
+    spawns = ~below_here & ~bottom[order]
     down = _spawn(img, order[spawns], nb_down[spawns], below[spawns], nb_up[spawns], above[spawns], beams, upward=False)
     tri, bary, ray, start, hole, copied = (np.concatenate(pair) for pair in zip(up, down))
     # Keys: golden-ratio steps in seed order (the smallest keys keep the same share of every
@@ -79,12 +86,14 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     return GridSeeds(tri, bary, ray, start, hole, key)
 
 
-def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """(N,) bool: the neighbouring ring has a point within HOLE_STEPS along-ring steps (step (N,)
+def _present(
+    img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray, steps: float = HOLE_STEPS
+) -> np.ndarray:
+    """(N,) bool: the neighbouring ring has a point within `steps` along-ring steps (step (N,)
     rad) of each point's azimuth (other (N,): that ring's azimuth-nearest point, the point itself
     if none)."""
     gap = np.abs((img.azimuth[other] - img.azimuth + np.pi) % (2 * np.pi) - np.pi)
-    return ring_exists & (other != np.arange(len(other))) & (gap <= HOLE_STEPS * step)
+    return ring_exists & (other != np.arange(len(other))) & (gap <= steps * step)
 
 
 def _spawn(
@@ -128,6 +137,15 @@ def _spawn(
         beams,
         MAX_RANGE_CHANGE,
     )
+
+
+def choose(key: np.ndarray, n: int, error: np.ndarray | None = None) -> np.ndarray:
+    """The exact count: sorted indices of the n seeds with the smallest keys (S,) (all < 2),
+    those whose expected error (S,) metres is infinite (a ray the model expects to hold no
+    return) only once every other seed is chosen."""
+    if error is not None:
+        key = key + 2.0 * ~np.isfinite(error)
+    return np.sort(select(key, n))
 
 
 def onto_rays(seed: np.ndarray, projected: np.ndarray, ray: np.ndarray) -> np.ndarray:
