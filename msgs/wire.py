@@ -102,6 +102,10 @@ REASONS = (
     "fields",
     "upsampler",
 )
+# Drop reasons: the keys of the node's per-reason drop counters (stats "dropped_by_reason"):
+# stale = a waiting scan replaced by a newer one (--drop-policy newest), queue_full = a scan that
+# found the input queue full (--drop-policy fifo), stopped = waiting when the node stopped.
+DROP_REASONS = ("stale", "queue_full", "stopped")
 
 
 class WireError(InputError):

@@ -47,7 +47,7 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
-    from node.node import NodeParams
+    from node.node import DROP_POLICIES, NodeParams
     from node.scaleout import DistributorParams, MergerParams, WorkerParams
     from node.viewer import ViewerParams
     from node.viz import COLORS
@@ -104,6 +104,14 @@ def register(subparsers) -> None:
         "--max-frames", type=int, default=n.max_frames, help="exit after this many outputs (0 = run until stopped)"
     )
     p.add_argument("--name", default=n.name)
+    p.add_argument(
+        "--drop-policy",
+        choices=DROP_POLICIES,
+        default=n.drop_policy,
+        help="a node slower than its input: newest (keep the latest scan, drop stale ones) or fifo "
+        "(every scan in order, up to --queue-size waiting; one finding the queue full is dropped)",
+    )
+    p.add_argument("--queue-size", type=int, default=n.queue_size, help="fifo: scans waiting at most")
     add_upsample_args(p)
     sockets.add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
@@ -228,8 +236,8 @@ def node_params(args):
         raise InputError(f"--rate must be > 0, got {args.rate}")
     if args.batch_size < 1 or args.threads < 0 or args.stats_period <= 0 or args.max_frames < 0:
         raise InputError("--batch-size >= 1, --threads >= 0, --stats-period > 0 and --max-frames >= 0 are required")
-    if args.max_points < 0 or not args.credit_timeout > 0:
-        raise InputError("--max-points >= 0 and --credit-timeout > 0 are required")
+    if args.max_points < 0 or not args.credit_timeout > 0 or args.queue_size < 1:
+        raise InputError("--max-points >= 0, --credit-timeout > 0 and --queue-size >= 1 are required")
     if args.wait_timeout < 0 or args.input_timeout < 0 or not args.end_timeout > 0:
         raise InputError("--wait-timeout >= 0, --input-timeout >= 0 and --end-timeout > 0 are required")
     if args.method == "midpoint" and (args.rate != int(args.rate) or args.rate < 2):
@@ -255,6 +263,8 @@ def node_params(args):
         input_timeout=args.input_timeout,
         exit_on_end=not args.keep_running,
         end_timeout=args.end_timeout,
+        drop_policy=args.drop_policy,
+        queue_size=args.queue_size,
         socket=sockets.socket_options(args),
     )
 
@@ -384,6 +394,8 @@ def run_worker(args) -> int:
         "wait_timeout",
         "input_timeout",
         "end_timeout",
+        "drop_policy",
+        "queue_size",
     ):
         setattr(args, k, getattr(n, k))
     args.input = args.output = ""

@@ -1,13 +1,17 @@
 """The upsampler node: SUB input scans -> upsampler (node.methods: sapcu or midpoint) -> PUB upsampled clouds.
 
 Three threads, each owning its sockets (ZeroMQ sockets are not thread-safe):
-  receiver  - SUB: receives, validates (msgs.wire.check) and puts the scan into a 1-slot queue;
-              a scan still waiting when a newer one arrives is dropped and counted (newest wins),
-              so a slow upsampler always works on the freshest scan and latency stays bounded;
-  worker    - the calling thread: takes the newest scan, upsamples, hands the encoded cloud on;
-              it also PUSHes flow-control credits (one per scan taken) when a credit endpoint is set;
+  receiver  - SUB: receives, validates and decodes each scan (decode_scan) into the input queue
+              (InputQueue). --drop-policy newest (default): one slot; a scan still waiting when
+              a newer one arrives is dropped ("stale"), so a slow upsampler always works on the
+              freshest scan and latency stays bounded. fifo: up to --queue-size scans, taken in
+              arrival order; one that finds the queue full is dropped ("queue_full");
+  worker    - the calling thread: takes the next scan, upsamples and encodes it (process, the one
+              copy the scale-out worker runs too), hands the message on; it also PUSHes
+              flow-control credits (one per scan taken) when a credit endpoint is set;
   publisher - XPUB: sends output clouds and the 1 Hz stats message.
-Receiving overlaps processing: the next scan arrives while the current one is being upsampled.
+Receiving and decoding overlap processing: frame N+1 arrives and is decoded while frame N is
+upsampled. Drops are counted by reason (stats "dropped_by_reason", msgs.wire.DROP_REASONS).
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
 
 log = logging.getLogger("sapcu.node")
+
+DROP_POLICIES = ("newest", "fifo")  # --drop-policy: see the module docstring
 
 
 @dataclass
@@ -54,35 +60,44 @@ class NodeParams:
     exit_on_end: bool = True  # finish after forwarding the end of stream
     end_timeout: float = 30.0  # s to wait for frames an end names but that never came, and
     # for room at every subscriber to deliver the end
+    drop_policy: str = "newest"  # DROP_POLICIES: newest (1-slot, newest wins) | fifo (every scan, in order)
+    queue_size: int = 8  # fifo: scans waiting at most (a scan finding it full is dropped)
     socket: sockets.SocketOptions = field(default_factory=sockets.SocketOptions)
 
 
 PULL_QUEUE = 4  # scans the node keeps queued in pull mode (each one was asked for by a credit)
 
 
-class LatestSlot:
-    """The node's input queue: up to `capacity` items; put() into a full queue drops (and
-    reports) the oldest one nobody took yet. Capacity 1 (push mode) = newest wins. In pull mode
-    every queued scan was asked for (a retry never brings an extra one, docs/wire_format.md),
-    so at most two are in flight; the queue holds a few more as a margin, so none is dropped."""
+class InputQueue:
+    """The node's input queue: up to `capacity` items, taken oldest first. put() into a full
+    queue drops one: policy "newest", the oldest nobody took yet (capacity 1 = newest wins);
+    "fifo", the arriving item (what is queued keeps its order). In pull mode every queued scan
+    was asked for (a retry never brings an extra one, docs/wire_format.md), so at most two are
+    in flight; the queue holds a few more as a margin, so none is dropped."""
 
-    def __init__(self, capacity: int = 1):
+    def __init__(self, capacity: int = 1, policy: str = "newest"):
+        if policy not in DROP_POLICIES:
+            raise InputError(f"drop policy must be one of {', '.join(DROP_POLICIES)}, got {policy!r}")
         self.cond = threading.Condition()
         self.items: collections.deque = collections.deque()
-        self.capacity = capacity
-        self.refunds = 0  # credits to give back for messages that never reached the slot
+        self.capacity, self.policy = capacity, policy
+        self.refunds = 0  # credits to give back for messages that never reached the queue
         self.peak = 0  # the most items it ever held (pull mode: 1 = never a frame more than asked)
 
-    def put(self, item) -> bool:
-        """Store item; True when that dropped an older one."""
+    def put(self, item) -> str | None:
+        """Queue item; the drop reason (msgs.wire.DROP_REASONS) when that cost one, else None."""
         with self.cond:
-            dropped = len(self.items) >= self.capacity
-            if dropped:
+            if len(self.items) < self.capacity:
+                reason = None
+            elif self.policy == "fifo":
+                return "queue_full"
+            else:
                 self.items.popleft()
+                reason = "stale"
             self.items.append(item)
             self.peak = max(self.peak, len(self.items))
             self.cond.notify()
-            return dropped
+            return reason
 
     def refund(self, n: int = 1) -> None:
         """Owe the producer n credits (a message that cost one never reached the slot); n = 0
@@ -130,6 +145,7 @@ class Counters:
             queue_peak=0,
         )
         self.reasons: dict[str, int] = {}  # rejected, by wire.REASONS
+        self.drops: dict[str, int] = {}  # dropped, by wire.DROP_REASONS
         self.rings_from: dict[str, int] = {}  # upsampled scans by where their rings came from
         self.period = dict(points_in=0, points_out=0, frames_out=0)
         self.samples: list[dict[str, float]] = []
@@ -158,6 +174,13 @@ class Counters:
             self.total["rejected"] += 1
             self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
+    def drop(self, reason: str, n: int = 1) -> None:
+        """Count n scans dropped for reason (wire.DROP_REASONS); n = 0 counts nothing."""
+        if n:
+            with self.lock:
+                self.total["dropped"] += n
+                self.drops[reason] = self.drops.get(reason, 0) + n
+
     def rings(self, source: str) -> None:
         """Count a scan whose rings came from source (pipeline.method.rangeimage.RING_SOURCES)."""
         with self.lock:
@@ -178,6 +201,7 @@ class Counters:
             self.t_period = now
             totals = dict(self.total)
             reasons = dict(self.reasons)
+            drops = dict(self.drops)
             rings_from = dict(self.rings_from)
         keys = list(dict.fromkeys(k for s in samples for k in s))
         mean = {k: float(np.mean([s[k] for s in samples if k in s])) for k in keys}
@@ -190,6 +214,7 @@ class Counters:
             **totals,
             **self.startup,
             "rejected_by_reason": reasons,
+            "dropped_by_reason": drops,
             "rings_from": rings_from,  # scans by the source of their rings: data, firing order, elevations
             "fps_out": period["frames_out"] / dt,
             "points_per_s_in": period["points_in"] / dt,
@@ -212,6 +237,72 @@ def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
     between two rings, on no beam of the sensor (docs/wire_format.md, "Version 2")."""
     f = cloud.fields
     return f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
+
+
+@dataclass
+class Scan:
+    """One decoded input scan: the checked cloud (zero-copy on the received frames, which it
+    keeps alive), its points as the upsampler takes them, and when it arrived."""
+
+    cloud: wire.Cloud
+    points: np.ndarray  # (N, 4) float32 x, y, z (m), reflectance: scan_array
+    rings: np.ndarray | None  # (N,) ring ids from a version-2 ring field, else None
+    t_recv: float  # time.perf_counter() at receipt
+    decode_ms: float  # check + decode, milliseconds
+
+
+def decode_scan(frames, topic: str, max_points: int, t_recv: float | None = None) -> Scan:
+    """Check (msgs.wire.check, scan rules) and decode one received scan message; raises WireError
+    (its `reason` one of wire.REASONS). t_recv: when it arrived (default: now)."""
+    t_recv = time.perf_counter() if t_recv is None else t_recv
+    cloud = wire.check(frames, topic, scan=True, max_points=max_points)
+    points, rings = scan_array(cloud), wire.ring_column(cloud.points, cloud.fields)
+    return Scan(cloud, points, rings, t_recv, (time.perf_counter() - t_recv) * 1e3)
+
+
+@dataclass
+class Outcome:
+    """What process() made of a scan: status "done" with the output message, or "rejected"
+    (the upsampler refused the scan: InputError) / "failed" (an internal error, or an output
+    that cannot be published) with msg None."""
+
+    status: str
+    msg: list | None = None
+    n_out: int = 0  # output points
+    timings_ms: dict[str, float] = field(default_factory=dict)  # upsampler stages, upsample, encode
+    ring_source: str = ""  # where the scan's rings came from (sapcu), "" when unknown
+
+
+def process(scan: Scan, upsample, output_topic: str, rejects: RateLimitedLog) -> Outcome:
+    """Upsample one decoded scan and encode the result on output_topic: the node's and the
+    scale-out worker's one copy. Never raises for a bad scan or a bug in the method: a refusal
+    or a failure is one (rate-limited) log line and an Outcome without a message."""
+    seq = scan.cloud.seq
+    t0 = time.perf_counter()
+    try:
+        points, timings = upsample(scan.points, scan.rings)
+    except InputError as exc:
+        rejects.log("rejected scan seq %d (upsampler): %s", seq, exc)
+        return Outcome("rejected")
+    except Exception as exc:  # a bug must not stop the stream: log one line, count, go on
+        log.error("upsampling seq %d failed: %s: %s", seq, type(exc).__name__, exc)
+        return Outcome("failed")
+    t1 = time.perf_counter()
+    lat = {k: v * 1e3 for k, v in timings.items()}
+    lat["upsample"] = (t1 - t0) * 1e3
+    source = getattr(upsample, "ring_source", "")
+    if source:
+        log.debug("seq %d: rings from %s", seq, source)
+    c = scan.cloud
+    try:
+        msg = wire.encode(
+            output_topic, points, seq=seq, stamp_ns=c.stamp_ns, frame_id=c.frame_id, fields=output_fields(c)
+        )
+    except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
+        log.error("output of seq %d not publishable: %s", seq, exc)
+        return Outcome("failed")
+    lat["encode"] = (time.perf_counter() - t1) * 1e3
+    return Outcome("done", msg, int(points.shape[0]), lat, source)
 
 
 def deliver_end(pub, msg, topic: str, timeout_s: float) -> None:
@@ -240,7 +331,8 @@ class UpsamplerNode:
         self.p = params
         self.projector = projector
         self.counters = Counters()
-        self.slot = LatestSlot(PULL_QUEUE if params.credit else 1)
+        fifo = params.drop_policy == "fifo"
+        self.queue = InputQueue(PULL_QUEUE if params.credit else params.queue_size if fifo else 1, params.drop_policy)
         self.out: queue.Queue = queue.Queue()
         self.subscribed = threading.Event()
         self.error: BaseException | None = None
@@ -268,7 +360,8 @@ class UpsamplerNode:
             guard.close()
 
     def _take(self, frames) -> None:
-        """Vet one received message into the slot (or reject it, or note the end of stream)."""
+        """Vet and decode one received message into the input queue (or reject it, or note the
+        end of stream)."""
         t_recv = time.perf_counter()
         try:
             if wire.is_end(frames) and wire.topic_of(frames) == self.p.input_topic:
@@ -281,18 +374,19 @@ class UpsamplerNode:
                         end.frames,
                     )
                 self.end = end
-                self.slot.refund(0)  # wake the worker
+                self.queue.refund(0)  # wake the worker
                 return
-            cloud = wire.check(frames, self.p.input_topic, scan=True, max_points=self.p.max_points)
+            scan = decode_scan(frames, self.p.input_topic, self.p.max_points, t_recv)
         except wire.WireError as exc:
             self.counters.reject(exc.reason)
             self.rejects.log("rejected message on %s (%s): %s", self.p.input_topic, exc.reason, exc)
             if exc.reason != "topic" and len(frames) == 3:  # our producer spent a credit on it
-                self.slot.refund()
+                self.queue.refund()
             if exc.seq is not None:  # a numbered frame, rejected: not lost, and not a gap after it
                 self._count_gap(exc.seq)
                 self.last_seq, self.last_stamp = exc.seq, None
             return
+        cloud = scan.cloud
         if self.p.credit and (cloud.seq, cloud.stamp_ns) == (self.last_seq, self.last_stamp):
             self.counters.add(duplicates=1)  # a retry crossed the scan it asked for: have it already
             return
@@ -302,10 +396,10 @@ class UpsamplerNode:
         self._count_gap(cloud.seq)
         self.last_seq, self.last_stamp = cloud.seq, cloud.stamp_ns
         self.counters.add(frames_in=1, points_in=cloud.n_points)
-        decode_ms = (time.perf_counter() - t_recv) * 1e3
-        if self.slot.put((cloud, frames, t_recv, decode_ms)):
-            self.counters.add(dropped=1)
-        self.counters.maximum(queue_peak=self.slot.peak)
+        reason = self.queue.put(scan)
+        if reason:
+            self.counters.drop(reason)
+        self.counters.maximum(queue_peak=self.queue.peak)
 
     def _count_gap(self, seq: int) -> None:
         """Seq numbers skipped between the latest frame received (taken or rejected) and seq:
@@ -358,43 +452,6 @@ class UpsamplerNode:
 
     # -- worker ------------------------------------------------------------------------------
 
-    def _process(self, cloud: wire.Cloud, t_recv: float, decode_ms: float, upsample):
-        t0 = time.perf_counter()
-        lat = {"decode": decode_ms, "queue": (t0 - t_recv) * 1e3 - decode_ms}
-        try:
-            points, timings = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
-        except InputError as exc:
-            self.counters.reject("upsampler")
-            self.rejects.log("rejected scan seq %d (upsampler): %s", cloud.seq, exc)
-            return None
-        except Exception as exc:  # a bug must not stop the stream: log one line, count, go on
-            self.counters.add(failed=1)
-            log.error("upsampling seq %d failed: %s: %s", cloud.seq, type(exc).__name__, exc)
-            return None
-        t1 = time.perf_counter()
-        lat.update({k: v * 1e3 for k, v in timings.items()})
-        lat["upsample"] = (t1 - t0) * 1e3
-        if source := getattr(upsample, "ring_source", ""):
-            self.counters.rings(source)
-            log.debug("seq %d: rings from %s", cloud.seq, source)
-        fields = output_fields(cloud)
-        try:
-            msg = wire.encode(
-                self.p.output_topic,
-                points,
-                seq=cloud.seq,
-                stamp_ns=cloud.stamp_ns,
-                frame_id=cloud.frame_id,
-                fields=fields,
-            )
-        except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
-            self.counters.add(failed=1)
-            log.error("output of seq %d not publishable: %s", cloud.seq, exc)
-            return None
-        lat["encode"] = (time.perf_counter() - t1) * 1e3
-        self.counters.add(points_out=int(points.shape[0]))
-        return msg, lat
-
     def _missing(self, end: wire.End) -> int:
         """Frames the end names (up to its last_seq) that have not arrived."""
         return 0 if end.last_seq is None else end.last_seq - (-1 if self.last_seq is None else self.last_seq)
@@ -431,12 +488,35 @@ class UpsamplerNode:
         """Run until stop is set, max_frames outputs, or (exit_on_end) the input stream's end has
         been forwarded; returns the final counters. Raises StreamTimeout when a bounded wait
         (wait_timeout, input_timeout) runs out."""
+        run = self._open(stop)
+        try:
+            self._await_subscribers(run)
+            log.info(
+                "%s: %s -> %s (%s), %s rate %.3g, drop policy %s",
+                self.p.name,
+                self.p.input,
+                self.p.output,
+                self.p.output_topic,
+                self.p.method,
+                self.p.scan.rate,
+                self.p.drop_policy,
+            )
+            while not stop.is_set() and self._step(run):
+                pass
+        finally:
+            self._close(run)
+        totals = dict(self.counters.total)
+        log.info("%s stopped: %s", self.p.name, " ".join(f"{k}={v}" for k, v in totals.items()))
+        return totals
+
+    def _open(self, stop: threading.Event) -> _Run:
+        """Warm the upsampler up (before any socket: a publisher waiting for subscribers waits
+        for us, no frame pays it), open the sockets, start the receiver and publisher."""
         from node.methods import make_upsampler
         from node.startup import process_age_s, warm_up
 
         p = self.p
         upsample = make_upsampler(p.method, p.scan, self.projector, p.model)
-        # Before any socket: a publisher waiting for subscribers waits for us; no frame pays it.
         warmup_s = warm_up(upsample)
         self.counters.startup.update(warmup_s=round(warmup_s, 3), ready_s=process_age_s())
         log.info(
@@ -458,83 +538,110 @@ class UpsamplerNode:
         tx = threading.Thread(target=self._publish, args=(done, pub), name="publisher", daemon=True)
         rx.start()
         tx.start()
-        published = 0
-        timeout: str | None = None
-        try:
-            t_wait = time.monotonic()
-            while not stop.is_set() and not self.subscribed.wait(0.05):
-                if p.wait_timeout and time.monotonic() - t_wait > p.wait_timeout:
-                    timeout = (
-                        f"{p.name}: fewer than {p.wait_subscribers} subscriber(s) of {p.output_topic} on "
-                        f"{p.output} within {p.wait_timeout:g} s (--wait-timeout)"
-                    )
-                    raise StreamTimeout(timeout)
-            if credit is not None and not stop.is_set():
-                sockets.send_credit(credit)
-            t_credit = self.t_input = time.monotonic()
-            end_state: dict = {}
-            log.info(
-                "%s: %s -> %s (%s), %s rate %.3g", p.name, p.input, p.output, p.output_topic, p.method, p.scan.rate
-            )
-            while not stop.is_set():
-                self._ack_end(credit, end_state)
-                item, refunds = self.slot.take(0.1)
-                for _ in range(refunds if credit is not None else 0):
-                    sockets.send_credit(credit)
-                if item is None:
-                    if self._end_ready(credit, end_state):
-                        self.out.put(self.end)
-                        log.info("%s: end of stream forwarded after seq %s", p.name, self.last_seq)
-                        if p.exit_on_end:
-                            break
-                        self.end = None
-                        continue
-                    # A credit can be lost (the replay restarted, it was sent before the connection
-                    # was up) or the frame it brought (a dropped connection): without a retry both
-                    # sides would wait for each other for ever. It names the last seq received, so
-                    # the replay sends that frame's successor again rather than a new one.
-                    if credit is not None and time.monotonic() - t_credit > p.credit_timeout:
-                        sockets.send_retry(credit, self.last_seq)
-                        self.counters.add(retries=1)
-                        t_credit = time.monotonic()
-                    if p.input_timeout and time.monotonic() - self.t_input > p.input_timeout:
-                        timeout = f"{p.name}: no input on {p.input} for {p.input_timeout:g} s (--input-timeout)"
-                        raise StreamTimeout(timeout)
-                    continue
-                if credit is not None:  # ask for the next scan now so it arrives while we work
-                    sockets.send_credit(credit)
-                    t_credit = time.monotonic()
-                cloud, frames, t_recv, decode_ms = item
-                seq = cloud.seq
-                out = self._process(cloud, t_recv, decode_ms, upsample)
-                del frames, cloud  # release the zero-copy receive buffers
-                if out is not None:
-                    self.out.put((out[0], t_recv, out[1], seq))
-                    published += 1
-                    if p.max_frames and published >= p.max_frames:
-                        break
-        finally:
-            stop.set()
-            rx.join(10.0)  # it polls every 100 ms: at once, unless the CPU is starved
-            leftover = self.slot.clear()
-            if leftover:  # in-flight when stopped: dropped, and counted
-                self.counters.add(dropped=leftover)
-            done.set()
-            tx.join(10.0 + (p.end_timeout if self.end is not None else 0.0))
-            # A socket is closed only once the thread using it is gone (closing it under a thread
-            # still polling it can abort the process in libzmq); else it is left to the process exit.
-            if not rx.is_alive():
-                sub.close(0)
-            if not tx.is_alive():
-                pub.close()
-            if rx.is_alive() or tx.is_alive():
-                log.error(
-                    "%s: a %s thread did not stop within 10 s; its socket is left open",
-                    p.name,
-                    "receiver" if rx.is_alive() else "publisher",
+        return _Run(stop, upsample, sub, pub, credit, rx, tx, done)
+
+    def _await_subscribers(self, run: _Run) -> None:
+        """Wait for wait_subscribers output subscribers (StreamTimeout after wait_timeout), then
+        send the first credit (pull mode)."""
+        p, t_wait = self.p, time.monotonic()
+        while not run.stop.is_set() and not self.subscribed.wait(0.05):
+            if p.wait_timeout and time.monotonic() - t_wait > p.wait_timeout:
+                raise StreamTimeout(
+                    f"{p.name}: fewer than {p.wait_subscribers} subscriber(s) of {p.output_topic} on "
+                    f"{p.output} within {p.wait_timeout:g} s (--wait-timeout)"
                 )
-            if credit is not None:
-                credit.close(0)
-        totals = dict(self.counters.total)
-        log.info("%s stopped: %s", p.name, " ".join(f"{k}={v}" for k, v in totals.items()))
-        return totals
+        if run.credit is not None and not run.stop.is_set():
+            sockets.send_credit(run.credit)
+        run.t_credit = self.t_input = time.monotonic()
+
+    def _step(self, run: _Run) -> bool:
+        """One turn of the worker: take the next scan and process it, or, with none, see to the
+        end of stream and the timeouts. False when the node is done (max_frames, the end)."""
+        self._ack_end(run.credit, run.end_state)
+        scan, refunds = self.queue.take(0.1)
+        for _ in range(refunds if run.credit is not None else 0):
+            sockets.send_credit(run.credit)
+        if scan is None:
+            return self._idle(run)
+        if run.credit is not None:  # ask for the next scan now so it arrives while we work
+            sockets.send_credit(run.credit)
+            run.t_credit = time.monotonic()
+        t0 = time.perf_counter()
+        out = process(scan, run.upsample, self.p.output_topic, self.rejects)
+        if out.status == "rejected":
+            self.counters.reject("upsampler")
+        elif out.status == "failed":
+            self.counters.add(failed=1)
+        if out.msg is None:
+            return True
+        if out.ring_source:
+            self.counters.rings(out.ring_source)
+        self.counters.add(points_out=out.n_out)
+        lat = {"decode": scan.decode_ms, "queue": (t0 - scan.t_recv) * 1e3 - scan.decode_ms, **out.timings_ms}
+        self.out.put((out.msg, scan.t_recv, lat, scan.cloud.seq))
+        run.published += 1
+        return not (self.p.max_frames and run.published >= self.p.max_frames)
+
+    def _idle(self, run: _Run) -> bool:
+        """No scan came within the take's wait: forward the end once it is ready (False: exit
+        on it), retry a lost credit, give up after input_timeout (StreamTimeout)."""
+        p = self.p
+        if self._end_ready(run.credit, run.end_state):
+            self.out.put(self.end)
+            log.info("%s: end of stream forwarded after seq %s", p.name, self.last_seq)
+            if p.exit_on_end:
+                return False
+            self.end = None
+            return True
+        # A credit can be lost (the replay restarted, it was sent before the connection was up)
+        # or the frame it brought (a dropped connection): without a retry both sides would wait
+        # for each other for ever. It names the last seq received, so the replay sends that
+        # frame's successor again rather than a new one.
+        if run.credit is not None and time.monotonic() - run.t_credit > p.credit_timeout:
+            sockets.send_retry(run.credit, self.last_seq)
+            self.counters.add(retries=1)
+            run.t_credit = time.monotonic()
+        if p.input_timeout and time.monotonic() - self.t_input > p.input_timeout:
+            raise StreamTimeout(f"{p.name}: no input on {p.input} for {p.input_timeout:g} s (--input-timeout)")
+        return True
+
+    def _close(self, run: _Run) -> None:
+        """Stop the threads (the queued scans counted as dropped, "stopped"), let the publisher
+        send what is done and the final stats, close the sockets."""
+        p = self.p
+        run.stop.set()
+        run.rx.join(10.0)  # it polls every 100 ms: at once, unless the CPU is starved
+        self.counters.drop("stopped", self.queue.clear())
+        run.done.set()
+        run.tx.join(10.0 + (p.end_timeout if self.end is not None else 0.0))
+        # A socket is closed only once the thread using it is gone (closing it under a thread
+        # still polling it can abort the process in libzmq); else it is left to the process exit.
+        if not run.rx.is_alive():
+            run.sub.close(0)
+        if not run.tx.is_alive():
+            run.pub.close()
+        if run.rx.is_alive() or run.tx.is_alive():
+            log.error(
+                "%s: a %s thread did not stop within 10 s; its socket is left open",
+                p.name,
+                "receiver" if run.rx.is_alive() else "publisher",
+            )
+        if run.credit is not None:
+            run.credit.close(0)
+
+
+@dataclass
+class _Run:
+    """The resources and loop state of one UpsamplerNode.run (_open makes it, _close ends it)."""
+
+    stop: threading.Event
+    upsample: object  # node.methods.make_upsampler's callable
+    sub: object
+    pub: object
+    credit: object | None  # the credit PUSH socket (pull mode), else None
+    rx: threading.Thread
+    tx: threading.Thread
+    done: threading.Event  # set once no more output comes: the publisher drains and exits
+    t_credit: float = 0.0  # when the latest credit or retry went out
+    published: int = 0  # outputs handed to the publisher
+    end_state: dict = field(default_factory=dict)  # _end_ready / _ack_end's state

@@ -49,7 +49,7 @@ import zmq
 
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog
-from node.node import NodeParams, deliver_end, output_fields, scan_array
+from node.node import NodeParams, decode_scan, deliver_end, process
 
 log = logging.getLogger("sapcu.scaleout")
 
@@ -84,122 +84,148 @@ class DistributorParams:
 
 def run_distributor(p: DistributorParams, stop: threading.Event) -> dict:
     """Hand out scans to ready workers until stop is set; returns the final counts."""
-    epoch = os.urandom(8)
-    counts = dict(
-        frames_in=0,
-        dispatched=0,
-        dropped=0,
-        rejected=0,
-        seq_gaps=0,
-        workers=0,
-        connections_dropped=0,
-        connections_left=0,
-    )
-    last_seq = None  # seq of the latest scan taken (seq_gaps)
-    reasons: dict[str, int] = {}
-    rejects, unreachable = RateLimitedLog(log), RateLimitedLog(log, per_s=1)
-    # Guarded before it connects: reconnects after a message over --maxmsgsize.
-    sub, guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
-    router = sockets.make_socket(zmq.ROUTER, p.work, bind=True, opts=p.socket)
-    router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a job for a worker that left fails loudly: try the next
-    to_merger = sockets.make_socket(
-        zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(**{**p.socket.__dict__, "sndhwm": 10000})
-    )  # small control messages: never drop a skip
-    ready: list[bytes] = []  # workers waiting for a job, oldest first
-    seen: set[bytes] = set()  # the same, as a set (a worker repeats "ready" when idle)
-    known: set[bytes] = set()  # every worker identity ever seen (the "workers" count)
-    pending = None  # (job id, frames): the 1-slot newest-wins queue
-    next_job = 0
-    poller = zmq.Poller()
-    poller.register(sub, zmq.POLLIN)
-    poller.register(router, zmq.POLLIN)
-    next_stats = time.monotonic() + p.stats_period
-
-    def control(*frames):
-        try:
-            to_merger.send_multipart([*frames], flags=zmq.NOBLOCK)
-        except zmq.Again:  # 10000 queued: the merger is gone; its reorder timeout covers the gap
-            unreachable.log("merger unreachable: control message dropped")
-
-    def count_gaps(seq: int | None) -> None:
-        """Seq numbers skipped before seq (an end's last_seq counts the frames lost at the end)."""
-        nonlocal last_seq
-        if seq is not None and last_seq is not None and seq > last_seq + 1:
-            counts["seq_gaps"] += seq - last_seq - 1
-        last_seq = seq if seq is not None else last_seq
-
-    def dispatch() -> None:
-        nonlocal pending
-        while pending is not None and ready:
-            ident = ready.pop(0)
-            seen.discard(ident)
-            try:
-                router.send_multipart([ident, epoch, _job(pending[0]), *pending[1]], copy=False)
-                counts["dispatched"] += 1
-                # Every job id reaches the merger in order on this one pipe (sent or skip): it
-                # knows exactly which results to wait for.
-                control(SENT, epoch, _job(pending[0]))
-                pending = None
-            except zmq.ZMQError as exc:  # EHOSTUNREACH: that worker is gone
-                log.info("worker %s gone (%s): job %d goes to the next", ident.hex(), exc.strerror, pending[0])
-
-    log.info("distributor: %s -> workers on %s, results to %s", p.input, p.work, p.results)
+    d = Distributor(p)
     try:
         while not stop.is_set():
-            broke, left = guard.check()
-            counts["connections_dropped"] += broke
-            counts["connections_left"] += left
-            for sock, _ in poller.poll(100):
-                if sock is router:
-                    msg = router.recv_multipart()
-                    if len(msg) == 2 and msg[1] == READY and msg[0] not in seen:
-                        if msg[0] not in known:
-                            known.add(msg[0])
-                            counts["workers"] = len(known)
-                        ready.append(msg[0])
-                        seen.add(msg[0])
-                    continue
-                frames = sub.recv_multipart(copy=False)
-                try:
-                    if wire.is_end(frames) and wire.topic_of(frames) == p.input_topic:
-                        end = wire.decode_end(frames)  # valid: the stream ended (not a rejection)
-                        counts["ends"] = counts.get("ends", 0) + 1
-                        log.info("end of stream on %s after seq %s", p.input_topic, end.last_seq)
-                        count_gaps(None if end.last_seq is None else end.last_seq + 1)  # named, never came
-                        last_seq = None  # a next stream starts its own numbering
-                        body = {"last_seq": end.last_seq, "frames": end.frames, "counts": end.counts}
-                        # its counts first: the merger's end carries them, seq_gaps at the end included
-                        control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
-                        control(END, epoch, _job(next_job), json.dumps(body).encode())
-                        continue
-                    cloud = wire.check(frames, p.input_topic, scan=True, max_points=p.max_points)
-                except wire.WireError as exc:
-                    counts["rejected"] += 1
-                    reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
-                    rejects.log("rejected message on %s (%s): %s", p.input_topic, exc.reason, exc)
-                    count_gaps(exc.seq)  # a numbered frame rejected is no gap (None: not one of the stream's)
-                    continue
-                counts["frames_in"] += 1
-                count_gaps(cloud.seq)
-                if pending is not None:  # newest wins: tell the merger not to wait for it
-                    counts["dropped"] += 1
-                    control(SKIP, epoch, _job(pending[0]), b"dropped")
-                pending = (next_job, frames)
-                next_job += 1
-            dispatch()
-            if time.monotonic() >= next_stats:
-                control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
-                next_stats += p.stats_period
+            d.step()
     finally:
-        if pending is not None:
-            counts["dropped"] += 1
-            control(SKIP, epoch, _job(pending[0]), b"dropped")
-        control(DSTATS, epoch, json.dumps({**counts, "rejected_by_reason": reasons}).encode())
-        guard.close()
-        for s in (sub, router, to_merger):
+        d.close()
+    log.info("distributor stopped: %s", " ".join(f"{k}={v}" for k, v in d.counts.items()))
+    return d.counts
+
+
+class Distributor:
+    """run_distributor's sockets and state: __init__ opens, step() is one poll turn, close()
+    reports the pending scan as dropped, sends the final counts and closes."""
+
+    def __init__(self, p: DistributorParams):
+        self.p = p
+        self.epoch = os.urandom(8)
+        self.counts = dict(
+            frames_in=0,
+            dispatched=0,
+            dropped=0,
+            rejected=0,
+            seq_gaps=0,
+            workers=0,
+            connections_dropped=0,
+            connections_left=0,
+        )
+        self.last_seq: int | None = None  # seq of the latest scan taken (seq_gaps)
+        self.reasons: dict[str, int] = {}
+        self.rejects, self.unreachable = RateLimitedLog(log), RateLimitedLog(log, per_s=1)
+        # Guarded before it connects: reconnects after a message over --maxmsgsize.
+        self.sub, self.guard = sockets.make_guarded_sub(p.input, [p.input_topic], opts=p.socket)
+        self.router = sockets.make_socket(zmq.ROUTER, p.work, bind=True, opts=p.socket)
+        self.router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a job for a worker that left fails loudly: try the next
+        self.to_merger = sockets.make_socket(
+            zmq.PUSH, p.results, bind=False, opts=sockets.SocketOptions(**{**p.socket.__dict__, "sndhwm": 10000})
+        )  # small control messages: never drop a skip
+        self.ready: list[bytes] = []  # workers waiting for a job, oldest first
+        self.seen: set[bytes] = set()  # the same, as a set (a worker repeats "ready" when idle)
+        self.known: set[bytes] = set()  # every worker identity ever seen (the "workers" count)
+        self.pending = None  # (job id, frames): the 1-slot newest-wins queue
+        self.next_job = 0
+        self.poller = zmq.Poller()
+        self.poller.register(self.sub, zmq.POLLIN)
+        self.poller.register(self.router, zmq.POLLIN)
+        self.next_stats = time.monotonic() + p.stats_period
+        log.info("distributor: %s -> workers on %s, results to %s", p.input, p.work, p.results)
+
+    def step(self) -> None:
+        """Poll up to 100 ms: take "ready"s and scans, hand out what can be, send stats when due."""
+        broke, left = self.guard.check()
+        self.counts["connections_dropped"] += broke
+        self.counts["connections_left"] += left
+        for sock, _ in self.poller.poll(100):
+            if sock is self.router:
+                self._ready(self.router.recv_multipart())
+            else:
+                self._scan(self.sub.recv_multipart(copy=False))
+        self._dispatch()
+        if time.monotonic() >= self.next_stats:
+            self._stats()
+            self.next_stats += self.p.stats_period
+
+    def close(self) -> None:
+        if self.pending is not None:
+            self.counts["dropped"] += 1
+            self._control(SKIP, self.epoch, _job(self.pending[0]), b"dropped")
+        self._stats()
+        self.guard.close()
+        for s in (self.sub, self.router, self.to_merger):
             s.close()
-    log.info("distributor stopped: %s", " ".join(f"{k}={v}" for k, v in counts.items()))
-    return counts
+
+    def _control(self, *frames) -> None:
+        try:
+            self.to_merger.send_multipart([*frames], flags=zmq.NOBLOCK)
+        except zmq.Again:  # 10000 queued: the merger is gone; its reorder timeout covers the gap
+            self.unreachable.log("merger unreachable: control message dropped")
+
+    def _stats(self) -> None:
+        self._control(DSTATS, self.epoch, json.dumps({**self.counts, "rejected_by_reason": self.reasons}).encode())
+
+    def _count_gaps(self, seq: int | None) -> None:
+        """Seq numbers skipped before seq (an end's last_seq counts the frames lost at the end)."""
+        if seq is not None and self.last_seq is not None and seq > self.last_seq + 1:
+            self.counts["seq_gaps"] += seq - self.last_seq - 1
+        self.last_seq = seq if seq is not None else self.last_seq
+
+    def _ready(self, msg) -> None:
+        """A worker's "ready": it waits for one job (repeats while waiting are ignored)."""
+        if len(msg) == 2 and msg[1] == READY and msg[0] not in self.seen:
+            if msg[0] not in self.known:
+                self.known.add(msg[0])
+                self.counts["workers"] = len(self.known)
+            self.ready.append(msg[0])
+            self.seen.add(msg[0])
+
+    def _scan(self, frames) -> None:
+        """One input message: the end of stream, a rejected message, or the newest pending scan."""
+        p, counts = self.p, self.counts
+        try:
+            if wire.is_end(frames) and wire.topic_of(frames) == p.input_topic:
+                self._end(wire.decode_end(frames))  # valid: the stream ended (not a rejection)
+                return
+            cloud = wire.check(frames, p.input_topic, scan=True, max_points=p.max_points)
+        except wire.WireError as exc:
+            counts["rejected"] += 1
+            self.reasons[exc.reason] = self.reasons.get(exc.reason, 0) + 1
+            self.rejects.log("rejected message on %s (%s): %s", p.input_topic, exc.reason, exc)
+            self._count_gaps(exc.seq)  # a numbered frame rejected is no gap (None: not one of the stream's)
+            return
+        counts["frames_in"] += 1
+        self._count_gaps(cloud.seq)
+        if self.pending is not None:  # newest wins: tell the merger not to wait for it
+            counts["dropped"] += 1
+            self._control(SKIP, self.epoch, _job(self.pending[0]), b"dropped")
+        self.pending = (self.next_job, frames)
+        self.next_job += 1
+
+    def _end(self, end: wire.End) -> None:
+        self.counts["ends"] = self.counts.get("ends", 0) + 1
+        log.info("end of stream on %s after seq %s", self.p.input_topic, end.last_seq)
+        self._count_gaps(None if end.last_seq is None else end.last_seq + 1)  # named, never came
+        self.last_seq = None  # a next stream starts its own numbering
+        body = {"last_seq": end.last_seq, "frames": end.frames, "counts": end.counts}
+        # its counts first: the merger's end carries them, seq_gaps at the end included
+        self._stats()
+        self._control(END, self.epoch, _job(self.next_job), json.dumps(body).encode())
+
+    def _dispatch(self) -> None:
+        while self.pending is not None and self.ready:
+            ident = self.ready.pop(0)
+            self.seen.discard(ident)
+            job = self.pending[0]
+            try:
+                self.router.send_multipart([ident, self.epoch, _job(job), *self.pending[1]], copy=False)
+                self.counts["dispatched"] += 1
+                # Every job id reaches the merger in order on this one pipe (sent or skip): it
+                # knows exactly which results to wait for.
+                self._control(SENT, self.epoch, _job(job))
+                self.pending = None
+            except zmq.ZMQError as exc:  # EHOSTUNREACH: that worker is gone
+                log.info("worker %s gone (%s): job %d goes to the next", ident.hex(), exc.strerror, job)
 
 
 @dataclass
@@ -261,30 +287,14 @@ def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
 
 
 def _work(frames, n: NodeParams, upsample, rejects):
-    """Output frames for one job, or b"rejected" / b"failed"."""
-    from pipeline.errors import InputError
-
+    """Output frames for one job, or b"rejected" / b"failed": the node's decode_scan and process."""
     try:
-        cloud = wire.check(frames, n.input_topic, scan=True, max_points=n.max_points)
-        points, _ = upsample(scan_array(cloud), wire.ring_column(cloud.points, cloud.fields))
-    except InputError as exc:  # WireError included
-        rejects.log("rejected job (%s): %s", getattr(exc, "reason", "upsampler"), exc)
-        return b"rejected"
-    except Exception as exc:  # a bug must not stop the worker
-        log.error("job failed: %s: %s", type(exc).__name__, exc)
-        return b"failed"
-    try:
-        return wire.encode(
-            n.output_topic,
-            points,
-            seq=cloud.seq,
-            stamp_ns=cloud.stamp_ns,
-            frame_id=cloud.frame_id,
-            fields=output_fields(cloud),
-        )
+        scan = decode_scan(frames, n.input_topic, n.max_points)
     except wire.WireError as exc:
-        log.error("output of seq %d not publishable: %s", cloud.seq, exc)
-        return b"failed"
+        rejects.log("rejected job (%s): %s", exc.reason, exc)
+        return b"rejected"
+    out = process(scan, upsample, n.output_topic, rejects)
+    return out.msg if out.msg is not None else out.status.encode()
 
 
 @dataclass

@@ -9,6 +9,7 @@ the first send to the last receive. The node's own per-stage latencies come from
     .venv/bin/python scripts/bench_stream.py --source sim --frames 5
     .venv/bin/python scripts/bench_stream.py --source kitti        # the dev scans (../shared/...)
     .venv/bin/python scripts/bench_stream.py --source sim --pace 10  # 10 Hz, newest-wins drops
+    .venv/bin/python scripts/bench_stream.py --source fov --frames 100 --pace 10 --rate 8  # real FOV scans at 10 Hz
 """
 
 from __future__ import annotations
@@ -34,6 +35,16 @@ from replay.replay import ReplayOptions, replay  # noqa: E402
 from replay.simulate import Drive, Sensor  # noqa: E402
 
 KITTI = REPO.parent / "shared" / "data" / "kitti" / "full"
+FOV = [REPO.parent / "shared" / "data" / "kitti" / d for d in ("fov", "extra")]  # camera-FOV crops
+
+
+class Cycle(BinFolder):
+    """n frames cycling through the scan files of folders (seq 0..n-1, stamps i / 10 Hz): a long
+    stream from a few real scans."""
+
+    def __init__(self, folders, n: int):
+        files = [f for d in folders for f in BinFolder(str(d)).files]
+        self._set([files[i % len(files)] for i in range(n)], 10.0, 0)
 
 
 def _port() -> int:
@@ -71,6 +82,8 @@ def run(ds, name: str, args) -> dict:
     ]
     if args.fov:
         node_cmd += ["--fov", *(str(v) for v in args.fov)]
+    if args.drop_policy:
+        node_cmd += ["--drop-policy", args.drop_policy]
     if pull:
         node_cmd += ["--credit", ep_credit]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -105,6 +118,8 @@ def run(ds, name: str, args) -> dict:
             if wire.topic_of(frames) == wire.TOPIC_STATS:
                 stats = wire.decode_stats(frames)[1]
                 continue
+            if wire.is_end(frames):  # the replay's source ran out: the node forwarded its end
+                break
             c = wire.decode(frames)
             recv[c.seq], points[c.seq] = time.time_ns(), c.n_points
             if len(recv) >= len(ds):
@@ -137,12 +152,15 @@ def run(ds, name: str, args) -> dict:
         "e2e_latency_ms": {
             "mean": float(lat.mean()),
             "p50": float(np.median(lat)),
+            "p99": float(np.percentile(lat, 99)),
             "max": float(lat.max()),
             "first": float(lat[0]),
         },
         "throughput_fps": len(recv) / wall if wall > 0 else None,
         "throughput_points_out_per_s": sum(points.values()) / wall if wall > 0 else None,
         "node_dropped": (stats or {}).get("dropped"),
+        "node_dropped_by_reason": (stats or {}).get("dropped_by_reason"),
+        "in_order": seqs == sorted(recv, key=recv.get),
         "node_latency_ms_last_period": (stats or {}).get("latency_ms"),
     }
 
@@ -180,8 +198,8 @@ def transport(ds, name: str, scale: int, repeats: int = 20) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", choices=["sim", "kitti", "both"], default="both")
-    ap.add_argument("--frames", type=int, default=3, help="simulated frames")
+    ap.add_argument("--source", choices=["sim", "kitti", "fov", "both"], default="both")
+    ap.add_argument("--frames", type=int, default=3, help="simulated frames; fov: frames cycling through its 5 scans")
     ap.add_argument("--azimuth-step", type=float, default=0.1728, help="simulated sensor, degrees")
     ap.add_argument("--beams", type=int, default=64)
     ap.add_argument("--rate", type=float, default=8.0, help="upsampling rate")
@@ -191,6 +209,7 @@ def main() -> int:
     ap.add_argument(
         "--pace", type=float, default=0.0, help="publish at this many Hz (0 = pull: as fast as the node takes)"
     )
+    ap.add_argument("--drop-policy", default="", help="the node's --drop-policy (default: the node's own)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per source")
@@ -215,6 +234,8 @@ def main() -> int:
             sources.append(("kitti_dev", BinFolder(str(KITTI))))
         else:
             print(f"skipping KITTI: {KITTI} not present", file=sys.stderr)
+    if args.source == "fov":
+        sources.append(("kitti_fov", Cycle(FOV, args.frames)))
     results = []
     for name, ds in sources:
         if args.transport_only:
