@@ -387,31 +387,58 @@ class Reorder:
 
 def run_merger(p: MergerParams, stop: threading.Event) -> dict:
     """Publish results in seq order until stop (or max_frames); returns the final counts."""
-    pull = sockets.make_socket(
-        zmq.PULL, p.results, bind=True, opts=sockets.SocketOptions(**{**p.socket.__dict__, "rcvhwm": 1000})
-    )
+    m = Merger(p)
     try:
-        pub = sockets.make_pub(p.output, opts=p.socket)
-    except Exception:
-        pull.close(0)
-        raise
-    counts = dict(frames_out=0, dropped=0, rejected=0, failed=0, send_dropped=0, points_out=0)
-    dist: dict = {}
-    reorder = Reorder(p.window, p.timeout_s)
-    epoch = None
-    end = None  # (job the end follows, its JSON, when it came): forwarded once jobs < job are out
-    last_out = None  # seq of the latest cloud published (the end's last_seq)
-    t_start = time.monotonic()
-    next_stats = t_start + p.stats_period
+        if p.wait_subscribers:
+            m.pub.wait_for_subscribers(p.output_topic, p.wait_subscribers, stop=stop.is_set)
+        while not stop.is_set() and m.step():
+            pass
+    finally:
+        m.close()
+    final = json.loads(m.stats()[1])
+    log.info(
+        "%s stopped: frames_out=%d gave_up=%d late=%d",
+        p.name,
+        m.counts["frames_out"],
+        m.reorder.gave_up,
+        m.reorder.late,
+    )
+    return final
 
-    def stats() -> list[bytes]:
-        d_rej = dist.get("rejected", 0)
+
+class Merger:
+    """run_merger's sockets and state: __init__ opens, step() is one poll turn, close()
+    publishes what is held, the final stats, and closes."""
+
+    def __init__(self, p: MergerParams):
+        self.p = p
+        self.pull = sockets.make_socket(
+            zmq.PULL, p.results, bind=True, opts=sockets.SocketOptions(**{**p.socket.__dict__, "rcvhwm": 1000})
+        )
+        try:
+            self.pub = sockets.make_pub(p.output, opts=p.socket)
+        except Exception:
+            self.pull.close(0)
+            raise
+        self.counts = dict(frames_out=0, dropped=0, rejected=0, failed=0, send_dropped=0, points_out=0)
+        self.dist: dict = {}  # the distributor's latest counts
+        self.reorder = Reorder(p.window, p.timeout_s)
+        self.epoch = None
+        self.end = None  # (job the end follows, its JSON, when it came): forwarded once jobs < job are out
+        self.last_out = None  # seq of the latest cloud published (the end's last_seq)
+        self.t_start = time.monotonic()
+        self.next_stats = self.t_start + p.stats_period
+        log.info("merger: results on %s -> %s, window %d, timeout %.3g s", p.results, p.output, p.window, p.timeout_s)
+
+    def stats(self) -> list[bytes]:
+        """The stats message: the merger's counts with the distributor's."""
+        counts, dist, reorder = self.counts, self.dist, self.reorder
         body = {
-            "node": p.name,
+            "node": self.p.name,
             "time_ns": time.time_ns(),
-            "uptime_s": round(time.monotonic() - t_start, 3),
+            "uptime_s": round(time.monotonic() - self.t_start, 3),
             **counts,
-            "rejected": counts["rejected"] + d_rej,
+            "rejected": counts["rejected"] + dist.get("rejected", 0),
             "rejected_by_workers": counts["rejected"],
             "dropped": dist.get("dropped", 0),
             "gave_up": reorder.gave_up,
@@ -421,80 +448,82 @@ def run_merger(p: MergerParams, stop: threading.Event) -> dict:
             "workers": dist.get("workers", 0),
             "distributor": dist,
         }
-        return wire.encode_stats(p.stats_topic, body)
+        return wire.encode_stats(self.p.stats_topic, body)
 
-    log.info("merger: results on %s -> %s, window %d, timeout %.3g s", p.results, p.output, p.window, p.timeout_s)
-    try:
-        if p.wait_subscribers:
-            pub.wait_for_subscribers(p.output_topic, p.wait_subscribers, stop=stop.is_set)
-        while not stop.is_set():
-            now = time.monotonic()
-            out = []
-            if pull.poll(50):
-                msg = pull.recv_multipart(copy=False)
-                kind = msg[0].bytes
-                if kind == DSTATS and len(msg) == 3:
-                    try:
-                        dist = json.loads(msg[2].bytes)
-                    except ValueError:
-                        pass
-                elif kind in (DONE, SKIP, SENT, END) and not _bad([m.bytes for m in msg[:3]]):
-                    if msg[1].bytes != epoch:  # a new distributor run: flush, restart the numbering
-                        out += reorder.reset()
-                        epoch = msg[1].bytes
-                    if kind == DONE and len(msg) == 6:
-                        reorder.add(_num(msg[2].bytes), msg[3:], now)
-                    elif kind == SENT:
-                        reorder.expect(_num(msg[2].bytes))
-                    elif kind == END and len(msg) == 4:
-                        end = (_num(msg[2].bytes), msg[3].bytes, now)
-                    elif kind == SKIP:
-                        reason = msg[3].bytes if len(msg) > 3 else b""
-                        if reorder.add(_num(msg[2].bytes), None, now, ordered=reason == b"dropped") and reason in (
-                            b"rejected",
-                            b"failed",
-                        ):
-                            counts[reason.decode()] += 1
-            out += reorder.release(now)
-            forward = end is not None and (reorder.released(end[0]) or now - end[2] >= p.timeout_s)
-            if forward:  # jobs before the end still missing after timeout_s: a worker died with them
-                out += reorder.finish(end[0])
-            for frames in out:
-                last_out = json.loads(bytes(frames[1]))["seq"]
-                if pub.send(frames):
-                    counts["frames_out"] += 1
-                    counts["points_out"] += len(frames[2]) // 16  # x, y, z, intensity float32
-                else:
-                    counts["send_dropped"] += 1
-            if forward:  # everything before the end is out (or given up): final stats, then the end
-                pub.send(stats())
-                body = json.loads(end[1])
-                totals = {k: v for k, v in json.loads(stats()[1]).items() if k not in ("schema", "version")}
-                totals.update(input_last_seq=body.get("last_seq"), input_frames=body.get("frames"))
-                deliver_end(
-                    pub,
-                    wire.encode_end(p.output_topic, last_out, counts["frames_out"], totals),
-                    p.output_topic,
-                    p.end_timeout,
-                )
-                log.info("%s: end of stream forwarded after seq %s", p.name, last_out)
-                end = None
-                if p.exit_on_end:
-                    break
-            pub.poll_subscriptions(0)
-            if time.monotonic() >= next_stats:
-                pub.send(stats())
-                next_stats += p.stats_period
-            if p.max_frames and counts["frames_out"] >= p.max_frames:
-                break
-    finally:
-        for frames in reorder.reset():  # stopping: what is held goes out in order, nothing waits
-            counts["frames_out" if pub.send(frames) else "send_dropped"] += 1
-        pub.send(stats())
-        pull.close(0)
-        pub.close()
-    final = json.loads(stats()[1])
-    log.info(
-        "%s stopped: frames_out=%d gave_up=%d late=%d", p.name, counts["frames_out"], reorder.gave_up, reorder.late
-    )
-    return final
+    def step(self) -> bool:
+        """Poll up to 50 ms for one message, publish what is released in order, forward the end
+        once it is due, send stats when due. False when done (the end forwarded with
+        exit_on_end, or max_frames)."""
+        p, now = self.p, time.monotonic()
+        out = self._receive(self.pull.recv_multipart(copy=False), now) if self.pull.poll(50) else []
+        out += self.reorder.release(now)
+        end = self.end
+        forward = end is not None and (self.reorder.released(end[0]) or now - end[2] >= p.timeout_s)
+        if forward:  # jobs before the end still missing after timeout_s: a worker died with them
+            out += self.reorder.finish(end[0])
+        for frames in out:
+            self.last_out = json.loads(bytes(frames[1]))["seq"]
+            if self.pub.send(frames):
+                self.counts["frames_out"] += 1
+                self.counts["points_out"] += len(frames[2]) // 16  # x, y, z, intensity float32
+            else:
+                self.counts["send_dropped"] += 1
+        if forward:
+            self._forward_end(end[1])
+            if p.exit_on_end:
+                return False
+        self.pub.poll_subscriptions(0)
+        if time.monotonic() >= self.next_stats:
+            self.pub.send(self.stats())
+            self.next_stats += p.stats_period
+        return not (p.max_frames and self.counts["frames_out"] >= p.max_frames)
+
+    def _receive(self, msg, now: float) -> list:
+        """Take one message from the distributor or a worker; returns what a new distributor run
+        flushed (held results, in order)."""
+        kind, out = msg[0].bytes, []
+        if kind == DSTATS and len(msg) == 3:
+            try:
+                self.dist = json.loads(msg[2].bytes)
+            except ValueError:
+                pass
+            return out
+        if kind not in (DONE, SKIP, SENT, END) or _bad([m.bytes for m in msg[:3]]):
+            return out
+        if msg[1].bytes != self.epoch:  # a new distributor run: flush, restart the numbering
+            out = self.reorder.reset()
+            self.epoch = msg[1].bytes
+        job = _num(msg[2].bytes)
+        if kind == DONE and len(msg) == 6:
+            self.reorder.add(job, msg[3:], now)
+        elif kind == SENT:
+            self.reorder.expect(job)
+        elif kind == END and len(msg) == 4:
+            self.end = (job, msg[3].bytes, now)
+        elif kind == SKIP:
+            reason = msg[3].bytes if len(msg) > 3 else b""
+            if self.reorder.add(job, None, now, ordered=reason == b"dropped") and reason in (b"rejected", b"failed"):
+                self.counts[reason.decode()] += 1
+        return out
+
+    def _forward_end(self, end_json: bytes) -> None:
+        """Everything before the end is out (or given up): final stats, then the end."""
+        self.pub.send(self.stats())
+        body = json.loads(end_json)
+        totals = {k: v for k, v in json.loads(self.stats()[1]).items() if k not in ("schema", "version")}
+        totals.update(input_last_seq=body.get("last_seq"), input_frames=body.get("frames"))
+        deliver_end(
+            self.pub,
+            wire.encode_end(self.p.output_topic, self.last_out, self.counts["frames_out"], totals),
+            self.p.output_topic,
+            self.p.end_timeout,
+        )
+        log.info("%s: end of stream forwarded after seq %s", self.p.name, self.last_out)
+        self.end = None
+
+    def close(self) -> None:
+        for frames in self.reorder.reset():  # stopping: what is held goes out in order, nothing waits
+            self.counts["frames_out" if self.pub.send(frames) else "send_dropped"] += 1
+        self.pub.send(self.stats())
+        self.pull.close(0)
+        self.pub.close()
