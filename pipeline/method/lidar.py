@@ -217,29 +217,41 @@ def upsample_grid(
 ) -> ScanResult:
     """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
     virtual beams per ring, one point per input point and beam. No outlier test: a denser
-    sensor's pixel gets its point whatever f_d expects of it."""
-    from pipeline.method.scan_grid import grid_seeds, onto_rays
+    sensor's pixel gets its point whatever f_d expects of it, unless the projector sees the
+    scene (pipeline.method.scan_context): then every seed goes through it first, and those on
+    rays it expects to hold no return are the last chosen for the exact count."""
+    from pipeline.method.scan_grid import choose, grid_seeds, onto_rays
     from pipeline.method.scan_kernels import assemble
 
     n = len(pts)
+    context = getattr(projector, "sees_context", False)
     with timer.stage("rings"):
         img = _range_image(pts, rings)
     with timer.stage("seeds"):
         seeds = grid_seeds(img, cfg.rate)
-        chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
-        tri, bary, ray, start, hole = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start, seeds.hole))
-        # seeds between two rings; a hole's seeds stay where they start, unless the projector
-        # sees the scene around them (pipeline.method.scan_context)
-        on = np.arange(len(hole)) if getattr(projector, "sees_context", False) else np.flatnonzero(~hole)
     with timer.stage("encode"):
         feats = projector.encode(img)
     with timer.stage("f_n+f_d"):
-        p, _ = projector.project(
-            img, feats, tri[on], start[on].astype(np.float32), bary[on], batch_size=cfg.upsample.batch_size
-        )
-        projected = start.copy()
-        projected[on] = p
+        if context:  # hole seeds too: the model sees the scene around them
+            start = seeds.start.astype(np.float32)
+            p, err = projector.project(img, feats, seeds.tri, start, seeds.bary, batch_size=cfg.upsample.batch_size)
+            chosen = choose(seeds.key, target_new, err)
+            projected = p[chosen].astype(np.float64)
+        else:  # seeds between two rings; a hole's seeds stay where they start
+            chosen = choose(seeds.key, target_new)  # seeds kept in range-image order
+            on = np.flatnonzero(~seeds.hole[chosen])
+            projected = seeds.start[chosen]
+            tri_on = seeds.tri[chosen][on]
+            projected[on], _ = projector.project(
+                img,
+                feats,
+                tri_on,
+                projected[on].astype(np.float32),
+                seeds.bary[chosen][on],
+                batch_size=cfg.upsample.batch_size,
+            )
     with timer.stage("thin"):  # the name the other paths give their last stage
+        tri, bary, ray, start = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start))
         out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
     return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source)
 
