@@ -29,6 +29,7 @@ log = logging.getLogger("sapcu.record")
 PC2_TYPE = "sensor_msgs/msg/PointCloud2"
 STRING_TYPE = "std_msgs/msg/String"
 SEQ_KEY = "sapcu.seq:"
+RECORD_END_TIMEOUT_S = 30.0  # record: after a first end of stream, seconds to wait for the others (`--end-timeout`)
 
 
 def _typestore():
@@ -190,7 +191,6 @@ def recover(path: str | Path) -> int:
     The MCAP file is cut after its last complete record and closed with a footer without summary
     (readers then scan it); metadata.yaml is rebuilt from that scan and the seq journal.
     """
-    from rosbags.rosbag2.metadata import dump_qos_v9
     from rosbags.rosbag2.storage_mcap import McapReader
 
     p = Path(path)
@@ -198,6 +198,28 @@ def recover(path: str | Path) -> int:
     if len(mcaps) != 1:
         raise InputError(f"bag {p} has no metadata.yaml and {len(mcaps)} .mcap files; cannot recover it")
     f = mcaps[0]
+    _cut_after_last_record(f)
+    reader = McapReader(f)
+    try:
+        reader.open()
+    except Exception as exc:
+        raise InputError(f"cannot recover bag {p}: {exc}") from None
+    try:
+        conns, meta = list(reader.connections), reader.metadata  # close() clears them
+    finally:
+        reader.close()
+    journal = p / JOURNAL
+    info = _bag_info(f.name, conns, meta, _journal_seqs(journal))
+    _write_metadata(p, info)
+    journal.unlink(missing_ok=True)
+    count = info["message_count"]
+    log.warning("recovered bag %s (its recorder did not close it): %d message(s)", p, count)
+    return count
+
+
+def _cut_after_last_record(f: Path) -> None:
+    """Truncate an MCAP file after its last complete record and close it with a footer that has
+    no summary (readers then scan the data section); InputError if it is not MCAP."""
     with f.open("r+b") as bio:
         size = bio.seek(0, 2)
         bio.seek(0)
@@ -214,31 +236,33 @@ def recover(path: str | Path) -> int:
         bio.seek(end)
         # Footer: summary start 0, summary offset start 0, summary crc 0 -> "scan the data section".
         bio.write(b"\x02" + (20).to_bytes(8, "little") + bytes(20) + _MAGIC)
-    reader = McapReader(f)
-    try:
-        reader.open()
-    except Exception as exc:
-        raise InputError(f"cannot recover bag {p}: {exc}") from None
-    try:
-        conns, meta = list(reader.connections), reader.metadata  # close() clears them
-    finally:
-        reader.close()
+
+
+def _journal_seqs(journal: Path) -> dict[str, list[int]]:
+    """{topic: seqs in recording order} from the recorder's seq journal (none if it is missing)."""
     seqs: dict[str, list[int]] = {}
-    journal = p / JOURNAL
     if journal.exists():
         for line in journal.read_text(encoding="utf-8", errors="replace").splitlines():
             topic, _, seq = line.partition("\t")
             if seq.isdigit():  # a torn last line is skipped
                 seqs.setdefault(topic, []).append(int(seq))
+    return seqs
+
+
+def _bag_info(name: str, conns, meta, seqs: dict[str, list[int]]) -> dict:
+    """metadata.yaml's rosbag2_bagfile_information (version 9) for the one MCAP file `name`, from
+    its scanned connections and metadata and the journal's seqs (cut to the messages kept)."""
+    from rosbags.rosbag2.metadata import dump_qos_v9
+
     counts = {c.topic: c.msgcount for c in conns}
     custom = {SEQ_KEY + t: _runs(v[: counts.get(t, 0)]) for t, v in seqs.items() if counts.get(t)}
     count = sum(counts.values())
     start = meta.start_time if count else 0
     duration = max(0, meta.duration - 1) if count else 0
-    info = {
+    return {
         "version": 9,
         "storage_identifier": "mcap",
-        "relative_file_paths": [f.name],
+        "relative_file_paths": [name],
         "duration": {"nanoseconds": duration},
         "starting_time": {"nanoseconds_since_epoch": start},
         "message_count": count,
@@ -259,7 +283,7 @@ def recover(path: str | Path) -> int:
         "compression_mode": "",
         "files": [
             {
-                "path": f.name,
+                "path": name,
                 "starting_time": {"nanoseconds_since_epoch": start},
                 "duration": {"nanoseconds": duration},
                 "message_count": count,
@@ -268,6 +292,10 @@ def recover(path: str | Path) -> int:
         "custom_data": custom or None,
         "ros_distro": "rosbags",
     }
+
+
+def _write_metadata(p: Path, info: dict) -> None:
+    """Write p/metadata.yaml by renaming a complete temporary (never a half file)."""
     from ruamel.yaml import YAML
 
     yaml = YAML(typ="safe")
@@ -276,9 +304,6 @@ def recover(path: str | Path) -> int:
     with tmp.open("w", encoding="utf-8") as out:
         yaml.dump({"rosbag2_bagfile_information": info}, out)
     tmp.replace(p / "metadata.yaml")
-    journal.unlink(missing_ok=True)
-    log.warning("recovered bag %s (its recorder did not close it): %d message(s)", p, count)
-    return count
 
 
 def _custom_data(reader) -> dict:
@@ -398,7 +423,7 @@ def record(
     opts: sockets.SocketOptions | None = None,
     ready: threading.Event | None = None,
     stop_at_end: bool = True,
-    end_timeout_s: float = 30.0,
+    end_timeout_s: float = RECORD_END_TIMEOUT_S,
 ) -> dict:
     """Subscribe to topics on endpoints and store every message until stop / limits / the end of
     stream; counts dict (received, recorded, rejected, rejected_by_reason, ended, end_timed_out).
@@ -412,29 +437,9 @@ def record(
     """
     if not topics:
         raise InputError("record needs at least one --topic")
-    wanted = set(topics)
+    state = _Recording(set(topics), stop_at_end, end_timeout_s)
     sub, guard = sockets.make_guarded_sub(endpoints, topics, opts=opts)  # reconnects after a message over --maxmsgsize
-    counts = {
-        "received": 0,
-        "recorded": 0,
-        "rejected": 0,
-        "rejected_by_reason": {},
-        "ended": False,
-        "end_timed_out": False,
-        "connections_dropped": 0,
-        "connections_left": 0,
-    }
     deadline = time.monotonic() + duration_s if duration_s > 0 else None
-    ends: dict[str, wire.End] = {}
-    end_deadline = None
-    rejects = RateLimitedLog(log)
-
-    def reject(topic: str, exc: wire.WireError) -> None:
-        counts["rejected"] += 1
-        by = counts["rejected_by_reason"]
-        by[exc.reason] = by.get(exc.reason, 0) + 1
-        rejects.log("rejected message on %s (%s): %s", topic[:80], exc.reason, exc)
-
     try:
         with BagRecorder(bag_path) as rec:
             if ready is not None:
@@ -442,54 +447,98 @@ def record(
             while not stop.is_set():
                 if deadline is not None and time.monotonic() > deadline:
                     break
-                if end_deadline is not None and time.monotonic() > end_deadline:
-                    missing = sorted(t for t, k in rec.kinds.items() if k == "cloud" and t not in ends)
-                    silent = sorted(wanted - set(rec.kinds) - set(ends))
-                    if missing:
-                        log.error(
-                            "no end of stream on %s within %g s of the first one (--end-timeout)",
-                            ", ".join(missing),
-                            end_timeout_s,
-                        )
-                        counts["end_timed_out"] = True
-                    else:
-                        log.warning(
-                            "nothing ever arrived on %s; stopping %g s after the end of stream",
-                            ", ".join(silent),
-                            end_timeout_s,
-                        )
+                if state.end_waited_out(rec):
                     break
                 frames = sockets.recv_frames(sub, 100)
-                broke, left = guard.check()
-                counts["connections_dropped"] += broke
-                counts["connections_left"] += left
+                state.count_connections(*guard.check())
                 if frames is None:
                     continue
-                counts["received"] += 1
-                topic = wire.topic_of(frames)
-                try:
-                    if topic not in wanted:
-                        raise wire.WireError(f"unexpected topic {topic[:80]!r}", "topic")
-                    if wire.is_end(frames):
-                        if rec.kinds.get(topic) == "stats":
-                            raise wire.WireError(f"topic {topic[:80]!r} carries stats, not a stream", "frames")
-                        ends[topic] = wire.decode_end(frames)
-                        counts["received"] -= 1  # not a message of the stream
-                        if stop_at_end:
-                            end_deadline = end_deadline or time.monotonic() + end_timeout_s
-                            # every wanted topic ended, or known to carry stats (they have no end)
-                            if all(t in ends or rec.kinds.get(t) == "stats" for t in wanted):
-                                counts["ended"] = True
-                                break
-                        continue
-                    rec.write_frames(frames)
-                    counts["recorded"] += 1
-                except wire.WireError as exc:
-                    reject(topic, exc)
-                if max_messages and counts["recorded"] >= max_messages:
+                if state.step(rec, frames):
+                    break
+                if max_messages and state.counts["recorded"] >= max_messages:
                     break
     finally:
         guard.close()
         sub.close(0)
-    counts["ended"] = counts["ended"] or bool(ends)
-    return counts
+    state.counts["ended"] = state.counts["ended"] or bool(state.ends)
+    return state.counts
+
+
+class _Recording:
+    """record's state between messages: the counts, the ends seen, the end-of-stream deadline."""
+
+    def __init__(self, wanted: set[str], stop_at_end: bool, end_timeout_s: float):
+        self.wanted, self.stop_at_end, self.end_timeout_s = wanted, stop_at_end, end_timeout_s
+        self.counts = {
+            "received": 0,
+            "recorded": 0,
+            "rejected": 0,
+            "rejected_by_reason": {},
+            "ended": False,
+            "end_timed_out": False,
+            "connections_dropped": 0,
+            "connections_left": 0,
+        }
+        self.ends: dict[str, wire.End] = {}
+        self.end_deadline: float | None = None
+        self.rejects = RateLimitedLog(log)
+
+    def count_connections(self, broke: int, left: int) -> None:
+        self.counts["connections_dropped"] += broke
+        self.counts["connections_left"] += left
+
+    def end_waited_out(self, rec: BagRecorder) -> bool:
+        """True (and one line logged) once end_timeout_s have passed since the first end of stream."""
+        if self.end_deadline is None or time.monotonic() <= self.end_deadline:
+            return False
+        missing = sorted(t for t, k in rec.kinds.items() if k == "cloud" and t not in self.ends)
+        silent = sorted(self.wanted - set(rec.kinds) - set(self.ends))
+        if missing:
+            log.error(
+                "no end of stream on %s within %g s of the first one (--end-timeout)",
+                ", ".join(missing),
+                self.end_timeout_s,
+            )
+            self.counts["end_timed_out"] = True
+        else:
+            log.warning(
+                "nothing ever arrived on %s; stopping %g s after the end of stream",
+                ", ".join(silent),
+                self.end_timeout_s,
+            )
+        return True
+
+    def step(self, rec: BagRecorder, frames) -> bool:
+        """Store, or count as rejected, one received message; True once every stream has ended."""
+        counts = self.counts
+        counts["received"] += 1
+        topic = wire.topic_of(frames)
+        try:
+            if topic not in self.wanted:
+                raise wire.WireError(f"unexpected topic {topic[:80]!r}", "topic")
+            if wire.is_end(frames):
+                return self._end(rec, topic, frames)
+            rec.write_frames(frames)
+            counts["recorded"] += 1
+        except wire.WireError as exc:
+            self._reject(topic, exc)
+        return False
+
+    def _end(self, rec: BagRecorder, topic: str, frames) -> bool:
+        if rec.kinds.get(topic) == "stats":
+            raise wire.WireError(f"topic {topic[:80]!r} carries stats, not a stream", "frames")
+        self.ends[topic] = wire.decode_end(frames)
+        self.counts["received"] -= 1  # not a message of the stream
+        if self.stop_at_end:
+            self.end_deadline = self.end_deadline or time.monotonic() + self.end_timeout_s
+            # every wanted topic ended, or known to carry stats (they have no end)
+            if all(t in self.ends or rec.kinds.get(t) == "stats" for t in self.wanted):
+                self.counts["ended"] = True
+                return True
+        return False
+
+    def _reject(self, topic: str, exc: wire.WireError) -> None:
+        self.counts["rejected"] += 1
+        by = self.counts["rejected_by_reason"]
+        by[exc.reason] = by.get(exc.reason, 0) + 1
+        self.rejects.log("rejected message on %s (%s): %s", topic[:80], exc.reason, exc)

@@ -178,13 +178,8 @@ def replay(
     credits = _Credits(sink, pub, stats) if sink is not None else None
     try:
         log.info("publishing on %s at %s; %s", topic, pub.endpoint, _node_hint(topic))
-        if opts.wait_subscribers > 0:
-            log.info("waiting for %d subscriber(s) of %s", opts.wait_subscribers, topic)
-            ok = pub.wait_for_subscribers(topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
-            if not ok:
-                if not stop.is_set():
-                    raise StreamTimeout(_no_subscriber(topic, pub, opts))
-                return stats
+        if opts.wait_subscribers > 0 and not _wait_for_subscribers(pub, topic, opts, stop):
+            return stats
         seq = 0
         clock = _Clock(opts.pace, opts.rate_hz)
         while not stop.is_set():
@@ -198,26 +193,8 @@ def replay(
                         break
                 else:
                     clock.wait(frame.pace_ns, stop)
-                frame_seq = seq if frame.seq is None else frame.seq
-                msg = wire.encode(
-                    topic,
-                    frame.points,
-                    seq=frame_seq,
-                    stamp_ns=frame.stamp_ns,
-                    frame_id=frame.frame_id if frame.topic else opts.frame_id,
-                    fields=frame.fields,
-                    height=frame.height,
-                )
-                pub.send(msg)
-                if credits is not None:
-                    credits.sent(frame_seq, msg)
-                pub.poll_subscriptions(0)
-                stats.send_times_ns[frame_seq] = time.time_ns()
-                stats.sent += 1
-                stats.last_seq = frame_seq
+                _publish(pub, credits, topic, frame, seq, opts, stats, on_sent)
                 seq += 1
-                if on_sent is not None:
-                    on_sent(frame_seq, msg)
             else:
                 stats.loops += 1
                 if opts.loop:
@@ -236,6 +213,39 @@ def replay(
         pub.close()
         if sink is not None:
             sink.close(0)
+
+
+def _wait_for_subscribers(pub: sockets.Publisher, topic: str, opts: ReplayOptions, stop: threading.Event) -> bool:
+    """Wait for opts.wait_subscribers subscribers of topic: True when they came, False when
+    stopped first; StreamTimeout (one line, _no_subscriber) when opts.wait_timeout_s ran out."""
+    log.info("waiting for %d subscriber(s) of %s", opts.wait_subscribers, topic)
+    ok = pub.wait_for_subscribers(topic, opts.wait_subscribers, opts.wait_timeout_s or None, stop.is_set)
+    if not ok and not stop.is_set():
+        raise StreamTimeout(_no_subscriber(topic, pub, opts))
+    return ok
+
+
+def _publish(pub: sockets.Publisher, credits, topic: str, frame, seq: int, opts: ReplayOptions, stats, on_sent) -> None:
+    """Encode and send one frame (its own seq, else seq), record it for credit retries and in stats."""
+    frame_seq = seq if frame.seq is None else frame.seq
+    msg = wire.encode(
+        topic,
+        frame.points,
+        seq=frame_seq,
+        stamp_ns=frame.stamp_ns,
+        frame_id=frame.frame_id if frame.topic else opts.frame_id,
+        fields=frame.fields,
+        height=frame.height,
+    )
+    pub.send(msg)
+    if credits is not None:
+        credits.sent(frame_seq, msg)
+    pub.poll_subscriptions(0)
+    stats.send_times_ns[frame_seq] = time.time_ns()
+    stats.sent += 1
+    stats.last_seq = frame_seq
+    if on_sent is not None:
+        on_sent(frame_seq, msg)
 
 
 def _no_subscriber(topic: str, pub: sockets.Publisher, opts: ReplayOptions) -> str:
