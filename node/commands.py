@@ -47,10 +47,13 @@ def add_upsample_args(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
+    """Add node, view, keys, distributor, worker, merger and launch, one parser builder each."""
+    for add in (_add_node, _add_view, _add_keys, _add_distributor, _add_worker, _add_merger, _add_launch):
+        add(subparsers)
+
+
+def _add_node(subparsers) -> None:
     from node.node import NodeParams
-    from node.scaleout import DistributorParams, MergerParams, WorkerParams
-    from node.viewer import ViewerParams
-    from node.viz import COLORS
 
     n = NodeParams()
     p = subparsers.add_parser("node", help="run the upsampler node (SUB scans -> PUB upsampled clouds)")
@@ -108,6 +111,12 @@ def register(subparsers) -> None:
     sockets.add_socket_args(p)
     p.set_defaults(func=run_node, _parser=p)
 
+
+def _add_view(subparsers) -> None:
+    from node.foxglove_view import add_foxglove_options
+    from node.viewer import ViewerParams
+    from node.viz import COLORS
+
     v = subparsers.add_parser(
         "view", help="view upsampled clouds: PNG frames headless, or live in the Foxglove app with --foxglove"
     )
@@ -132,18 +141,22 @@ def register(subparsers) -> None:
         default=vd.timeout_s,
         help="exit 1 with one line if no frame arrives for this many seconds (0 = wait)",
     )
-    from node.foxglove_view import add_foxglove_options
-
     add_foxglove_options(v)  # issue 12: --foxglove live view (node/foxglove_view.py)
     sockets.add_socket_args(v)
     v.set_defaults(func=run_view, _parser=v)
 
+
+def _add_keys(subparsers) -> None:
     k = subparsers.add_parser(
         "keys", help="write a CURVE keypair (NAME.key public, NAME.key_secret) for encrypted links"
     )
     k.add_argument("folder", help="folder for the key files (created)")
     k.add_argument("--name", default="sapcu", help="file name stem, e.g. the machine or process name")
     k.set_defaults(func=run_keys)
+
+
+def _add_distributor(subparsers) -> None:
+    from node.scaleout import DistributorParams
 
     d = subparsers.add_parser("distributor", help="scale-out: hand scans to N workers (ROUTER), newest wins")
     d.add_argument("--params", help="TOML file of these parameters (same names)")
@@ -159,6 +172,10 @@ def register(subparsers) -> None:
     sockets.add_socket_args(d)
     d.set_defaults(func=run_distributor, _parser=d)
 
+
+def _add_worker(subparsers) -> None:
+    from node.scaleout import WorkerParams
+
     w = subparsers.add_parser(
         "worker", help="scale-out: an upsampler worker (jobs from a distributor, results to a merger)"
     )
@@ -173,6 +190,10 @@ def register(subparsers) -> None:
     add_upsample_args(w)
     sockets.add_socket_args(w)
     w.set_defaults(func=run_worker, _parser=w)
+
+
+def _add_merger(subparsers) -> None:
+    from node.scaleout import MergerParams
 
     m = subparsers.add_parser("merger", help="scale-out: publish the workers' results in seq order")
     m.add_argument("--params", help="TOML file of these parameters (same names)")
@@ -205,17 +226,21 @@ def register(subparsers) -> None:
     sockets.add_socket_args(m)
     m.set_defaults(func=run_merger, _parser=m)
 
+
+def _add_launch(subparsers) -> None:
+    from node.launch import FINISH_TIMEOUT_S, GRACE_S, TIMEOUT_S
+
     la = subparsers.add_parser("launch", help="start the processes of a launch file (launch/*.toml)")
     la.add_argument("file", help="launch file, e.g. launch/default.toml")
     la.add_argument("overrides", nargs="*", metavar="NAME:=VALUE", help="launch arguments, ROS 2 style")
-    la.add_argument("--grace", type=float, default=15.0, help="seconds a process gets to stop before it is killed")
+    la.add_argument("--grace", type=float, default=GRACE_S, help="seconds a process gets to stop before it is killed")
     la.add_argument(
         "--finish-timeout",
         type=float,
-        default=30.0,
+        default=FINISH_TIMEOUT_S,
         help="seconds the others may take to finish after a required process did (the stream ended)",
     )
-    la.add_argument("--timeout", type=float, default=0.0, help="seconds the whole launch may take (0 = no limit)")
+    la.add_argument("--timeout", type=float, default=TIMEOUT_S, help="seconds the whole launch may take (0 = no limit)")
     la.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     la.set_defaults(func=run_launch)
 

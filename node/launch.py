@@ -45,6 +45,11 @@ from pipeline.errors import InputError
 
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
+# The launch's limits, seconds (`sapcu launch --grace --finish-timeout --timeout` defaults):
+GRACE_S = 15.0  # SIGINT to SIGKILL for a process being stopped
+FINISH_TIMEOUT_S = 30.0  # how long the others may take to finish after a required process did
+TIMEOUT_S = 0.0  # the whole launch (0 = no limit)
+
 
 @dataclass
 class ProcessSpec:
@@ -165,10 +170,10 @@ def launch(
     path: str,
     overrides: list[str] = (),
     *,
-    grace_s: float = 15.0,
+    grace_s: float = GRACE_S,
     dry_run: bool = False,
-    finish_timeout_s: float = 30.0,
-    timeout_s: float = 0.0,
+    finish_timeout_s: float = FINISH_TIMEOUT_S,
+    timeout_s: float = TIMEOUT_S,
 ) -> int:
     """Run a launch file to its end (docs above); returns the exit code. finish_timeout_s: how
     long the others may take to finish after a required process did; timeout_s: the whole

@@ -13,9 +13,14 @@ log = logging.getLogger("sapcu.replay")
 
 
 def register(subparsers) -> None:
+    """Add replay and record, one parser builder each."""
+    _add_replay(subparsers)
+    _add_record(subparsers)
+
+
+def _add_replay(subparsers) -> None:
     from replay.datasets import SOURCES
     from replay.replay import ReplayOptions
-    from replay.sensors import SENSORS
 
     d = ReplayOptions()
     p = subparsers.add_parser(
@@ -70,12 +75,21 @@ def register(subparsers) -> None:
         default=d.end_timeout_s,
         help="--pull: seconds to wait, after the end of stream, for the consumer's acknowledgement",
     )
+    _add_sim_options(p)
+    add_socket_args(p)
+    p.set_defaults(func=run_replay, _parser=p)
+
+
+def _add_sim_options(p) -> None:
+    """The simulated drive's options; defaults from replay.sensors (the drive's, the sensor's)."""
+    from replay.sensors import DEFAULT_SENSOR, DRIVE_FRAMES, DRIVE_SEED, SENSORS, Sensor
+
     g = p.add_argument_group("simulated drive (--source sim)")
-    g.add_argument("--frames", type=int, default=20, help="frames in the drive")
-    g.add_argument("--seed", type=int, default=0, help="street and noise seed")
+    g.add_argument("--frames", type=int, default=DRIVE_FRAMES, help="frames in the drive")
+    g.add_argument("--seed", type=int, default=DRIVE_SEED, help="street and noise seed")
     g.add_argument(
         "--sensor",
-        default="hdl64e",
+        default=DEFAULT_SENSOR,
         choices=list(SENSORS),
         help="sensor profile: elevations and azimuth step (replay/sensors.py SENSORS; vlp32c: non-uniform beams)",
     )
@@ -84,15 +98,17 @@ def register(subparsers) -> None:
     )
     g.add_argument("--azimuth-step", type=float, default=0.0, help="degrees between firings (0: the profile's)")
     g.add_argument("--sim-fov", type=float, nargs=2, metavar=("LO", "HI"), help="azimuth window, degrees")
-    g.add_argument("--sim-max-range", type=float, default=120.0, help="metres")
+    g.add_argument("--sim-max-range", type=float, default=Sensor.max_range, help="metres")
     g.add_argument(
         "--write-drive",
         default="",
         metavar="ROOT",
         help="write the drive in KITTI raw layout under ROOT (date 2011_09_30, drive 0001) and exit",
     )
-    add_socket_args(p)
-    p.set_defaults(func=run_replay, _parser=p)
+
+
+def _add_record(subparsers) -> None:
+    from replay.bag import RECORD_END_TIMEOUT_S
 
     r = subparsers.add_parser("record", help="record topics to a rosbag2 bag (MCAP, sensor_msgs/msg/PointCloud2)")
     r.add_argument("output", help="bag folder to create")
@@ -103,7 +119,7 @@ def register(subparsers) -> None:
     r.add_argument(
         "--end-timeout",
         type=float,
-        default=30.0,
+        default=RECORD_END_TIMEOUT_S,
         help="after a first end of stream, seconds to wait for the other recorded streams' ends",
     )
     r.add_argument("--ignore-end", action="store_true", help="keep recording past the end of stream")

@@ -317,9 +317,9 @@ def sim_sensor(args):
     """The simulator's Sensor from CLI options: the --sensor profile (replay.sensors.SENSORS),
     --beams lasers spread over its elevation range (0: the profile's own), --azimuth-step
     (0: the profile's), the azimuth window and max range."""
-    from replay.sensors import SENSORS, sensor_profile
+    from replay.sensors import DEFAULT_SENSOR, SENSORS, sensor_profile
 
-    name = getattr(args, "sensor", "") or "hdl64e"
+    name = getattr(args, "sensor", "") or DEFAULT_SENSOR
     if name not in SENSORS:
         raise InputError(f"unknown --sensor {name!r}; use one of {', '.join(SENSORS)}")
     el = SENSORS[name]["elevations_deg"]

@@ -42,6 +42,13 @@ SENSORS = {
 }
 
 
+DEFAULT_SENSOR = "hdl64e"  # the profile a plain Sensor() is
+# The simulated drive's defaults (replay/simulate.py Drive, `sapcu replay --frames --seed`), here so
+# the CLI reads them without loading the simulator (open3d):
+DRIVE_FRAMES = 20
+DRIVE_SEED = 0
+
+
 def sensor_profile(name: str, **overrides) -> Sensor:
     """The Sensor of a profile name (SENSORS), with any other Sensor fields overridden."""
     if name not in SENSORS:

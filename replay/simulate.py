@@ -28,7 +28,13 @@ import open3d as o3d
 
 from pipeline.errors import InputError
 from pipeline.synthetic.shapes import street_scene
-from replay.sensors import Sensor, _hdl64_elevations, sensor_profile  # noqa: F401  (the simulator's sensors)
+from replay.sensors import (  # noqa: F401  (the simulator's sensors)
+    DRIVE_FRAMES,
+    DRIVE_SEED,
+    Sensor,
+    _hdl64_elevations,
+    sensor_profile,
+)
 
 # --- scene ----------------------------------------------------------------------------------
 
@@ -106,8 +112,8 @@ class Raycaster:
 class Drive:
     """A simulated drive: frames are generated on demand, deterministically from the seed."""
 
-    n_frames: int = 20
-    seed: int = 0
+    n_frames: int = DRIVE_FRAMES
+    seed: int = DRIVE_SEED
     sensor: Sensor = field(default_factory=Sensor)
     start_ns: int = 1_317_376_800_000_000_000  # 2011-09-30 10:00:00 UTC, KITTI-era clock
     lane_y: float = 0.0  # the scene puts the sensor's lane at y = 0

@@ -74,6 +74,12 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
 
 
 def register(sub) -> None:
+    """Add upsample, upsample-scan, train, train-scan, train-context and demo, one parser builder each."""
+    for add in (_add_upsample, _add_upsample_scan, _add_train, _add_train_scan, _add_train_context, _add_demo):
+        add(sub)
+
+
+def _add_upsample(sub) -> None:
     p = sub.add_parser("upsample", help="upsample an object point cloud by any rate r >= 1")
     p.add_argument("input", help=".xyz/.txt, .ply, .pcd, .npy or KITTI .bin")
     p.add_argument(
@@ -89,6 +95,8 @@ def register(sub) -> None:
     _add_exec_options(p)
     p.set_defaults(func=cmd_upsample)
 
+
+def _add_upsample_scan(sub) -> None:
     p = sub.add_parser(
         "upsample-scan",
         help="upsample a LiDAR scan (N x 4: x, y, z, reflectance) by r (default 8), "
@@ -108,6 +116,8 @@ def register(sub) -> None:
     add_dataset_options(p)  # issue 12: whole datasets, --engine ray (pipeline/app/dataset_job.py)
     p.set_defaults(func=cmd_upsample_scan)
 
+
+def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
     from pipeline.method.upsample import METHODS
     from pipeline.training.config import ObjectTrainConfig, TrainConfig
@@ -142,6 +152,8 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0 = all cores)")
     p.set_defaults(func=cmd_train)
 
+
+def _add_train_scan(sub) -> None:
     p = sub.add_parser(
         "train-scan",
         help="train the scan networks (encode-once f_n, f_d) on simulated streets and/or "
@@ -150,6 +162,8 @@ def register(sub) -> None:
     add_train_scan_options(p)
     p.set_defaults(func=cmd_train_scan)
 
+
+def _add_train_context(sub) -> None:
     p = sub.add_parser(
         "train-context",
         help="train the scene-context range model (a CNN over the range image, queried per seed) on "
@@ -158,6 +172,8 @@ def register(sub) -> None:
     add_train_context_options(p)
     p.set_defaults(func=cmd_train_context)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="upsample the bundled sample shape 4x and write the result and a PNG")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("-r", "--rate", type=float, default=ObjectConfig.rate)

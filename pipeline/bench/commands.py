@@ -42,7 +42,11 @@ def register(subparsers) -> None:
     )
     sub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
     sub.required = True
+    for add in (_add_objects, _add_lidar, _add_rings16, _add_speed):
+        add(sub)
 
+
+def _add_objects(sub) -> None:
     o = sub.add_parser("objects", help="PU-GAN meshes, 4x / 16x: CD, HD, P2F (x1e-3)")
     o.add_argument("--rates", type=int, nargs="+", default=[4, 16], choices=[4, 16])
     which = o.add_mutually_exclusive_group()
@@ -74,6 +78,8 @@ def register(subparsers) -> None:
     _common(o)
     o.set_defaults(func=cmd_objects)
 
+
+def _add_lidar(sub) -> None:
     li = sub.add_parser("lidar", help="KITTI HDL-64E, 8x: F@tau, accuracy, completeness, new-point accuracy")
     li.add_argument("--protocols", nargs="+", default=["beams", "random"], choices=["beams", "random"])
     li.add_argument("--scans", nargs="+", default=None, help="e.g. full/000000 or full_000000 (default: all)")
@@ -112,6 +118,8 @@ def register(subparsers) -> None:
     add_seed_option(li)
     li.set_defaults(func=cmd_lidar)
 
+
+def _add_rings16(sub) -> None:
     r16 = sub.add_parser(
         "rings16", help="KITTI 4x range-image protocol, 16 -> 64 beams: MAE, CD, voxel IoU/P/R/F1 (TULIP)"
     )
@@ -144,6 +152,8 @@ def register(subparsers) -> None:
     add_seed_option(r16)
     r16.set_defaults(func=cmd_rings16)
 
+
+def _add_speed(sub) -> None:
     sp = sub.add_parser("speed", help="seconds per stage and peak RSS at full resolution, midpoint in the same run")
     sp.add_argument(
         "--scans",
