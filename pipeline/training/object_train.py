@@ -26,6 +26,7 @@ import torch
 
 from pipeline.errors import InputError
 from pipeline.method.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
+from pipeline.method.options import apply_threads
 from pipeline.training.config import ObjectTrainConfig
 from pipeline.training.scan_train import displacement_losses
 
@@ -111,8 +112,7 @@ def train_object(cfg: ObjectTrainConfig, log=print) -> Path:
         raise InputError("--steps and --clouds must be >= 1 and --lr > 0")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    apply_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     eps = build_episodes(cfg, log)

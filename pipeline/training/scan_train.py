@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
+from pipeline.method.options import apply_threads
 from pipeline.method.rangeimage import RangeImage, rings_look_valid
 from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
 from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
@@ -376,44 +377,12 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     state_path, csv_path = out / "train.pt", out / "loss.csv"
-    state = None
-    if resume:
-        if not state_path.is_file():
-            raise InputError(f"--resume: {state_path} does not exist (no checkpoint to continue)")
-        try:
-            state = torch.load(state_path, map_location="cpu", weights_only=False)
-            saved = state["config"]
-        except Exception as exc:
-            raise InputError(f"--resume: {state_path} is not a train-scan checkpoint ({type(exc).__name__})") from None
-        now = _jsonable(cfg)
-        default = _jsonable(ScanTrainConfig())  # a key older checkpoints lack had its default
-        diff = [k for k in RESUME_KEYS if saved.get(k, default.get(k)) != now.get(k)]
-        if diff:
-            raise InputError(
-                f"--resume: {state_path} was made with other options: "
-                + ", ".join(f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in diff)
-            )
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    state = _resume_state(cfg, state_path) if resume else None
+    apply_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    if cfg.init:
-        from pipeline.method.scan_net import load_scan_projector
-
-        net = load_scan_projector(cfg.init, device="cpu", backend="torch").net
-    else:
-        net = ScanNet(ScanNetSpec(point_widths=[cfg.width] * 2, head=[cfg.width] * 2))
+    net = _initial_net(cfg)
     t0 = time.perf_counter()
-    scan_eps, street_eps = build_episodes(cfg, log)
-    t_data = time.perf_counter() - t0
-    eps = scan_eps + street_eps
-    log(
-        f"pretext data: {len(scan_eps)} scan + {len(street_eps)} street episodes, "
-        f"{sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s"
-    )
-    if cfg.mix is not None and ((cfg.mix > 0 and not scan_eps) or (cfg.mix < 1 and not street_eps)):
-        raise InputError(f"--mix {cfg.mix:g}: no {'scan' if not scan_eps else 'street'} episodes to draw from")
-    if not eps:
-        raise InputError("no training episodes could be made")
+    scan_eps, street_eps, t_data = _episodes(cfg, log, t0)
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
@@ -421,13 +390,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
     counts = {"scans": 0, "streets": 0}
     step = 0
     if state is not None:
-        if state["spec"] != net.spec.to_dict():
-            raise InputError(f"--resume: {state_path} holds networks of another shape than --init's")
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        sched.load_state_dict(state["sched"])
-        rng.bit_generator.state = state["rng"]
-        step, counts = int(state["step"]), dict(state["counts"])
+        step, counts = _restore(state, state_path, net, opt, sched, rng)
         log(f"resumed at step {step} from {state_path}")
     _trim_csv(csv_path, step)  # rows past the checkpoint (a run killed after it) go
     new_file = not csv_path.exists()
@@ -440,21 +403,9 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
     try:
         while step < cfg.steps:
             step += 1
-            if cfg.mix is None:
-                k = int(rng.integers(len(eps)))
-                src, ep = ("scans" if k < len(scan_eps) else "streets"), eps[k]
-            else:
-                src = "scans" if rng.random() < cfg.mix else "streets"
-                pool = scan_eps if src == "scans" else street_eps
-                ep = pool[int(rng.integers(len(pool)))]
+            src, ep = _draw(cfg, rng, scan_eps, street_eps)
             counts[src] += 1
-            idx = rng.choice(len(ep.verts), min(cfg.batch, len(ep.verts)), replace=False)
-            loss_disp, loss_dir = losses(net, ep, idx)
-            opt.zero_grad()
-            (loss_disp + AUX_DIRECTION * loss_dir).backward()
-            opt.step()
-            sched.step()
-            recent = (recent + [(loss_disp.item(), loss_dir.item())])[-50:]
+            recent = (recent + [_step(cfg, net, opt, sched, rng, ep)])[-50:]
             if step == 1 or step % 50 == 0 or step == cfg.steps:
                 writer.writerow(
                     [step, f"{recent[-1][0]:.6g}", f"{recent[-1][1]:.6g}", src, f"{time.perf_counter() - t0:.1f}"]
@@ -470,7 +421,94 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         bar.close()
         fh.close()
     net.eval()
-    rows = list(csv.DictReader(open(csv_path)))
+    return _write_model(cfg, out, net, t0, t_data, counts, (len(scan_eps), len(street_eps)), log)
+
+
+def _resume_state(cfg: ScanTrainConfig, state_path: Path) -> dict:
+    """OUT/train.pt's contents; InputError when absent, unreadable or made with other options
+    (RESUME_KEYS)."""
+    if not state_path.is_file():
+        raise InputError(f"--resume: {state_path} does not exist (no checkpoint to continue)")
+    try:
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        saved = state["config"]
+    except Exception as exc:
+        raise InputError(f"--resume: {state_path} is not a train-scan checkpoint ({type(exc).__name__})") from None
+    now = _jsonable(cfg)
+    default = _jsonable(ScanTrainConfig())  # a key older checkpoints lack had its default
+    diff = [k for k in RESUME_KEYS if saved.get(k, default.get(k)) != now.get(k)]
+    if diff:
+        raise InputError(
+            f"--resume: {state_path} was made with other options: "
+            + ", ".join(f"{k} {saved.get(k)!r} (now {now.get(k)!r})" for k in diff)
+        )
+    return state
+
+
+def _initial_net(cfg: ScanTrainConfig) -> ScanNet:
+    """--init's networks, or new ones cfg.width wide (drawn from torch's generator)."""
+    if cfg.init:
+        from pipeline.method.scan_net import load_scan_projector
+
+        return load_scan_projector(cfg.init, device="cpu", backend="torch").net
+    return ScanNet(ScanNetSpec(point_widths=[cfg.width] * 2, head=[cfg.width] * 2))
+
+
+def _episodes(cfg: ScanTrainConfig, log, t0: float) -> tuple[list, list, float]:
+    """(scan episodes, street episodes, seconds since t0 to build them), logged; InputError when
+    there are none, or none of a kind --mix draws from."""
+    scan_eps, street_eps = build_episodes(cfg, log)
+    t_data = time.perf_counter() - t0
+    eps = scan_eps + street_eps
+    log(
+        f"pretext data: {len(scan_eps)} scan + {len(street_eps)} street episodes, "
+        f"{sum(len(e.verts) for e in eps)} labelled seeds, {t_data:.0f} s"
+    )
+    if cfg.mix is not None and ((cfg.mix > 0 and not scan_eps) or (cfg.mix < 1 and not street_eps)):
+        raise InputError(f"--mix {cfg.mix:g}: no {'scan' if not scan_eps else 'street'} episodes to draw from")
+    if not eps:
+        raise InputError("no training episodes could be made")
+    return scan_eps, street_eps, t_data
+
+
+def _restore(state: dict, state_path: Path, net, opt, sched, rng: np.random.Generator) -> tuple[int, dict]:
+    """Load a checkpoint into the networks, optimiser, schedule and sampler; (step, counts)."""
+    if state["spec"] != net.spec.to_dict():
+        raise InputError(f"--resume: {state_path} holds networks of another shape than --init's")
+    net.load_state_dict(state["net"])
+    opt.load_state_dict(state["opt"])
+    sched.load_state_dict(state["sched"])
+    rng.bit_generator.state = state["rng"]
+    return int(state["step"]), dict(state["counts"])
+
+
+def _draw(cfg: ScanTrainConfig, rng: np.random.Generator, scan_eps: list, street_eps: list):
+    """(source "scans" | "streets", episode) of one step: any episode equally likely, or with
+    --mix the scans' share of the steps."""
+    if cfg.mix is None:
+        eps = scan_eps + street_eps
+        k = int(rng.integers(len(eps)))
+        return ("scans" if k < len(scan_eps) else "streets"), eps[k]
+    src = "scans" if rng.random() < cfg.mix else "streets"
+    pool = scan_eps if src == "scans" else street_eps
+    return src, pool[int(rng.integers(len(pool)))]
+
+
+def _step(cfg: ScanTrainConfig, net, opt, sched, rng: np.random.Generator, ep) -> tuple[float, float]:
+    """One Adam step on cfg.batch seeds of ep; (displacement loss, direction loss) before it."""
+    idx = rng.choice(len(ep.verts), min(cfg.batch, len(ep.verts)), replace=False)
+    loss_disp, loss_dir = losses(net, ep, idx)
+    opt.zero_grad()
+    (loss_disp + AUX_DIRECTION * loss_dir).backward()
+    opt.step()
+    sched.step()
+    return loss_disp.item(), loss_dir.item()
+
+
+def _write_model(cfg: ScanTrainConfig, out: Path, net, t0: float, t_data: float, counts: dict, n_eps, log) -> Path:
+    """OUT/model.pt with its metadata, OUT/loss.png and OUT/config.json; returns the model path.
+    n_eps: (scan episodes, street episodes)."""
+    rows = list(csv.DictReader(open(out / "loss.csv")))
     meta = dict(
         trained_by="sapcu train-scan",
         config=asdict(cfg),
@@ -479,7 +517,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         final_displacement=float(rows[-1]["displacement"]),
         final_direction=float(rows[-1]["direction"]),
         steps_per_source=counts,
-        episodes=dict(scans=len(scan_eps), streets=len(street_eps)),
+        episodes=dict(scans=n_eps[0], streets=n_eps[1]),
         data=(
             "simulated HDL-64E scans of procedural streets (replay.simulate), labels from the meshes"
             if cfg.scenes
@@ -490,7 +528,7 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
     )
     ScanProjector(net, device="cpu").save(out / "model.pt", meta)
     plot_losses(
-        csv_path,
+        out / "loss.csv",
         out / "loss.png",
         {"displacement": "displacement + confidence (MSE, units of s)", "direction": "direction (weighted MSE)"},
         log_scale=("displacement", "direction"),

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 
 from pipeline.method.geometry import rotation_to_x
 from pipeline.method.networks import ImplicitNet, NetSpec
+from pipeline.method.options import apply_threads
 from pipeline.method.projector import resolve_device, save_projector
 from pipeline.training.config import TrainConfig
 
@@ -118,8 +119,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     OUT/loss.csv and OUT/loss.png. Returns the model path."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    apply_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     spec = NetSpec(**cfg.spec)
@@ -127,24 +127,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     params = list(f_n.parameters()) + list(f_d.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0)
     state_path, csv_path = out / "train.pt", out / "loss.csv"
-    step = 0
     if resume and state_path.exists():
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
-        f_n.load_state_dict(state["f_n"])
-        f_d.load_state_dict(state["f_d"])
-        opt.load_state_dict(state["opt"])
-        step = state["step"]
-        log.info("resumed at step %d", step)
-    elif csv_path.exists():
-        csv_path.unlink()
+        step = _resume(state_path, f_n, f_d, opt)
+    else:
+        step = 0
+        csv_path.unlink(missing_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-
-    t_pool = time.perf_counter()
-    pool = build_pool(cfg, cache=out / "cache")
-    log.info("pool: %d seeds in %.1f s", len(pool.distance), time.perf_counter() - t_pool)
-    offsets = torch.from_numpy(pool.offsets)
-    direction = torch.from_numpy(pool.direction)
-    distance = torch.from_numpy(pool.distance)
+    pool = _pool_tensors(cfg, out)
     gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)  # resume continues a fresh stream
     jitter = math.radians(cfg.direction_jitter_deg)
 
@@ -162,35 +151,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     acc = np.zeros(4)
     while step < cfg.steps:
         lr = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))) if cfg.cosine else cfg.lr
-        for g in opt.param_groups:
-            g["lr"] = lr
-        idx = torch.randint(len(distance), (cfg.batch,), generator=gen)
-        k = int(torch.randint(cfg.k_range[0], cfg.k_range[1] + 1, (1,), generator=gen))
-        rot = random_rotations(cfg.batch, gen)
-        offs = torch.einsum("bij,bkj->bki", rot, offsets[idx, :k])
-        dirs = torch.einsum("bij,bj->bi", rot, direction[idx])
-        loss_n, loss_d, angle, rel = batch_losses(
-            f_n, f_d, offs.to(device), dirs.to(device), distance[idx].to(device), jitter, gen
-        )
-        opt.zero_grad(set_to_none=True)
-        (loss_n + loss_d).backward()
-        opt.step()
+        acc += _step(cfg, f_n, f_d, opt, lr, pool, gen, jitter, device)
         step += 1
-        acc += [loss_n.item(), loss_d.item(), angle, rel]
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             m = acc / max(1, (step - 1) % cfg.log_every + 1)
-            writer.writerow(
-                [
-                    step,
-                    f"{m[0]:.6f}",
-                    f"{m[1]:.6f}",
-                    f"{m[2]:.3f}",
-                    f"{m[3]:.4f}",
-                    f"{lr:.2e}",
-                    f"{time.perf_counter() - t0:.1f}",
-                ]
-            )
+            row = [f"{m[0]:.6f}", f"{m[1]:.6f}", f"{m[2]:.3f}", f"{m[3]:.4f}", f"{lr:.2e}"]
+            writer.writerow([step, *row, f"{time.perf_counter() - t0:.1f}"])
             fh.flush()
             bar.set_postfix(loss_n=f"{m[0]:.4f}", loss_d=f"{m[1]:.4f}", deg=f"{m[2]:.1f}")
             acc[:] = 0
@@ -200,6 +167,45 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
     fh.close()
     plot_losses(csv_path, out / "loss.png")
     return out / "model.pt"
+
+
+def _resume(state_path: Path, f_n, f_d, opt) -> int:
+    """Load OUT/train.pt into the networks and the optimiser; returns its step."""
+    state = torch.load(state_path, map_location="cpu", weights_only=False)
+    f_n.load_state_dict(state["f_n"])
+    f_d.load_state_dict(state["f_d"])
+    opt.load_state_dict(state["opt"])
+    log.info("resumed at step %d", state["step"])
+    return state["step"]
+
+
+def _pool_tensors(cfg: TrainConfig, out: Path) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pretext pool (cached under OUT/cache) as tensors: offsets (S, k, 3), direction (S, 3),
+    distance (S,)."""
+    t_pool = time.perf_counter()
+    pool = build_pool(cfg, cache=out / "cache")
+    log.info("pool: %d seeds in %.1f s", len(pool.distance), time.perf_counter() - t_pool)
+    return torch.from_numpy(pool.offsets), torch.from_numpy(pool.direction), torch.from_numpy(pool.distance)
+
+
+def _step(cfg: TrainConfig, f_n, f_d, opt, lr: float, pool, gen, jitter: float, device) -> list[float]:
+    """One Adam step at learning rate lr on a batch of the pool, randomly rotated, with a random
+    k in cfg.k_range; [loss_n, loss_d, angle deg, distance relative error] of the batch."""
+    offsets, direction, distance = pool
+    for g in opt.param_groups:
+        g["lr"] = lr
+    idx = torch.randint(len(distance), (cfg.batch,), generator=gen)
+    k = int(torch.randint(cfg.k_range[0], cfg.k_range[1] + 1, (1,), generator=gen))
+    rot = random_rotations(cfg.batch, gen)
+    offs = torch.einsum("bij,bkj->bki", rot, offsets[idx, :k])
+    dirs = torch.einsum("bij,bj->bi", rot, direction[idx])
+    loss_n, loss_d, angle, rel = batch_losses(
+        f_n, f_d, offs.to(device), dirs.to(device), distance[idx].to(device), jitter, gen
+    )
+    opt.zero_grad(set_to_none=True)
+    (loss_n + loss_d).backward()
+    opt.step()
+    return [loss_n.item(), loss_d.item(), angle, rel]
 
 
 def _checkpoint(out: Path, f_n, f_d, opt, step: int, cfg: TrainConfig) -> None:
