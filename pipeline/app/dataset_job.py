@@ -347,22 +347,29 @@ def run_job(ds, out: str, cfg: ScanConfig, opts: JobOptions, source: str = "") -
             raise InputError(f"unknown --engine {opts.engine!r} (local or ray)")
     finally:
         bar.close()
-        summary.seconds_wall = time.perf_counter() - t0
-        summary.scans_per_s = summary.done / summary.seconds_wall if summary.seconds_wall > 0 else 0.0
-        steady = summary.seconds_wall - extra.get("seconds_start", 0.0)
-        extra["scans_per_s_after_start"] = summary.done / steady if summary.done and steady > 0 else 0.0
-        record = asdict(summary) | {
-            "source": source,
-            "engine": opts.engine,
-            **extra,
-            "address": opts.address,
-            "config": _config_dict(cfg, opts),
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        }
-        record["manifest_rows"] = len(writer.rows)
-        writer.write_summary(record)
-        writer.close()
+        _close(writer, summary, extra, time.perf_counter() - t0, source, cfg, opts)
     return summary
+
+
+def _close(
+    writer: ScanWriter, summary: JobSummary, extra: dict, wall_s: float, source: str, cfg: ScanConfig, opts: JobOptions
+) -> None:
+    """Fill in the summary's rates (wall_s: the whole run, seconds) and write manifest.json."""
+    summary.seconds_wall = wall_s
+    summary.scans_per_s = summary.done / summary.seconds_wall if summary.seconds_wall > 0 else 0.0
+    steady = summary.seconds_wall - extra.get("seconds_start", 0.0)
+    extra["scans_per_s_after_start"] = summary.done / steady if summary.done and steady > 0 else 0.0
+    record = asdict(summary) | {
+        "source": source,
+        "engine": opts.engine,
+        **extra,
+        "address": opts.address,
+        "config": _config_dict(cfg, opts),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    record["manifest_rows"] = len(writer.rows)
+    writer.write_summary(record)
+    writer.close()
 
 
 def _config_dict(cfg: ScanConfig, opts: JobOptions) -> dict:

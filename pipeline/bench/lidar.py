@@ -311,20 +311,9 @@ def run_lidar(
             idx = sparse_rows(xyz, proto, ring)
             sp_rows, sp = scan[idx], xyz[idx]
             for meth in list(methods) + list(references) + list(pred_dirs):
-                stages, rss = {}, {}
-                if meth in methods:
-                    rss0 = _peak_rss_mib()
-                    t0 = time.perf_counter()
-                    pred, stages = methods[meth](sp_rows)
-                    dt = time.perf_counter() - t0
-                    rss = dict(peak_rss_mib=_peak_rss_mib(), peak_rss_growth_mib=_peak_rss_mib() - rss0)
-                    if out_dir is not None:
-                        (Path(out_dir) / meth).mkdir(parents=True, exist_ok=True)
-                        np.save(Path(out_dir) / meth / (fname(name, proto) + ".npy"), pred)
-                elif meth in references:
-                    pred, dt = REFERENCES[meth](xyz, ring, idx), float("nan")
-                else:
-                    pred, dt = load_pred(pred_dirs[meth], name, proto), float("nan")
+                pred, dt, stages, rss = _predict(
+                    meth, methods, references, pred_dirs, name, proto, out_dir, sp_rows, xyz, ring, idx
+                )
                 m = lidar_scores(pred, gt, sp, mesh)
                 row = dict(
                     scan=name,
@@ -346,6 +335,27 @@ def run_lidar(
                     f"acc={m['acc_mean']:.4f} comp={m['comp_mean']:.4f} F.1={m['sf@0.1']:.4f} t={dt:.2f}s"
                 )
     return dict(meta=_meta(), per_scan=rows, summary=summarise(rows))
+
+
+def _predict(meth, methods, references, pred_dirs, name, proto, out_dir, sp_rows, xyz, ring, idx):
+    """(pred (M, 3+), seconds (nan unless run here), stage seconds, peak RSS) of one method, reference
+    or --pred-dir on one sparse input: sp_rows (n, 4) = rows idx of the full scan, whose points
+    are xyz (N, 3) float64 and rings ring (N,)."""
+    stages, rss = {}, {}
+    if meth in methods:
+        rss0 = _peak_rss_mib()
+        t0 = time.perf_counter()
+        pred, stages = methods[meth](sp_rows)
+        dt = time.perf_counter() - t0
+        rss = dict(peak_rss_mib=_peak_rss_mib(), peak_rss_growth_mib=_peak_rss_mib() - rss0)
+        if out_dir is not None:
+            (Path(out_dir) / meth).mkdir(parents=True, exist_ok=True)
+            np.save(Path(out_dir) / meth / (fname(name, proto) + ".npy"), pred)
+    elif meth in references:
+        pred, dt = REFERENCES[meth](xyz, ring, idx), float("nan")
+    else:
+        pred, dt = load_pred(pred_dirs[meth], name, proto), float("nan")
+    return pred, dt, stages, rss
 
 
 SUMMARY_COLS = [

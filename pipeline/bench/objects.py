@@ -150,40 +150,11 @@ def run_objects(
             key = f"{meth}_{rate}x"
             run_dir = out_dir / key
             run_dir.mkdir(parents=True, exist_ok=True)
-            per, pooled, stages = {}, [], {}
             if meth not in warmed:  # JIT / cache loading is start-up, not compute (issue 9)
                 fn(inputs[names[0]], rate)
                 warmed.add(meth)
-            for s in names:
-                t0 = time.perf_counter()
-                pred, timings = fn(inputs[s], rate)
-                dt = time.perf_counter() - t0
-                path = run_dir / f"{s}.xyz"
-                np.savetxt(path, np.asarray(pred, np.float64)[:, :3], fmt=XYZ_FMT)
-                # score the file as written (6 decimals), exactly what the reference scorer reads
-                r, p2f = object_scores(load_xyz(path), gts[s], meshes[s])
-                r.update(count_ok=r["n_pred"] == rate * N_INPUT, seconds=dt)
-                per[s] = r
-                pooled.append(p2f)
-                for k, v in (timings or {}).items():
-                    stages[k] = stages.get(k, 0.0) + float(v) / len(names)
-                log(
-                    f"{key:18s} {s:10s} CD={r['CD'] * 1e3:7.3f} HD={r['HD'] * 1e3:7.3f} "
-                    f"P2F={r['P2F'] * 1e3:7.3f} n={r['n_pred']}{'' if r['count_ok'] else ' !'} {dt:6.2f}s"
-                )
-            mean = object_split_mean(per, pooled)
-            mean.update(
-                all_counts_ok=all(r["count_ok"] for r in per.values()),
-                seconds_per_shape=float(np.mean([r["seconds"] for r in per.values()])),
-            )
-            runs[key] = dict(
-                method=meth,
-                rate=rate,
-                out_dir=str(run_dir.resolve()),
-                expected_points=rate * N_INPUT,
-                per_shape=per,
-                mean=mean,
-                stage_seconds_per_shape=stages,
+            runs[key] = _run_method(
+                key, meth, fn, rate, run_dir, {s: (inputs[s], gts[s], meshes[s]) for s in names}, log
             )
     refs = reference_rows(names)
     return dict(
@@ -197,6 +168,43 @@ def run_objects(
         reference_rows={
             k: dict(label=GRADPU_LABEL.format(n=len(names)), rate=int(k[7:-1]), x1e3=v) for k, v in refs.items()
         },
+    )
+
+
+def _run_method(key: str, meth: str, fn: Method, rate: int, run_dir: Path, shapes: dict, log) -> dict:
+    """Run fn at rate on every shape (name -> (input (2048, 3), gt (M, 3), MeshDistance)), write
+    run_dir/NAME.xyz and score the files as written; the run's entry of run_objects' "runs"."""
+    per, pooled, stages = {}, [], {}
+    for s, (points, gt, mesh) in shapes.items():
+        t0 = time.perf_counter()
+        pred, timings = fn(points, rate)
+        dt = time.perf_counter() - t0
+        path = run_dir / f"{s}.xyz"
+        np.savetxt(path, np.asarray(pred, np.float64)[:, :3], fmt=XYZ_FMT)
+        # score the file as written (6 decimals), exactly what the reference scorer reads
+        r, p2f = object_scores(load_xyz(path), gt, mesh)
+        r.update(count_ok=r["n_pred"] == rate * N_INPUT, seconds=dt)
+        per[s] = r
+        pooled.append(p2f)
+        for k, v in (timings or {}).items():
+            stages[k] = stages.get(k, 0.0) + float(v) / len(shapes)
+        log(
+            f"{key:18s} {s:10s} CD={r['CD'] * 1e3:7.3f} HD={r['HD'] * 1e3:7.3f} "
+            f"P2F={r['P2F'] * 1e3:7.3f} n={r['n_pred']}{'' if r['count_ok'] else ' !'} {dt:6.2f}s"
+        )
+    mean = object_split_mean(per, pooled)
+    mean.update(
+        all_counts_ok=all(r["count_ok"] for r in per.values()),
+        seconds_per_shape=float(np.mean([r["seconds"] for r in per.values()])),
+    )
+    return dict(
+        method=meth,
+        rate=rate,
+        out_dir=str(run_dir.resolve()),
+        expected_points=rate * N_INPUT,
+        per_shape=per,
+        mean=mean,
+        stage_seconds_per_shape=stages,
     )
 
 
