@@ -26,19 +26,7 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
     Raises InputError (the node counts it as rejected) for a scan the method cannot take.
     """
     if method == "sapcu":
-        from pipeline.method.lidar import load_scan_projector, upsample_scan
-
-        if projector is None:  # load once, not per scan
-            projector = load_scan_projector(cfg, model or None)
-
-        def sapcu(scan, rings=None):
-            res = upsample_scan(scan, cfg, projector, rings)
-            sapcu.ring_source = res.ring_source
-            return res.points, {k: v for k, v in res.timings.items() if k != "total"}
-
-        sapcu.ring_source = ""
-
-        return sapcu
+        return SapcuUpsampler(cfg, model, projector)
     if method == "midpoint":
         if cfg.rate != int(cfg.rate) or cfg.rate < 2:
             raise InputError(f"--method midpoint needs an integer rate >= 2, got {cfg.rate}")
@@ -47,6 +35,37 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
 
         return lambda scan, rings=None: midpoint_scan(scan, cfg)  # kNN midpoints: no rings
     raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+
+
+class SapcuUpsampler:
+    """The product's method with its model loaded once, then any number of scans: the one
+    load-once wrapper, run by the node, the scale-out workers (make_upsampler) and `sapcu
+    upsample-scan` (pipeline/app/scan_worker.py ScanUpsampler: one file, a dataset, Ray actors).
+
+    cfg: the scan configuration (rate, region, seeding, device). model: a model file, or empty /
+    None for the shipped one of cfg.seeding; projector: an already loaded one instead.
+    """
+
+    def __init__(self, cfg: ScanConfig, model: str | None = None, projector=None):
+        from pipeline.method.lidar import load_scan_projector
+
+        self.cfg = cfg
+        self.projector = load_scan_projector(cfg, model or None) if projector is None else projector
+        self.ring_source = ""  # where the last scan's rings came from
+
+    def upsample(self, scan: np.ndarray, rings: np.ndarray | None = None):
+        """scan (N, C>=3) float32 (rings (N,): from the data, or None) -> pipeline.method.lidar.ScanResult
+        (points (M, 4) float32, timings s, ring_source)."""
+        from pipeline.method.lidar import upsample_scan
+
+        res = upsample_scan(scan, self.cfg, self.projector, rings)
+        self.ring_source = res.ring_source
+        return res
+
+    def __call__(self, scan: np.ndarray, rings: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
+        """The node's form: ((M, 4) float32, {stage: s} without the total)."""
+        res = self.upsample(scan, rings)
+        return res.points, {k: v for k, v in res.timings.items() if k != "total"}
 
 
 def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[str, float]]:

@@ -12,13 +12,15 @@ import time
 
 import numpy as np
 
+from node.methods import SapcuUpsampler
 from pipeline.errors import InputError
 from pipeline.method.config import ScanConfig
+from pipeline.method.options import apply_threads
 
 
-class ScanUpsampler:
-    """One model load, then any number of scans: what the single-file command, the local engine
-    and every Ray actor run.
+class ScanUpsampler(SapcuUpsampler):
+    """node.methods.SapcuUpsampler (one model load, then any number of scans) as a dataset worker:
+    what the single-file command, the local engine and every Ray actor run.
 
     cfg: the scan configuration (rate, region, seeding, device; "auto" picks CUDA when this
     process sees a GPU). model: a model file, or None for the shipped one of cfg.seeding.
@@ -26,22 +28,9 @@ class ScanUpsampler:
     """
 
     def __init__(self, cfg: ScanConfig, model: str | None = None, threads: int = 0):
-        from pipeline.method.lidar import load_scan_projector
-
-        if threads:
-            import torch
-
-            torch.set_num_threads(threads)
-        self.cfg = cfg
-        self.projector = load_scan_projector(cfg, model or None)
+        apply_threads(threads)
+        super().__init__(cfg, model)
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
-
-    def upsample(self, scan: np.ndarray, rings: np.ndarray | None = None):
-        """scan (N, C>=3) float32 (rings (N,): from the data, or None) -> pipeline.method.lidar.ScanResult
-        (points (M, 4) float32, timings s, ring_source)."""
-        from pipeline.method.lidar import upsample_scan
-
-        return upsample_scan(scan, self.cfg, self.projector, rings)
 
     def job(self, index: int, scan: np.ndarray, rings: np.ndarray | None = None) -> dict:
         """Upsample one dataset scan; never raises for a bad scan.
