@@ -310,14 +310,13 @@ def test_the_elevation_bin_pretext_keeps_every_other_row_of_a_uniform_image_not_
     assert label_rows.all()  # every row's absences are labels (no ring is wholly dropped)
 
 
-def test_bin_labels_are_the_uniform_image_pixels_of_the_dropped_bins():
-    """The bins pretext's labels, as the denser sensor's uniform image shows them: a sensor with
-    1-degree beams and one beam missing (-8 deg) leaves that bin of a 1-degree image empty
-    wherever the surface goes on: "no return" there (when that bin is dropped), at the bin's
-    own elevation; the other dropped bins' pixels are labelled with their return's range, at
-    the pixel's centre; kept bins have no labels."""
+def test_bin_holes_label_the_uniform_image_pixels_where_no_laser_fell():
+    """The bins pretext's "no return" labels between returns: a sensor with 1-degree beams and
+    one beam missing (-8 deg) leaves that bin of a 1-degree uniform image empty wherever the
+    surface goes on; the holes lie at that bin's own elevation, only when the decimation
+    dropped that bin, and never in a pixel that holds a return."""
     from pipeline.training.config import ContextTrainConfig
-    from pipeline.training.context_train import FullScan, bin_labels
+    from pipeline.training.context_train import FullScan, bin_holes
 
     beams = np.r_[np.arange(2.0, -7.5, -1.0), np.arange(-9.0, -19.5, -1.0)]  # no beam at -8
     full = FullScan.of("gap", scan_of(beams).astype(np.float64)[:, :3], ContextTrainConfig())
@@ -328,22 +327,12 @@ def test_bin_labels_are_the_uniform_image_pixels_of_the_dropped_bins():
     everywhere = np.ones(len(full.xyz), bool)
     odd = np.arange(bins.max() + 1) % 2 == 1
     gap_dropped = odd if gap_bin % 2 else ~odd
-    rays, rng = bin_labels(full, everywhere, bins, float(el.min()), height, gap_dropped)
-    ray_el = np.degrees(np.arcsin(rays[:, 2]))
-    holes = rng == 0
-    assert holes.sum() > 200  # the ground and the walls at -8 deg, all around
-    assert np.allclose(ray_el[holes], -8.0, atol=1e-3)
-    # every other label is a dropped bin's pixel centre, at the range of a return in that pixel
-    bin_of = np.round((ray_el[~holes] + 19.0) / 1.0).astype(int)
-    assert np.all(gap_dropped[bin_of]) and np.allclose(ray_el[~holes], bin_of - 19.0, atol=1e-3)
-    cols = full.cim.width // 2
-    col = lambda az: np.floor((az % (2 * np.pi)) * cols / (2 * np.pi)).astype(np.int64) % cols  # noqa: E731
-    pix = bins * cols + col(full.img.azimuth)
-    lab_pix = bin_of * cols + col(np.arctan2(rays[~holes, 1], rays[~holes, 0]))
-    r_full = np.linalg.norm(full.xyz, axis=1)
-    for p, r in zip(lab_pix[:50], rng[~holes][:50]):
-        assert np.any(np.isclose(r_full[pix == p], r))
-    hole_pix = gap_bin * cols + col(np.arctan2(rays[holes, 1], rays[holes, 0]))
+    holes = bin_holes(full, everywhere, bins, float(el.min()), height, gap_dropped)
+    assert len(holes) > 200  # the ground and the walls at -8 deg, all around
+    assert np.allclose(np.degrees(np.arcsin(holes[:, 2])), -8.0, atol=1e-3)
+    assert len(bin_holes(full, everywhere, bins, float(el.min()), height, ~gap_dropped)) == 0
+    cols = full.cim.width // 2  # pixels of two along-ring steps
+    pix = bins * cols + np.floor(full.img.azimuth * cols / (2 * np.pi)).astype(np.int64) % cols
+    hole_az = np.arctan2(holes[:, 1], holes[:, 0]) % (2 * np.pi)
+    hole_pix = gap_bin * cols + np.floor(hole_az * cols / (2 * np.pi)).astype(np.int64) % cols
     assert not np.isin(hole_pix, pix).any()  # no hole where a laser fell
-    _, other = bin_labels(full, everywhere, bins, float(el.min()), height, ~gap_dropped)
-    assert (other == 0).sum() == 0  # the gap bin kept: no holes to label

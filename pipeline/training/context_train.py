@@ -85,14 +85,14 @@ def arc_mask(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig) 
 
 
 def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: ContextTrainConfig):
-    """(kept (N,) bool, labelled rows (R_full,) bool, bin labels): the pretext's sparse scan
-    inside the arc, the full image's rows whose empty pixels are labels of no return, and for a
-    bins decimation the labels of its dropped bins (`bin_labels`, else None: the dropped
-    returns are the labels)."""
+    """(kept (N,) bool, labelled rows (R_full,) bool, bin holes (B, 3) unit rays): the pretext's
+    sparse scan inside the arc, the full image's rows whose empty pixels are labels of no
+    return, and (a bins decimation only) its dropped bins' empty pixels between returns
+    (`bin_holes`), more labels of no return."""
     row = scan.cim.row_of_ring[scan.img.ring]
     n_rows = len(scan.cim.row_el)
     beams = rng.random() < cfg.beams_p
-    bin_lab = None
+    holes = np.zeros((0, 3))
     if beams and cfg.bins_p > 0 and rng.random() < cfg.bins_p:  # (no draw at bins_p 0: the same runs as before)
         # every k-th row of a uniform-elevation range image (the range-image protocol's 16 of 64):
         # the rows hold pieces of several rings where rings wander in elevation
@@ -103,7 +103,7 @@ def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: C
         phase = int(rng.integers(k))
         keep = arc & (bins % k == phase)
         label_rows = np.ones(n_rows, bool)
-        bin_lab = bin_labels(scan, arc, bins, float(el.min()), height, (np.arange(bins.max() + 1) % k) != phase)
+        holes = bin_holes(scan, arc, bins, float(el.min()), height, (np.arange(bins.max() + 1) % k) != phase)
     elif beams:
         k = int(rng.choice(cfg.beams))
         kept_rows = (np.arange(n_rows) % k) == rng.integers(k)
@@ -117,35 +117,31 @@ def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: C
         for _ in range(int(rng.integers(1, 4))):
             start, width = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(2.0, 15.0))
             keep &= (scan.img.azimuth - start) % (2 * np.pi) >= width
-    return keep, label_rows, bin_lab
+    return keep, label_rows, holes
 
 
-def bin_labels(
+def bin_holes(
     scan: FullScan, arc: np.ndarray, bins: np.ndarray, el0: float, height: float, dropped: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The labels of a bins decimation, as the denser sensor's uniform-elevation image shows
-    them: (rays (L, 3) unit, through the centres of the dropped bins' pixels, range (L,) metres:
-    the pixel's return, the last in firing order, or 0 for an empty pixel that has a return
-    within two bins above and below in its column (rings wander across bins: no laser fell
-    there although the surface goes on)). bins (N,) each point's bin (height rad from el0 rad),
-    dropped (bins,) bool the bins the decimation dropped; pixels of two along-ring steps, in the
-    arc. The image's range at a bin's centre is that of the laser inside the bin, not the
-    surface's at the centre (on the ground at 20 m, 0.2 deg of elevation is ~0.8 m of range)."""
+) -> np.ndarray:
+    """(B, 3) unit rays through the centres of the uniform-elevation image's empty pixels that
+    have a return within two bins above and below in their column: where no laser of the full
+    scan fell although the surface goes on (rings wander across bins). A denser sensor's image
+    of the range-image protocol has these holes, so they are labels of "no return" at the
+    bins' own elevations. bins (N,) each point's bin (height rad from el0 rad), dropped
+    (bins,) bool the bins the decimation dropped; pixels of two along-ring steps, in the arc."""
     cols = max(scan.cim.width // 2, 1)
     c = np.floor(scan.img.azimuth * cols / (2 * np.pi)).astype(np.int64) % cols
-    image = np.zeros((int(bins.max()) + 1, cols))
-    image[bins, c] = np.linalg.norm(scan.xyz, axis=1)  # numpy assignment: the last one wins
-    occ = image > 0
+    occ = np.zeros((int(bins.max()) + 1, cols), bool)
+    occ[bins, c] = True
     in_arc = np.zeros(cols, bool)
     in_arc[c[arc]] = True
     above, below = np.zeros_like(occ), np.zeros_like(occ)
     for d in (1, 2):
         above[d:] |= occ[:-d]
         below[:-d] |= occ[d:]
-    r, cc = np.nonzero((occ | (above & below)) & dropped[:, None] & in_arc[None, :])
+    r, cc = np.nonzero(~occ & above & below & dropped[:, None] & in_arc[None, :])
     el, az = el0 + r * height, (cc + 0.5) * (2 * np.pi / cols)
-    rays = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
-    return rays, image[r, cc]
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
 
 
 def absences(scan: FullScan, arc: np.ndarray, label_rows: np.ndarray) -> np.ndarray:
@@ -166,7 +162,7 @@ def absences(scan: FullScan, arc: np.ndarray, label_rows: np.ndarray) -> np.ndar
 def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig) -> Batch | None:
     """One pretext episode of a full scan, or None when its sparse version holds no rings."""
     arc = arc_mask(scan, rng, cfg)
-    keep, label_rows, bin_lab = decimation(scan, arc, rng, cfg)
+    keep, label_rows, holes = decimation(scan, arc, rng, cfg)
     sparse = scan.xyz[keep]
     if len(sparse) < 64:
         return None
@@ -174,13 +170,10 @@ def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig
     if not rings_look_valid(img.ring, len(sparse)) or int(img.ring.max()) < 1:
         return None
     cim = context_image(img)
-    if bin_lab is None:
-        returns = scan.xyz[arc & ~keep]
-        rays, target = returns, np.linalg.norm(returns, axis=1)
-    else:
-        rays, target = bin_lab
-    empty = absences(scan, arc, label_rows)
-    rays, target = np.concatenate([rays, empty]), np.r_[target, np.zeros(len(empty))]
+    dropped = scan.xyz[arc & ~keep]
+    empty = np.concatenate([absences(scan, arc, label_rows), holes])
+    rays = np.concatenate([dropped, empty])
+    target = np.r_[np.linalg.norm(dropped, axis=1), np.zeros(len(empty))]
     pick = rng.choice(len(rays), min(cfg.queries, len(rays)), replace=False) if len(rays) else np.zeros(0, np.int64)
     row, col, base, _ = cim.places(rays[pick])
     inside = (col >= -1) & (col <= cim.logr.shape[1])  # a crop's rays outside its columns say nothing
