@@ -7,17 +7,17 @@ import argparse
 from msgs import sockets
 from msgs.params import parse_with_params
 from pipeline.errors import InputError
-from pipeline.method.options import apply_threads, scan_config
+from pipeline.method.common.options import apply_threads, scan_config
 
 
 def add_upsample_args(p: argparse.ArgumentParser) -> None:
     """The processing options, shared by `sapcu node` and `sapcu worker`; defaults from the config
-    dataclasses (pipeline.method.config, NodeParams), choices from the registries (METHODS,
+    dataclasses (pipeline.method.common.config, NodeParams), choices from the registries (METHODS,
     SEEDINGS): the one place each is defined."""
     from node.methods import METHODS
     from node.node import NodeParams
-    from pipeline.method.config import ScanConfig
-    from pipeline.method.options import (
+    from pipeline.method.common.config import ScanConfig
+    from pipeline.method.common.options import (
         add_device_options,
         add_region_options,
         add_seeding_option,
@@ -222,7 +222,7 @@ def register(subparsers) -> None:
 
 def node_params(args):
     from node.node import NodeParams
-    from pipeline.method.config import ScanConfig
+    from pipeline.method.common.config import ScanConfig
 
     if args.rate <= 0:
         raise InputError(f"--rate must be > 0, got {args.rate}")

@@ -1,7 +1,7 @@
 """The node's processing methods: name -> a function scan (N, 4) float32 -> (points (M, 4), timings).
 
-`sapcu` is the product (pipeline.method.lidar.upsample_scan with the neural projector). `midpoint` is the
-training-free LiDAR baseline of pipeline.method.baselines (midpoints of k-NN pairs thinned by FPS): a real
+`sapcu` is the product (pipeline.method.scan.upsample.upsample_scan with the neural projector). `midpoint` is the
+training-free LiDAR baseline of pipeline.method.scan.baselines (midpoints of k-NN pairs thinned by FPS): a real
 upsampler that needs no model and runs in milliseconds, so reliability, load and scale-out runs
 have a known, fast processing step without mocks.
 """
@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 METHODS = ("sapcu", "midpoint")
 
@@ -26,7 +26,7 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
     Raises InputError (the node counts it as rejected) for a scan the method cannot take.
     """
     if method == "sapcu":
-        from pipeline.method.lidar import load_scan_projector, upsample_scan
+        from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 
         if projector is None:  # load once, not per scan
             projector = load_scan_projector(cfg, model or None)
@@ -42,8 +42,8 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
     if method == "midpoint":
         if cfg.rate != int(cfg.rate) or cfg.rate < 2:
             raise InputError(f"--method midpoint needs an integer rate >= 2, got {cfg.rate}")
-        import pipeline.method.baselines  # noqa: F401  (import now: not inside the first scan's latency)
-        import pipeline.method.lidar  # noqa: F401
+        import pipeline.method.scan.baselines  # noqa: F401  (import now: not inside the first scan's latency)
+        import pipeline.method.scan.upsample  # noqa: F401
 
         return lambda scan, rings=None: midpoint_scan(scan, cfg)  # kNN midpoints: no rings
     raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
@@ -52,9 +52,9 @@ def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""
 def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[str, float]]:
     """rate x the points of the region of interest (cfg ranges / fov) by the midpoint baseline;
     reflectance of new points interpolated from their input neighbours. (M, 4) float32."""
-    from pipeline.method.baselines import LIDAR_K, lidar_midpoint
-    from pipeline.method.lidar import interpolate_reflectance, region_mask
-    from pipeline.method.neighbours import build_tree
+    from pipeline.method.common.neighbours import build_tree
+    from pipeline.method.scan.baselines import LIDAR_K, lidar_midpoint
+    from pipeline.method.scan.upsample import interpolate_reflectance, region_mask
 
     t0 = time.perf_counter()
     pts = scan[region_mask(scan, cfg)]

@@ -25,7 +25,7 @@ import zmq
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog, StreamTimeout
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 log = logging.getLogger("sapcu.node")
 
@@ -159,7 +159,7 @@ class Counters:
             self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
     def rings(self, source: str) -> None:
-        """Count a scan whose rings came from source (pipeline.method.rangeimage.RING_SOURCES)."""
+        """Count a scan whose rings came from source (pipeline.method.scan.rangeimage.RING_SOURCES)."""
         with self.lock:
             self.rings_from[source] = self.rings_from.get(source, 0) + 1
 

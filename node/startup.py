@@ -1,6 +1,6 @@
 """Start-up: run the upsampler once on a synthetic scan before the first frame, so that numba's
 kernels are compiled (first run after an install) or loaded from the cache
-(pipeline.method.kernel_cache) while nothing waits, and the first real scan pays neither.
+(pipeline.method.common.kernel_cache) while nothing waits, and the first real scan pays neither.
 
 The node and the scale-out worker call `warm_up` before they take input; `scripts/setup.sh` runs
 `python -m node.startup` once, which fills the cache for the shipped configurations.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 log = logging.getLogger("sapcu.startup")
 
@@ -72,9 +72,9 @@ def main() -> int:
     """Fill the kernel cache for the shipped configurations (scripts/setup.sh); prints seconds."""
     from node.methods import make_upsampler
     from pipeline.errors import InputError
-    from pipeline.method import kernel_cache
+    from pipeline.method.common import kernel_cache
 
-    where = kernel_cache.ensure() or "next to the sources (pipeline/method/__pycache__)"
+    where = kernel_cache.ensure() or "next to the sources (pipeline/method/scan/__pycache__, objects/__pycache__)"
     for seeding in ("rangeimage", "grid"):
         try:
             s = warm_up(make_upsampler("sapcu", ScanConfig(seeding=seeding)))

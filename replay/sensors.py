@@ -68,7 +68,7 @@ class Sensor:
         el = np.radians(np.asarray(self.elevations_deg, dtype=np.float64))[:, None]
         # Each laser sweeps azimuth counter-clockwise from straight ahead (atan2 angle 0 -> 180,
         # -180 -> 0), as KITTI's HDL-64E scans are ordered: rings then show as the backward
-        # azimuth jumps that `pipeline.method.rangeimage.estimate_rings` looks for.
+        # azimuth jumps that `pipeline.method.scan.rangeimage.estimate_rings` looks for.
         lo, hi = self.fov_deg
         sweep = np.arange(0.0, 360.0, self.azimuth_step_deg)
         signed = (sweep + 180.0) % 360.0 - 180.0

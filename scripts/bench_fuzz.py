@@ -33,7 +33,7 @@ from msgs import sockets, wire  # noqa: E402
 from node import malformed  # noqa: E402
 from node.node import NodeParams, UpsamplerNode  # noqa: E402
 from node.scaleout import DistributorParams, MergerParams, WorkerParams, run_distributor, run_merger, run_worker  # noqa: E402
-from pipeline.method.config import ScanConfig  # noqa: E402
+from pipeline.method.common.config import ScanConfig  # noqa: E402
 from replay.bag import record  # noqa: E402
 
 HWM = 1_000_000  # every queue holds the whole run: nothing is lost to a high-water mark

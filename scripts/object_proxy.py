@@ -21,10 +21,10 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.bench.metrics import MeshDistance, object_scores
-from pipeline.method.baselines import object_midpoint, object_midpoint_4x4x
-from pipeline.method.config import ObjectConfig
-from pipeline.method.object_net import OracleGraphProjector, load_object_projector
-from pipeline.method.upsample import upsample
+from pipeline.method.common.config import ObjectConfig
+from pipeline.method.objects.baselines import object_midpoint, object_midpoint_4x4x
+from pipeline.method.objects.net import OracleGraphProjector, load_object_projector
+from pipeline.method.objects.upsample import upsample
 from pipeline.synthetic.shapes import shape_library
 
 

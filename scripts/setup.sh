@@ -19,13 +19,14 @@ if ! { .venv/bin/python -c "import pipeline.app.cli, msgs, threadpoolctl, torch,
   .venv/bin/python -m pip install -q "torch==2.13.0"
   .venv/bin/python -m pip install -q -e ".[test,ray]"
 fi
-# Compile the numba kernels now (pipeline/method/__pycache__, kept while their sources are
-# unchanged), so that no node, worker or scan pays the compile (~50 s here) when it starts
-# (issue 25); where that folder is read-only later, pipeline.method.kernel_cache copies them on.
-# Skipped (it costs ~6 s even with the cache filled) while the method's sources and the pinned
-# versions are those of the last warm-up: the stamp lives in the cache folder, gone with it.
-stamp=pipeline/method/__pycache__/sapcu-warm-up.sha256
-sum=$(cat pipeline/method/*.py node/startup.py pyproject.toml | sha256sum | cut -d' ' -f1)
+# Compile the numba kernels now (pipeline/method/scan/__pycache__, objects/__pycache__, kept while
+# their sources are unchanged), so that no node, worker or scan pays the compile (~50 s here) when it
+# starts (issue 25); where those folders are read-only later, pipeline.method.common.kernel_cache
+# copies them on. Skipped (it costs ~6 s even with the cache filled) while the method's sources (every
+# sub-package) and the pinned versions are those of the last warm-up: the stamp lives in the scan
+# kernels' cache folder (the ones the warm-up compiles), gone with it.
+stamp=pipeline/method/scan/__pycache__/sapcu-warm-up.sha256
+sum=$(cat pipeline/method/*.py pipeline/method/*/*.py node/startup.py pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$sum" ]; then
   # a failure (e.g. no shipped model yet) is one line; set-up goes on and nodes warm at their start
   if .venv/bin/python -m node.startup; then echo "$sum" > "$stamp" 2>/dev/null || true; fi

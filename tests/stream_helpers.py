@@ -28,7 +28,7 @@ def midpoint_node(**kw):
     """NodeParams of an in-process node on fresh loopback ports: the midpoint method at 4x (no
     model, fast on any CPU), stats every 0.1 s; kw override."""
     from node.node import NodeParams
-    from pipeline.method.config import ScanConfig
+    from pipeline.method.common.config import ScanConfig
 
     return NodeParams(
         input=endpoint(free_port()),
@@ -61,7 +61,7 @@ TEST_MODEL = os.environ.get("SAPCU_TEST_MODEL", "")
 def require_model():
     import pytest
 
-    from pipeline.method.projector import DEFAULT_MODEL
+    from pipeline.method.common.projector import DEFAULT_MODEL
 
     path = Path(TEST_MODEL) if TEST_MODEL else DEFAULT_MODEL
     if not path.is_file():

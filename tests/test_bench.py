@@ -339,7 +339,7 @@ def test_object_metrics_match_the_reference_scorer():
 
 
 def test_run_lidar_reports_stage_timings_and_peak_memory(fake_kitti):
-    from pipeline.method.baselines import lidar_midpoint
+    from pipeline.method.scan.baselines import lidar_midpoint
 
     def staged(rows):  # a method that reports its own stages, as ScanResult.timings does
         t0 = time.perf_counter()

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from pipeline.method.io import read_points, write_points
+from pipeline.method.common.io import read_points, write_points
 from pipeline.synthetic.surfaces import Sphere
 
 

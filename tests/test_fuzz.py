@@ -15,7 +15,7 @@ from stream_helpers import Background, endpoint, free_port
 from msgs import sockets, wire
 from node import malformed
 from node.node import NodeParams, UpsamplerNode
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 
 def _stats(sub, until, timeout_s=5.0):

@@ -15,7 +15,7 @@ def _ports() -> list[str]:
 
 
 def test_default_launch_finishes_by_itself(tmp_path):
-    pytest.importorskip("pipeline.method.lidar")
+    pytest.importorskip("pipeline.method.scan.upsample")
     model = require_model()
     out = tmp_path / "view"
     proc = sapcu(
@@ -285,7 +285,7 @@ def test_vlp16_launch_turns_16_beams_into_64():
     from node.commands import node_params
     from node.launch import load_launch
     from pipeline.app.cli import build_parser
-    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
     from replay.datasets import sim_sensor
     from replay.simulate import Drive
 

@@ -8,12 +8,12 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.lidar import region_mask, upsample_scan
-from pipeline.method.merge import DEDUP_EPS
-from pipeline.method.patches import split_patches
-from pipeline.method.projector import OracleProjector
-from pipeline.method.scan_net import OracleScanProjector
+from pipeline.method.common.config import ScanConfig
+from pipeline.method.common.projector import OracleProjector
+from pipeline.method.scan.merge import DEDUP_EPS
+from pipeline.method.scan.net import OracleScanProjector
+from pipeline.method.scan.patches import split_patches
+from pipeline.method.scan.upsample import region_mask, upsample_scan
 from pipeline.synthetic.surfaces import Box, Cylinder, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -95,7 +95,7 @@ def _off_ring_share(scan, new):
 def test_gaps_between_rings_are_filled(scan, result):
     """New ground points must lie between the rings, not only on them: unlike the midpoint
     baseline, which only thickens the rings (its neighbours are all on the same ring)."""
-    from pipeline.method.baselines import LIDAR_BASELINES
+    from pipeline.method.scan.baselines import LIDAR_BASELINES
 
     ground_share, off_ring = _off_ring_share(scan, result.points[len(scan) :, :3])
     mid = LIDAR_BASELINES["midpoint"](scan[:, :3].astype(np.float64))

@@ -13,12 +13,12 @@ from stream_helpers import Background, endpoint, free_port, require_model, sapcu
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 from replay.datasets import SimDrive
 from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive
 
-pytest.importorskip("pipeline.method.lidar")
+pytest.importorskip("pipeline.method.scan.upsample")
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def _drain(sub, until, timeout_s=60.0):
 @pytest.mark.parametrize("kind", ["default", "scan-context"])
 def test_replay_node_subscriber_every_frame_in_order_8x(model, kind):
     if kind == "scan-context":  # the selectable scene-context model (issue 23) through the node
-        from pipeline.method.scan_context import CONTEXT_MODEL
+        from pipeline.method.scan.context import CONTEXT_MODEL
 
         if not CONTEXT_MODEL.is_file():
             pytest.skip(f"no {CONTEXT_MODEL}")
@@ -174,7 +174,7 @@ def test_params_file_and_command_line_use_the_same_names(tmp_path):
     from msgs.params import parse_with_params
     from node.commands import node_params
     from pipeline.app.cli import build_parser
-    from pipeline.method.config import ScanConfig
+    from pipeline.method.common.config import ScanConfig
 
     f = tmp_path / "p.toml"
     f.write_text('rate = 2.0\nmax-range = 30.0\nbatch_size = 1024\nmethod = "midpoint"\n')
@@ -249,7 +249,7 @@ def test_selection_parameters_reach_the_scan_config_and_bad_ones_are_refused(tmp
     from msgs.params import parse_with_params
     from node.commands import node_params
     from pipeline.app.cli import build_parser
-    from pipeline.method.config import ScanConfig
+    from pipeline.method.common.config import ScanConfig
 
     parser = build_parser()
     default = node_params(parser.parse_args(["node"])).scan

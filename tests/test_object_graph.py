@@ -1,4 +1,4 @@
-"""The object path's default method, "graph" (issue 9; pipeline/method/object_net.py): geometry proven
+"""The object path's default method, "graph" (issue 9; pipeline/method/objects/net.py): geometry proven
 with an oracle projector, exact counts for any rate, the CPU kernels against the torch
 networks, bad input, the shipped model against no model, and the paper's method still there."""
 
@@ -10,10 +10,12 @@ import torch
 from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
-from pipeline.method.config import ObjectConfig, UpsampleConfig
-from pipeline.method.geometry import UnitCube
-from pipeline.method.object_kernels import seed_frames, seed_neighbours
-from pipeline.method.object_net import (
+from pipeline.method.common.config import ObjectConfig, UpsampleConfig
+from pipeline.method.common.geometry import UnitCube
+from pipeline.method.common.projector import OracleProjector
+from pipeline.method.common.sampling import target_count
+from pipeline.method.objects.kernels import seed_frames, seed_neighbours
+from pipeline.method.objects.net import (
     K_SEED,
     ObjectNet,
     ObjectProjector,
@@ -23,8 +25,7 @@ from pipeline.method.object_net import (
     load_object_projector,
     seed_inputs,
 )
-from pipeline.method.projector import OracleProjector
-from pipeline.method.upsample import target_count, upsample
+from pipeline.method.objects.upsample import upsample
 from pipeline.synthetic.surfaces import Sphere, Torus
 
 
@@ -204,7 +205,7 @@ def test_paper_method_still_runs_as_the_reference(sphere):
 
 def test_graph_frames_equal_the_numpy_definition(torus):
     """build_graph's numba frames (Jacobi eigenvectors) are canonical_frames' (LAPACK)."""
-    from pipeline.method.object_net import canonical_frames
+    from pipeline.method.objects.net import canonical_frames
 
     g = _graph(torus)
     off = g.points[g.nb] - g.points[:, None]
@@ -259,7 +260,7 @@ def _plate_and_fin(rng, gap):
 
 
 def test_plane_test_keeps_a_thin_parts_two_sides_as_dense_as_one_sheet():
-    from pipeline.method.upsample import eliminate
+    from pipeline.method.objects.upsample import eliminate
 
     rng = np.random.default_rng(0)
     target, area = 3000, 3.0

@@ -8,7 +8,10 @@ import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import (
+from pipeline.method.common.config import TriangleTests
+from pipeline.method.common.networks import normal_frame
+from pipeline.method.scan.net import ScanNet, ScanNetSpec, ScanProjector, load_scan_net
+from pipeline.method.scan.rangeimage import (
     RangeImage,
     candidate_triangles,
     elevation_rings,
@@ -18,8 +21,7 @@ from pipeline.method.rangeimage import (
     rings_look_valid,
     scan_rings,
 )
-from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, load_scan_projector, normal_frame
-from pipeline.method.scan_seeds import TriangleTests, select, sensor_area, surface_triangles, triangle_seeds
+from pipeline.method.scan.seeds import select, sensor_area, surface_triangles, triangle_seeds
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -114,9 +116,9 @@ def test_a_shuffled_scan_is_read_by_its_beams(hdl64):
     """An unordered cloud of a spinning sensor whose elevations cluster into beams gets the
     lasers as rings (the same triangles as the ordered scan); one without beams (the pitched
     scan, random points) still has no ring structure and the scan path refuses it."""
-    from pipeline.method.baselines import RangeInterpolation
-    from pipeline.method.config import ScanConfig
-    from pipeline.method.lidar import upsample_scan
+    from pipeline.method.common.config import ScanConfig
+    from pipeline.method.scan.baselines import RangeInterpolation
+    from pipeline.method.scan.upsample import upsample_scan
 
     xyz, laser, pitched = hdl64
     perm = np.random.default_rng(0).permutation(len(xyz))
@@ -268,7 +270,7 @@ def test_scan_projector_round_trips_and_projects(scan, tmp_path, width):
     out, err = proj.project(img, proj.encode(img), seeds.corners, seeds.xyz, seeds.bary, batch_size=1000)
     assert out.shape == seeds.xyz.shape and err.shape == (len(seeds.xyz),) and np.isfinite(out).all()
     proj.save(tmp_path / "m.pt")
-    again = load_scan_projector(tmp_path / "m.pt", device="cpu", backend="torch")
+    again = load_scan_net(tmp_path / "m.pt", device="cpu", backend="torch")
     out2, err2 = again.project(img, again.encode(img), seeds.corners, seeds.xyz, seeds.bary)
     # the file round-trips, and torch (batched) and the fused numba kernels agree
     assert proj.backend == "numba" and again.backend == "torch"
@@ -293,14 +295,14 @@ def test_a_continued_draw_equals_one_larger_draw(scan):
 
 def test_bad_scan_model_files(tmp_path):
     with pytest.raises(InputError, match="no scan model"):
-        load_scan_projector(tmp_path / "missing.pt")
+        load_scan_net(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a model")
     with pytest.raises(InputError, match="not a sapcu scan model"):
-        load_scan_projector(tmp_path / "junk.pt")
+        load_scan_net(tmp_path / "junk.pt")
 
 
 def test_shipped_scan_model_loads():
-    proj = load_scan_projector(device="cpu")
+    proj = load_scan_net(device="cpu")
     assert proj.meta.get("trained_by") == "sapcu train-scan"
 
 
@@ -311,7 +313,7 @@ def test_one_blas_thread_holds_numbas_blas_to_one_thread():
     import torch  # noqa: F401  (its BLAS loaded too, whatever the order of the tests)
     from threadpoolctl import threadpool_info
 
-    from pipeline.method.scan_kernels import one_blas_thread
+    from pipeline.method.scan.kernels import one_blas_thread
 
     def scipy_blas():
         return {i["filepath"]: i["num_threads"] for i in threadpool_info() if "scipy.libs" in i["filepath"]}

@@ -17,7 +17,7 @@ from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoin
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 from replay.replay import ReplayOptions, replay
 
 

@@ -24,7 +24,7 @@ from node.scaleout import (
     run_merger,
     run_worker,
 )
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 from replay.replay import ReplayOptions, replay
 
 

@@ -1,4 +1,4 @@
-"""The scene-context range model (pipeline.method.scan_context) and its training
+"""The scene-context range model (pipeline.method.scan.context) and its training
 (pipeline.training.context_train): the image it reads, where a ray falls in it, the sub-row
 grid it answers from, and the scan path with it (exact counts, points on their seeds' rays)."""
 
@@ -9,10 +9,8 @@ import pytest
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.lidar import load_scan_projector, upsample_scan
-from pipeline.method.rangeimage import RangeImage
-from pipeline.method.scan_context import (
+from pipeline.method.common.config import ScanConfig
+from pipeline.method.scan.context import (
     LOG_R0,
     ContextImage,
     ContextNet,
@@ -22,6 +20,8 @@ from pipeline.method.scan_context import (
     context_image,
     image_width,
 )
+from pipeline.method.scan.rangeimage import RangeImage
+from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -190,7 +190,7 @@ def test_projected_points_stay_on_their_seeds_rays(scan, tiny_model):
 
 
 def test_model_files_of_either_kind_load_by_their_format(tmp_path, tiny_model):
-    from pipeline.method.scan_net import ScanNet, ScanProjector
+    from pipeline.method.scan.net import ScanNet, ScanProjector
 
     ScanProjector(ScanNet(), device="cpu").save(tmp_path / "points.pt")
     assert isinstance(load_scan_projector(ScanConfig(), str(tmp_path / "points.pt")), ScanProjector)

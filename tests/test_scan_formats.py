@@ -27,8 +27,8 @@ from format_writers import (
 )
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.rangeimage import RangeImage, data_rings, elevation, scan_rings
+from pipeline.method.common.config import ScanConfig
+from pipeline.method.scan.rangeimage import RangeImage, data_rings, elevation, scan_rings
 from replay.datasets import Bag, BinFile, open_one
 from replay.scanfiles import read_scan, scale_intensity
 from replay.sensors import SENSORS, sensor_profile
@@ -89,7 +89,7 @@ def test_data_rings_rank_any_numbering_top_first(sweep):
 def test_column_major_sweep_with_rings_upsamples_as_the_firing_order_scan(sweep, nuscenes):
     """The column-major file, its ring column given, gives the same points as the same sweep in
     firing order (rings from the order): exact counts, the same new points."""
-    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 
     pts, _ = sweep
     cfg = ScanConfig(rate=4.0)
@@ -301,7 +301,7 @@ def test_bench_speed_times_a_nuscenes_sweep_with_its_rings(tmp_path, nuscenes):
 
 
 def test_an_output_named_pcd_bin_is_refused_not_written_as_kitti(tmp_path):
-    from pipeline.method.io import write_points
+    from pipeline.method.common.io import write_points
 
     with pytest.raises(InputError, match="nuScenes' 5-column sweep layout; write .bin, .pcd or .npy"):
         write_points(tmp_path / "out.pcd.bin", np.zeros((4, 4), np.float32))

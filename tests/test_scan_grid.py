@@ -1,4 +1,4 @@
-"""The sensor-grid seeding (pipeline.method.scan_grid) on a simulated sensor: the output is the
+"""The sensor-grid seeding (pipeline.method.scan.grid) on a simulated sensor: the output is the
 scan a sensor with 4x the beams makes (its virtual beams, at the input's azimuths), on the
 surfaces, with the exact count; holes in a ring are filled from the ring above; the ray maths
 (grid_fill, onto_rays) on cases with known answers."""
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.lidar import upsample_scan
-from pipeline.method.scan_grid import onto_rays
-from pipeline.method.scan_kernels import grid_fill
-from pipeline.method.scan_net import OracleScanProjector
+from pipeline.method.common.config import ScanConfig
+from pipeline.method.scan.grid import onto_rays
+from pipeline.method.scan.kernels import grid_fill
+from pipeline.method.scan.net import OracleScanProjector
+from pipeline.method.scan.upsample import upsample_scan
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from replay.simulate import Raycaster, Sensor
 

@@ -8,9 +8,9 @@ import pytest
 
 from pipeline.bench.lidar import build_gt_mesh
 from pipeline.bench.metrics import MeshDistance
-from pipeline.method.rangeimage import estimate_rings
-from pipeline.method.scan_net import load_scan_projector
-from pipeline.method.scan_seeds import TriangleTests
+from pipeline.method.common.config import TriangleTests
+from pipeline.method.scan.net import load_scan_net
+from pipeline.method.scan.rangeimage import estimate_rings
 from pipeline.synthetic.surfaces import Box, Plane, Union
 from pipeline.training.scan_train import ScanTrainConfig, decimate, make_episode, train_scan
 from replay.simulate import Raycaster, Sensor
@@ -65,5 +65,5 @@ def test_short_run_lowers_losses_and_writes_a_model(tmp_path):
         end = np.mean([float(r[key]) for r in rows[-2:]])
         assert end < 0.9 * float(rows[0][key])
     assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
-    proj = load_scan_projector(model, device="cpu")
+    proj = load_scan_net(model, device="cpu")
     assert proj.meta["config"]["steps"] == 400

@@ -21,7 +21,7 @@ import torch
 
 from pipeline.app import cli
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import estimate_rings
+from pipeline.method.scan.rangeimage import estimate_rings
 from pipeline.training.scan_sources import frames_of, open_sources, pick
 from pipeline.training.scan_train import ScanTrainConfig, decimate, parse_decimation, range_keep_probability, train_scan
 

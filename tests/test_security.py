@@ -15,7 +15,7 @@ from stream_helpers import Background, endpoint, free_port, recv_until
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 
 def _scan(seq, n=200):

@@ -16,17 +16,18 @@ from stream_helpers import REPO, Background, endpoint, free_port, require_model,
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode, scan_array
-from pipeline.method import kernel_cache
-from pipeline.method.config import ScanConfig
+from pipeline.method.common import kernel_cache
+from pipeline.method.common.config import ScanConfig
 
-pytest.importorskip("pipeline.method.lidar")
+pytest.importorskip("pipeline.method.scan.upsample")
 
 
 def _kernels():
     """Every numba dispatcher of the kernel modules."""
     from numba.core.registry import CPUDispatcher
 
-    from pipeline.method import object_kernels, scan_kernels
+    from pipeline.method.objects import kernels as object_kernels
+    from pipeline.method.scan import kernels as scan_kernels
 
     return {
         f"{m.__name__}.{k}": v
@@ -79,28 +80,29 @@ def test_the_cache_moves_to_a_user_folder_when_the_package_folder_is_not_writabl
     (pkg / "__pycache__").write_text("not a folder")
     (tmp_path / "blocked").write_text("a file: nothing can be made under it")
     good = tmp_path / "user" / "numba"
-    assert kernel_cache.configure(pkg, [tmp_path / "blocked" / "numba", good]) == str(good)
+    assert kernel_cache.configure([pkg], [tmp_path / "blocked" / "numba", good]) == str(good)
     assert os.environ["NUMBA_CACHE_DIR"] == str(good) and good.is_dir()
     writable = tmp_path / "pkg2"
     writable.mkdir()
     monkeypatch.delenv("NUMBA_CACHE_DIR")
-    assert kernel_cache.configure(writable, [good]) == ""  # numba's default: next to the source
+    assert kernel_cache.configure([writable], [good]) == ""  # numba's default: next to the source
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
-    assert kernel_cache.configure(pkg, [good]) == str(tmp_path / "mine")  # the user's choice stands
+    assert kernel_cache.configure([pkg], [good]) == str(tmp_path / "mine")  # the user's choice stands
 
 
 def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(tmp_path):
     """What a read-only install does: the package's cache files (filled at set-up) copied into a
     user folder, where a fresh process loads each kernel the warm-up needs (0 cache misses)."""
     model = require_model()
-    shipped = kernel_cache.PACKAGE_DIR / "__pycache__"
-    if not list(shipped.glob("scan_kernels.*.nbi")):
+    scan_dir = kernel_cache.METHOD_DIR / "scan"  # the kernels the warm-up compiles (objects': when first used)
+    assert scan_dir in kernel_cache.KERNEL_DIRS
+    if not list((scan_dir / "__pycache__").glob("kernels.*.nbi")):
         pytest.skip("no kernel cache in the package yet (scripts/setup.sh fills it)")
-    assert kernel_cache.seed(shipped, tmp_path) > 0
-    assert kernel_cache.seed(shipped, tmp_path) == 0  # already there: nothing copied again
+    assert kernel_cache.seed(scan_dir / "__pycache__", tmp_path, scan_dir) > 0
+    assert kernel_cache.seed(scan_dir / "__pycache__", tmp_path, scan_dir) == 0  # already there: nothing copied again
     code = (
         "import json; from node.methods import make_upsampler; from node.startup import warm_up;"
-        "from pipeline.method.config import ScanConfig; from pipeline.method import scan_kernels as s;"
+        "from pipeline.method.common.config import ScanConfig; from pipeline.method.scan import kernels as s;"
         "from numba.core.registry import CPUDispatcher; "
         f"warm_up(make_upsampler('sapcu', ScanConfig(), model={model!r}));"
         "d = [v for v in vars(s).values() if isinstance(v, CPUDispatcher) and v.signatures];"

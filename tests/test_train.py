@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.method.config import ObjectConfig
-from pipeline.method.projector import load_projector
+from pipeline.method.common.config import ObjectConfig
+from pipeline.method.common.projector import load_projector
 from pipeline.training.train import TrainConfig, train
 
 
@@ -86,8 +86,8 @@ def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
     """`sapcu train --method graph`: pretext clouds of procedural meshes, labelled by the meshes;
     the model file loads, differs from a fresh network, and upsamples to the exact count."""
     from pipeline.app import cli
-    from pipeline.method.object_net import ObjectNet, load_object_projector
-    from pipeline.method.upsample import upsample
+    from pipeline.method.objects.net import ObjectNet, load_object_projector
+    from pipeline.method.objects.upsample import upsample
     from pipeline.synthetic.surfaces import Sphere
 
     out = tmp_path / "graph"

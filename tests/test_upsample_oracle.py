@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.method.config import ObjectConfig, UpsampleConfig
-from pipeline.method.geometry import UnitCube
-from pipeline.method.neighbours import build_tree
-from pipeline.method.projector import OracleProjector
-from pipeline.method.sampling import estimate_area
-from pipeline.method.seeds import approximate_distance, sample_seeds
-from pipeline.method.upsample import choose_grid, target_count, upsample
+from pipeline.method.common.config import ObjectConfig, UpsampleConfig
+from pipeline.method.common.geometry import UnitCube
+from pipeline.method.common.neighbours import build_tree
+from pipeline.method.common.projector import OracleProjector
+from pipeline.method.common.sampling import estimate_area, target_count
+from pipeline.method.common.voxel_seeds import approximate_distance, choose_grid, sample_seeds
+from pipeline.method.objects.upsample import upsample
 from pipeline.synthetic.surfaces import Box, Sphere, Torus
 
 SURFACES = {"sphere": Sphere(), "torus": Torus(), "box": Box()}

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
-from pipeline.method.options import (
+from pipeline.method.common.config import ObjectConfig, ScanConfig, UpsampleConfig
+from pipeline.method.common.options import (
     add_device_options,
     add_region_options,
     add_seed_option,
@@ -21,7 +21,7 @@ from pipeline.method.options import (
     apply_threads,
     scan_config,
 )
-from pipeline.method.timing import format_timings
+from pipeline.method.common.timing import format_timings
 
 log = logging.getLogger("sapcu")
 
@@ -44,7 +44,7 @@ def _add_exec_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_method_option(p: argparse.ArgumentParser) -> None:
-    from pipeline.method.upsample import METHODS
+    from pipeline.method.objects.upsample import METHODS
 
     p.add_argument(
         "--method",
@@ -109,7 +109,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_upsample_scan)
 
     p = sub.add_parser("train", help="train f_n and f_d on the self-supervised pretext tasks")
-    from pipeline.method.upsample import METHODS
+    from pipeline.method.objects.upsample import METHODS
     from pipeline.training.config import ObjectTrainConfig, TrainConfig
 
     d, o = TrainConfig, ObjectTrainConfig  # the classes: their defaults, without building a spec
@@ -167,14 +167,14 @@ def register(sub) -> None:
 
 
 def _projector(args):
-    from pipeline.method.upsample import load_method_projector
+    from pipeline.method.objects.upsample import load_method_projector
 
     return load_method_projector(getattr(args, "method", "paper"), args.model, device=args.device)
 
 
 def _oracle(name: str, method: str = "paper"):
-    from pipeline.method.object_net import OracleGraphProjector
-    from pipeline.method.projector import OracleProjector
+    from pipeline.method.common.projector import OracleProjector
+    from pipeline.method.objects.net import OracleGraphProjector
     from pipeline.synthetic.surfaces import Box, Sphere, Torus
 
     surface = {"sphere": Sphere(), "torus": Torus(), "box": Box()}[name]
@@ -182,8 +182,8 @@ def _oracle(name: str, method: str = "paper"):
 
 
 def cmd_upsample(args) -> int:
-    from pipeline.method.io import read_points, write_points
-    from pipeline.method.upsample import upsample
+    from pipeline.method.common.io import read_points, write_points
+    from pipeline.method.objects.upsample import upsample
 
     cfg = _upsample_config(args)
     apply_threads(args.threads)
@@ -203,7 +203,7 @@ def cmd_upsample(args) -> int:
 
 
 def cmd_upsample_scan(args) -> int:
-    from pipeline.method.io import write_points
+    from pipeline.method.common.io import write_points
 
     cfg = scan_config(args, _upsample_config(args, ScanConfig().upsample))
     apply_threads(args.threads)
@@ -225,8 +225,8 @@ def cmd_upsample_scan(args) -> int:
 def read_scan_input(path: str) -> tuple[np.ndarray, np.ndarray | None, str]:
     """(scan (N, 4) float32, rings from the data (N,) or None, where they came from) of one
     scan file: the scan formats through replay/scanfiles.py (KITTI .bin, nuScenes .pcd.bin,
-    PCD with any fields), the other point-cloud files through pipeline.method.io."""
-    from pipeline.method.io import read_points
+    PCD with any fields), the other point-cloud files through pipeline.method.common.io."""
+    from pipeline.method.common.io import read_points
     from replay.datasets import scan_frame
     from replay.scanfiles import scan_suffix
 
@@ -244,7 +244,7 @@ def ring_note(ring_source: str, rings_from: str = "") -> str:
 
 
 def cmd_train(args) -> int:
-    from pipeline.method.networks import NetSpec
+    from pipeline.method.common.networks import NetSpec
     from pipeline.training.object_train import ObjectTrainConfig, train_object
     from pipeline.training.train import TrainConfig, train
 
@@ -364,8 +364,8 @@ def cmd_demo(args) -> int:
     import numpy as np
 
     from node.viz import save_side_by_side
-    from pipeline.method.io import write_points
-    from pipeline.method.upsample import upsample
+    from pipeline.method.common.io import write_points
+    from pipeline.method.objects.upsample import upsample
 
     sample = Path(__file__).parents[1] / "data" / "sample_shape.xyz"
     pts = np.loadtxt(sample, dtype=np.float32)

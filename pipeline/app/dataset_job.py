@@ -35,7 +35,7 @@ import numpy as np
 
 from pipeline.app.scan_worker import ScanUpsampler, read_error
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 MANIFEST_CSV = "manifest.csv"
 MANIFEST_JSON = "manifest.json"
@@ -55,7 +55,7 @@ def is_dataset_input(path: str, source: str = "auto") -> bool:
         return True
     if source == "file":
         return False
-    from pipeline.method.io import FORMATS
+    from pipeline.method.common.io import FORMATS
     from replay.datasets import BAG_SUFFIXES
 
     p = Path(path)

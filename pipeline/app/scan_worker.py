@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 
 class ScanUpsampler:
@@ -26,7 +26,7 @@ class ScanUpsampler:
     """
 
     def __init__(self, cfg: ScanConfig, model: str | None = None, threads: int = 0):
-        from pipeline.method.lidar import load_scan_projector
+        from pipeline.method.scan.upsample import load_scan_projector
 
         if threads:
             import torch
@@ -37,9 +37,9 @@ class ScanUpsampler:
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
 
     def upsample(self, scan: np.ndarray, rings: np.ndarray | None = None):
-        """scan (N, C>=3) float32 (rings (N,): from the data, or None) -> pipeline.method.lidar.ScanResult
+        """scan (N, C>=3) float32 (rings (N,): from the data, or None) -> pipeline.method.scan.upsample.ScanResult
         (points (M, 4) float32, timings s, ring_source)."""
-        from pipeline.method.lidar import upsample_scan
+        from pipeline.method.scan.upsample import upsample_scan
 
         return upsample_scan(scan, self.cfg, self.projector, rings)
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
-from pipeline.method.options import (
+from pipeline.method.common.config import ObjectConfig, ScanConfig, UpsampleConfig
+from pipeline.method.common.options import (
     add_seed_option,
     add_seeding_option,
     add_selection_options,
@@ -29,7 +29,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu = the default method
 # sapcu / interp: the product's scan path with the networks / with plain interpolation on the
-# same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan_grid).
+# same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan.grid).
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
 LIDAR_REFERENCES = ("oracle_direction",)  # the keys of pipeline.bench.lidar.REFERENCES (not imported here: scipy)
 RINGS16_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid", "nearest", "linear", "midpoint")
@@ -67,7 +67,7 @@ def register(subparsers) -> None:
         nargs="+",
         default=[],
         metavar="FIELD=VALUE",
-        help="override UpsampleConfig fields of the sapcu methods (pipeline/method/config.py), "
+        help="override UpsampleConfig fields of the sapcu methods (pipeline/method/common/config.py), "
         "e.g. --set plane_tau=0.3 oversample=2",
     )
     o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
@@ -203,7 +203,7 @@ def _sapcu_parts(module: str, name: str, args):
     """(the product's entry point `module.name`, the neural projector), imported only when the
     sapcu method runs, so the baselines work without them."""
     try:
-        from pipeline.method.projector import load_projector
+        from pipeline.method.common.projector import load_projector
 
         fn = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as exc:
@@ -212,10 +212,10 @@ def _sapcu_parts(module: str, name: str, args):
 
 
 def _object_parts(method: str, model, device: str):
-    """(pipeline.method.upsample.upsample, the object method's projector), imported only when a sapcu
+    """(pipeline.method.objects.upsample.upsample, the object method's projector), imported only when a sapcu
     method runs, so the baselines work without them."""
     try:
-        from pipeline.method.upsample import load_method_projector, upsample
+        from pipeline.method.objects.upsample import load_method_projector, upsample
     except ImportError as exc:
         raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
     return upsample, load_method_projector(method, model, device)
@@ -230,7 +230,7 @@ def _write_json(path: str, res: dict) -> None:
 
 def cmd_objects(args) -> int:
     from pipeline.bench import objects
-    from pipeline.method import baselines
+    from pipeline.method.objects import baselines
 
     _check_data(args.data)
     root = objects.pugan_dir(args.data)  # fail on a bad data dir or split before loading a model
@@ -270,7 +270,7 @@ def cmd_objects(args) -> int:
 
 def cmd_lidar(args) -> int:
     from pipeline.bench import lidar
-    from pipeline.method import baselines
+    from pipeline.method.scan import baselines
 
     _check_data(args.data)
     lidar.kitti_dir(args.data)
@@ -315,9 +315,9 @@ def _pred_dirs(args, run_here: list[str]) -> dict[str, str]:
 def _scan_method(name: str, rate: float, args):
     """The product's scan path as a bench method (SCAN_METHODS): KITTI rows (N, 4) float32 ->
     (points (P, 3) float64, stage timings). "interp" is the same path with
-    pipeline.method.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
-    from pipeline.method import baselines
-    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    pipeline.method.scan.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
+    from pipeline.method.scan import baselines
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 
     base, _, layout = name.partition("_")
     seeding = "grid" if layout == "grid" else "rangeimage" if base == "interp" else args.seeding

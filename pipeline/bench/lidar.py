@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.bench.metrics import NEW_EPS, SURF_TAUS, MeshDistance, lidar_scores
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import azimuth, candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
+from pipeline.method.scan.rangeimage import azimuth, candidate_triangles, estimate_rings  # noqa: F401  (re-exported: the protocol's rings)
 
 R_MIN, R_MAX = 2.0, 50.0  # m, 3-D distance from the sensor
 PROTOCOLS = ("beams", "random")

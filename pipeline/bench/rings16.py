@@ -144,8 +144,8 @@ IMAGE_METHODS = {"nearest": nearest_image, "linear": linear_image}
 
 
 def midpoint_points(sparse_rows_: np.ndarray) -> np.ndarray:
-    """The reference's midpoint baseline at this protocol: k = 8, FPS to 4N (pipeline.method.baselines)."""
-    from pipeline.method.baselines import lidar_midpoint
+    """The reference's midpoint baseline at this protocol: k = 8, FPS to 4N (pipeline.method.scan.baselines)."""
+    from pipeline.method.scan.baselines import lidar_midpoint
 
     return lidar_midpoint(np.asarray(sparse_rows_[:, :3], np.float64), k=8, up=UP)
 

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.bench.lidar import R_MAX, R_MIN, build_gt_mesh, load_scan, scan_files
 from pipeline.bench.metrics import MeshDistance
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import ring_major
+from pipeline.method.scan.rangeimage import ring_major
 
 
 def _rss_mib() -> float:
@@ -73,9 +73,9 @@ def run_speed(
     log=print,
     sensor: str = "",
 ) -> dict:
-    from pipeline.method.baselines import lidar_midpoint
-    from pipeline.method.config import ScanConfig
-    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    from pipeline.method.common.config import ScanConfig
+    from pipeline.method.scan.baselines import lidar_midpoint
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 
     if sensor:
         items = [sensor_scan(sensor)]

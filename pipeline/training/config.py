@@ -36,7 +36,7 @@ class TrainConfig:
     cloud_points: tuple[int, int] = (1024, 4096)  # sparse cloud sizes (paper: 2048)
     eps: float = 0.005  # band margin epsilon of paper 3.2
     direction_jitter_deg: float = 3.0  # noise on W_r's direction while training f_d
-    spec: dict = field(default_factory=lambda: _spec("networks", "NetSpec"))
+    spec: dict = field(default_factory=lambda: _spec("common.networks", "NetSpec"))
     seed: int = 0
     device: str = "auto"
     threads: int = 0
@@ -59,7 +59,7 @@ class ObjectTrainConfig:
     cloud_points: tuple[int, int] = (1024, 4096)
     oversample: float = 1.5  # as UpsampleConfig.oversample
     lr: float = 2e-3  # Adam, cosine-decayed to 0
-    spec: dict = field(default_factory=lambda: _spec("object_net", "ObjectNetSpec"))
+    spec: dict = field(default_factory=lambda: _spec("objects.net", "ObjectNetSpec"))
     seed: int = 0
     threads: int = 1
 
@@ -116,4 +116,4 @@ class ContextTrainConfig:
     seed: int = 0
     threads: int = 1
     init: str | None = None
-    spec: dict = field(default_factory=lambda: _spec("scan_context", "ContextSpec"))
+    spec: dict = field(default_factory=lambda: _spec("scan.context", "ContextSpec"))

@@ -1,5 +1,5 @@
 """Self-supervised training of the scene-context range model (issue 23,
-`pipeline.method.scan_context`): raw scans label their own decimations.
+`pipeline.method.scan.context`): raw scans label their own decimations.
 
 Each step takes one full-resolution scan (a real one from --scans, read by the replay
 dataloaders, or a simulated HDL-64E street scan), crops it to a random arc of azimuth (camera-FOV
@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import RangeImage, rings_look_valid
-from pipeline.method.scan_context import LOG_R0, ContextImage, ContextNet, ContextProjector, ContextSpec, context_image
+from pipeline.method.scan.context import LOG_R0, ContextImage, ContextNet, ContextProjector, ContextSpec, context_image
+from pipeline.method.scan.rangeimage import RangeImage, rings_look_valid
 from pipeline.training.config import ContextTrainConfig
 
 
@@ -219,8 +219,8 @@ def load_full_scans(cfg: ContextTrainConfig, log=print) -> tuple[list[FullScan],
 
 def train_context(cfg: ContextTrainConfig, log=print) -> Path:
     """Train (or fine-tune from cfg.init) and write OUT/model.pt, loss.csv, config.json."""
-    from pipeline.method.options import apply_threads
-    from pipeline.method.scan_context import load_context_projector
+    from pipeline.method.common.options import apply_threads
+    from pipeline.method.scan.context import load_context_projector
 
     apply_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -1,4 +1,4 @@
-"""Self-supervised training of the object path's encode-once networks (`pipeline.method.object_net`).
+"""Self-supervised training of the object path's encode-once networks (`pipeline.method.objects.net`).
 
 Pretext task (paper 3.2, on the graph path's own seeds): a procedural mesh of
 `pipeline.synthetic.shapes.shape_library` (plus --mesh-dir meshes) gives a sparse cloud
@@ -10,7 +10,7 @@ RaycastingScene). No dense ground-truth point cloud is used: labels come from th
 Loss (as the scan path's, `pipeline.training.scan_train.losses`): |n d - v|^2 in units of s, f_d's
 second output against the residual left after the move, and the paper's direction term as a
 small auxiliary. Nothing here depends on rotation or scale: features are in canonical local
-frames and units of local spacing (see object_net).
+frames and units of local spacing (see pipeline.method.objects.net).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
+from pipeline.method.objects.net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
 from pipeline.training.config import ObjectTrainConfig
 from pipeline.training.scan_train import displacement_losses
 

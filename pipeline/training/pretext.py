@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from pipeline.method.config import UpsampleConfig
-from pipeline.method.geometry import UnitCube
-from pipeline.method.neighbours import build_tree, knn
+from pipeline.method.common.config import UpsampleConfig
+from pipeline.method.common.geometry import UnitCube
+from pipeline.method.common.neighbours import build_tree, knn
 from pipeline.synthetic.shapes import random_rotation
 
 MODES = ("uniform", "poisson", "nonuniform", "noise", "ring")

@@ -39,9 +39,10 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.rangeimage import RangeImage, rings_look_valid
-from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
-from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
+from pipeline.method.common.config import TriangleTests
+from pipeline.method.scan.net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
+from pipeline.method.scan.rangeimage import RangeImage, rings_look_valid
+from pipeline.method.scan.seeds import surface_triangles, triangle_seeds
 from pipeline.training.config import ScanTrainConfig
 from pipeline.training.train import plot_losses
 
@@ -113,7 +114,7 @@ def make_episode(
     ring (N,): the scan's rings where known (the data's, or its elevations'), else the firing order's."""
     import open3d as o3d
 
-    from pipeline.method.rangeimage import estimate_rings
+    from pipeline.method.scan.rangeimage import estimate_rings
 
     given = ring is not None
     ring = ring if given else estimate_rings(scan_xyz)
@@ -165,7 +166,7 @@ def scan_episodes(
     the scan is no spinning scan (its rings do not look valid) or has no surface."""
     from pipeline.bench.lidar import build_gt_mesh, in_range
     from pipeline.bench.metrics import MeshDistance
-    from pipeline.method.rangeimage import ring_major, scan_rings
+    from pipeline.method.scan.rangeimage import ring_major, scan_rings
 
     if len(xyz) < 64:
         return []
@@ -397,9 +398,9 @@ def train_scan(cfg: ScanTrainConfig, log=print, resume: bool = False, progress: 
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     if cfg.init:
-        from pipeline.method.scan_net import load_scan_projector
+        from pipeline.method.scan.net import load_scan_net
 
-        net = load_scan_projector(cfg.init, device="cpu", backend="torch").net
+        net = load_scan_net(cfg.init, device="cpu", backend="torch").net
     else:
         net = ScanNet(ScanNetSpec(point_widths=[cfg.width] * 2, head=[cfg.width] * 2))
     t0 = time.perf_counter()
@@ -540,9 +541,9 @@ def cmd_train_scan(args) -> int:
     )
     check_config(cfg)
     if cfg.init:
-        from pipeline.method.scan_net import load_scan_projector
+        from pipeline.method.scan.net import load_scan_net
 
-        load_scan_projector(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
+        load_scan_net(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
     from pipeline.training.scan_sources import open_sources
 
     for path in cfg.scans:  # a bad path fails before the data is built

@@ -27,9 +27,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.method.geometry import rotation_to_x
-from pipeline.method.networks import ImplicitNet, NetSpec
-from pipeline.method.projector import resolve_device, save_projector
+from pipeline.method.common.geometry import rotation_to_x
+from pipeline.method.common.networks import ImplicitNet, NetSpec
+from pipeline.method.common.projector import resolve_device, save_projector
 from pipeline.training.config import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ class Pool:
 
 def build_pool(cfg: TrainConfig, cache: Path | None = None) -> Pool:
     """Pretext draws from the shape library (cached on disk, deterministic for cfg.seed)."""
-    from pipeline.method.neighbours import build_tree, knn
+    from pipeline.method.common.neighbours import build_tree, knn
     from pipeline.synthetic import shapes
     from pipeline.training import pretext
 

@@ -9,12 +9,38 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from pipeline.method.scan_seeds import TriangleTests
+from pipeline.errors import InputError
+
+SEEDINGS = ("rangeimage", "grid", "voxel")  # ScanConfig.seeding's choices (pipeline.method.scan.upsample)
+MAX_TRIES = 5  # tries of a seeding when too few of its seeds survive (more or finer seeds each time)
+
+
+@dataclass
+class TriangleTests:
+    """Which zipper triangles of the input are surface (angles in degrees, lengths in metres)."""
+
+    # Chosen on the 4 dev scans x 2 protocols with plain interpolation (no network), e.g.
+    # min_graze_ground 0.5 -> 3 deg took new-point accuracy from 11.7 to 6.9 cm (beams) and
+    # 5.1 to 2.0 cm (random) at the same F@0.1 (0.697 -> 0.707, 0.811 -> 0.829). gap_factor 4 -> 8
+    # with the networks (f_d's error test drops the seeds it cannot place) on held-out dev scans:
+    # random F@0.1 0.813 -> 0.831 (new points 1.5 -> 1.7 cm off), beams unchanged (0.657); 12
+    # and looser grazing limits gained nothing more.
+    gap_factor: float = 8.0  # extent <= gap_factor x the input's angular step (along / across rings)...
+    gap_metres: float = 0.5  # ... or, in azimuth, <= gap_metres at the triangle's range
+    min_graze: float = 6.0  # plane vs ray to each vertex, non-ground triangles
+    min_graze_ground: float = 3.0  # the same for triangles whose normal is within 30 deg of up
+
+
+def beam_count(rate: float) -> int:
+    """Virtual beams per gap between rings, r - 1, for an integer rate r >= 2."""
+    if not (rate >= 2 and float(rate).is_integer()):
+        raise InputError(f"seeding grid: rate must be a whole number >= 2 (virtual beams per ring), got {rate!r}")
+    return int(rate) - 1
 
 
 @dataclass
 class UpsampleConfig:
-    # Object method: "graph" (issue 9, pipeline.method.object_net: seeds on the input's kNN graph,
+    # Object method: "graph" (issue 9, pipeline.method.objects.net: seeds on the input's kNN graph,
     # descriptors once per input point, small f_n / f_d heads per seed; models/sapcu_object.pt)
     # or "paper" (the reference: voxel-band seeds, per-seed networks over k raw neighbours;
     # models/sapcu_default.pt). Scans do not read it (ScanConfig.seeding).
@@ -25,8 +51,8 @@ class UpsampleConfig:
     graph_max_error: float = 0.25
     # graph: sample elimination ignores candidate pairs with near-parallel normals whose offset
     # leaves both tangent planes by more than plane_tau of its length (the two sides of a thin
-    # sheet, object_kernels.drop_across; normals only where the inputs are locally flat,
-    # upsample.PLANAR); 0 = off, every pair within the radius counts (issue 27: 0.5 chosen on the
+    # sheet, objects.kernels.drop_across; normals only where the inputs are locally flat,
+    # objects.upsample.PLANAR); 0 = off, every pair within the radius counts (issue 27: 0.5 chosen on the
     # tune split; docs/object_experiments.md).
     plane_tau: float = 0.5
     # Seeds sampling (paper 2.1), unit-cube frame.
@@ -67,7 +93,7 @@ class UpsampleConfig:
 
 @dataclass
 class ObjectConfig:
-    """Object path (pipeline.method.upsample): the rate and the stages' parameters."""
+    """Object path (pipeline.method.objects.upsample): the rate and the stages' parameters."""
 
     rate: float = 4.0  # output = floor(rate * input points), any real rate >= 1
     upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
@@ -82,9 +108,9 @@ class ScanConfig:
 
     rate: float = 8.0  # output = floor(rate * input points in range)
     # Seeding (issue 9): "rangeimage" (default) = seeds on the surface triangles of the scan's
-    # own range image, projected by the encode-once networks of pipeline.method.scan_net
+    # own range image, projected by the encode-once networks of pipeline.method.scan.net
     # (pipeline/models/sapcu_scan.pt); "grid" = the same networks on the virtual beams of a
-    # sensor with `rate` times the beams (pipeline.method.scan_grid; whole-number rates; for
+    # sensor with `rate` times the beams (pipeline.method.scan.grid; whole-number rates; for
     # range-image outputs such as 16 -> 64 beams); "voxel" = the paper's voxel-band seeds over
     # patches, projected by the per-seed networks (pipeline/models/sapcu_default.pt), the reference.
     seeding: str = "rangeimage"

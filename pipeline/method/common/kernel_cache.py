@@ -1,16 +1,18 @@
-"""Where numba keeps the compiled kernels (scan_kernels, object_kernels: `cache=True`).
+"""Where numba keeps the compiled kernels (pipeline.method.scan.kernels, pipeline.method.objects.kernels:
+`cache=True`).
 
-numba caches next to the source (`pipeline/method/__pycache__`) when that folder is writable, else
+numba caches next to the source (`pipeline/method/scan/__pycache__`, `pipeline/method/objects/__pycache__`)
+when those folders are writable, else
 in the user's cache folder, and fails at import ("cannot cache function") when neither is. An
 install owned by root, or a read-only container image, has a read-only package folder, and numba
 does not even read the cache there: every start would compile again (~30 s here, issue 25). So,
 before the kernels are defined (each kernel module imports this one first):
 
 * NUMBA_CACHE_DIR set: numba's, untouched;
-* the package's `__pycache__` writable: numba's default (the cache `scripts/setup.sh` warms);
+* both kernel packages' `__pycache__` writable: numba's default (the cache `scripts/setup.sh` warms);
 * else the first writable of $XDG_CACHE_HOME/sapcu/numba, ~/.cache/sapcu/numba, and
-  <tmp>/sapcu-numba-<uid>, seeded with the package's cache files (those set-up compiled) where
-  it lacks them, so a read-only install loads them rather than compiling.
+  <tmp>/sapcu-numba-<uid>, seeded with each kernel package's cache files (those set-up compiled)
+  where it lacks them, so a read-only install loads them rather than compiling.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-PACKAGE_DIR = Path(os.path.abspath(__file__)).parent  # the kernels' folder, as numba names it (no resolve)
+METHOD_DIR = Path(os.path.abspath(__file__)).parents[1]  # pipeline/method, as numba names it (no resolve)
+KERNEL_DIRS = (METHOD_DIR / "scan", METHOD_DIR / "objects")  # the folders of the kernel modules (kernels.py)
 _chosen: str | None = None
 
 
@@ -51,7 +54,7 @@ def user_cache_dirs() -> list[Path]:
     return out
 
 
-def seed(shipped: Path, cache_dir: Path, package_dir: Path = PACKAGE_DIR) -> int:
+def seed(shipped: Path, cache_dir: Path, package_dir: Path) -> int:
     """Copy the kernel cache files (.nbi index, .nbc code) of shipped into cache_dir where numba
     looks for package_dir's kernels under NUMBA_CACHE_DIR=cache_dir, unless already there; returns
     how many. The index keys on the source's content hash, so a copy stays valid (and a stale one
@@ -68,17 +71,19 @@ def seed(shipped: Path, cache_dir: Path, package_dir: Path = PACKAGE_DIR) -> int
     return n
 
 
-def configure(package_dir: Path = PACKAGE_DIR, fallbacks: list[Path] | None = None) -> str:
-    """Choose the cache folder (rules above); returns it ("" for numba's default, next to the
-    source). Sets NUMBA_CACHE_DIR (and numba.config.CACHE_DIR when numba is already imported)."""
+def configure(package_dirs: tuple[Path, ...] | list[Path] = KERNEL_DIRS, fallbacks: list[Path] | None = None) -> str:
+    """Choose the cache folder of the kernels in package_dirs (rules above); returns it ("" for
+    numba's default, next to the sources). Sets NUMBA_CACHE_DIR (and numba.config.CACHE_DIR when
+    numba is already imported): one folder for every package, each package's files seeded."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return os.environ["NUMBA_CACHE_DIR"]
-    if _writable(package_dir / "__pycache__"):
+    if all(_writable(d / "__pycache__") for d in package_dirs):
         return ""
     chosen = next((d for d in (fallbacks or user_cache_dirs()) if _writable(d)), None)
     if chosen is None:
         return ""  # nowhere to write: numba says so at import
-    seed(package_dir / "__pycache__", chosen, package_dir)
+    for d in package_dirs:
+        seed(d / "__pycache__", chosen, d)
     os.environ["NUMBA_CACHE_DIR"] = str(chosen)
     if "numba" in sys.modules:
         sys.modules["numba"].config.CACHE_DIR = str(chosen)

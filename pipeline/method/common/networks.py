@@ -1,7 +1,7 @@
 """The implicit network: one module serves both f_n (out 3, a direction) and f_d (out 1, a distance).
 
 Input: a seed's k neighbours relative to the seed, scale-normalised, (B, k, 3) float32
-(see `pipeline.method.neighbours.gather_neighbourhoods`). Two encoders:
+(see `pipeline.method.common.neighbours.gather_neighbourhoods`). Two encoders:
 
 * "pointnet" (default): a shared per-neighbour MLP, then max- and mean-pooling. It is what makes
   projection cheap: about 0.3 MFLOP per seed per network instead of the ~480 MFLOP of DGCNN over
@@ -45,6 +45,22 @@ def mlp(sizes: list[int], norm: bool = False) -> nn.Sequential:
             layers.append(nn.BatchNorm1d(b))
         layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
+
+
+def in_frame(v: torch.Tensor, frame) -> torch.Tensor:
+    """Coordinates (M, K, 3) of vectors v (M, K, 3) in per-row frames (three (M, 3) axes)."""
+    return torch.stack([(v * e[:, None]).sum(-1) for e in frame], -1)
+
+
+def normal_frame(n: torch.Tensor):
+    """W_r of the paper as three (S, 3) rows (n, b1, b2): a rotation taking unit n to (1, 0, 0)
+    (Duff et al. 2017's branchless orthonormal basis; cheaper than Rodrigues per seed)."""
+    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    b1 = torch.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], 1)
+    b2 = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], 1)
+    return n, b1, b2
 
 
 def model_format(path) -> str | None:

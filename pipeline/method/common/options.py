@@ -1,21 +1,19 @@
 """The upsampler's command-line options, each defined once.
 
 `sapcu upsample`, `upsample-scan`, `demo`, `node`, `worker` and the benches add them from here;
-their defaults and choices are read from the config dataclasses (pipeline.method.config) and the
-method's registries (lidar.SEEDINGS), never written out again.
+their defaults and choices are read from the config dataclasses (pipeline.method.common.config) and the
+registries beside them (config.SEEDINGS), never written out again.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from pipeline.method.config import ScanConfig, UpsampleConfig
+from pipeline.method.common.config import SEEDINGS, ScanConfig, UpsampleConfig, beam_count
 
 
 def add_seeding_option(p: argparse.ArgumentParser) -> None:
     """--seeding for every scan entry point (upsample-scan, node, worker, bench lidar / speed)."""
-    from pipeline.method.lidar import SEEDINGS
-
     p.add_argument(
         "--seeding",
         choices=SEEDINGS,
@@ -83,8 +81,6 @@ def scan_config(args: argparse.Namespace, upsample: UpsampleConfig) -> ScanConfi
     if args.min_range < 0 or args.max_range < 0 or (args.max_range and args.max_range <= args.min_range):
         raise InputError(f"range limits must satisfy 0 <= min < max (0 = none), got {args.min_range}, {args.max_range}")
     if args.seeding == "grid":
-        from pipeline.method.scan_grid import beam_count
-
         beam_count(args.rate)
     return ScanConfig(
         rate=args.rate,

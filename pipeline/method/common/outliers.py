@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.method.neighbours import build_tree, knn
+from pipeline.method.common.neighbours import build_tree, knn
 
 
 def outlier_mask(points: np.ndarray, v: int = 30, lam: float = 1.5) -> np.ndarray:

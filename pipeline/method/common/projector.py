@@ -17,11 +17,11 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.errors import InputError
-from pipeline.method.geometry import rotation_to_x
-from pipeline.method.neighbours import gather_neighbourhoods, knn
-from pipeline.method.networks import ImplicitNet, NetSpec
+from pipeline.method.common.geometry import rotation_to_x
+from pipeline.method.common.neighbours import gather_neighbourhoods, knn
+from pipeline.method.common.networks import ImplicitNet, NetSpec
 
-DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_default.pt"
+DEFAULT_MODEL = Path(__file__).parents[2] / "models" / "sapcu_default.pt"
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -36,7 +36,7 @@ def resolve_device(device: str = "auto") -> torch.device:
 class NeuralProjector:
     """f_n and f_d with their neighbourhood size k; runs on `device` in batches."""
 
-    method = "paper"  # the object method it serves (pipeline.method.upsample)
+    method = "paper"  # the object method it serves (pipeline.method.objects.upsample)
 
     def __init__(self, f_n: ImplicitNet, f_d: ImplicitNet, k: int, device: str = "auto", meta: dict | None = None):
         self.device = resolve_device(device)

@@ -10,8 +10,15 @@
 
 from __future__ import annotations
 
+import math
+
 import fpsample
 import numpy as np
+
+
+def target_count(n: int, rate: float) -> int:
+    """N = floor(r * n), robust to float error in r * n (e.g. 2.2 * 2048 is 4505.6, 0.1 * 10 ...)."""
+    return int(math.floor(rate * n + 1e-9))
 
 
 def fps(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -39,7 +46,7 @@ def estimate_area(points: np.ndarray, k: int = 10, tree=None) -> float:
     """Surface area (units^2) sampled by (n, 3) points: the sum of `point_areas`.
     Within ~5 % on Poisson-disk and uniform samples of spheres, tori and boxes.
     `tree`: a KD-tree over points, when the caller has one."""
-    from pipeline.method.neighbours import build_tree, knn
+    from pipeline.method.common.neighbours import build_tree, knn
 
     dist, _ = knn(tree if tree is not None else build_tree(points), points, k + 1)
     return float(point_areas(dist[:, -1], k).sum())

@@ -9,11 +9,14 @@ time.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.method.geometry import point_triangle_distance
-from pipeline.method.neighbours import knn
+from pipeline.method.common.config import UpsampleConfig
+from pipeline.method.common.geometry import point_triangle_distance
+from pipeline.method.common.neighbours import knn
 
 _BITS = 21  # per-axis bits of a packed voxel key
 _BIAS = 1 << (_BITS - 1)
@@ -118,3 +121,35 @@ def sample_seeds(
         nxt = nxt[~np.isin(nxt, prev, assume_unique=True)]
         prev, layer = layer, nxt
     return np.concatenate(seeds).astype(np.float32) if seeds else np.zeros((0, 3), np.float32)
+
+
+def choose_grid(area: float, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
+    """Voxel side and seed band so that about cfg.seed_ratio * target seeds are produced.
+
+    Seeds ~ 2 A t / l^3 for a surface of area A, band width t and voxel l (a shell on both sides
+    of the surface); `area` is A, estimated from the input's kNN density. The band keeps the paper's
+    centre and is widened to at least one voxel, so a coarser grid still covers the shell.
+    """
+    base = (cfg.voxel, band_for(cfg.voxel, cfg.band))
+    if cfg.seed_ratio <= 0:
+        return base
+    want = cfg.seed_ratio * target
+    t0 = cfg.band[1] - cfg.band[0]
+    voxel = (2 * area * t0 / want) ** (1 / 3)
+    if voxel > t0:
+        voxel = math.sqrt(2 * area / want)
+    voxel = float(np.clip(voxel, cfg.voxel, cfg.band[0]))
+    return voxel, band_for(voxel, cfg.band)
+
+
+def refine_voxel(voxel: float, needed: int, got: int) -> float:
+    """A finer voxel for a retry: seeds grow as l^-2 (band as wide as a voxel) to l^-3, so
+    aim for 1.3x the shortfall with the l^-2 law (never overshooting too coarse)."""
+    return voxel / math.sqrt(1.3 * needed / max(got, 1))
+
+
+def band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = band
+    half = max(hi - lo, voxel) / 2
+    mid = (lo + hi) / 2
+    return (mid - half, mid + half)

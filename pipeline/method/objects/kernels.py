@@ -1,7 +1,7 @@
-"""CPU kernels of the object graph path (`pipeline.method.object_net`): per-seed geometry in scalar
+"""CPU kernels of the object graph path (`pipeline.method.objects.net`): per-seed geometry in scalar
 numba loops (no per-seed Python); the network layers stay torch products over all seeds.
 
-`rotate_by_normal` is `scan_net.normal_frame` + `in_frame` as one pass; inference through it
+`rotate_by_normal` is `common.networks.normal_frame` + `in_frame` as one pass; inference through it
 equals `ObjectNet.heads` to float32 rounding (tested).
 """
 
@@ -12,7 +12,7 @@ import heapq
 import numba
 import numpy as np
 
-from pipeline.method import kernel_cache
+from pipeline.method.common import kernel_cache
 
 kernel_cache.ensure()  # before the kernels are defined: where their cache is (read-only installs)
 
@@ -60,7 +60,7 @@ def seed_neighbours(points, nb, anchors, seeds, k):
 
 @numba.njit(cache=True)
 def seed_frames(points, normals, idx, seeds):
-    """Seed frame and what the heads read (see object_net.seed_inputs): points (n, 3), normals
+    """Seed frame and what the heads read (see net.seed_inputs): points (n, 3), normals
     (n, 3) canonical, idx (S, k) the seed's nearest inputs, seeds (S, 3) -> offsets (S, k, 3)
     float32 (seed frame / s), normals (S, k, 3) float32 (seed frame), s (S,), frame (S, 3, 3)
     rows e1, e2, e3."""
@@ -140,7 +140,7 @@ def seed_frames(points, normals, idx, seeds):
 
 @numba.njit(cache=True)
 def rotate_by_normal(off, nrm, n):
-    """W_r (object_net: scan_net.normal_frame, n -> (1, 0, 0)) applied to off / nrm (S, k, 3)
+    """W_r (net: common.networks.normal_frame, n -> (1, 0, 0)) applied to off / nrm (S, k, 3)
     float32 for unit n (S, 3) -> the two rotated arrays (S, k, 3) float32."""
     S, k = off.shape[0], off.shape[1]
     ro = np.empty_like(off)
@@ -331,7 +331,7 @@ def neighbour_covariances(points, nb):
 @numba.njit(cache=True)
 def orient_frames(points, nb, mu, vec, h):
     """Canonical frames (n, 3, 3) (rows e1, e2, e3) from eigenvectors vec (n, 3, 3) (columns,
-    ascending eigenvalues; see object_net.canonical_frames for the sign rules) and the
+    ascending eigenvalues; see net.canonical_frames for the sign rules) and the
     neighbour offsets in them / h (n, K, 3) float32."""
     n, k = nb.shape
     frames = np.empty((n, 3, 3))

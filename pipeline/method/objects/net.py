@@ -1,6 +1,6 @@
 """Objects, "encode once, query many" (issue 9): kNN-graph seeds and small f_n / f_d heads.
 
-The paper's object path (`pipeline.method.upsample`, `method="paper"`) seeds a voxel band (4-8 seeds
+The paper's object path (`pipeline.method.objects.upsample`, `method="paper"`) seeds a voxel band (4-8 seeds
 per output point) and runs two networks over every seed's raw k = 32 neighbourhood (~0.5 MFLOP
 per seed per network, ~2.6 s for 2048 -> 8192 points here). This path splits the work:
 
@@ -38,11 +38,10 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.method.networks import load_model_file, mlp
-from pipeline.method.object_kernels import eigh3, neighbour_covariances, orient_frames
-from pipeline.method.scan_net import in_frame, normal_frame
+from pipeline.method.common.networks import in_frame, load_model_file, mlp, normal_frame
+from pipeline.method.objects.kernels import eigh3, neighbour_covariances, orient_frames
 
-OBJECT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_object.pt"
+OBJECT_MODEL = Path(__file__).parents[2] / "models" / "sapcu_object.pt"
 FORMAT = "sapcu-object-projector-1"
 K_POINT = 16  # neighbours each input point's descriptor reads
 K_SEED = 6  # nearest inputs each seed's heads read
@@ -177,8 +176,8 @@ def seed_inputs(g: CloudGraph, seeds: np.ndarray, anchors: np.ndarray | None = N
     KD-tree query up to ties on >= 99.7 % of seeds), or a KD-tree query without anchors.
     Seed frame: e3 the mean of the neighbours' canonical normals (each signed like the nearest
     one's), flipped so the neighbours' mean offset has e3 >= 0; e1 the tangent part of the
-    offset to the nearest input; e2 = e3 x e1 (`object_kernels.seed_frames`)."""
-    from pipeline.method.object_kernels import seed_frames, seed_neighbours
+    offset to the nearest input; e2 = e3 x e1 (`kernels.seed_frames`)."""
+    from pipeline.method.objects.kernels import seed_frames, seed_neighbours
 
     seeds = np.ascontiguousarray(seeds, np.float64)
     if anchors is None:
@@ -246,7 +245,7 @@ class ObjectProjector:
         """Seeds (S, 3) with their anchors (S, 2) (`frame` unused) -> projected points (S, 3)
         float64 and the expected error (S,) float64 >= 0, in units of h of the seed's nearest
         input (its local input spacing). Descriptors once for the whole cloud (torch), then
-        the heads over all seeds at once (numba geometry in object_kernels, torch layers)."""
+        the heads over all seeds at once (numba geometry in kernels, torch layers)."""
 
         prev = torch.get_num_threads()
         if self.threads and self.threads != prev:
@@ -260,7 +259,7 @@ class ObjectProjector:
     def _project(self, g: CloudGraph, seeds: np.ndarray, anchors, timings: dict | None):
         import time
 
-        from pipeline.method.object_kernels import rotate_by_normal
+        from pipeline.method.objects.kernels import rotate_by_normal
 
         t0 = time.perf_counter()
         si = seed_inputs(g, seeds, anchors)

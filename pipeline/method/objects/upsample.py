@@ -3,7 +3,7 @@
 `upsample(points, cfg, projector)` returns exactly floor(cfg.rate * n) points (N, 3) float32
 for any real rate >= 1, by one of two methods (`cfg.method`):
 
-* "graph" (default, issue 9; `pipeline.method.object_net`): normalise -> kNN graph (once) -> seeds on
+* "graph" (default, issue 9; `pipeline.method.objects.net`): normalise -> kNN graph (once) -> seeds on
   the graph's edges and fan triangles, ~1.5 per new point -> descriptors per input point (once)
   -> f_n / f_d heads per seed -> outliers (f_d's expected error) -> thin (sample elimination).
   `projector` is an `ObjectProjector` (or `OracleGraphProjector`).
@@ -21,16 +21,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ObjectConfig, UpsampleConfig
-from pipeline.method.geometry import UnitCube
-from pipeline.method.io import validate_cloud
-from pipeline.method.neighbours import build_tree
-from pipeline.method.outliers import near_input_mask, outlier_mask
-from pipeline.method.sampling import estimate_area, fps, point_areas, poisson_eliminate
-from pipeline.method.seeds import sample_seeds
-from pipeline.method.timing import StageTimer
+from pipeline.method.common.config import MAX_TRIES, ObjectConfig, UpsampleConfig
+from pipeline.method.common.geometry import UnitCube
+from pipeline.method.common.io import validate_cloud
+from pipeline.method.common.neighbours import build_tree
+from pipeline.method.common.outliers import near_input_mask, outlier_mask
+from pipeline.method.common.sampling import estimate_area, fps, point_areas, poisson_eliminate, target_count
+from pipeline.method.common.timing import StageTimer
+from pipeline.method.common.voxel_seeds import band_for, choose_grid, refine_voxel, sample_seeds
 
-MAX_TRIES = 5
 PLANAR = 0.1  # plane test: an input is on a sheet when its neighbours lie this flat (see upsample_graph)
 PARALLEL = 0.7  # plane test: normals closer than acos(0.7) = 46 deg are one sheet's two sides, not a crease
 METHODS = ("graph", "paper")
@@ -45,52 +44,15 @@ class UpsampleResult:
     tries: int = 1
 
 
-def target_count(n: int, rate: float) -> int:
-    """N = floor(r * n), robust to float error in r * n (e.g. 2.2 * 2048 is 4505.6, 0.1 * 10 ...)."""
-    return int(math.floor(rate * n + 1e-9))
-
-
-def choose_grid(area: float, target: int, cfg: UpsampleConfig) -> tuple[float, tuple[float, float]]:
-    """Voxel side and seed band so that about cfg.seed_ratio * target seeds are produced.
-
-    Seeds ~ 2 A t / l^3 for a surface of area A, band width t and voxel l (a shell on both sides
-    of the surface); `area` is A, estimated from the input's kNN density. The band keeps the paper's
-    centre and is widened to at least one voxel, so a coarser grid still covers the shell.
-    """
-    base = (cfg.voxel, band_for(cfg.voxel, cfg.band))
-    if cfg.seed_ratio <= 0:
-        return base
-    want = cfg.seed_ratio * target
-    t0 = cfg.band[1] - cfg.band[0]
-    voxel = (2 * area * t0 / want) ** (1 / 3)
-    if voxel > t0:
-        voxel = math.sqrt(2 * area / want)
-    voxel = float(np.clip(voxel, cfg.voxel, cfg.band[0]))
-    return voxel, band_for(voxel, cfg.band)
-
-
-def refine_voxel(voxel: float, needed: int, got: int) -> float:
-    """A finer voxel for a retry: seeds grow as l^-2 (band as wide as a voxel) to l^-3, so
-    aim for 1.3x the shortfall with the l^-2 law (never overshooting too coarse)."""
-    return voxel / math.sqrt(1.3 * needed / max(got, 1))
-
-
-def band_for(voxel: float, band: tuple[float, float]) -> tuple[float, float]:
-    lo, hi = band
-    half = max(hi - lo, voxel) / 2
-    mid = (lo + hi) / 2
-    return (mid - half, mid + half)
-
-
 def load_method_projector(method: str, path=None, device: str = "auto"):
-    """The projector of an object method: "graph" -> object_net.ObjectProjector (CPU;
+    """The projector of an object method: "graph" -> net.ObjectProjector (CPU;
     models/sapcu_object.pt), "paper" -> projector.NeuralProjector (models/sapcu_default.pt)."""
     if method == "graph":
-        from pipeline.method.object_net import load_object_projector
+        from pipeline.method.objects.net import load_object_projector
 
         return load_object_projector(path)
     if method == "paper":
-        from pipeline.method.projector import load_projector
+        from pipeline.method.common.projector import load_projector
 
         return load_projector(path, device=device)
     raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -115,11 +77,11 @@ def eliminate(
 ) -> np.ndarray:
     """`target` of candidates (C, 3) float64 as (target, 3) float64 by weighted sample
     elimination with open3d's parameters (alpha 8, r_max = 2 sqrt(A / (2 sqrt(3) N)), r_min =
-    r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (object_kernels): linear
+    r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (kernels): linear
     time, ~3x faster than open3d's KD-tree version at 11k candidates, same figures on the oracle
     shapes. `area` as for poisson_eliminate (pass an under-estimate). With normals (C, 3) and
-    plane_tau > 0, pairs across a thin part are not neighbours (object_kernels.drop_across)."""
-    from pipeline.method.object_kernels import drop_across, eliminate_graph, radius_neighbours
+    plane_tau > 0, pairs across a thin part are not neighbours (kernels.drop_across)."""
+    from pipeline.method.objects.kernels import drop_across, eliminate_graph, radius_neighbours
 
     pts = np.ascontiguousarray(candidates[:, :3], np.float64)
     if target >= len(pts):
@@ -213,7 +175,7 @@ def upsample(points: np.ndarray, cfg: ObjectConfig | None = None, projector=None
 
 
 def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig) -> UpsampleResult:
-    """The "graph" method (issue 9, `pipeline.method.object_net`): one kNN graph, seeds on its edges
+    """The "graph" method (issue 9, `pipeline.method.objects.net`): one kNN graph, seeds on its edges
     and fan triangles, descriptors once per input point, f_n / f_d heads per seed.
 
     Outliers: seeds f_d expects to stay more than cfg.graph_max_error input spacings (h of the
@@ -221,7 +183,7 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
     the surface are dropped; if fewer than the new points needed remain, the most confident
     dropped ones are taken back, so the count is always exact. The input points are kept as
     candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n)."""
-    from pipeline.method.object_net import build_graph, graph_seeds
+    from pipeline.method.objects.net import build_graph, graph_seeds
 
     points = _check(points, rate, cfg, cfg.tri_neighbours)
     n = len(points)

@@ -1,11 +1,11 @@
-"""Training-free reference baselines, ported exactly from `../shared/bench` so that the product's
-benchmark reproduces BENCHMARK.md's baseline rows.
-
-Objects (`bench/objects/midpoint.py`): midpoint with open3d's EXACT farthest point sampling.
-LiDAR (`bench/lidar/baselines.py`): midpoint and mls thinned by fpsample 1.0.2
-`bucket_fps_kdline_sampling(h=7, start_idx=0)`. The two FPS flavours pick different point sets,
-so each baseline keeps its own: swapping them changes the figures. `pipeline.method.sampling.fps`
-(float32 input, h adapted to N) also picks a different set, so it is not used here.
+"""Training-free reference baselines of the scan benchmark (`sapcu bench lidar`, docs/benchmarks.md),
+ported exactly from the benchmark's reference scripts so that the product's benchmark reproduces
+their baseline rows: midpoint and mls thinned by fpsample 1.0.2 `bucket_fps_kdline_sampling(h=7,
+start_idx=0)`, and `RangeInterpolation`, the range-image path without the networks. The object
+baselines (exact FPS) are pipeline.method.objects.baselines: the two FPS flavours pick different
+point sets, so each baseline keeps its own; swapping them changes the figures.
+`pipeline.method.common.sampling.fps` (float32 input, h adapted to N) also picks a different set,
+so it is not used here.
 """
 
 from __future__ import annotations
@@ -17,34 +17,6 @@ LIDAR_K = 16  # neighbours of the LiDAR baselines
 LIDAR_UP = 8  # LiDAR upsampling rate
 
 
-# ------------------------------------------------------------------------------ objects
-def fps_exact(pts: np.ndarray, m: int, start: int = 0) -> np.ndarray:
-    """(m,3) float64: exact farthest point sampling of pts (N,3) (open3d, C++), first pick pts[start]."""
-    import open3d as o3d
-
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pts, np.float64)))
-    return np.asarray(pc.farthest_point_down_sample(int(m), start_index=start).points)
-
-
-def object_midpoint(pts: np.ndarray, rate: int) -> np.ndarray:
-    """(rate*n,3): the midpoints of each input point with its k = 2*rate nearest neighbours
-    (itself included, so the input points are candidates too), thinned by exact FPS from candidate 0.
-    Grad-PU's interpolation step without the learned refinement."""
-    pts = np.asarray(pts, np.float64)
-    k = int(2 * rate)
-    _, idx = cKDTree(pts).query(pts, k=k, workers=-1)
-    mids = 0.5 * (pts[:, None, :] + pts[idx])  # (n, k, 3)
-    return fps_exact(mids.reshape(-1, 3), int(len(pts) * rate))
-
-
-def object_midpoint_4x4x(pts: np.ndarray, rate: int) -> np.ndarray:
-    """midpoint 4x, then midpoint (rate/4)x on its output (how Grad-PU builds 16x)."""
-    if rate % 4 or rate < 4:
-        raise ValueError("midpoint_4x4x needs a rate that is a multiple of 4")
-    return object_midpoint(object_midpoint(pts, 4), rate // 4)
-
-
-# ------------------------------------------------------------------------------ LiDAR
 def thin_fps(cand: np.ndarray, n: int) -> np.ndarray:
     """(n,3): exactly n of the candidates (C,3) by fpsample QuickFPS (h=7, start index 0)."""
     import fpsample
@@ -97,7 +69,6 @@ def lidar_mls(
     return thin_fps(q.reshape(-1, 3), up * len(sp))
 
 
-OBJECT_BASELINES = {"midpoint": object_midpoint, "midpoint_4x4x": object_midpoint_4x4x}
 LIDAR_BASELINES = {"sparse": lidar_sparse, "midpoint": lidar_midpoint, "mls": lidar_mls}
 
 

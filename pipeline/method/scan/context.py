@@ -1,7 +1,7 @@
 """f_d with scene context (issue 23): a range model that sees tens of pixels of the range image
 around every seed.
 
-The per-seed heads of `pipeline.method.scan_net` read one triangle's corners: what lies between
+The per-seed heads of `pipeline.method.scan.net` read one triangle's corners: what lies between
 two rings at an occlusion edge, behind a missing return or below the lowest ring is beyond them,
 so their projection stays close to interpolation. Here the work is split as range-image
 networks split it, on the sensor's own manifold:
@@ -41,10 +41,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.method.networks import load_model_file
-from pipeline.method.rangeimage import RangeImage
+from pipeline.method.common.networks import load_model_file
+from pipeline.method.scan.rangeimage import RangeImage
 
-CONTEXT_MODEL = Path(__file__).parents[1] / "models" / "sapcu_context.pt"
+CONTEXT_MODEL = Path(__file__).parents[2] / "models" / "sapcu_context.pt"
 FORMAT = "sapcu-scan-context-3"  # 3: native columns, the chord over ring holes
 LOG_R0 = math.log(10.0)  # log ranges are stored relative to 10 m
 EL_SCALE, GAP_SCALE = 5.0, 20.0  # elevation / ring gaps (rad) scaled to ~unit inputs
@@ -103,8 +103,8 @@ class ContextImage:
     def places(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Where the rays through xyz (S, 3) metres meet the image: fractional row and column
         (S,) float32 (pixel (i, j)'s centre at (i, j)), the chord's log range / 10 m (S,) and
-        whether the pixels around held a return (S,) bool (scan_kernels._context_place)."""
-        from pipeline.method.scan_kernels import context_places
+        whether the pixels around held a return (S,) bool (kernels._context_place)."""
+        from pipeline.method.scan.kernels import context_places
 
         rays = np.ascontiguousarray(xyz, np.float32)
         return context_places(rays, self.el, self.chord_logr, self.chord_valid, self.width, self.col0, self.wrap)
@@ -125,8 +125,8 @@ def image_width(img: RangeImage) -> int:
 
 def fill_columns(img: RangeImage, width: int) -> int:
     """Holes along a ring the chord lerps over, pixels: what the zipper triangles bridge (8 x
-    the input's median along-ring step, scan_seeds.TriangleTests.gap_factor)."""
-    from pipeline.method.scan_seeds import along_ring_step
+    the input's median along-ring step, common.config.TriangleTests.gap_factor)."""
+    from pipeline.method.scan.seeds import along_ring_step
 
     step = along_ring_step(img)
     step = float(np.median(step[step > 0])) if (step > 0).any() else 2 * np.pi / width
@@ -275,13 +275,13 @@ class ContextNet(nn.Module):
 
 
 class ContextProjector:
-    """The scan path's projector (`pipeline.method.scan_net.SeedProjector`) with a ContextNet:
+    """The scan path's projector (`pipeline.method.scan.net.SeedProjector`) with a ContextNet:
     every seed goes along its ray to the predicted range. Torch on `device` (CUDA when present)."""
 
     sees_context = True  # the grid seeding sends it its hole seeds too
 
     def __init__(self, net: ContextNet, device: str = "auto", meta: dict | None = None):
-        from pipeline.method.projector import resolve_device
+        from pipeline.method.common.projector import resolve_device
 
         self.device = resolve_device(device)
         self.net = net.to(self.device).eval()
@@ -297,11 +297,11 @@ class ContextProjector:
     def project(self, img, feats, tri, seed_xyz, bary, batch_size: int = 131072):
         """Seeds (S, 3) metres -> (S, 3) float32 points on the seeds' rays at the predicted range,
         and the expected error (S,) float32 metres (inf where no return is expected). One numba
-        pass on the CPU (scan_kernels.context_query), torch on CUDA."""
+        pass on the CPU (kernels.context_query), torch on CUDA."""
         cim, grid = feats
         seed_xyz = np.ascontiguousarray(seed_xyz, np.float32)
         if self.device.type == "cpu":
-            from pipeline.method.scan_kernels import context_query
+            from pipeline.method.scan.kernels import context_query
 
             g = np.ascontiguousarray(grid.numpy())
             return context_query(

@@ -1,7 +1,7 @@
 """Seeds on the sensor's own grid (`seeding="grid"`): the output is the scan a sensor with r
 times the beams would make.
 
-The range-image seeding (`pipeline.method.scan_seeds`) spreads seeds over the surface triangles
+The range-image seeding (`pipeline.method.scan.seeds`) spreads seeds over the surface triangles
 in proportion to the sensor samples they span, at low-discrepancy points inside them: a denser
 sensor's range image stays patchy (on the 16 -> 64 beam benchmark 43 % of the missing rows'
 pixels stay empty). Here each input point p spawns one seed on each of r - 1 virtual beams, at
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import InputError
-from pipeline.method.rangeimage import RangeImage
-from pipeline.method.scan_kernels import grid_fill
-from pipeline.method.scan_seeds import along_ring_step
+from pipeline.method.common.config import beam_count
+from pipeline.method.scan.kernels import grid_fill
+from pipeline.method.scan.rangeimage import RangeImage
+from pipeline.method.scan.seeds import along_ring_step
 
 GOLDEN = 0.6180339887498949
 HOLE_STEPS = 8.0  # the other ring's nearest point farther than this many along-ring steps: a hole
@@ -45,13 +45,6 @@ class GridSeeds:
     start: np.ndarray  # (S, 3) float64 metres: on the chord (bary on tri), or extrapolated at a hole
     hole: np.ndarray  # (S,) bool: no ring on the far side (start extrapolates the near surface)
     key: np.ndarray  # (S,) float64 selection key: the smallest floor(r n) - n are kept
-
-
-def beam_count(rate: float) -> int:
-    """Virtual beams per gap between rings, r - 1, for an integer rate r >= 2."""
-    if not (rate >= 2 and float(rate).is_integer()):
-        raise InputError(f"seeding grid: rate must be a whole number >= 2 (virtual beams per ring), got {rate!r}")
-    return int(rate) - 1
 
 
 def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
@@ -102,7 +95,7 @@ def _spawn(
     near pts' azimuth where present (M,); back (M, 2), back_present (M,): the same of the ring on
     the other side, whose triangle a hole's seeds extrapolate. (tri, bary, ray, start, hole,
     copied) as in GridSeeds (copied: a hole's range copied for want of a plane), point-major
-    order, M * beams seeds (the geometry: pipeline.method.scan_kernels.grid_fill)."""
+    order, M * beams seeds (the geometry: pipeline.method.scan.kernels.grid_fill)."""
     ring, el, last = img.ring[pts], img.ring_elevation, int(img.ring.max())
     if upward:  # ring 0 is the top ring: "above" is ring - 1; above the top, the top gap's spacing
         gap = np.where(ring > 0, el[np.maximum(ring - 1, 0)] - el[ring], el[0] - el[min(1, last)])

@@ -9,7 +9,7 @@ work is memory-bound (measured on this 2-core CPU: ~1.3 s a full scan, 5 GMAC/s)
 B seeds goes through gather -> frame -> offsets -> f_n -> W_r -> f_d -> c + n d in L1: the
 per-seed geometry in scalar loops, every layer as one (B, in) @ (in, out) BLAS product (numba's
 np.dot, ~65 GMAC/s here against ~13 for a dot product per seed and output). torch
-(`pipeline.method.scan_net`) stays the reference, the training path and the CUDA path;
+(`pipeline.method.scan.net`) stays the reference, the training path and the CUDA path;
 `tests/test_rangeimage.py` checks that both give the same points.
 
 The two network kernels assume the shipped shapes: 2 hidden layers per MLP (ScanNetSpec's
@@ -23,7 +23,7 @@ import functools
 import numpy as np
 from numba import config, njit, prange
 
-from pipeline.method import kernel_cache
+from pipeline.method.common import kernel_cache
 
 kernel_cache.ensure()  # before the kernels are defined: where their cache is (read-only installs)
 
@@ -65,7 +65,7 @@ def _add_bias_relu(h, b, m, relu=True):
 
 @njit(inline="always", fastmath=True)
 def _ray_frame(p, fr):
-    """fr (3, 3) rows e_r, e_az, e_up at point p (as pipeline.method.scan_net.ray_frame)."""
+    """fr (3, 3) rows e_r, e_az, e_up at point p (as pipeline.method.scan.net.ray_frame)."""
     nr = max(np.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]), 1e-12)
     fr[0, 0], fr[0, 1], fr[0, 2] = p[0] / nr, p[1] / nr, p[2] / nr
     na = max(np.sqrt(p[0] * p[0] + p[1] * p[1]), 1e-12)
@@ -208,7 +208,7 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
             nn = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
             n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
             nv[r, 0], nv[r, 1], nv[r, 2] = n0, n1, n2
-            # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.method.scan_net.normal_frame
+            # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.method.scan.net.normal_frame
             sign = 1.0 if n2 >= 0 else -1.0
             aa = -1.0 / (sign + n2)
             bb = n0 * n1 * aa
@@ -263,7 +263,7 @@ def head_layers(seq, feature: int) -> tuple[tuple, np.ndarray]:
 def triangle_keep(
     xyz, rng, az, el, T, along, ring_step, gap_factor, gap_metres, sin_graze, sin_graze_ground, cos_ground
 ):
-    """(K,) bool: the surface tests of pipeline.method.scan_seeds.surface_triangles, one pass per triangle.
+    """(K,) bool: the surface tests of pipeline.method.scan.seeds.surface_triangles, one pass per triangle.
     along (K,) the along-ring azimuth step of the triangle's rings, ring_step the typical
     elevation step between rings (rad); sin_* the sines of the grazing limits."""
     K = T.shape[0]
@@ -299,7 +299,7 @@ def triangle_keep(
 
 @njit(parallel=True, fastmath=True, cache=True)
 def fill_seeds(xyz, T, first, per, start, shift, u, unit, r2a, r2b):
-    """Seeds of pipeline.method.scan_seeds.triangle_seeds: ranks first[t] .. per[t] - 1 of triangle t's
+    """Seeds of pipeline.method.scan.seeds.triangle_seeds: ranks first[t] .. per[t] - 1 of triangle t's
     sequence, written from start[t]: tri (S,), corners (S, 3) int64, bary (S, 3), key (S,),
     xyz (S, 3) float32; key = (rank + u) / unit[t]."""
     n = per - first
@@ -369,7 +369,7 @@ def _bary_on_ray(A, B, C, u0, u1, u2):
 
 @njit(parallel=True, fastmath=True, cache=True)
 def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, copy_all, beams, max_change):
-    """The seeds of pipeline.method.scan_grid._spawn, beams per point pts[m] (M,), point-major:
+    """The seeds of pipeline.method.scan.grid._spawn, beams per point pts[m] (M,), point-major:
     virtual beam b at elevation el0[m] + (b + 1) / (beams + 1) gap[m] (rad) and azimuth az[pts[m]];
     on the chord of (pts[m], other[m]) where present[m], else a hole: on the plane of
     (pts[m], back[m]) if back_present[m] and within max_change x of p's range, else (and
@@ -411,7 +411,7 @@ def grid_fill(xyz, rng, az, el0, gap, pts, other, present, back, back_present, c
 
 @njit(parallel=True, cache=True)
 def zipper_triangles(order, az, start, pairs, offset):
-    """The zipper triangles of pipeline.method.rangeimage.candidate_triangles, every strip at once:
+    """The zipper triangles of pipeline.method.scan.rangeimage.candidate_triangles, every strip at once:
     strip q lies between rings pairs[q] and pairs[q] + 1, whose points are order[start[k] :
     start[k + 1]] sorted by azimuth az (rad, [0, 2 pi)), both closed circles; it fills rows
     offset[q] : offset[q + 1] of the (T, 3) int64 result. Each step advances the ring whose next
@@ -438,7 +438,7 @@ def zipper_triangles(order, az, start, pairs, offset):
 
 @njit(parallel=True, cache=True)
 def range_neighbours(order, ring, azimuth, start):
-    """(N, 8) int64 range-image neighbours (pipeline.method.rangeimage.range_neighbours): for each
+    """(N, 8) int64 range-image neighbours (pipeline.method.scan.rangeimage.range_neighbours): for each
     point, the points 2 and 1 before and 1 and 2 after it along its ring (clamped at the ring's
     ends), then the two azimuth-nearest points (the ones just before and at its azimuth, clamped)
     of the ring above and of the ring below, the point itself where that ring is absent or empty.
@@ -500,7 +500,7 @@ def _column_pair(col, C, wrap):
 
 @njit(fastmath=True, cache=True)
 def _context_place(x, y, z, el_img, logr, valid, width, col0, wrap):
-    """One ray's place in a scan-context image (pipeline.method.scan_context.ContextImage):
+    """One ray's place in a scan-context image (pipeline.method.scan.context.ContextImage):
     (fractional row, fractional column, chord log range / 10 m, 1 if the chord had a return).
 
     The column comes from the azimuth (pixel j's centre at j). The row from the elevation
@@ -594,7 +594,7 @@ def context_places(rays, el_img, logr, valid, width, col0, wrap):
 
 @njit(parallel=True, fastmath=True, cache=True)
 def context_query(seeds, el_img, logr, valid, width, col0, wrap, grid, sub_rows):
-    """The scene-context model's answer at every seed (pipeline.method.scan_context, one pass):
+    """The scene-context model's answer at every seed (pipeline.method.scan.context, one pass):
     seeds (S, 3) float32 metres; the image (ContextImage: el_img, logr (R, C), valid, azimuth bins
     of width over 360 deg from col0, wrap for 360 deg); grid (G, C, 3) float32 sub-row grid
     (log range residual over the chord, return log-odds, log error / m).

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.method.neighbours import build_tree, knn
-from pipeline.method.outliers import near_input_mask
-from pipeline.method.patches import Patches
+from pipeline.method.common.neighbours import build_tree, knn
+from pipeline.method.common.outliers import near_input_mask
+from pipeline.method.scan.patches import Patches
 
 DEDUP_EPS = 1e-3  # metres: closer new points are duplicates
 

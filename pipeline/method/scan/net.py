@@ -4,7 +4,7 @@ The paper's networks read each seed's raw k-neighbourhood: ~0.5 MFLOP per seed p
 ~60 us per seed on this CPU, 40 s for a full scan. Here the work is split:
 
 * `PointEncoder`, once per scan: each input point reads its 8 range-image neighbours
-  (`pipeline.method.rangeimage.range_neighbours`), in its own ray frame and in units of its own spacing,
+  (`pipeline.method.scan.rangeimage.range_neighbours`), in its own ray frame and in units of its own spacing,
   through a small PointNet, to a 16-d descriptor of the local surface.
 * `f_n` / `f_d`, once per seed: the seed reads its triangle's three input points: their offsets
   (in the seed's ray frame, in units of s = RMS offset), their barycentric weights and the
@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.method.networks import load_model_file, mlp
-from pipeline.method.rangeimage import RangeImage
+from pipeline.method.common.networks import in_frame, load_model_file, mlp, normal_frame
+from pipeline.method.scan.rangeimage import RangeImage
 
-SCAN_MODEL = Path(__file__).parents[1] / "models" / "sapcu_scan.pt"
+SCAN_MODEL = Path(__file__).parents[2] / "models" / "sapcu_scan.pt"
 FORMAT = "sapcu-scan-projector-1"
 
 
@@ -93,22 +93,6 @@ def ray_frame(xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     return e_r, e_az, torch.cross(e_r, e_az, dim=1)
 
 
-def in_frame(v: torch.Tensor, frame) -> torch.Tensor:
-    """Coordinates (M, K, 3) of vectors v (M, K, 3) in per-row frames (three (M, 3) axes)."""
-    return torch.stack([(v * e[:, None]).sum(-1) for e in frame], -1)
-
-
-def normal_frame(n: torch.Tensor):
-    """W_r of the paper as three (S, 3) rows (n, b1, b2): a rotation taking unit n to (1, 0, 0)
-    (Duff et al. 2017's branchless orthonormal basis; cheaper than Rodrigues per seed)."""
-    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    b1 = torch.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], 1)
-    b2 = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], 1)
-    return n, b1, b2
-
-
 def point_inputs(xyz: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
     """(N, 8, 3) offsets of every input point's range-image neighbours nb (N, 8), in its ray
     frame, in units of its own spacing (RMS neighbour offset)."""
@@ -131,9 +115,9 @@ def seed_inputs(corners: torch.Tensor, seed: torch.Tensor, bary: torch.Tensor):
 
 
 class SeedProjector(Protocol):
-    """What the range-image path (`pipeline.method.lidar.upsample_rangeimage`) asks of a projector:
+    """What the range-image path (`pipeline.method.scan.upsample.upsample_rangeimage`) asks of a projector:
     `ScanProjector` (the networks), `OracleScanProjector` (exact, for tests) and
-    `pipeline.method.baselines.RangeInterpolation` (seeds left on their triangles) all have this shape."""
+    `pipeline.method.scan.baselines.RangeInterpolation` (seeds left on their triangles) all have this shape."""
 
     def encode(self, img: RangeImage) -> Any:
         """Whatever project() reads of every input point, made once per scan."""
@@ -154,11 +138,11 @@ class SeedProjector(Protocol):
 class ScanProjector:
     """Projects a scan's seeds onto its surface with a ScanNet, on `device`.
 
-    backend "auto": the fused numba kernels (pipeline.method.scan_kernels) on the CPU, torch on CUDA;
+    backend "auto": the fused numba kernels (pipeline.method.scan.kernels) on the CPU, torch on CUDA;
     "torch": torch everywhere (the reference; training uses the same modules)."""
 
     def __init__(self, net: ScanNet, device: str = "auto", meta: dict | None = None, backend: str = "auto"):
-        from pipeline.method.projector import resolve_device
+        from pipeline.method.common.projector import resolve_device
 
         if backend not in ("auto", "torch"):
             raise InputError(f"backend must be 'auto' or 'torch', got {backend!r}")
@@ -167,7 +151,7 @@ class ScanProjector:
         self.meta = meta or {}
         self.backend = "numba" if backend == "auto" and self.device.type == "cpu" else "torch"
         if self.backend == "numba":
-            from pipeline.method import scan_kernels
+            from pipeline.method.scan import kernels as scan_kernels
 
             enc, F = self.net.encoder, self.net.spec.feature
             try:
@@ -184,7 +168,7 @@ class ScanProjector:
         heads' first-layer descriptor rows, (N, 2 H) numpy."""
         nb = img.neighbours
         if self.backend == "numba":
-            from pipeline.method import scan_kernels
+            from pipeline.method.scan import kernels as scan_kernels
 
             with scan_kernels.one_blas_thread():
                 return scan_kernels.encode_points(img.xyz32, nb, *self._enc_w, self._desc_rows)
@@ -199,7 +183,7 @@ class ScanProjector:
         descriptors `feats` (from encode) -> projected points (S, 3) float32 and f_d's estimate of
         their remaining distance from the surface, (S,) float32 metres (the outlier test's input)."""
         if self.backend == "numba":
-            from pipeline.method import scan_kernels
+            from pipeline.method.scan import kernels as scan_kernels
 
             with scan_kernels.one_blas_thread():
                 return scan_kernels.project_seeds(
@@ -234,8 +218,9 @@ class ScanProjector:
         )
 
 
-def load_scan_projector(path: str | Path | None = None, device: str = "auto", backend: str = "auto") -> ScanProjector:
-    """The shipped scan model (pipeline/models/sapcu_scan.pt) unless `path` names another."""
+def load_scan_net(path: str | Path | None = None, device: str = "auto", backend: str = "auto") -> ScanProjector:
+    """The encode-once scan networks of the shipped model (pipeline/models/sapcu_scan.pt) unless `path`
+    names another; what a scan config reads is pipeline.method.scan.upsample.load_scan_projector."""
     path = Path(path) if path else SCAN_MODEL
     if not path.is_file():
         raise InputError(f"{path}: no scan model file (train one with `sapcu train-scan`)")

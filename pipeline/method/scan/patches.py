@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.method.neighbours import build_tree, knn
-from pipeline.method.sampling import fps
+from pipeline.method.common.neighbours import build_tree, knn
+from pipeline.method.common.sampling import fps
 
 CELL = 2.0  # lattice pitch of the stack (a patch spans [-0.5, 0.5]^3 plus the seed band)
 
@@ -92,7 +92,7 @@ class Patches:
     def grid(self) -> int:
         return int(np.ceil(len(self.centres) ** (1 / 3) - 1e-9))
 
-    # The projector interface's frame protocol (see pipeline.method.geometry.UnitCube).
+    # The projector interface's frame protocol (see pipeline.method.common.geometry.UnitCube).
     def from_unit(self, p: np.ndarray) -> np.ndarray:
         return self.from_stack(p)
 

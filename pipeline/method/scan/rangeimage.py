@@ -215,9 +215,9 @@ def candidate_triangles(
     as RangeImage.order and .azimuth): each strip walks both rings in azimuth order, and each
     step advances the ring whose next point comes first and emits (current point of the upper
     ring, newly reached point, current point of the lower ring), the reached point taking the
-    place of the ring it advanced (`pipeline.method.scan_kernels.zipper_triangles`, all strips
+    place of the ring it advanced (`pipeline.method.scan.kernels.zipper_triangles`, all strips
     in one pass)."""
-    from pipeline.method.scan_kernels import zipper_triangles
+    from pipeline.method.scan.kernels import zipper_triangles
 
     if len(P) == 0:
         return np.zeros((0, 3), np.int64)
@@ -300,8 +300,8 @@ def range_neighbours(img: RangeImage) -> np.ndarray:
     """(N, 8) int64 neighbours of each point in the range image: 2 each side along its ring
     (clamped at a ring's ends), and the 2 azimuth-nearest points of each adjacent ring (the point
     itself where that ring is absent). All rings at once, one pass
-    (`pipeline.method.scan_kernels.range_neighbours`)."""
-    from pipeline.method.scan_kernels import range_neighbours as kernel
+    (`pipeline.method.scan.kernels.range_neighbours`)."""
+    from pipeline.method.scan.kernels import range_neighbours as kernel
 
     start = np.searchsorted(img.ring[img.order], np.arange(int(img.ring.max()) + 2))
     return kernel(img.order, img.ring, img.azimuth, start)

@@ -3,7 +3,7 @@
 The paper (2.1) fills a voxel band around the whole surface and projects every voxel centre:
 on a full scan that is ~500k seeds of which ~70 % are then thrown away. Here the scan's own
 structure says where the surface was sampled: the zipper triangles between consecutive rings
-(`pipeline.method.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
+(`pipeline.method.scan.rangeimage`). A triangle that passes three tests (it spans no gap, no occlusion edge,
 and is not seen at a grazing angle) is a piece of surface, and it gets seeds in proportion to
 the sensor samples it spans (its area in azimuth x rings), so the output follows the sensor's
 own sampling, ring by ring. Each seed starts on the triangle (the chord between its three input
@@ -21,27 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.method.rangeimage import RangeImage, candidate_triangles, group_median
+from pipeline.method.common.config import TriangleTests
+from pipeline.method.scan.rangeimage import RangeImage, candidate_triangles, group_median
 
 # R2 sequence (Roberts 2018): the plastic-number lattice, even for every prefix length.
 _G = 1.32471795724474602596
 R2 = np.array([1 / _G, 1 / _G**2])
-
-
-@dataclass
-class TriangleTests:
-    """Which zipper triangles of the input are surface (angles in degrees, lengths in metres)."""
-
-    # Chosen on the 4 dev scans x 2 protocols with plain interpolation (no network), e.g.
-    # min_graze_ground 0.5 -> 3 deg took new-point accuracy from 11.7 to 6.9 cm (beams) and
-    # 5.1 to 2.0 cm (random) at the same F@0.1 (0.697 -> 0.707, 0.811 -> 0.829). gap_factor 4 -> 8
-    # with the networks (f_d's error test drops the seeds it cannot place) on held-out dev scans:
-    # random F@0.1 0.813 -> 0.831 (new points 1.5 -> 1.7 cm off), beams unchanged (0.657); 12
-    # and looser grazing limits gained nothing more.
-    gap_factor: float = 8.0  # extent <= gap_factor x the input's angular step (along / across rings)...
-    gap_metres: float = 0.5  # ... or, in azimuth, <= gap_metres at the triangle's range
-    min_graze: float = 6.0  # plane vs ray to each vertex, non-ground triangles
-    min_graze_ground: float = 3.0  # the same for triangles whose normal is within 30 deg of up
 
 
 @dataclass
@@ -72,7 +57,7 @@ def surface_triangles(img: RangeImage, tests: TriangleTests) -> np.ndarray:
     gap_metres at its range, and at most gap_factor x the typical ring step in elevation),
     grazing (its plane makes at least min_graze with the ray to each corner; min_graze_ground for
     ground-like triangles, whose normal is within 30 deg of vertical)."""
-    from pipeline.method.scan_kernels import triangle_keep
+    from pipeline.method.scan.kernels import triangle_keep
 
     T = candidate_triangles(img.xyz, img.ring, img.order, img.azimuth)
     if len(T) == 0:
@@ -131,7 +116,7 @@ def triangle_seeds(
     the same for every call with the same seed, so `after` (the `per` of an earlier call with
     a smaller count) continues each triangle's sequence where that call stopped, and the two
     draws together are one draw of the larger count."""
-    from pipeline.method.scan_kernels import fill_seeds
+    from pipeline.method.scan.kernels import fill_seeds
 
     rng = np.random.default_rng(seed)
     area = sensor_area(img, T)

@@ -2,16 +2,16 @@
 
 Default (`seeding="rangeimage"`, issue 9), one stage per module:
 
-    region of interest -> range image (rings from firing order; pipeline.method.rangeimage)
-      -> surface triangles + seeds in proportion to the sensor samples (pipeline.method.scan_seeds)
-      -> encode once, f_n / f_d per seed in batches (pipeline.method.scan_net)
+    region of interest -> range image (rings from firing order; pipeline.method.scan.rangeimage)
+      -> surface triangles + seeds in proportion to the sensor samples (pipeline.method.scan.seeds)
+      -> encode once, f_n / f_d per seed in batches (pipeline.method.scan.net)
       -> outliers (seeds whose projection f_d itself expects to be off the surface)
       -> exact count by stratified keys (linear time) -> reflectance from the triangle corners
 
 The triangles partition the scanned surface, so there are no overlaps to de-duplicate and no
 seams; a batch of consecutive seeds is a tile of the range image (the patches of the design).
 
-Sensor grid (`seeding="grid"`, pipeline.method.scan_grid): the scan a sensor with r times the
+Sensor grid (`seeding="grid"`, pipeline.method.scan.grid): the scan a sensor with r times the
 beams would make, r - 1 virtual beams per ring, one seed per input point and beam, projected by
 the same networks and put back on its beam; for range-image outputs (16 -> 64 beams).
 
@@ -37,23 +37,22 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.io import validate_cloud
-from pipeline.method.merge import merge_patches
-from pipeline.method.neighbours import build_tree, knn
-from pipeline.method.outliers import outlier_mask
-from pipeline.method.patches import split_patches
-from pipeline.method.rangeimage import RangeImage, group_median, ring_major, rings_look_valid
-from pipeline.method.sampling import fps, point_areas
-from pipeline.method.scan_seeds import select, surface_triangles, triangle_seeds
-from pipeline.method.seeds import sample_seeds
-from pipeline.method.timing import StageTimer
-from pipeline.method.upsample import MAX_TRIES, band_for, choose_grid, refine_voxel, target_count
+from pipeline.method.common.config import MAX_TRIES, SEEDINGS, ScanConfig, beam_count
+from pipeline.method.common.io import validate_cloud
+from pipeline.method.common.neighbours import build_tree, knn
+from pipeline.method.common.outliers import outlier_mask
+from pipeline.method.common.sampling import fps, point_areas, target_count
+from pipeline.method.common.timing import StageTimer
+from pipeline.method.common.voxel_seeds import band_for, choose_grid, refine_voxel, sample_seeds
+from pipeline.method.scan.merge import merge_patches
+from pipeline.method.scan.patches import split_patches
+from pipeline.method.scan.rangeimage import RangeImage, group_median, ring_major, rings_look_valid
+from pipeline.method.scan.seeds import select, surface_triangles, triangle_seeds
 
 SEED_CAP = 16  # seeds per new point at most, whatever the outlier test keeps
 
-if TYPE_CHECKING:  # scan_net imports torch: only for the annotation
-    from pipeline.method.scan_net import SeedProjector
+if TYPE_CHECKING:  # scan.net imports torch: only for the annotation
+    from pipeline.method.scan.net import SeedProjector
 
 
 @dataclass
@@ -94,25 +93,22 @@ def interpolate_reflectance(src_tree, values: np.ndarray, dst: np.ndarray, k: in
     return ((values[idx] * w).sum(1) / w.sum(1)).astype(np.float32)
 
 
-SEEDINGS = ("rangeimage", "grid", "voxel")
-
-
 def load_scan_projector(cfg: ScanConfig, model: str | None = None):
     """The projector the configured seeding reads: for "rangeimage" and "grid", the encode-once
-    per-seed networks of pipeline.method.scan_net (models/sapcu_scan.pt) by default, or the file
+    per-seed networks of pipeline.method.scan.net (models/sapcu_scan.pt) by default, or the file
     `model` names, whichever kind it holds (those networks, or a scene-context range model of
-    pipeline.method.scan_context, e.g. models/sapcu_context.pt: not the default, as it does not
+    pipeline.method.scan.context, e.g. models/sapcu_context.pt: not the default, as it does not
     yet beat them, docs/scan_context.md); for "voxel" the paper's per-seed networks."""
     if cfg.seeding == "voxel":
-        from pipeline.method.projector import load_projector
+        from pipeline.method.common.projector import load_projector
 
         return load_projector(model or None, device=cfg.upsample.device)
-    from pipeline.method import scan_context, scan_net
-    from pipeline.method.networks import model_format
+    from pipeline.method.common.networks import model_format
+    from pipeline.method.scan import context, net
 
-    if model and model_format(model) == scan_context.FORMAT:
-        return scan_context.load_context_projector(model, device=cfg.upsample.device)
-    return scan_net.load_scan_projector(model or None, device=cfg.upsample.device)
+    if model and model_format(model) == context.FORMAT:
+        return context.load_context_projector(model, device=cfg.upsample.device)
+    return net.load_scan_net(model or None, device=cfg.upsample.device)
 
 
 def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=None, rings=None) -> ScanResult:
@@ -126,8 +122,6 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
     if not (math.isfinite(cfg.rate) and cfg.rate >= 1):
         raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
     if cfg.seeding == "grid":
-        from pipeline.method.scan_grid import beam_count
-
         beam_count(cfg.rate)  # a whole number of virtual beams per ring, before any work
     scan = validate_cloud(scan, min_points=1, what="scan")
     if scan.shape[1] < 4:
@@ -159,7 +153,7 @@ def upsample_rangeimage(
 ) -> ScanResult:
     """The default path on the points of the region of interest pts (n, 4), in firing order
     (rings (n,): their rings from the data, or None)."""
-    from pipeline.method.scan_kernels import assemble
+    from pipeline.method.scan.kernels import assemble
 
     n = len(pts)
     with timer.stage("rings"):
@@ -215,11 +209,11 @@ def upsample_rangeimage(
 def upsample_grid(
     pts: np.ndarray, target_new: int, cfg: ScanConfig, projector: SeedProjector, timer: StageTimer, rings=None
 ) -> ScanResult:
-    """The sensor-grid path (pipeline.method.scan_grid) on the region's points pts (n, 4): r - 1
+    """The sensor-grid path (pipeline.method.scan.grid) on the region's points pts (n, 4): r - 1
     virtual beams per ring, one point per input point and beam. No outlier test: a denser
     sensor's pixel gets its point whatever f_d expects of it."""
-    from pipeline.method.scan_grid import grid_seeds, onto_rays
-    from pipeline.method.scan_kernels import assemble
+    from pipeline.method.scan.grid import grid_seeds, onto_rays
+    from pipeline.method.scan.kernels import assemble
 
     n = len(pts)
     with timer.stage("rings"):
@@ -229,7 +223,7 @@ def upsample_grid(
         chosen = np.sort(select(seeds.key, target_new))  # exact count, seeds kept in range-image order
         tri, bary, ray, start, hole = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start, seeds.hole))
         # seeds between two rings; a hole's seeds stay where they start, unless the projector
-        # sees the scene around them (pipeline.method.scan_context)
+        # sees the scene around them (pipeline.method.scan.context)
         on = np.arange(len(hole)) if getattr(projector, "sees_context", False) else np.flatnonzero(~hole)
     with timer.stage("encode"):
         feats = projector.encode(img)
@@ -306,7 +300,7 @@ def upsample_voxel(
         timer.merge(proj_times)
         with timer.stage("merge"):
             projected = projected[outlier_mask(projected, ucfg.outlier_k, ucfg.outlier_lambda)]  # outliers (2.3)
-            # ownership, max_gap, de-duplication (pipeline.method.merge)
+            # ownership, max_gap, de-duplication (pipeline.method.scan.merge)
             world, projected, ids = merge_patches(projected, patches, tree, spacing, ucfg.max_gap, input_tree)
         if len(world) >= target_new:
             break
