@@ -16,7 +16,7 @@ import argparse
 import tomllib
 from pathlib import Path
 
-from pipeline.errors import InputError
+from msgs.errors import InputError
 
 _GIVEN = "_given_options"  # namespace attribute: frozenset of the dests the command line set
 _NOT_PARAMS = ("help", "params", "func", "_parser", _GIVEN)  # dests a params file may not set

@@ -17,7 +17,7 @@ from urllib.parse import urlparse
 
 import zmq
 
-from pipeline.errors import InputError
+from msgs.errors import InputError
 
 CREDIT = b"credit"  # one more frame, please
 RETRY = b"retry"  # "retry SEQ": nothing came since my last credit; SEQ = last seq I received

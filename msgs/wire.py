@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import InputError
+from msgs.errors import InputError
 
 SCHEMA = "sapcu.pointcloud2"
 STATS_SCHEMA = "sapcu.stats"

@@ -1,8 +1,6 @@
-"""One exception type for everything a user can get wrong (bad file, bad cloud, bad option).
+"""InputError, the one user error every package raises: defined in msgs.errors (the contract, which
+imports nothing else of the project); this module names the same class for pipeline's modules."""
 
-The CLI turns it into one line on stderr and a non-zero exit; running nodes log and count it.
-"""
+from msgs.errors import InputError
 
-
-class InputError(ValueError):
-    """Bad input: the message is a complete sentence meant for the user."""
+__all__ = ["InputError"]
