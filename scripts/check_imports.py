@@ -1,10 +1,16 @@
-"""No import circle: the import graph of the packages (ast), modules and packages, must be acyclic.
+"""The layout's rules on the import graph of the packages (ast):
+
+* no import circle, between modules or between packages;
+* no import across a wall (FORBIDDEN): msgs, the contract, imports nothing of pipeline, node or
+  replay; the scan path (pipeline.method.scan) and the object path (pipeline.method.objects) do
+  not import each other, and what both use (pipeline.method.common) imports neither.
 
 Every import counts, also one inside a function (a circle that only works because an import is
 deferred is still a circle), and so do the module names of pipeline.app.cli's COMMAND_MODULES.
-Packages: msgs, node, replay, and each subpackage (or top module) of pipeline.
+Packages: msgs, node, replay, each subpackage (or top module) of pipeline, and each subpackage
+of pipeline.method.
 
-    python scripts/check_imports.py [-v]    # exit 1 and print the circles if there are any
+    python scripts/check_imports.py [-v]    # exit 1 and print the circles and crossings if there are any
 """
 
 from __future__ import annotations
@@ -16,6 +22,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("msgs", "node", "pipeline", "replay")
+# importer package -> the packages it must not import (a package covers its sub-packages)
+FORBIDDEN = {
+    "msgs": ("pipeline", "node", "replay"),
+    "pipeline.method.scan": ("pipeline.method.objects",),
+    "pipeline.method.objects": ("pipeline.method.scan",),
+    "pipeline.method.common": ("pipeline.method.scan", "pipeline.method.objects"),
+}
 
 
 def modules(root: Path = ROOT) -> dict[str, Path]:
@@ -64,7 +77,24 @@ def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
 
 def package_of(module: str) -> str:
     parts = module.split(".")
+    if parts[:2] == ["pipeline", "method"] and len(parts) > 2:
+        return ".".join(parts[:3])
     return ".".join(parts[:2]) if parts[0] == "pipeline" and len(parts) > 1 else parts[0]
+
+
+def within(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def crossings(graph: dict[str, set[str]], forbidden: dict[str, tuple[str, ...]] = FORBIDDEN) -> list[str]:
+    """'importer -> imported' for each import across a wall of `forbidden`."""
+    return [
+        f"{m} -> {t}"
+        for m in sorted(graph)
+        for t in sorted(graph[m])
+        for src, walls in forbidden.items()
+        if within(m, src) and any(within(t, w) for w in walls)
+    ]
 
 
 def circles(graph: dict[str, set[str]], nodes) -> list[list[str]]:
@@ -104,6 +134,16 @@ def circles(graph: dict[str, set[str]], nodes) -> list[list[str]]:
 
 
 def check(verbose: bool = False) -> list[list[str]]:
+    """The import circles (each a sorted list of modules or packages); [] when there are none."""
+    return _check(verbose)[0]
+
+
+def check_walls() -> list[str]:
+    """The imports across a wall of FORBIDDEN; [] when there are none."""
+    return crossings(import_graph(modules()))
+
+
+def _check(verbose: bool = False) -> tuple[list[list[str]], list[str]]:
     mods = modules()
     graph = import_graph(mods)
     pgraph: dict[str, set[str]] = defaultdict(set)
@@ -116,12 +156,15 @@ def check(verbose: bool = False) -> list[list[str]]:
         print(f"{len(mods)} modules, {sum(map(len, graph.values()))} imports")
         for p in sorted(pgraph):
             print(f"  {p} -> {', '.join(sorted(pgraph[p]))}")
-    return found
+    return found, crossings(graph)
 
 
 if __name__ == "__main__":
-    found = check(verbose="-v" in sys.argv)
+    found, crossed = _check(verbose="-v" in sys.argv)
     for c in found:
         print("import circle:", " <-> ".join(c))
+    for c in crossed:
+        print("import across a wall:", c)
     print("no import circle" if not found else f"{len(found)} import circle(s)")
-    sys.exit(1 if found else 0)
+    print("no import across a wall" if not crossed else f"{len(crossed)} import(s) across a wall")
+    sys.exit(1 if found or crossed else 0)
