@@ -4,7 +4,7 @@ Reads the outputs `sapcu bench objects --out OUT` wrote (OUT/<method>_<rate>x/NA
 the PU-GAN dev data, and for each shape:
 
 * the gaps as the benchmark scores them: each GT point's squared distance to the output and each
-  output point's to the GT, both in their own unit sphere (BENCHMARK.md "Objects"), x1e-3;
+  output point's to the GT, both in their own unit sphere (docs/benchmarks.md "Objects"), x1e-3;
 * how much of the shape's CD is the frame alone: CD with the output put in the GT's sphere
   instead of its own (the difference comes from the output's centroid and radius, i.e. from
   where its density is off, not from points off the surface);
@@ -34,7 +34,6 @@ import numpy as np  # noqa: E402
 import open3d as o3d  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from pipeline.bench.commands import DEFAULT_DATA  # noqa: E402
 from pipeline.bench.metrics import unit_sphere  # noqa: E402
 from pipeline.bench.objects import GT_DIRS, load_xyz  # noqa: E402
 
@@ -108,7 +107,7 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["sapcu", "midpoint"])
     ap.add_argument("--rate", type=int, default=4, choices=sorted(GT_DIRS))
     ap.add_argument("--shapes", nargs="+", required=True)
-    ap.add_argument("--data", default=str(DEFAULT_DATA))
+    ap.add_argument("--data", required=True, help="folder holding pugan/ (the benchmark data)")
     ap.add_argument("--png", default=None, help="write the gap pictures here")
     a = ap.parse_args()
     root = Path(a.data) / "pugan"

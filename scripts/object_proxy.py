@@ -1,7 +1,7 @@
 """Design checks for the object path on procedural shapes, never on the PU-GAN benchmark shapes.
 
 Shapes: `pipeline.synthetic.shapes.shape_library(N, seed=777)` (the shipped model trains on seed 0),
-each centred and scaled into its unit sphere like BENCHMARK.md's meshes; three open3d
+each centred and scaled into its unit sphere like docs/benchmarks.md's meshes; three open3d
 Poisson-disk draws each (input 2048, GT 8192 and 32768; init_factor 5, seeds 1 / 2 / 3), scored
 with the benchmark's own metrics (`pipeline.bench.metrics.object_scores`, x1e-3).
 

@@ -222,20 +222,23 @@ def test_reference_rows_are_the_means_over_the_shapes_asked(tmp_path):
     assert np.allclose([rows["gradpu_4x"][k] for k in ("CD", "HD", "P2F")], [0.2, 2.0, 3.0])
     assert rows["gradpu_4x"]["per_shape"] == per
     assert objects.reference_rows(["a", "c"], ref) == {}  # 'c' not covered: no row at all
-    fourteen = [f"s{i}" for i in range(14)]  # no per-shape figures: BENCHMARK.md's own rows
+    fourteen = [f"s{i}" for i in range(14)]  # no per-shape figures: docs/benchmarks.md's own rows
     assert objects.reference_rows(fourteen, ref)["gradpu_16x"]["CD"] == objects.GRADPU_ROWS[16]["CD"]
 
 
-@pytest.mark.skipif(not (SHARED / "data" / "pugan").is_dir(), reason="needs ../shared")
+REFERENCE_DEV = SHARED / "bench" / "objects" / "reference_dev.json"
+
+
+@pytest.mark.skipif(not ((SHARED / "data" / "pugan").is_dir() and REFERENCE_DEV.is_file()), reason="needs ../shared")
 def test_splits_partition_the_dev_shapes_and_the_reference_file_covers_them():
     root = objects.pugan_dir(SHARED / "data")
     tune, report = objects.split_shapes(root, "tune"), objects.split_shapes(root, "report")
     assert not set(tune) & set(report) and sorted(tune + report) == objects.dev_shapes(root)
-    # over all 14 the per-shape file gives BENCHMARK.md's table rows back
-    rows = objects.reference_rows(objects.split_shapes(root, "all"))
+    # over all 14 the per-shape file gives docs/benchmarks.md's table rows back
+    rows = objects.reference_rows(objects.split_shapes(root, "all"), REFERENCE_DEV)
     for rate, g in objects.GRADPU_ROWS.items():
         assert all(abs(rows[f"gradpu_{rate}x"][k] - g[k]) < 1.5e-3 for k in ("CD", "HD", "P2F"))
-    assert len(objects.reference_rows(report)["gradpu_4x"]["per_shape"]) == 7
+    assert len(objects.reference_rows(report, REFERENCE_DEV)["gradpu_4x"]["per_shape"]) == 7
 
 
 def test_split_or_set_the_data_cannot_serve_is_one_line_and_exit_2(fake_pugan, capsys):
@@ -244,7 +247,7 @@ def test_split_or_set_the_data_cannot_serve_is_one_line_and_exit_2(fake_pugan, c
         (["--split", "report"], "split report needs shape(s) camel"),
         (["--set", "no_such=1"], "scalar UpsampleConfig field"),
         (["--set", "band=1"], "scalar UpsampleConfig field"),  # a tuple field
-        (["--set", "oversample=lots"], "not a float"),
+        (["--set", "graph_oversample=lots"], "not a float"),
         (["--set", "with_input=maybe"], "not a bool"),
     ):
         assert cli.main(base + extra) == 2

@@ -1,12 +1,12 @@
-"""`sapcu bench objects` and `sapcu bench lidar`: the benchmarks of BENCHMARK.md, run by the product.
+"""`sapcu bench objects`, `lidar`, `rings16`, `speed`: the benchmarks of docs/benchmarks.md, run by the product.
 
-Default data folder: ../shared/data relative to the repository root (override with --data).
+The benchmark data (PU-GAN shapes, KITTI scans) are not part of the repository: --data DIR names
+the folder holding pugan/ and kitti/ (`speed` times a simulated scan without it).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import tempfile
 import time
@@ -25,8 +25,6 @@ from pipeline.method.common.options import (
     selection,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu = the default method
 # sapcu / interp: the product's scan path with the networks / with plain interpolation on the
 # same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan.grid).
@@ -38,7 +36,7 @@ SCAN_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid")
 
 def register(subparsers) -> None:
     bench = subparsers.add_parser(
-        "bench", help="run the object / LiDAR benchmarks (BENCHMARK.md)", description=__doc__.splitlines()[0]
+        "bench", help="run the object / LiDAR benchmarks (docs/benchmarks.md)", description=__doc__.splitlines()[0]
     )
     sub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
     sub.required = True
@@ -68,7 +66,14 @@ def register(subparsers) -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="override UpsampleConfig fields of the sapcu methods (pipeline/method/common/config.py), "
-        "e.g. --set plane_tau=0.3 oversample=2",
+        "e.g. --set plane_tau=0.3 graph_oversample=2",
+    )
+    o.add_argument(
+        "--reference",
+        default=None,
+        metavar="FILE",
+        help="the benchmark's per-shape reference figures (JSON, e.g. reference_dev.json beside its data): "
+        "Grad-PU's rows as the means over the shapes run; without it, its fixed 14-shape rows",
     )
     o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
     _common(o)
@@ -165,7 +170,7 @@ def register(subparsers) -> None:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", default=str(DEFAULT_DATA), help="folder holding pugan/ and kitti/ (default: %(default)s)")
+    p.add_argument("--data", default=None, help="folder holding pugan/ and kitti/ (the benchmark data)")
     p.add_argument("--json", default=None, help="also write the results (raw values, per item) here")
     p.add_argument("--model", default=None, help="projector weights for the sapcu method (default: shipped)")
     p.add_argument("--device", default=UpsampleConfig.device, help="torch device of the sapcu method: auto, cpu, cuda")
@@ -194,21 +199,11 @@ def config_overrides(items: list[str]) -> dict:
     return out
 
 
-def _check_data(data: str) -> None:
+def _check_data(data: str | None) -> None:
+    if not data:
+        raise InputError("no benchmark data: give --data DIR holding pugan/ and kitti/")
     if not Path(data).is_dir():
         raise InputError(f"data dir {data} does not exist (give --data DIR holding pugan/ and kitti/)")
-
-
-def _sapcu_parts(module: str, name: str, args):
-    """(the product's entry point `module.name`, the neural projector), imported only when the
-    sapcu method runs, so the baselines work without them."""
-    try:
-        from pipeline.method.common.projector import load_projector
-
-        fn = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
-    return fn, load_projector(args.model, device=args.device)
 
 
 def _object_parts(method: str, model, device: str):
@@ -233,6 +228,8 @@ def cmd_objects(args) -> int:
     from pipeline.method.objects import baselines
 
     _check_data(args.data)
+    if args.reference and not Path(args.reference).is_file():
+        raise InputError(f"--reference {args.reference}: no such file")
     root = objects.pugan_dir(args.data)  # fail on a bad data dir or split before loading a model
     if not args.shapes:
         objects.split_shapes(root, args.split)
@@ -254,7 +251,9 @@ def cmd_objects(args) -> int:
             methods[m] = (lambda fn: lambda x, r: (fn(x, r), {}))(baselines.OBJECT_BASELINES[m])
     with tempfile.TemporaryDirectory(prefix="sapcu_bench_") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
-        res = objects.run_objects(args.data, args.rates, methods, out, shapes=args.shapes, split=args.split)
+        res = objects.run_objects(
+            args.data, args.rates, methods, out, shapes=args.shapes, split=args.split, reference=args.reference
+        )
         res["config_overrides"] = overrides
         if not args.out:
             for run in res["runs"].values():

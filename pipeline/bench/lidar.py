@@ -1,5 +1,5 @@
-"""LiDAR benchmark (KITTI HDL-64E, 8x; BENCHMARK.md "LiDAR"), ported exactly from
-`../shared/bench/lidar/protocol.py` and `run_bench.py`.
+"""LiDAR benchmark (KITTI HDL-64E, 8x; docs/benchmarks.md "LiDAR"), ported exactly from
+the benchmark's reference `lidar/protocol.py` and `run_bench.py`.
 
 A scan is (N,4) float32 KITTI rows (x, y, z metres, reflectance) in firing order. Both the sparse
 input and the GT keep only 2 m <= |p| <= 50 m. 'beams' keeps the estimated rings with
@@ -51,7 +51,9 @@ def load_scan(path: str | os.PathLike) -> np.ndarray:
 def scan_files(data: str | os.PathLike, scans: list[str] | None, folders: tuple[str, ...]) -> list[Path]:
     """KITTI .bin files: each of `scans` as a file, or a name full/000000 / full_000000 under
     DATA/kitti; without `scans`, every .bin of DATA/kitti/<folder> for the given folders."""
-    root = Path(data) / "kitti"
+    if not data and not scans:
+        raise InputError("no scans: give --data DIR holding kitti/, or --scans FILE ...")
+    root = Path(data) / "kitti" if data else None
     if not scans:
         files = [f for d in folders for f in sorted((root / d).glob("*.bin"))]
         if not files:
@@ -60,10 +62,10 @@ def scan_files(data: str | os.PathLike, scans: list[str] | None, folders: tuple[
         return files
     out = []
     for s in scans:
-        cands = [Path(s), root / f"{s}.bin", root / (s.replace("_", "/", 1) + ".bin")]
+        cands = [Path(s)] + ([root / f"{s}.bin", root / (s.replace("_", "/", 1) + ".bin")] if root else [])
         hit = next((c for c in cands if c.is_file()), None)
         if hit is None:
-            raise InputError(f"scan {s}: no such file (nor {cands[1]})")
+            raise InputError(f"scan {s}: no such file" + (f" (nor {cands[1]})" if root else " (no --data to look in)"))
         out.append(hit)
     return out
 
@@ -138,7 +140,7 @@ def direction_oracle(xyz: np.ndarray, ring: np.ndarray, idx: np.ndarray) -> np.n
     azimuth, weighted by ring index (`beams`); beyond the outermost kept rings, the nearest one's.
 
     It reads the GT (every missing point's direction, the ring ids), so it is a reference for
-    what the input's ranges allow, like BENCHMARK.md's oracle_poisson, not a method."""
+    what the input's ranges allow, like docs/benchmarks.md's oracle_poisson, not a method."""
     keep = np.zeros(len(xyz), bool)
     keep[idx] = True
     miss = ~keep & in_range(xyz)

@@ -1,4 +1,4 @@
-"""Benchmark metrics, ported exactly from the reference scorers in `../shared/bench`.
+"""Benchmark metrics, ported exactly from the benchmark's reference scorers (docs/benchmarks.md).
 
 Objects (PU-GCN `evaluate.py` convention, `bench/objects/score.py`): CD and HD on SQUARED
 nearest-neighbour distances, pred and GT each put in their own unit sphere; P2F = Euclidean

@@ -1,4 +1,4 @@
-"""Object benchmark (PU-GAN protocol, BENCHMARK.md "Objects"): 2048 points in, rate*2048 out.
+"""Object benchmark (PU-GAN protocol, docs/benchmarks.md "Objects"): 2048 points in, rate*2048 out.
 
 Layout of the data folder (`DATA/pugan/`): meshes/NAME.off, input_2048/NAME.xyz, gt_4x/NAME.xyz,
 gt_16x/NAME.xyz, all in the mesh frame. Each method's outputs are written as
@@ -24,17 +24,17 @@ N_INPUT = 2048
 GT_DIRS = {4: "gt_4x", 16: "gt_16x"}
 XYZ_FMT = "%.6f"
 
-# Grad-PU (pretrained PU-GAN checkpoint, CPU port): BENCHMARK.md's dev-split figures, x1e-3.
+# Grad-PU (pretrained PU-GAN checkpoint, CPU port): docs/benchmarks.md's dev-split figures, x1e-3.
 # Fixed reference rows: Grad-PU is not run by this command.
 GRADPU_ROWS = {
     4: dict(CD=0.258, HD=2.568, P2F=1.864, seconds=4.8),
     16: dict(CD=0.119, HD=2.545, P2F=2.086, seconds=29.9),
 }
-GRADPU_LABEL = "Grad-PU, pretrained, the same {n} shapes (BENCHMARK.md, not run here)"
+GRADPU_LABEL = "Grad-PU, pretrained, the same {n} shapes (docs/benchmarks.md, not run here)"
 
-# Grad-PU's and midpoint's per-shape figures (BENCHMARK.md's rows, shape by shape), read when
-# present so a split's reference rows are that split's means.
-REFERENCE_JSON = Path(__file__).resolve().parents[2].parent / "shared" / "bench" / "objects" / "reference_dev.json"
+# Grad-PU's and midpoint's per-shape figures (the benchmark's rows, shape by shape: a file the
+# benchmark ships beside its data, `bench objects --reference FILE`) make a split's reference rows
+# that split's means.
 
 # The honest loop (issue 27): every setting of the object path is chosen on "tune" and reported
 # on "report", so a gain measured on "report" is one on shapes the choice never saw. The 14 dev
@@ -83,13 +83,13 @@ def split_shapes(root: Path, split: str) -> list[str]:
     return list(SPLITS[split])
 
 
-def reference_rows(shapes: list[str], path: Path = REFERENCE_JSON) -> dict:
+def reference_rows(shapes: list[str], path: str | os.PathLike | None = None) -> dict:
     """{"gradpu_<r>x": {CD, HD, P2F (x1e-3), seconds, per_shape}} over `shapes`: from the per-shape
-    reference file when it covers them all (P2F the mean of per-shape means: equal counts), else
-    BENCHMARK.md's 14-shape rows when `shapes` are those 14, else {}."""
+    reference file `path` when it covers them all (P2F the mean of per-shape means: equal counts), else
+    docs/benchmarks.md's 14-shape rows when `shapes` are those 14, else {}."""
     out = {}
     try:
-        runs = json.loads(Path(path).read_text())["runs"]
+        runs = json.loads(Path(path).read_text())["runs"] if path else {}
     except (OSError, ValueError, KeyError):
         runs = {}
     for rate, row in GRADPU_ROWS.items():
@@ -121,8 +121,10 @@ def run_objects(
     shapes: list[str] | None = None,
     log: Callable[[str], None] = print,
     split: str = "all",
+    reference: str | os.PathLike | None = None,
 ) -> dict:
-    """Run and score every (rate, method) on the chosen shapes (`shapes`, else the split's).
+    """Run and score every (rate, method) on the chosen shapes (`shapes`, else the split's);
+    `reference`: the per-shape reference file of reference_rows (None: the fixed 14-shape rows).
 
     methods: name -> f(points (2048,3) float64, rate) -> (points (M,3), stage timings dict).
     Each method runs once on the first shape before anything is timed (a warm-up).
@@ -185,7 +187,7 @@ def run_objects(
                 mean=mean,
                 stage_seconds_per_shape=stages,
             )
-    refs = reference_rows(names)
+    refs = reference_rows(names, reference)
     return dict(
         data=str(root.resolve()),
         split=split if not shapes else "shapes",

@@ -1,5 +1,5 @@
-"""LiDAR super-resolution in the range-image protocol (BENCHMARK.md "LiDAR, range-image protocol":
-KITTI 4x, 16 -> 64 beams, TULIP's metric), ported from `../shared/bench/lidar/rangeimage.py`.
+"""LiDAR super-resolution in the range-image protocol (docs/benchmarks.md "LiDAR, range-image protocol":
+KITTI 4x, 16 -> 64 beams, TULIP's metric), ported from the benchmark's reference `lidar/rangeimage.py`.
 
 Range image (64 x 1024): row = round((elevation deg + 24.8) / (26.8 / 63)), rows outside 0..63
 dropped; col = 512 + trunc(phi' / (360 / 1024)), phi = atan2(y, x) in degrees, phi' = phi + 360
@@ -250,7 +250,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def format_table(res: dict) -> str:
-    """Markdown table of the summary (BENCHMARK.md's columns + the empty-pixel diagnostics)."""
+    """Markdown table of the summary (docs/benchmarks.md's columns + the empty-pixel diagnostics)."""
     n = max((s["n_frames"] for s in res["summary"]), default=0)
     L = [
         f"LiDAR 4x range-image protocol (16 -> 64 beams), mean over {n} frames",

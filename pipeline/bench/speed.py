@@ -2,7 +2,7 @@
 
 Each scan is upsampled at its full resolution (2-50 m, the LiDAR protocol's range) after one
 warm-up run (model load and first-call costs excluded, as a running node pays them once); the
-midpoint baseline (BENCHMARK.md's, FPS-thinned) runs on the same points in the same process, and
+midpoint baseline (docs/benchmarks.md's, FPS-thinned) runs on the same points in the same process, and
 the table gives sapcu's time as a ratio of it, and how far sapcu's new points are from the
 scan's own surface (the zipper mesh of its full-resolution rings). Without ../shared a simulated full HDL-64E scan
 (64 beams, 0.1728 deg) stands in, so the benchmark runs on a fresh machine too.
@@ -105,7 +105,7 @@ def run_speed(
             peak_rss_mib=_rss_mib(),
         )
         # Where the new points land: distance to the scan's own surface (its full-resolution
-        # zipper mesh, BENCHMARK.md's "GT mesh"), metres.
+        # zipper mesh, docs/benchmarks.md's "GT mesh"), metres.
         # The mesh reads rings from the order: a column-major scan with data rings goes ring by ring.
         xyz = scan[:, :3] if rings is None else scan[ring_major(scan, rings)[0], :3]
         V, T = build_gt_mesh(xyz.astype(np.float64))

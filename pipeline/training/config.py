@@ -57,7 +57,7 @@ class ObjectTrainConfig:
     shapes: int = 200  # procedural library size
     mesh_dir: str | None = None
     cloud_points: tuple[int, int] = (1024, 4096)
-    oversample: float = 1.5  # as UpsampleConfig.oversample
+    oversample: float = 1.5  # as UpsampleConfig.graph_oversample
     lr: float = 2e-3  # Adam, cosine-decayed to 0
     spec: dict = field(default_factory=lambda: _spec("objects.net", "ObjectNetSpec"))
     seed: int = 0

@@ -88,10 +88,6 @@ def as_scene(mesh) -> MeshScene:
     return hit[1]
 
 
-def clear_scene_cache() -> None:
-    _SCENES.clear()
-
-
 # ---------------------------------------------------------------------------------------------
 # Sparse clouds
 # ---------------------------------------------------------------------------------------------
@@ -377,13 +373,6 @@ class PretextSampler:
             np.stack(centres),
             np.asarray(scales, np.float64),
         )
-
-
-def pretext_batch(
-    meshes_or_scenes, rng: np.random.Generator, n_clouds: int, seeds_per_cloud: int = 16, **kwargs
-) -> PretextBatch:
-    """One-off batch; for a training loop keep a PretextSampler (it caches the scenes)."""
-    return PretextSampler(meshes_or_scenes).batch(rng, n_clouds, seeds_per_cloud, **kwargs)
 
 
 def _main(argv: list[str] | None = None) -> None:

@@ -46,8 +46,9 @@ class UpsampleConfig:
     # models/sapcu_default.pt). Scans do not read it (ScanConfig.seeding).
     method: str = "graph"
     # graph: seeds per new point, and the outlier limit on f_d's expected error (units of the
-    # local input spacing h, the RMS distance to 16 neighbours).
-    oversample: float = 1.5
+    # local input spacing h, the RMS distance to 16 neighbours). Scans read neither (theirs:
+    # ScanConfig.oversample, ScanConfig.max_error).
+    graph_oversample: float = 1.5
     graph_max_error: float = 0.25
     # graph: sample elimination ignores candidate pairs with near-parallel normals whose offset
     # leaves both tangent planes by more than plane_tau of its length (the two sides of a thin

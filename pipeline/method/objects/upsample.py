@@ -197,7 +197,7 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
         need = target - (n if cfg.with_input else 0)
         rng = np.random.default_rng(cfg.seed)
         # without the inputs as candidates, seed for one more rate step: (r + 1 - 1) n >= r n
-        seeds, anchors = graph_seeds(g, rate if cfg.with_input else rate + 1.0, max(cfg.oversample, 1.0), rng)
+        seeds, anchors = graph_seeds(g, rate if cfg.with_input else rate + 1.0, max(cfg.graph_oversample, 1.0), rng)
     proj_times: dict[str, float] = {}
     projected, err = projector.project(g, seeds, anchors, frame=frame, timings=proj_times)
     timer.merge(proj_times)
