@@ -56,7 +56,7 @@ EP_WORK = "tcp://127.0.0.1:5560"  # scale-out: distributor -> workers
 EP_RESULTS = "tcp://127.0.0.1:5561"  # scale-out: workers -> merger
 
 # --- the rules of docs/wire_format.md "Validation", as tables -------------------------------------
-# decode() and check() read them; node/malformed.py derives its fuzz cases from them. A later
+# decode() and check() read them; tests/support/malformed.py derives its fuzz cases from them. A later
 # version adds to them (e.g. a datatype of its own, optional scan fields).
 
 UINT = "uint"  # a JSON integer >= 0: not a float (1.0), not a boolean (true == 1 in Python)

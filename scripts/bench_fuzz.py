@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Fuzz benchmark: N generated malformed messages (node/malformed.py: cases derived with hypothesis
+"""Fuzz benchmark: N generated malformed messages (tests/support/malformed.py: cases derived with hypothesis
 from every rule of docs/wire_format.md, every rejection reason, malformed ends of stream, hand
 cases, random bytes, other topics that share the prefix) thrown over loopback at a real node, a real scale-out distributor (with
 a worker and a merger behind it) and a real recorder, all at once. Exact counts per receiver:
@@ -28,9 +28,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # support.malformed: test support, not the product
+
+from support import malformed  # noqa: E402
 
 from msgs import sockets, wire  # noqa: E402
-from node import malformed  # noqa: E402
 from node.node import NodeParams, UpsamplerNode  # noqa: E402
 from node.scaleout import DistributorParams, MergerParams, WorkerParams, run_distributor, run_merger, run_worker  # noqa: E402
 from pipeline.method.common.config import ScanConfig  # noqa: E402

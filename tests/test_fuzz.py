@@ -1,4 +1,4 @@
-"""Property-based fuzzing of a running upsampler node over loopback, with the cases node/malformed.py
+"""Property-based fuzzing of a running upsampler node over loopback, with the cases tests/support/malformed.py
 derives from the rules of docs/wire_format.md: each one is rejected and counted once, under the
 reason its rule names, nothing is published for them, and the node still upsamples a good scan
 afterwards."""
@@ -11,9 +11,9 @@ import time
 
 from hypothesis import HealthCheck, given, settings
 from stream_helpers import Background, endpoint, free_port
+from support import malformed
 
 from msgs import sockets, wire
-from node import malformed
 from node.node import NodeParams, UpsamplerNode
 from pipeline.method.common.config import ScanConfig
 
@@ -88,7 +88,7 @@ def test_fuzzed_messages_are_each_rejected_and_the_node_keeps_working():
 
 def test_every_rule_of_the_wire_page_is_enforced_by_node_distributor_and_recorder():
     """The CI run of scripts/bench_fuzz.py (the benchmark sends 10,000): 600 malformed messages
-    drawn by hypothesis from the rules (node/malformed.py, every category), at a real node,
+    drawn by hypothesis from the rules (tests/support/malformed.py, every category), at a real node,
     distributor (+ worker and merger) and recorder at once: each rejects every one, under its
     reason, and publishes nothing; node, merger and recorder finish on the end of stream."""
     import importlib.util
