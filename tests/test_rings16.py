@@ -91,7 +91,16 @@ def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(tmp_path):
 
     def sapcu(*a):
         return subprocess.run(
-            [sys.executable, "-m", "pipeline.app.cli", "bench", "rings16", *map(str, a)],
+            [
+                sys.executable,
+                "-m",
+                "pipeline.app.cli",
+                "bench",
+                "rings16",
+                "--data",
+                str(SHARED / "data"),
+                *map(str, a),
+            ],
             capture_output=True,
             text=True,
             timeout=300,
