@@ -29,7 +29,7 @@ import zmq
 from msgs import sockets, wire
 from msgs.lifecycle import RateLimitedLog, StreamTimeout
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
+from pipeline.method.common.config import ScanConfig
 
 log = logging.getLogger("sapcu.node")
 
@@ -182,7 +182,7 @@ class Counters:
                 self.drops[reason] = self.drops.get(reason, 0) + n
 
     def rings(self, source: str) -> None:
-        """Count a scan whose rings came from source (pipeline.method.rangeimage.RING_SOURCES)."""
+        """Count a scan whose rings came from source (pipeline.method.scan.rangeimage.RING_SOURCES)."""
         with self.lock:
             self.rings_from[source] = self.rings_from.get(source, 0) + 1
 

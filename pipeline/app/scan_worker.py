@@ -14,8 +14,8 @@ import numpy as np
 
 from node.methods import SapcuUpsampler
 from pipeline.errors import InputError
-from pipeline.method.config import ScanConfig
-from pipeline.method.options import apply_threads
+from pipeline.method.common.config import ScanConfig
+from pipeline.method.common.options import apply_threads
 
 
 class ScanUpsampler(SapcuUpsampler):

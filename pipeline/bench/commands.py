@@ -1,12 +1,12 @@
-"""`sapcu bench objects` and `sapcu bench lidar`: the benchmarks of BENCHMARK.md, run by the product.
+"""`sapcu bench objects`, `lidar`, `rings16`, `speed`: the benchmarks of docs/benchmarks.md, run by the product.
 
-Default data folder: ../shared/data relative to the repository root (override with --data).
+The benchmark data (PU-GAN shapes, KITTI scans) are not part of the repository: --data DIR names
+the folder holding pugan/ and kitti/ (`speed` times a simulated scan without it).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import tempfile
 import time
@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.method.config import ObjectConfig, ScanConfig, UpsampleConfig
-from pipeline.method.options import (
+from pipeline.method.common.config import ObjectConfig, ScanConfig, UpsampleConfig
+from pipeline.method.common.options import (
     add_seed_option,
     add_seeding_option,
     add_selection_options,
@@ -25,11 +25,9 @@ from pipeline.method.options import (
     selection,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data"
 OBJECT_METHODS = ("sapcu", "sapcu_paper", "midpoint", "midpoint_4x4x")  # sapcu = the default method
 # sapcu / interp: the product's scan path with the networks / with plain interpolation on the
-# same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan_grid).
+# same seeds; *_grid: the same with --seeding grid (a denser sensor's beams, pipeline.method.scan.grid).
 LIDAR_METHODS = ("sapcu", "interp", "sparse", "midpoint", "mls")
 LIDAR_REFERENCES = ("oracle_direction",)  # the keys of pipeline.bench.lidar.REFERENCES (not imported here: scipy)
 RINGS16_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid", "nearest", "linear", "midpoint")
@@ -38,7 +36,7 @@ SCAN_METHODS = ("sapcu", "interp", "sapcu_grid", "interp_grid")
 
 def register(subparsers) -> None:
     bench = subparsers.add_parser(
-        "bench", help="run the object / LiDAR benchmarks (BENCHMARK.md)", description=__doc__.splitlines()[0]
+        "bench", help="run the object / LiDAR benchmarks (docs/benchmarks.md)", description=__doc__.splitlines()[0]
     )
     sub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
     sub.required = True
@@ -71,8 +69,15 @@ def _add_objects(sub) -> None:
         nargs="+",
         default=[],
         metavar="FIELD=VALUE",
-        help="override UpsampleConfig fields of the sapcu methods (pipeline/method/config.py), "
-        "e.g. --set plane_tau=0.3 oversample=2",
+        help="override UpsampleConfig fields of the sapcu methods (pipeline/method/common/config.py), "
+        "e.g. --set plane_tau=0.3 graph_oversample=2",
+    )
+    o.add_argument(
+        "--reference",
+        default=None,
+        metavar="FILE",
+        help="the benchmark's per-shape reference figures (JSON, e.g. reference_dev.json beside its data): "
+        "Grad-PU's rows as the means over the shapes run; without it, its fixed 14-shape rows",
     )
     o.add_argument("--out", default=None, help="write OUT/<method>_<rate>x/NAME.xyz (default: a temporary dir)")
     _common(o)
@@ -175,7 +180,7 @@ def _add_speed(sub) -> None:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", default=str(DEFAULT_DATA), help="folder holding pugan/ and kitti/ (default: %(default)s)")
+    p.add_argument("--data", default=None, help="folder holding pugan/ and kitti/ (the benchmark data)")
     p.add_argument("--json", default=None, help="also write the results (raw values, per item) here")
     p.add_argument("--model", default=None, help="projector weights for the sapcu method (default: shipped)")
     p.add_argument("--device", default=UpsampleConfig.device, help="torch device of the sapcu method: auto, cpu, cuda")
@@ -204,28 +209,18 @@ def config_overrides(items: list[str]) -> dict:
     return out
 
 
-def _check_data(data: str) -> None:
+def _check_data(data: str | None) -> None:
+    if not data:
+        raise InputError("no benchmark data: give --data DIR holding pugan/ and kitti/")
     if not Path(data).is_dir():
         raise InputError(f"data dir {data} does not exist (give --data DIR holding pugan/ and kitti/)")
 
 
-def _sapcu_parts(module: str, name: str, args):
-    """(the product's entry point `module.name`, the neural projector), imported only when the
-    sapcu method runs, so the baselines work without them."""
-    try:
-        from pipeline.method.projector import load_projector
-
-        fn = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
-    return fn, load_projector(args.model, device=args.device)
-
-
 def _object_parts(method: str, model, device: str):
-    """(pipeline.method.upsample.upsample, the object method's projector), imported only when a sapcu
+    """(pipeline.method.objects.upsample.upsample, the object method's projector), imported only when a sapcu
     method runs, so the baselines work without them."""
     try:
-        from pipeline.method.upsample import load_method_projector, upsample
+        from pipeline.method.objects.upsample import load_method_projector, upsample
     except ImportError as exc:
         raise InputError(f"the sapcu method is not available ({exc}); run the baselines with --methods") from None
     return upsample, load_method_projector(method, model, device)
@@ -240,9 +235,11 @@ def _write_json(path: str, res: dict) -> None:
 
 def cmd_objects(args) -> int:
     from pipeline.bench import objects
-    from pipeline.method import baselines
+    from pipeline.method.objects import baselines
 
     _check_data(args.data)
+    if args.reference and not Path(args.reference).is_file():
+        raise InputError(f"--reference {args.reference}: no such file")
     root = objects.pugan_dir(args.data)  # fail on a bad data dir or split before loading a model
     if not args.shapes:
         objects.split_shapes(root, args.split)
@@ -264,7 +261,9 @@ def cmd_objects(args) -> int:
             methods[m] = (lambda fn: lambda x, r: (fn(x, r), {}))(baselines.OBJECT_BASELINES[m])
     with tempfile.TemporaryDirectory(prefix="sapcu_bench_") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
-        res = objects.run_objects(args.data, args.rates, methods, out, shapes=args.shapes, split=args.split)
+        res = objects.run_objects(
+            args.data, args.rates, methods, out, shapes=args.shapes, split=args.split, reference=args.reference
+        )
         res["config_overrides"] = overrides
         if not args.out:
             for run in res["runs"].values():
@@ -280,7 +279,7 @@ def cmd_objects(args) -> int:
 
 def cmd_lidar(args) -> int:
     from pipeline.bench import lidar
-    from pipeline.method import baselines
+    from pipeline.method.scan import baselines
 
     _check_data(args.data)
     lidar.kitti_dir(args.data)
@@ -325,9 +324,9 @@ def _pred_dirs(args, run_here: list[str]) -> dict[str, str]:
 def _scan_method(name: str, rate: float, args):
     """The product's scan path as a bench method (SCAN_METHODS): KITTI rows (N, 4) float32 ->
     (points (P, 3) float64, stage timings). "interp" is the same path with
-    pipeline.method.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
-    from pipeline.method import baselines
-    from pipeline.method.lidar import load_scan_projector, upsample_scan
+    pipeline.method.scan.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
+    from pipeline.method.scan import baselines
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 
     base, _, layout = name.partition("_")
     seeding = "grid" if layout == "grid" else "rangeimage" if base == "interp" else args.seeding

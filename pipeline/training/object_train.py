@@ -1,4 +1,4 @@
-"""Self-supervised training of the object path's encode-once networks (`pipeline.method.object_net`).
+"""Self-supervised training of the object path's encode-once networks (`pipeline.method.objects.net`).
 
 Pretext task (paper 3.2, on the graph path's own seeds): a procedural mesh of
 `pipeline.synthetic.shapes.shape_library` (plus --mesh-dir meshes) gives a sparse cloud
@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.object_net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
-from pipeline.method.options import apply_threads
+from pipeline.method.common.options import apply_threads
+from pipeline.method.objects.net import ObjectNet, ObjectNetSpec, ObjectProjector, build_graph, graph_seeds, seed_inputs
 from pipeline.training.config import ObjectTrainConfig
 from pipeline.training.scan_train import displacement_losses
 

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from pipeline.method.config import UpsampleConfig
-from pipeline.method.geometry import UnitCube
-from pipeline.method.neighbours import build_tree, knn
+from pipeline.method.common.config import UpsampleConfig
+from pipeline.method.common.geometry import UnitCube
+from pipeline.method.common.neighbours import build_tree, knn
 from pipeline.synthetic.shapes import random_rotation
 
 MODES = ("uniform", "poisson", "nonuniform", "noise", "ring")
@@ -86,10 +86,6 @@ def as_scene(mesh) -> MeshScene:
     if hit is None or hit[0] is not mesh:
         hit = _SCENES[id(mesh)] = (mesh, MeshScene.from_mesh(mesh))
     return hit[1]
-
-
-def clear_scene_cache() -> None:
-    _SCENES.clear()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,13 +373,6 @@ class PretextSampler:
             np.stack(centres),
             np.asarray(scales, np.float64),
         )
-
-
-def pretext_batch(
-    meshes_or_scenes, rng: np.random.Generator, n_clouds: int, seeds_per_cloud: int = 16, **kwargs
-) -> PretextBatch:
-    """One-off batch; for a training loop keep a PretextSampler (it caches the scenes)."""
-    return PretextSampler(meshes_or_scenes).batch(rng, n_clouds, seeds_per_cloud, **kwargs)
 
 
 def _main(argv: list[str] | None = None) -> None:

@@ -8,7 +8,7 @@ n = direction, d = distance, as in the paper. The only supervision is the mesh.
 
 A second pretext needs no mesh at all (issue 11's idea): a full-resolution scan is decimated
 the same ways, and the labels come from that scan's own surface, the zipper triangulation of
-its full-resolution rings (`pipeline.bench.lidar.build_gt_mesh`, "GT mesh" in BENCHMARK.md).
+its full-resolution rings (`pipeline.bench.lidar.build_gt_mesh`, "GT mesh" in docs/benchmarks.md).
 The full scan supervises its own sparse version: still no dense ground truth, no other sensor.
 So a user adapts the networks to their own sensor from its raw scans alone: `--scans` takes .bin
 files and whole datasets (a .bin folder, a KITTI raw drive or odometry sequence, a rosbag2 bag;
@@ -39,10 +39,11 @@ import numpy as np
 import torch
 
 from pipeline.errors import InputError
-from pipeline.method.options import apply_threads
-from pipeline.method.rangeimage import RangeImage, rings_look_valid
-from pipeline.method.scan_net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
-from pipeline.method.scan_seeds import TriangleTests, surface_triangles, triangle_seeds
+from pipeline.method.common.config import TriangleTests
+from pipeline.method.common.options import apply_threads
+from pipeline.method.scan.net import ScanNet, ScanNetSpec, ScanProjector, point_inputs, seed_inputs
+from pipeline.method.scan.rangeimage import RangeImage, rings_look_valid
+from pipeline.method.scan.seeds import surface_triangles, triangle_seeds
 from pipeline.training.config import ScanTrainConfig
 from pipeline.training.train import plot_losses
 
@@ -114,7 +115,7 @@ def make_episode(
     ring (N,): the scan's rings where known (the data's, or its elevations'), else the firing order's."""
     import open3d as o3d
 
-    from pipeline.method.rangeimage import estimate_rings
+    from pipeline.method.scan.rangeimage import estimate_rings
 
     given = ring is not None
     ring = ring if given else estimate_rings(scan_xyz)
@@ -166,7 +167,7 @@ def scan_episodes(
     the scan is no spinning scan (its rings do not look valid) or has no surface."""
     from pipeline.bench.lidar import build_gt_mesh, in_range
     from pipeline.bench.metrics import MeshDistance
-    from pipeline.method.rangeimage import ring_major, scan_rings
+    from pipeline.method.scan.rangeimage import ring_major, scan_rings
 
     if len(xyz) < 64:
         return []
@@ -448,9 +449,9 @@ def _resume_state(cfg: ScanTrainConfig, state_path: Path) -> dict:
 def _initial_net(cfg: ScanTrainConfig) -> ScanNet:
     """--init's networks, or new ones cfg.width wide (drawn from torch's generator)."""
     if cfg.init:
-        from pipeline.method.scan_net import load_scan_projector
+        from pipeline.method.scan.net import load_scan_net
 
-        return load_scan_projector(cfg.init, device="cpu", backend="torch").net
+        return load_scan_net(cfg.init, device="cpu", backend="torch").net
     return ScanNet(ScanNetSpec(point_widths=[cfg.width] * 2, head=[cfg.width] * 2))
 
 
@@ -578,9 +579,9 @@ def cmd_train_scan(args) -> int:
     )
     check_config(cfg)
     if cfg.init:
-        from pipeline.method.scan_net import load_scan_projector
+        from pipeline.method.scan.net import load_scan_net
 
-        load_scan_projector(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
+        load_scan_net(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
     from pipeline.training.scan_sources import open_sources
 
     for path in cfg.scans:  # a bad path fails before the data is built
