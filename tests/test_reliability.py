@@ -274,6 +274,9 @@ def _capacity_s(ds) -> float:
     return (time.perf_counter() - t) / len(ds)
 
 
+MIN_OUTPUTS = 6  # the overload test's outputs at least: the first (start-up) and a steady state
+
+
 @pytest.mark.parametrize("load", [2, 5])
 def test_overload_counts_balance_and_lag_stays_bounded(load):
     """Replay at load x what the node can process: published = processed + dropped + rejected
@@ -298,15 +301,18 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
         socket=sockets.SocketOptions(sndhwm=100, linger_ms=3000),
     )  # every message leaves on close
 
+    lag = []
+
     def on_sent(seq, msg):
         sent_at[seq] = time.monotonic()
-        if len(sent_at) >= n:
+        # n scans, and enough outputs for a steady state: a node slowed by a busy CPU beyond its
+        # measured capacity sees a higher load than asked, and outputs fewer of them
+        if len(sent_at) >= n and len(lag) >= MIN_OUTPUTS:
             stop_rep.set()
 
     rep = Background(replay, ds, opts, stop_rep, on_sent=on_sent)
-    lag = []
     try:
-        deadline = time.monotonic() + 40
+        deadline = time.monotonic() + 120
         done = False
         while time.monotonic() < deadline and not done:
             frames = sockets.recv_frames(sub, 50)
@@ -317,10 +323,11 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
                 lag.append((max(sent_at) - c.seq, time.monotonic() - sent_at[c.seq]))
             elif wire.topic_of(frames) == wire.TOPIC_STATS:
                 s = wire.decode_stats(frames)[1]
+                sent = len(sent_at)
                 done = (
                     not rep.is_alive()
-                    and s["frames_in"] + s["seq_gaps"] == n
-                    and s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == n
+                    and s["frames_in"] + s["seq_gaps"] == sent
+                    and s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["seq_gaps"] == sent
                 )
     finally:
         stop.set()
@@ -328,7 +335,8 @@ def test_overload_counts_balance_and_lag_stays_bounded(load):
         node.join(10)
         rep.join(10)
         sub.close(0)
-    assert node.error is None and rep.error is None and rep.result.sent == n
+    n = len(sent_at)
+    assert node.error is None and rep.error is None and rep.result.sent == n and len(lag) >= MIN_OUTPUTS, len(lag)
     r = node.result
     # Every scan published is accounted for, exactly: processed, dropped (newest wins), rejected,
     # failed, or lost in transport before the node (seq gaps: 0 unless the CPU starves the receiver).
