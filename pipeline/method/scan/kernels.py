@@ -144,6 +144,61 @@ def _first_layer(x, W1, pre, col, tri, bary, s0, m, b1, h1):
     _add_bias_relu(h1, b1, m)
 
 
+@njit(inline="always", fastmath=True)
+def _seed_input(xyz, tri, bary, s_i, r, seed, fr, off, x, scale):
+    """Row r of a block's f_n input for seed s_i: its corners' offsets from the seed (largest
+    weight first) in the seed's ray frame fr[r] / their RMS s, the sorted weights and log s;
+    seed[r] = the seed (metres), scale[r] = s. off (3, 3) is scratch."""
+    # corners by weight, largest first (a 3-element sort, stable like torch's)
+    o0, o1, o2 = 0, 1, 2
+    if bary[s_i, o0] < bary[s_i, o1]:
+        o0, o1 = o1, o0
+    if bary[s_i, o1] < bary[s_i, o2]:
+        o1, o2 = o2, o1
+    if bary[s_i, o0] < bary[s_i, o1]:
+        o0, o1 = o1, o0
+    for a in range(3):
+        seed[r, a] = (
+            bary[s_i, 0] * xyz[tri[s_i, 0], a] + bary[s_i, 1] * xyz[tri[s_i, 1], a] + bary[s_i, 2] * xyz[tri[s_i, 2], a]
+        )
+    _ray_frame(seed[r], fr[r])
+    ss = 0.0
+    for v, ov in enumerate((o0, o1, o2)):
+        q = xyz[tri[s_i, ov]]
+        d0, d1, d2 = q[0] - seed[r, 0], q[1] - seed[r, 1], q[2] - seed[r, 2]
+        for a in range(3):
+            off[v, a] = fr[r, a, 0] * d0 + fr[r, a, 1] * d1 + fr[r, a, 2] * d2
+            ss += off[v, a] ** 2
+        x[r, 9 + v] = bary[s_i, ov]
+    s = max(np.sqrt(ss / 3), 1e-6)
+    scale[r] = s
+    for v in range(3):
+        for a in range(3):
+            x[r, 3 * v + a] = off[v, a] / s
+    x[r, 12] = np.log(s)
+
+
+@njit(inline="always", fastmath=True)
+def _rotate_by_normal(nv, nb3, x, r):
+    """f_n's output row r (+ bias nb3) normalised in place to n, and row r's three corner
+    offsets of x rotated by W_r (rows n, b1, b2: n -> (1, 0, 0)), f_d's input."""
+    n0, n1, n2 = nv[r, 0] + nb3[0], nv[r, 1] + nb3[1], nv[r, 2] + nb3[2]
+    nn = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
+    n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
+    nv[r, 0], nv[r, 1], nv[r, 2] = n0, n1, n2
+    # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.method.scan.net.normal_frame
+    sign = 1.0 if n2 >= 0 else -1.0
+    aa = -1.0 / (sign + n2)
+    bb = n0 * n1 * aa
+    r10, r11, r12 = 1.0 + sign * n0 * n0 * aa, sign * bb, -sign * n0
+    r20, r21, r22 = bb, sign + n1 * n1 * aa, -n1
+    for v in range(3):
+        p0, p1, p2 = x[r, 3 * v], x[r, 3 * v + 1], x[r, 3 * v + 2]
+        x[r, 3 * v] = n0 * p0 + n1 * p1 + n2 * p2
+        x[r, 3 * v + 1] = r10 * p0 + r11 * p1 + r12 * p2
+        x[r, 3 * v + 2] = r20 * p0 + r21 * p1 + r22 * p2
+
+
 @njit(parallel=True, fastmath=True, cache=True)
 def project_seeds(xyz, pre, tri, bary, n_w, d_w):
     """Projected points (S, 3) and expected residual errors (S,) metres of seeds on triangles
@@ -168,57 +223,14 @@ def project_seeds(xyz, pre, tri, bary, n_w, d_w):
         s0 = blk * SEED_BLOCK
         m = min(SEED_BLOCK, S - s0)
         for r in range(m):
-            s_i = s0 + r
-            # corners by weight, largest first (a 3-element sort, stable like torch's)
-            o0, o1, o2 = 0, 1, 2
-            if bary[s_i, o0] < bary[s_i, o1]:
-                o0, o1 = o1, o0
-            if bary[s_i, o1] < bary[s_i, o2]:
-                o1, o2 = o2, o1
-            if bary[s_i, o0] < bary[s_i, o1]:
-                o0, o1 = o1, o0
-            for a in range(3):
-                seed[r, a] = (
-                    bary[s_i, 0] * xyz[tri[s_i, 0], a]
-                    + bary[s_i, 1] * xyz[tri[s_i, 1], a]
-                    + bary[s_i, 2] * xyz[tri[s_i, 2], a]
-                )
-            _ray_frame(seed[r], fr[r])
-            ss = 0.0
-            for v, ov in enumerate((o0, o1, o2)):
-                q = xyz[tri[s_i, ov]]
-                d0, d1, d2 = q[0] - seed[r, 0], q[1] - seed[r, 1], q[2] - seed[r, 2]
-                for a in range(3):
-                    off[v, a] = fr[r, a, 0] * d0 + fr[r, a, 1] * d1 + fr[r, a, 2] * d2
-                    ss += off[v, a] ** 2
-                x[r, 9 + v] = bary[s_i, ov]
-            s = max(np.sqrt(ss / 3), 1e-6)
-            scale[r] = s
-            for v in range(3):
-                for a in range(3):
-                    x[r, 3 * v + a] = off[v, a] / s
-            x[r, 12] = np.log(s)
+            _seed_input(xyz, tri, bary, s0 + r, r, seed, fr, off, x, scale)
         # f_n (the descriptor is a bary-weighted mean, so its layer-1 term is too)
         _first_layer(x, nW1, pre, 0, tri, bary, s0, m, nb1, h1)
         np.dot(h1, nW2, h2)
         _add_bias_relu(h2, nb2, m)
         np.dot(h2, nW3, nv)
         for r in range(m):
-            n0, n1, n2 = nv[r, 0] + nb3[0], nv[r, 1] + nb3[1], nv[r, 2] + nb3[2]
-            nn = max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
-            n0, n1, n2 = n0 / nn, n1 / nn, n2 / nn
-            nv[r, 0], nv[r, 1], nv[r, 2] = n0, n1, n2
-            # W_r rows (n, b1, b2): Duff et al.'s basis, as pipeline.method.scan.net.normal_frame
-            sign = 1.0 if n2 >= 0 else -1.0
-            aa = -1.0 / (sign + n2)
-            bb = n0 * n1 * aa
-            r10, r11, r12 = 1.0 + sign * n0 * n0 * aa, sign * bb, -sign * n0
-            r20, r21, r22 = bb, sign + n1 * n1 * aa, -n1
-            for v in range(3):
-                p0, p1, p2 = x[r, 3 * v], x[r, 3 * v + 1], x[r, 3 * v + 2]
-                x[r, 3 * v] = n0 * p0 + n1 * p1 + n2 * p2
-                x[r, 3 * v + 1] = r10 * p0 + r11 * p1 + r12 * p2
-                x[r, 3 * v + 2] = r20 * p0 + r21 * p1 + r22 * p2
+            _rotate_by_normal(nv, nb3, x, r)
         # f_d on the offsets rotated by W_r
         _first_layer(x, dW1, pre, H, tri, bary, s0, m, db1, h1)
         np.dot(h1, dW2, h2)
