@@ -177,6 +177,14 @@ class Drive:
         }
 
 
+def column_major(pts: np.ndarray, laser: np.ndarray, azimuth_step_deg: float) -> np.ndarray:
+    """Indices of a laser-by-laser scan (pts (N, >=3) metres, laser (N,)) in nuScenes' order:
+    firing column by firing column (azimuth, columns azimuth_step_deg degrees apart), the lasers
+    of a column together, top laser first."""
+    col = np.round((np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) % 360.0) / azimuth_step_deg).astype(np.int64)
+    return np.lexsort((laser, col))
+
+
 def drive_from_meta(meta: dict) -> Drive:
     """Rebuild the Drive (and so its scene) from a sim.json dict."""
     sensor = Sensor(**{**meta["sensor"], "fov_deg": tuple(meta["sensor"]["fov_deg"])})

@@ -18,14 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from replay.simulate import Drive
-
-
-def column_major(pts: np.ndarray, laser: np.ndarray, azimuth_step_deg: float) -> np.ndarray:
-    """Indices of a laser-by-laser scan (pts (N, >=3), laser (N,)) in nuScenes' order: firing
-    column by firing column (azimuth), the lasers of a column together."""
-    col = np.round((np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) % 360.0) / azimuth_step_deg).astype(np.int64)
-    return np.lexsort((laser, col))
+from replay.simulate import Drive, column_major  # noqa: F401  (column_major: the format tests')
 
 
 def velodyne_ring(laser: np.ndarray, beams: int) -> np.ndarray:

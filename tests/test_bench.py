@@ -445,3 +445,79 @@ def test_bench_lidar_seed_redraws_the_scan_paths_seeds(fake_kitti, tmp_path):
     a, again, b = run(0, "a"), run(0, "again"), run(1, "b")
     assert np.array_equal(a, again)
     assert len(a) == len(b) and not np.array_equal(np.sort(a, axis=0), np.sort(b, axis=0))
+
+
+# ------------------------------------------------------------------------------ other rates, simulated sensors
+def test_bench_lidar_default_is_the_kitti_8x_protocol_and_rate_changes_it(fake_kitti, tmp_path):
+    """Without --rate the protocol is KITTI's 8x (UP): random keeps round(M / 8) of the M in-range
+    points and every method writes 8x; --rate 4 keeps a quarter and writes 4x."""
+    js = tmp_path / "res.json"
+    args = ["bench", "lidar", "--data", str(fake_kitti), "--methods", "midpoint", "--json", str(js)]
+    got = {}
+    for extra, want in (([], lidar.UP), (["--rate", "4"], 4)):
+        assert cli.main(args + extra) == 0
+        res = json.loads(js.read_text())
+        assert res["meta"]["up"] == want and res["meta"]["source"] == "kitti"
+        rows = {r["protocol"]: r for r in res["per_scan"]}
+        assert rows["random"]["n_sparse"] == round(rows["random"]["n_gt"] / want)
+        assert (
+            rows["beams"]["n_rings"] == 64 and rows["beams"]["n_sparse"] == rows["beams"]["n_gt"] * (64 // want) // 64
+        )
+        assert all(r["ratio"] == want for r in res["per_scan"])
+        got[want] = rows
+    assert lidar.UP == 8 and got[8]["beams"]["n_sparse"] < got[4]["beams"]["n_sparse"]
+
+
+def test_simulated_scans_are_column_major_sweeps_with_their_lasers_as_rings():
+    """SimulatedScans: each frame column by column (the ring changes from row to row), holding
+    the laser-by-laser sweep's points and lasers, fixed by the seeds (two loads are equal)."""
+    from replay.sensors import sensor_profile
+
+    sensor = sensor_profile("vlp16", fov_deg=(-30.0, 30.0))
+    src = lidar.SimulatedScans(sensor, "vlp16", 1)
+    assert src.names == ["vlp16/000000"]
+    rows, ring = src.load("vlp16/000000")
+    again, _ = src.load("vlp16/000000")
+    sweep, laser = src.drive.sweep(0)
+    assert np.array_equal(rows, again) and len(rows) == len(sweep) and set(ring) == set(range(16))
+    assert np.mean(np.diff(ring) != 0) > 0.9 and np.mean(np.diff(laser) != 0) < 0.01
+    order = np.lexsort((*sweep.T[:3], laser))
+    assert np.array_equal(sweep[order], rows[np.lexsort((*rows.T[:3], ring))])
+    assert np.array_equal(laser[order], np.sort(ring))
+
+
+def test_bench_lidar_sensor_vlp16_at_4x_end_to_end(tmp_path, capsys):
+    """`bench lidar --sensor vlp16 --rate 4`: simulated column-major VLP-16 sweeps (a 60 deg
+    window, one frame, so it takes seconds), no --data: beams keeps rings 0, 4, 8, 12 of 16,
+    random a quarter; every method, the product's scan path given the ring column included,
+    writes exactly 4x its input."""
+    js = tmp_path / "res.json"
+    args = ["bench", "lidar", "--sensor", "vlp16", "--rate", "4", "--frames", "1", "--sim-fov", "-30", "30"]
+    code = cli.main(args + ["--methods", "sapcu", "interp", "sparse", "midpoint", "mls", "--json", str(js)])
+    assert code == 0
+    res = json.loads(js.read_text())
+    assert res["meta"]["up"] == 4 and res["meta"]["sensor"] == "vlp16" and res["meta"]["order"] == "column-major"
+    rows = {(r["protocol"], r["method"]): r for r in res["per_scan"]}
+    assert len(rows) == 10 and {r["scan"] for r in rows.values()} == {"vlp16/000000"}
+    for (proto, meth), r in rows.items():
+        assert r["n_rings"] == 16 and r["ratio"] == (1.0 if meth == "sparse" else 4.0), (proto, meth)
+    assert rows["random", "sparse"]["n_sparse"] == round(rows["random", "sparse"]["n_gt"] / 4)
+    assert 0.2 < rows["beams", "sparse"]["n_sparse"] / rows["beams", "sparse"]["n_gt"] < 0.3  # 4 rings of 16
+    assert rows["random", "sapcu"]["comp_rec@0.1"] > rows["random", "sparse"]["comp_rec@0.1"]
+    assert "LiDAR 4x" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "extra, says",
+    [
+        (["--sensor", "hdl65e"], "unknown --sensor 'hdl65e'"),
+        (["--sensor", "vlp16", "--rate", "1"], "--rate must be a whole number >= 2"),
+        (["--sensor", "vlp16", "--rate", "0"], "--rate must be a whole number >= 2"),
+        (["--sensor", "vlp16", "--data", "."], "not both"),
+        (["--sensor", "vlp16", "--azimuth-step", "-1"], "--azimuth-step must be > 0"),
+    ],
+)
+def test_bench_lidar_bad_sensor_or_rate_is_one_line_and_exit_2(extra, says, capsys):
+    code = cli.main(["bench", "lidar", "--methods", "sparse"] + extra)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and says in err, err

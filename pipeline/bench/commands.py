@@ -85,8 +85,34 @@ def _add_objects(sub) -> None:
 
 
 def _add_lidar(sub) -> None:
-    li = sub.add_parser("lidar", help="KITTI HDL-64E, 8x: F@tau, accuracy, completeness, new-point accuracy")
+    from replay.sensors import Sensor
+
+    li = sub.add_parser(
+        "lidar",
+        help="KITTI HDL-64E, 8x (or --rate R, or simulated scans of --sensor NAME): F@tau, accuracy, "
+        "completeness, new-point accuracy",
+    )
     li.add_argument("--protocols", nargs="+", default=["beams", "random"], choices=["beams", "random"])
+    li.add_argument(
+        "--rate",
+        type=int,
+        default=None,
+        help="upsampling rate R >= 2: beams keeps the rings with ring %% R == 0, random 1/R of the points "
+        "(default: the KITTI protocol's 8)",
+    )
+    li.add_argument(
+        "--sensor",
+        default="",
+        metavar="NAME",
+        help="score simulated scans of this sensor profile (replay/sensors.py SENSORS) instead of KITTI "
+        "files: column-major sweeps with their lasers as the ring column; no --data needed",
+    )
+    li.add_argument("--frames", type=int, default=3, help="--sensor: frames of the simulated drive (seeds fixed)")
+    li.add_argument(
+        "--azimuth-step", type=float, default=0.0, help="--sensor: degrees between firings (0: the profile's)"
+    )
+    li.add_argument("--sim-fov", type=float, nargs=2, metavar=("LO", "HI"), help="--sensor: azimuth window, degrees")
+    li.set_defaults(beams=0, sim_max_range=Sensor.max_range)  # replay.datasets.sim_sensor's other options
     li.add_argument("--scans", nargs="+", default=None, help="e.g. full/000000 or full_000000 (default: all)")
     li.add_argument(
         "--methods",
@@ -281,10 +307,10 @@ def cmd_lidar(args) -> int:
     from pipeline.bench import lidar
     from pipeline.method.scan import baselines
 
-    _check_data(args.data)
-    lidar.kitti_dir(args.data)
+    rate = lidar.check_rate(lidar.UP if args.rate is None else args.rate)
+    source = _lidar_source(args)
     if args.emit_inputs:
-        man = lidar.emit_inputs(args.data, args.emit_inputs, args.protocols, args.scans)
+        man = lidar.emit_inputs(source, args.emit_inputs, args.protocols, rate)
         for m in man:
             print(f"{m['file']}: {m['n_points']} pts -> write {m['n_target']} pts as {m['expected_output']}")
         return 0
@@ -292,19 +318,37 @@ def cmd_lidar(args) -> int:
     methods = {}
     for m in args.methods:
         if m in SCAN_METHODS:
-            methods[m] = _scan_method(m, lidar.UP, args)
+            methods[m] = _scan_method(m, rate, args)
+        elif m == "sparse":
+            methods[m] = lambda rows, ring=None: (baselines.lidar_sparse(rows[:, :3].astype(np.float64)), {})
         else:
-            methods[m] = (lambda fn: lambda rows: (fn(rows[:, :3].astype(np.float64)), {}))(
+            methods[m] = (lambda fn: lambda rows, ring=None: (fn(rows[:, :3].astype(np.float64), up=rate), {}))(
                 baselines.LIDAR_BASELINES[m]
             )
     res = lidar.run_lidar(
-        args.data, args.protocols, methods, pred_dirs, scans=args.scans, out_dir=args.out, references=args.references
+        source, args.protocols, methods, pred_dirs, out_dir=args.out, references=args.references, rate=rate
     )
     print()
     print(lidar.format_table(res))
     if args.json:
         _write_json(args.json, res)
     return 0
+
+
+def _lidar_source(args):
+    """The scans `bench lidar` scores: simulated ones of --sensor (replay.datasets.sim_sensor's
+    profile, --frames of the drive), else the KITTI files of --data (--scans of them)."""
+    from pipeline.bench import lidar
+
+    if not args.sensor:
+        _check_data(args.data)
+        return lidar.KittiScans(args.data, args.scans)
+    if args.data or args.scans:
+        raise InputError("--sensor scores simulated scans: give --data / --scans or --sensor, not both")
+    from replay.datasets import sim_sensor
+
+    sensor = sim_sensor(args)  # one line for an unknown sensor or a bad --azimuth-step
+    return lidar.SimulatedScans(sensor, args.sensor, args.frames)
 
 
 def _pred_dirs(args, run_here: list[str]) -> dict[str, str]:
@@ -322,7 +366,8 @@ def _pred_dirs(args, run_here: list[str]) -> dict[str, str]:
 
 
 def _scan_method(name: str, rate: float, args):
-    """The product's scan path as a bench method (SCAN_METHODS): KITTI rows (N, 4) float32 ->
+    """The product's scan path as a bench method (SCAN_METHODS): KITTI rows (N, 4) float32 and
+    their ring ids (N,) where the data gives them (None: found from the order) ->
     (points (P, 3) float64, stage timings). "interp" is the same path with
     pipeline.method.scan.baselines.RangeInterpolation; a "_grid" name runs --seeding grid."""
     from pipeline.method.scan import baselines
@@ -334,9 +379,9 @@ def _scan_method(name: str, rate: float, args):
     cfg.upsample = cfg.upsample.replace(device=args.device, seed=args.seed)
     projector = baselines.RangeInterpolation() if base == "interp" else load_scan_projector(cfg, args.model)
 
-    def run(rows):
+    def run(rows, ring=None):
         t0 = time.perf_counter()
-        res = upsample_scan(np.ascontiguousarray(rows, np.float32), cfg, projector)
+        res = upsample_scan(np.ascontiguousarray(rows, np.float32), cfg, projector, ring)
         st = dict(res.timings)
         st.setdefault("total", time.perf_counter() - t0)
         return np.asarray(res.points[:, :3], np.float64), st

@@ -1,11 +1,13 @@
 """LiDAR benchmark (KITTI HDL-64E, 8x; docs/benchmarks.md "LiDAR"), ported exactly from
-the benchmark's reference `lidar/protocol.py` and `run_bench.py`.
+the benchmark's reference `lidar/protocol.py` and `run_bench.py`, at any rate R (8 by default:
+the KITTI protocol) and on KITTI files or on simulated scans of a sensor profile.
 
-A scan is (N,4) float32 KITTI rows (x, y, z metres, reflectance) in firing order. Both the sparse
-input and the GT keep only 2 m <= |p| <= 50 m. 'beams' keeps the estimated rings with
-ring % 8 == 0; 'random' keeps round(M/8) of the M in-range points (default_rng(0)). The GT mesh
-joins consecutive rings zipper-style and keeps the triangles passing the gap, depth-jump and
-grazing tests.
+A scan is (N,4) float32 KITTI rows (x, y, z metres, reflectance) with its ring ids: a source
+(`KittiScans`, `SimulatedScans`) gives (rows, ring), ring None where the rings come from the
+firing order (KITTI), the simulator's lasers otherwise. Both the sparse input and the GT keep
+only 2 m <= |p| <= 50 m. 'beams' keeps the rings with ring % R == 0; 'random' keeps round(M/R)
+of the M in-range points (default_rng(0)). The GT mesh joins consecutive rings zipper-style and
+keeps the triangles passing the gap, depth-jump and grazing tests.
 """
 
 from __future__ import annotations
@@ -70,20 +72,30 @@ def scan_files(data: str | os.PathLike, scans: list[str] | None, folders: tuple[
     return out
 
 
+def check_rate(rate) -> int:
+    """The protocol's rate, a whole number >= 2 (beams keeps ring % rate == 0); else one InputError line."""
+    if isinstance(rate, bool) or not isinstance(rate, (int, np.integer)) or rate < 2:
+        raise InputError(f"--rate must be a whole number >= 2, got {rate!r}")
+    return int(rate)
+
+
 def in_range(xyz: np.ndarray) -> np.ndarray:
     d = np.linalg.norm(xyz, axis=1)
     return (d >= R_MIN) & (d <= R_MAX)
 
 
-def sparse_rows(xyz: np.ndarray, protocol: str, ring: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
-    """Row indices (scan order) of the sparse input of a protocol; xyz (N,3) float64."""
+def sparse_rows(
+    xyz: np.ndarray, protocol: str, ring: np.ndarray | None = None, seed: int = 0, rate: int = UP
+) -> np.ndarray:
+    """Row indices (scan order) of the sparse input of a protocol at `rate`; xyz (N,3) float64,
+    ring (N,) ring ids (None: estimated from the firing order)."""
     rows = np.nonzero(in_range(xyz))[0]
     if protocol == "beams":
         ring = estimate_rings(xyz) if ring is None else ring
-        return rows[ring[rows] % UP == 0]
+        return rows[ring[rows] % rate == 0]
     if protocol == "random":
         rng = np.random.default_rng(seed)
-        return rows[np.sort(rng.choice(len(rows), int(round(len(rows) / UP)), replace=False))]
+        return rows[np.sort(rng.choice(len(rows), int(round(len(rows) / rate)), replace=False))]
     raise InputError(f"unknown protocol {protocol!r}; choose from {', '.join(PROTOCOLS)}")
 
 
@@ -192,6 +204,44 @@ def dev_scans(root: Path) -> list[str]:
     return [f"{d}/{f[:-4]}" for d in subs for f in sorted(os.listdir(root / d)) if f.endswith(".bin")]
 
 
+class KittiScans:
+    """The KITTI dev scans of DATA/kitti (every one, or `scans` by name: full/000000 or
+    full_000000), each (rows (N, 4) float32, None): their rings come from the firing order."""
+
+    def __init__(self, data: str | os.PathLike, scans: list[str] | None = None):
+        self.root = kitti_dir(data)
+        known = dev_scans(self.root)
+        self.names = [s.replace("_", "/", 1) if "/" not in s else s for s in (scans or known)]
+        unknown = [s for s in self.names if s not in known]
+        if unknown:
+            raise InputError(f"unknown scan(s) {' '.join(unknown)}; {self.root} has: {' '.join(known)}")
+        self.meta = dict(source="kitti", root=str(self.root))
+
+    def load(self, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+        return load_scan(self.root / f"{name}.bin"), None
+
+
+class SimulatedScans:
+    """Frames 0 .. frames-1 of the simulated drive (replay/simulate.py, street seed DRIVE_SEED,
+    fixed noise seeds) seen by `sensor` (a replay.sensors.Sensor; `label` names it), each
+    (rows (N, 4) float32, ring (N,) int64): the sweep column by column, as nuScenes stores it,
+    with its lasers (0 = the top one) as the data's ring column."""
+
+    def __init__(self, sensor, label: str, frames: int):
+        from replay.simulate import DRIVE_SEED, Drive
+
+        self.drive = Drive(n_frames=frames, seed=DRIVE_SEED, sensor=sensor)
+        self.names = [f"{label}/{i:06d}" for i in range(frames)]
+        self.meta = dict(source="simulated", sensor=label, frames=frames, seed=DRIVE_SEED, order="column-major")
+
+    def load(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        from replay.simulate import column_major
+
+        scan, laser = self.drive.sweep(self.names.index(name))
+        order = column_major(scan, laser, self.drive.sensor.azimuth_step_deg)
+        return scan[order], laser[order]
+
+
 def fname(scan: str, protocol: str) -> str:
     return f"{scan.replace('/', '_')}_{protocol}"
 
@@ -219,16 +269,17 @@ def load_pred_file(d: str | os.PathLike, stem: str) -> np.ndarray:
     return a[:, :3].astype(np.float64)
 
 
-def emit_inputs(data: str | os.PathLike, out_dir: str | os.PathLike, protocols, scans=None) -> list[dict]:
-    """Write the sparse inputs as out_dir/<scan>_<protocol>.bin (KITTI rows) + manifest.json."""
-    root = kitti_dir(data)
+def emit_inputs(source, out_dir: str | os.PathLike, protocols, rate: int = UP) -> list[dict]:
+    """Write the sparse inputs of a source (KittiScans, SimulatedScans) at `rate` as
+    out_dir/<scan>_<protocol>.bin (KITTI rows, the source's order) + manifest.json."""
+    check_rate(rate)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     man = []
-    for name in scans or dev_scans(root):
-        scan = load_scan(root / f"{name}.bin")
+    for name in source.names:
+        scan, ring = source.load(name)
         for proto in protocols:
-            rows = scan[sparse_rows(scan[:, :3].astype(np.float64), proto)]
+            rows = scan[sparse_rows(scan[:, :3].astype(np.float64), proto, ring, rate=rate)]
             f = fname(name, proto) + ".bin"
             rows.astype("<f4").tofile(out / f)
             man.append(
@@ -237,7 +288,7 @@ def emit_inputs(data: str | os.PathLike, out_dir: str | os.PathLike, protocols, 
                     scan=name,
                     protocol=proto,
                     n_points=len(rows),
-                    n_target=UP * len(rows),
+                    n_target=rate * len(rows),
                     expected_output=fname(name, proto) + ".bin|.npy",
                 )
             )
@@ -246,7 +297,7 @@ def emit_inputs(data: str | os.PathLike, out_dir: str | os.PathLike, protocols, 
             dict(
                 format="KITTI velodyne: little-endian float32, rows x y z reflectance, firing order",
                 range_m=[R_MIN, R_MAX],
-                up=UP,
+                up=rate,
                 inputs=man,
             ),
             fh,
@@ -260,12 +311,13 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-# A method maps the sparse KITTI rows (N,4) float32 to (pred (P,3) float64, stage timings dict).
-Method = Callable[[np.ndarray], tuple[np.ndarray, dict]]
+# A method maps the sparse KITTI rows (N,4) float32 (and, where the source has them, their
+# ring ids (N,)) to (pred (P,3) float64, stage timings dict).
+Method = Callable[..., tuple[np.ndarray, dict]]
 
 
 def run_lidar(
-    data: str | os.PathLike,
+    data,
     protocols,
     methods: dict[str, Method],
     pred_dirs: dict[str, str] | None = None,
@@ -273,48 +325,34 @@ def run_lidar(
     out_dir: str | os.PathLike | None = None,
     log: Callable[[str], None] = print,
     references: tuple[str, ...] = (),
+    rate: int = UP,
 ) -> dict:
-    """Score every (scan, protocol, method); returns {"per_scan": [...], "summary": [...], "meta": {...}}.
+    """Score every (scan, protocol, method) at `rate`; returns {"per_scan": [...], "summary": [...], "meta": {...}}.
 
+    data: a source (KittiScans, SimulatedScans), or a data dir holding kitti/ (KittiScans(data, scans)).
     references: names in REFERENCES (bounds that read the full scan), scored like the methods.
 
     out_dir: when given, each method's output is also written as out_dir/<method>/<scan>_<protocol>.npy
     (float64, exact), which `bench/lidar/run_bench.py --methods none --pred-dir` scores alike.
     """
-    root = kitti_dir(data)
-    known = dev_scans(root)
-    names = [s.replace("_", "/", 1) if "/" not in s else s for s in (scans or known)]
-    unknown = [s for s in names if s not in known]
-    if unknown:
-        raise InputError(f"unknown scan(s) {' '.join(unknown)}; {root} has: {' '.join(known)}")
-    bad = [p for p in protocols if p not in PROTOCOLS]
-    if bad:
-        raise InputError(f"unknown protocol(s) {' '.join(bad)}; choose from {' '.join(PROTOCOLS)}")
+    source = data if hasattr(data, "load") else KittiScans(data, scans)
     pred_dirs = dict(pred_dirs or {})
-    bad = [r for r in references if r not in REFERENCES]
-    if bad:
-        raise InputError(f"unknown reference(s) {' '.join(bad)}; choose from {' '.join(REFERENCES)}")
-    clash = sorted(set(pred_dirs) & (set(methods) | set(references)))
-    if clash:
-        raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods or --references")
-    for d in pred_dirs.values():  # fail before the long run, not half-way through it
-        for s in names:
-            for p in protocols:
-                load_pred(d, s, p)
+    _check_run(source.names, protocols, methods, pred_dirs, references, rate)
     rows = []
-    for name in names:
-        scan = load_scan(root / f"{name}.bin")
+    for name in source.names:
+        scan, data_ring = source.load(name)
         xyz = scan[:, :3].astype(np.float64)
-        ring = estimate_rings(xyz)
+        ring = estimate_rings(xyz) if data_ring is None else np.asarray(data_ring, np.int64)
         V, T = build_gt_mesh(xyz, ring)
         mesh = MeshDistance(V, T)
         gt = V  # the in-range points, as the protocol defines the GT
         for proto in protocols:
-            idx = sparse_rows(xyz, proto, ring)
-            sp_rows, sp = scan[idx], xyz[idx]
+            idx = sparse_rows(xyz, proto, ring, rate=rate)
+            sp = xyz[idx]
+            sp_in = (scan[idx],) if data_ring is None else (scan[idx], ring[idx])  # the method's input
             for meth in list(methods) + list(references) + list(pred_dirs):
                 pred, dt, stages, rss = _predict(
-                    meth, methods, references, pred_dirs, name, proto, out_dir, sp_rows, xyz, ring, idx
+                    meth, methods, references, pred_dirs, name, proto, out_dir, sp_in, xyz, ring, idx
                 )
                 m = lidar_scores(pred, gt, sp, mesh)
                 row = dict(
@@ -336,18 +374,37 @@ def run_lidar(
                     f"{name:12s} {proto:6s} {meth:8s} gt={len(gt):6d} sparse={len(sp):5d} pred={len(pred):6d} "
                     f"acc={m['acc_mean']:.4f} comp={m['comp_mean']:.4f} F.1={m['sf@0.1']:.4f} t={dt:.2f}s"
                 )
-    return dict(meta=_meta(), per_scan=rows, summary=summarise(rows))
+    return dict(meta={**_meta(rate), **source.meta}, per_scan=rows, summary=summarise(rows))
 
 
-def _predict(meth, methods, references, pred_dirs, name, proto, out_dir, sp_rows, xyz, ring, idx):
+def _check_run(names, protocols, methods, pred_dirs, references, rate) -> None:
+    """One InputError line for a bad protocol, reference, --pred-dir or rate, before the long run."""
+    check_rate(rate)
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad:
+        raise InputError(f"unknown protocol(s) {' '.join(bad)}; choose from {' '.join(PROTOCOLS)}")
+    bad = [r for r in references if r not in REFERENCES]
+    if bad:
+        raise InputError(f"unknown reference(s) {' '.join(bad)}; choose from {' '.join(REFERENCES)}")
+    clash = sorted(set(pred_dirs) & (set(methods) | set(references)))
+    if clash:
+        raise InputError(f"--pred-dir name(s) {' '.join(clash)} clash with --methods or --references")
+    for d in pred_dirs.values():  # fail before the long run, not half-way through it
+        for s in names:
+            for p in protocols:
+                load_pred(d, s, p)
+
+
+def _predict(meth, methods, references, pred_dirs, name, proto, out_dir, sp_in, xyz, ring, idx):
     """(pred (M, 3+), seconds (nan unless run here), stage seconds, peak RSS) of one method, reference
-    or --pred-dir on one sparse input: sp_rows (n, 4) = rows idx of the full scan, whose points
-    are xyz (N, 3) float64 and rings ring (N,)."""
+    or --pred-dir on one sparse input: sp_in = (rows (n, 4),) or (rows, their ring ids (n,)) where
+    the source gives rings, the rows idx of the full scan, whose points are xyz (N, 3) float64
+    and rings ring (N,)."""
     stages, rss = {}, {}
     if meth in methods:
         rss0 = _peak_rss_mib()
         t0 = time.perf_counter()
-        pred, stages = methods[meth](sp_rows)
+        pred, stages = methods[meth](*sp_in)
         dt = time.perf_counter() - t0
         rss = dict(peak_rss_mib=_peak_rss_mib(), peak_rss_growth_mib=_peak_rss_mib() - rss0)
         if out_dir is not None:
@@ -395,10 +452,10 @@ def summarise(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _meta() -> dict:
+def _meta(rate: int = UP) -> dict:
     return dict(
         range_m=[R_MIN, R_MAX],
-        up=UP,
+        up=rate,
         protocols=list(PROTOCOLS),
         mesh=dict(
             version=MESH_VERSION,
@@ -425,7 +482,7 @@ def _f(v, d=4) -> str:
 def format_table(res: dict) -> str:
     """Markdown: the headline table, then per-stage timings / peak memory of methods reporting stages."""
     L = [
-        "LiDAR 8x, mean over scans (metres; s/scan = the method call only)",
+        f"LiDAR {res['meta']['up']}x, mean over scans (metres; s/scan = the method call only)",
         "",
         "| protocol | method | F@0.05 | F@0.1 | F@0.2 | P@0.1 | R@0.1 | compl mean | acc mean | new pts "
         "| new acc mean | new P@0.1 | pred/sparse | s/scan |",
