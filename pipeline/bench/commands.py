@@ -1,7 +1,8 @@
 """`sapcu bench objects`, `lidar`, `rings16`, `speed`: the benchmarks of docs/benchmarks.md, run by the product.
 
 The benchmark data (PU-GAN shapes, KITTI scans) are not part of the repository: --data DIR names
-the folder holding pugan/ and kitti/ (`speed` times a simulated scan without it).
+the folder holding pugan/ and kitti/ (`speed` times a simulated scan without it; `lidar --sensor NAME`
+scores simulated scans instead).
 """
 
 from __future__ import annotations
