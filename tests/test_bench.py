@@ -496,7 +496,9 @@ def test_bench_lidar_sensor_vlp16_at_4x_end_to_end(tmp_path, capsys):
     code = cli.main(args + ["--methods", "sapcu", "interp", "sparse", "midpoint", "mls", "--json", str(js)])
     assert code == 0
     res = json.loads(js.read_text())
-    assert res["meta"]["up"] == 4 and res["meta"]["sensor"] == "vlp16" and res["meta"]["order"] == "column-major"
+    assert (
+        res["meta"]["up"] == 4 and res["meta"]["sensor"] == "vlp16" and res["meta"]["order"].startswith("column-major")
+    )
     rows = {(r["protocol"], r["method"]): r for r in res["per_scan"]}
     assert len(rows) == 10 and {r["scan"] for r in rows.values()} == {"vlp16/000000"}
     for (proto, meth), r in rows.items():

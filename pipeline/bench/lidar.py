@@ -215,7 +215,7 @@ class KittiScans:
         unknown = [s for s in self.names if s not in known]
         if unknown:
             raise InputError(f"unknown scan(s) {' '.join(unknown)}; {self.root} has: {' '.join(known)}")
-        self.meta = dict(source="kitti", root=str(self.root))
+        self.meta = dict(source="kitti", root=str(self.root), order="firing order")
 
     def load(self, name: str) -> tuple[np.ndarray, np.ndarray | None]:
         return load_scan(self.root / f"{name}.bin"), None
@@ -232,7 +232,13 @@ class SimulatedScans:
 
         self.drive = Drive(n_frames=frames, seed=DRIVE_SEED, sensor=sensor)
         self.names = [f"{label}/{i:06d}" for i in range(frames)]
-        self.meta = dict(source="simulated", sensor=label, frames=frames, seed=DRIVE_SEED, order="column-major")
+        self.meta = dict(
+            source="simulated",
+            sensor=label,
+            frames=frames,
+            seed=DRIVE_SEED,
+            order="column-major (ring column not written)",
+        )
 
     def load(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         from replay.simulate import column_major
@@ -295,7 +301,7 @@ def emit_inputs(source, out_dir: str | os.PathLike, protocols, rate: int = UP) -
     with open(out / "manifest.json", "w") as fh:
         json.dump(
             dict(
-                format="KITTI velodyne: little-endian float32, rows x y z reflectance, firing order",
+                format=f"KITTI velodyne: little-endian float32, rows x y z reflectance, {source.meta['order']}",
                 range_m=[R_MIN, R_MAX],
                 up=rate,
                 inputs=man,
