@@ -479,3 +479,22 @@ def test_scan_folder_replay_node_uses_the_rings_of_the_data(tmp_path, nuscenes, 
     assert [c.n_points for c in clouds] == [4 * n, 4 * n, 4 * n_os] and clouds[0].fields == wire.DEFAULT_FIELDS
     assert stats[-1]["rings_from"] == {"data": 2, "elevations": 1}  # the KITTI copy is column-major too
     assert stats[-1]["rejected"] == 0
+
+
+def test_sim_sweeps_writes_nuscenes_sweeps_the_readers_take_with_their_lasers_as_rings(tmp_path):
+    """scripts/sim_sweeps.py: a VLP-16 street as .pcd.bin files that read back with 16 rings from
+    the ring field, column by column (each laser's returns not contiguous); the street the bench
+    scores (seed 0) is refused with one line."""
+    from replay.scanfiles import read_scan
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "sim_sweeps.py"
+    run = [sys.executable, str(script), "--sensor", "vlp16", "--frames", "0"]
+    done = subprocess.run([*run, "--out", str(tmp_path), "--seeds", "101"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    scan = read_scan(tmp_path / "street101_000.pcd.bin")
+    assert scan.rings_from == "ring field" and "ring" in scan.fields
+    ring = scan.points[:, scan.fields.index("ring")].astype(int)
+    assert set(ring) == set(range(16)) and len(ring) > 1000
+    assert (np.diff(ring) != 0).mean() > 0.5  # column-major: consecutive points change laser
+    bad = subprocess.run([*run, "--out", str(tmp_path / "no"), "--seeds", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
