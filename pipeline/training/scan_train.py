@@ -554,37 +554,3 @@ def _trim_csv(path: Path, step: int) -> None:
     keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
     with open(path, "w", newline="") as fh:
         csv.writer(fh).writerows(keep)
-
-
-# ------------------------------------------------------------------------------ command line
-def cmd_train_scan(args) -> int:
-    """`sapcu train-scan`: bad options and unreadable --scans are one InputError line (exit 2)."""
-    cfg = ScanTrainConfig(
-        out=args.out,
-        scenes=args.scenes,
-        frames=args.frames,
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
-        seed=args.seed,
-        threads=args.threads,
-        scans=tuple(args.scans),
-        scan_frames=args.scan_frames,
-        scan_repeats=args.scan_repeats,
-        mix=args.mix,
-        decimations=tuple(args.decimations),
-        init=args.init,
-        ckpt_every=args.ckpt_every,
-        width=args.width,
-    )
-    check_config(cfg)
-    if cfg.init:
-        from pipeline.method.scan.net import load_scan_net
-
-        load_scan_net(cfg.init, device="cpu", backend="torch")  # a bad model fails before the data is built
-    from pipeline.training.scan_sources import open_sources
-
-    for path in cfg.scans:  # a bad path fails before the data is built
-        open_sources(path)
-    train_scan(cfg, resume=args.resume, progress=sys.stderr.isatty())
-    return 0
