@@ -28,6 +28,7 @@ def capture(ep: str, topics: list[str], n: int, timeout_ms: int = 20000) -> list
     return out
 
 
+@pytest.mark.slow
 def test_record_then_replay_is_byte_identical(tmp_path):
     from replay.datasets import Bag, SimDrive
     from replay.replay import ReplayOptions, replay
@@ -98,6 +99,7 @@ def test_seq_gaps_and_offsets_survive_the_bag(tmp_path):
     assert bag._unruns(bag._runs([5, 6, 9, 10, 11])) == [5, 6, 9, 10, 11]
 
 
+@pytest.mark.slow
 def test_bad_messages_are_rejected_and_counted_not_recorded(tmp_path):
     ep, path = endpoint(free_port()), tmp_path / "bad"
     pub = sockets.make_pub(ep)

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import resource
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from data_helpers import write_fake_pugan
 
 from pipeline.app import cli
 from pipeline.bench import lidar, objects
@@ -50,12 +51,6 @@ def ground_scan(n_rings=64, az_step=1.0, el_top=-3.0, el_step=0.3, jitter=True):
         refl = np.full(len(az), k / n_rings)
         rows.append(np.c_[d * np.cos(phi), d * np.sin(phi), np.full(len(az), -H), refl])
     return np.concatenate(rows).astype(np.float32), len(az)
-
-
-@pytest.fixture(scope="module")
-def fake_pugan(tmp_path_factory):
-    """DATA/pugan with one shape 'ball': a unit icosphere-ish mesh, 2048 inputs, 8192 GT."""
-    return write_fake_pugan(tmp_path_factory.mktemp("data"))
 
 
 @pytest.fixture(scope="module")
@@ -344,18 +339,30 @@ def test_object_metrics_match_the_reference_scorer():
 def test_run_lidar_reports_stage_timings_and_peak_memory(fake_kitti):
     from pipeline.method.scan.baselines import lidar_midpoint
 
+    took = []
+
     def staged(rows):  # a method that reports its own stages, as ScanResult.timings does
         t0 = time.perf_counter()
         pred = lidar_midpoint(rows[:, :3].astype(np.float64))
-        return pred, {"midpoints+fps": time.perf_counter() - t0}
+        took.append(time.perf_counter() - t0)
+        # raise the process's RSS high-water mark by >= 64 MiB: a buffer touched page by page,
+        # as large as the gap between the mark and the RSS now, plus 64 MiB
+        rss_now = os.sysconf("SC_PAGE_SIZE") * int(Path("/proc/self/statm").read_text().split()[1]) / 2**20
+        gap = max(0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss_now)
+        np.ones(int((gap + 64) * 2**20) // 8).sum()
+        return pred, {"midpoints+fps": took[-1]}
 
     res = lidar.run_lidar(fake_kitti, ["random"], {"staged": staged}, log=lambda s: None)
     s = res["summary"][0]
-    assert s["stage_seconds"]["midpoints+fps"] > 0 and s["peak_rss_mib"] > 0 and s["peak_rss_growth_mib"] >= 0
+    # the stage times the method measured itself, averaged over the scans; the RSS growth it caused
+    assert len(took) == len(res["per_scan"]) >= 1
+    assert s["stage_seconds"]["midpoints+fps"] == pytest.approx(np.mean(took), rel=1e-9)
+    assert s["peak_rss_growth_mib"] >= 48 and s["peak_rss_mib"] >= s["peak_rss_growth_mib"]
     assert res["per_scan"][0]["n_rings"] == 64
     assert "random / staged: midpoints+fps" in lidar.format_table(res)
 
 
+@pytest.mark.slow
 def test_bench_speed_times_stages_against_midpoint(fake_kitti, tmp_path, capsys):
     """`sapcu bench speed` at a scan's full resolution: every stage timed, the midpoint baseline
     in the same run, and the new points' distance to the scan's own surface (flat ground: ~0)."""
@@ -367,6 +374,8 @@ def test_bench_speed_times_stages_against_midpoint(fake_kitti, tmp_path, capsys)
     assert row["scan"] == "full/000000" and row["n_out"] == 8 * n
     for stage in ("rings", "triangles", "seeds", "encode", "f_n+f_d", "outliers", "thin"):
         assert row["stages"][stage] > 0, stage
+    # the stages are parts of the timed run: together no longer than its total
+    assert sum(row["stages"][k] for k in row["stages"] if k != "total") <= row["seconds"] * (1 + 1e-6)
     assert row["midpoint_seconds"] > 0 and row["ratio"] == pytest.approx(row["seconds"] / row["midpoint_seconds"])
     assert row["surface_mean"] < 0.02 and row["peak_rss_mib"] > 0
     assert "sapcu / midpoint" in capsys.readouterr().out

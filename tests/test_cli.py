@@ -1,19 +1,11 @@
 """`sapcu upsample` end to end on real files, and one clear line for every kind of bad input."""
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from pipeline.method.common.io import read_points, write_points
 from pipeline.synthetic.surfaces import Sphere
-
-
-def sapcu(*args, timeout=300):
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
-    )
 
 
 @pytest.fixture(scope="module")
@@ -34,13 +26,19 @@ def test_formats_round_trip(tmp_path, suffix):
         np.testing.assert_allclose(back[:, 3], pts[:, 3], atol=1e-5)
 
 
-def test_upsample_oracle_cli(tmp_path, sphere_xyz):
+@pytest.mark.slow
+def test_upsample_oracle_cli(cli, tmp_path, sphere_xyz, mesh_distance):
     out = tmp_path / "out.ply"
-    r = sapcu("upsample", sphere_xyz, "-r", "2.5", "-o", out, "--oracle", "sphere")
+    r = cli("upsample", sphere_xyz, "-r", "2.5", "-o", out, "--oracle", "sphere")
     assert r.returncode == 0, r.stderr
     pts = read_points(out)
     assert len(pts) == int(2.5 * 512)
-    assert Sphere().distance(pts).max() < 1e-4
+    # On the unit sphere, measured on a triangle mesh of it (not by the oracle's closest_point):
+    # every point within the mesh's chord sag, 768 of them new (not one of the 512 inputs).
+    dist, sag = mesh_distance(Sphere().mesh(), pts)
+    assert dist.max() < sag + 1e-4
+    new = cKDTree(np.loadtxt(sphere_xyz)).query(pts)[0] > 1e-4
+    assert new.sum() >= len(pts) - 512
     # one timing line per stage
     assert "seeds" in r.stdout and "outliers" in r.stdout and "thin" in r.stdout
 
@@ -68,13 +66,14 @@ def _bad_inputs(tmp_path):
         "empty cloud": ([empty], "empty"),
         "NaN rows": ([nan], "NaN"),
         "fewer than M points": ([few], "at least 10"),
-        "garbage ply": ([garbage], ""),
+        "garbage ply": ([garbage], "not a valid .ply file"),
         "truncated bin": ([odd_bin], "KITTI"),
         "text not numbers": ([text], "cannot read"),
         "rate below 1": ([good, "-r", "0.5"], "rate"),
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case",
     [
@@ -89,10 +88,10 @@ def _bad_inputs(tmp_path):
         "rate below 1",
     ],
 )
-def test_bad_input_one_line_nonzero_exit(tmp_path, case):
+def test_bad_input_one_line_nonzero_exit(cli, tmp_path, case):
     args, needle = _bad_inputs(tmp_path)[case]
     extra = [] if "-r" in map(str, args) else ["-r", "4"]
-    r = sapcu("upsample", *args, *extra, "-o", tmp_path / "out.xyz", "--oracle", "sphere")
+    r = cli("upsample", *args, *extra, "-o", tmp_path / "out.xyz", "--oracle", "sphere")
     assert r.returncode != 0
     lines = [l for l in r.stderr.splitlines() if l.strip()]
     assert len(lines) == 1, r.stderr
@@ -101,6 +100,7 @@ def test_bad_input_one_line_nonzero_exit(tmp_path, case):
     assert not (tmp_path / "out.xyz").exists()
 
 
-def test_missing_model_is_one_line(tmp_path, sphere_xyz):
-    r = sapcu("upsample", sphere_xyz, "-o", tmp_path / "o.xyz", "--model", tmp_path / "none.pt")
+@pytest.mark.slow
+def test_missing_model_is_one_line(cli, tmp_path, sphere_xyz):
+    r = cli("upsample", sphere_xyz, "-o", tmp_path / "o.xyz", "--model", tmp_path / "none.pt")
     assert r.returncode == 2 and "no model file" in r.stderr and "Traceback" not in r.stderr

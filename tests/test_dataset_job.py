@@ -25,12 +25,6 @@ from replay.simulate import Drive, write_drive
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti"
 
 
-def sapcu(*args, timeout=600):
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)], capture_output=True, text=True, timeout=timeout
-    )
-
-
 def outputs(folder: Path) -> dict[str, bytes]:
     """The finished scans of an output folder: {name: bytes}; not the hidden .NAME.part.bin
     temporaries (pathlib's glob, unlike a shell, matches names starting with a dot)."""
@@ -60,28 +54,30 @@ def sim_folder(tmp_path_factory, drive):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory, sim_folder):
+def reference(cli, tmp_path_factory, sim_folder):
     """The local engine's outputs for sim_folder: {name: bytes}."""
     out = tmp_path_factory.mktemp("ref")
-    r = sapcu("upsample-scan", sim_folder, "-o", out)
+    r = cli("upsample-scan", sim_folder, "-o", out)
     assert r.returncode == 0, r.stderr
     return outputs(out)
 
 
-def test_folder_job_matches_single_file_form(tmp_path, sim_folder, reference):
+@pytest.mark.slow
+def test_folder_job_matches_single_file_form(cli, tmp_path, sim_folder, reference):
     # Each output is byte-for-byte what the single-file command writes for that scan.
     assert sorted(reference) == ["000000.bin", "000001.bin", "000002.bin"]
     single = tmp_path / "one.bin"
-    r = sapcu("upsample-scan", sim_folder / "000001.bin", "-o", single)
+    r = cli("upsample-scan", sim_folder / "000001.bin", "-o", single)
     assert r.returncode == 0, r.stderr
     assert single.read_bytes() == reference["000001.bin"]
     n_in = os.path.getsize(sim_folder / "000001.bin") // 16
     assert len(reference["000001.bin"]) // 16 == int(8 * n_in)  # rate 8, every point in range
 
 
-def test_manifest_and_resume(tmp_path, sim_folder, reference):
+@pytest.mark.slow
+def test_manifest_and_resume(cli, tmp_path, sim_folder, reference):
     out = tmp_path / "out"
-    r = sapcu("upsample-scan", sim_folder, "-o", out, "-r", "8")
+    r = cli("upsample-scan", sim_folder, "-o", out, "-r", "8")
     assert r.returncode == 0, r.stderr
     assert "3 upsampled, 0 already done, 0 failed" in r.stdout
     m = json.loads((out / "manifest.json").read_text())
@@ -97,7 +93,7 @@ def test_manifest_and_resume(tmp_path, sim_folder, reference):
     with open(out / "manifest.csv", "a") as f:
         f.write("1,000001.bin,13")
     kept_mtime = (out / "000000.bin").stat().st_mtime_ns
-    r = sapcu("upsample-scan", sim_folder, "-o", out)
+    r = cli("upsample-scan", sim_folder, "-o", out)
     assert r.returncode == 0, r.stderr
     assert "1 upsampled, 2 already done, 0 failed" in r.stdout
     assert (out / "000000.bin").stat().st_mtime_ns == kept_mtime  # not redone
@@ -108,12 +104,13 @@ def test_manifest_and_resume(tmp_path, sim_folder, reference):
 
     # Resuming with other options would mix two rates in one folder: refused, nothing touched.
     (out / "000002.bin").unlink()
-    err = one_line_error(sapcu("upsample-scan", sim_folder, "-o", out, "-r", "4"))
+    err = one_line_error(cli("upsample-scan", sim_folder, "-o", out, "-r", "4"))
     assert "rate 8.0 -> 4.0" in err
     assert not (out / "000002.bin").exists()
 
 
-def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
+@pytest.mark.slow
+def test_killed_run_leaves_only_complete_files(cli, tmp_path, sim_folder, reference):
     """SIGKILL mid-run: every .bin left is complete (identical to the reference); the rerun
     skips exactly those and finishes the rest."""
     src = tmp_path / "many"
@@ -138,7 +135,7 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     assert 0 < len(left) < len(names), "the kill came too late to test anything"
     for name in left:
         assert (out / name).read_bytes() == reference[f"{int(name[:6]) % 3:06d}.bin"], name
-    r = sapcu("upsample-scan", src, "-o", out)
+    r = cli("upsample-scan", src, "-o", out)
     assert r.returncode == 0, r.stderr
     assert f"{len(names) - len(left)} upsampled, {len(left)} already done" in r.stdout
     for name in names:
@@ -148,7 +145,8 @@ def test_killed_run_leaves_only_complete_files(tmp_path, sim_folder, reference):
     assert sorted(r_["name"] for r_ in rows) == names
 
 
-def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, reference):
+@pytest.mark.slow
+def test_bad_scans_are_one_line_each_and_the_rest_is_done(cli, tmp_path, sim_folder, reference):
     src = tmp_path / "mixed"
     src.mkdir()
     shutil.copy(sim_folder / "000000.bin", src / "a.bin")
@@ -158,7 +156,7 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
     nan[5, 0] = np.nan
     nan.tofile(src / "d.bin")
     out = tmp_path / "out"
-    r = sapcu("upsample-scan", src, "-o", out)
+    r = cli("upsample-scan", src, "-o", out)
     err = one_line_error(r)
     assert len(err.splitlines()) == 3
     assert "b.bin" in err and "c.bin" in err and "d.bin" in err
@@ -168,6 +166,7 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
     assert m["done"] == 1 and sorted(f["name"] for f in m["failed"]) == ["b.bin", "c.bin", "d.bin"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case",
     [
@@ -181,7 +180,7 @@ def test_bad_scans_are_one_line_each_and_the_rest_is_done(tmp_path, sim_folder, 
         "ray_no_cluster",
     ],
 )
-def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
+def test_bad_dataset_input_is_one_line(cli, tmp_path, sim_folder, case):
     out = tmp_path / "out"
     args = {
         "missing": [tmp_path / "nope", "-o", out, "--source", "folder"],
@@ -193,10 +192,11 @@ def test_bad_dataset_input_is_one_line(tmp_path, sim_folder, case):
         "ray_single_file": [sim_folder / "000000.bin", "-o", tmp_path / "x.bin", "--engine", "ray"],
         "ray_no_cluster": [sim_folder, "-o", out, "--engine", "ray", "--address", "127.0.0.1:1"],
     }[case]
-    one_line_error(sapcu("upsample-scan", *args))
+    one_line_error(cli("upsample-scan", *args))
 
 
-def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
+@pytest.mark.slow
+def test_kitti_raw_and_bag_sources(cli, tmp_path, drive, sim_folder, reference):
     """The same scans as a KITTI raw drive (pykitti) and as a rosbag2 bag give the same files."""
     from msgs import wire
     from replay.bag import BagRecorder
@@ -204,11 +204,11 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
     root = tmp_path / "raw"
     write_drive(drive, root)
     out = tmp_path / "out_raw"
-    r = sapcu("upsample-scan", root, "-o", out, "--source", "raw", "--date", "2011_09_30", "--drive", "0001")
+    r = cli("upsample-scan", root, "-o", out, "--source", "raw", "--date", "2011_09_30", "--drive", "0001")
     assert r.returncode == 0, r.stderr
     assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
     out = tmp_path / "out_raw_auto"  # the drive folder alone: recognised as a KITTI raw drive
-    r = sapcu("upsample-scan", root / "2011_09_30" / "2011_09_30_drive_0001_sync", "-o", out)
+    r = cli("upsample-scan", root / "2011_09_30" / "2011_09_30_drive_0001_sync", "-o", out)
     assert r.returncode == 0, r.stderr
     assert outputs(out) == {f"{i:010d}.bin": reference[f"{i:06d}.bin"] for i in range(3)}
 
@@ -220,7 +220,7 @@ def test_kitti_raw_and_bag_sources(tmp_path, drive, sim_folder, reference):
                 [bytes(f) for f in wire.encode(wire.TOPIC_POINTS, pts, seq=40 + i, stamp_ns=i)], log_time_ns=i + 1
             )
     out = tmp_path / "out_bag"
-    r = sapcu("upsample-scan", bag, "-o", out)
+    r = cli("upsample-scan", bag, "-o", out)
     assert r.returncode == 0, r.stderr
     assert outputs(out) == reference  # bags: 000000.bin... in log order
 
@@ -235,10 +235,11 @@ def test_plan_workers():
     assert plan_workers({"CPU": 8.0, "GPU": 1.0}, 3, 2, 1.0, 0) == (2, 0)  # GPUs declined
 
 
-def test_ray_engine_is_bit_identical(tmp_path, sim_folder, reference):
+@pytest.mark.slow
+def test_ray_engine_is_bit_identical(cli, tmp_path, sim_folder, reference):
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install '.[ray]')")
     out = tmp_path / "out"
-    r = sapcu("upsample-scan", sim_folder, "-o", out, "--engine", "ray", "--workers", "2")
+    r = cli("upsample-scan", sim_folder, "-o", out, "--engine", "ray", "--workers", "2")
     assert r.returncode == 0, r.stderr
     assert outputs(out) == reference
     m = json.loads((out / "manifest.json").read_text())
@@ -248,12 +249,13 @@ def test_ray_engine_is_bit_identical(tmp_path, sim_folder, reference):
     assert all(r_["worker"].split(":")[1] != str(os.getpid()) for r_ in rows)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (KITTI / "fov").is_dir(), reason="no ../shared KITTI dev scans")
-def test_kitti_dev_scans_folder(tmp_path):
+def test_kitti_dev_scans_folder(cli, tmp_path):
     out = tmp_path / "out"
-    r = sapcu("upsample-scan", KITTI / "fov", "-o", out)
+    r = cli("upsample-scan", KITTI / "fov", "-o", out)
     assert r.returncode == 0, r.stderr
     for src in sorted((KITTI / "fov").glob("*.bin")):
         single = tmp_path / f"single_{src.name}"
-        assert sapcu("upsample-scan", src, "-o", single).returncode == 0
+        assert cli("upsample-scan", src, "-o", single).returncode == 0
         assert (out / src.name).read_bytes() == single.read_bytes()

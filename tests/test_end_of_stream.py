@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from stream_helpers import Background, MemoryDrive, endpoint, free_port, midpoint_node, node_cmd, sapcu
 
 from msgs import sockets, wire
@@ -19,6 +20,8 @@ from msgs.lifecycle import SUMMARY
 from node.node import UpsamplerNode
 from replay.datasets import Dataset
 from replay.replay import ReplayOptions, replay
+
+pytestmark = pytest.mark.slow  # every test here starts processes or sockets, or takes seconds
 
 
 def _messages(sub, until, timeout_s):

@@ -15,11 +15,14 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from stream_helpers import REPO, endpoint, free_port
 from websockets.sync.client import connect
 
 from msgs import sockets, wire
+
+pytestmark = pytest.mark.slow  # every test here starts processes or sockets, or takes seconds
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 

@@ -9,6 +9,7 @@ import collections
 import threading
 import time
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from stream_helpers import Background, endpoint, free_port
 from support import malformed
@@ -34,6 +35,7 @@ def _stats(sub, until, timeout_s=5.0):
     return None, clouds
 
 
+@pytest.mark.slow
 def test_fuzzed_messages_are_each_rejected_and_the_node_keeps_working():
     p = NodeParams(
         input=endpoint(free_port()),
@@ -86,6 +88,7 @@ def test_fuzzed_messages_are_each_rejected_and_the_node_keeps_working():
     print(f"fuzzed {len(sent)} messages, rejected {stats['rejected']}: {stats['rejected_by_reason']}")
 
 
+@pytest.mark.slow
 def test_every_rule_of_the_wire_page_is_enforced_by_node_distributor_and_recorder():
     """The CI run of scripts/bench_fuzz.py (the benchmark sends 10,000): 600 malformed messages
     drawn by hypothesis from the rules (tests/support/malformed.py, every category), at a real node,

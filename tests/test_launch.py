@@ -7,16 +7,16 @@ import signal
 import time
 
 import pytest
-from stream_helpers import REPO, SMALL_SENSOR_ARGS, free_port, require_model, sapcu
+from stream_helpers import REPO, SMALL_SENSOR_ARGS, free_port, sapcu
 
 
 def _ports() -> list[str]:
     return [f"input_port:={free_port()}", f"output_port:={free_port()}", f"credit_port:={free_port()}"]
 
 
-def test_default_launch_finishes_by_itself(tmp_path):
+@pytest.mark.slow
+def test_default_launch_finishes_by_itself(model, tmp_path):
     pytest.importorskip("pipeline.method.scan.upsample")
-    model = require_model()
     out = tmp_path / "view"
     proc = sapcu(
         "launch",
@@ -58,6 +58,7 @@ def test_default_launch_finishes_by_itself(tmp_path):
     assert summary["last_node_stats"]["frames_out"] == 2  # the node's final stats came before its end
 
 
+@pytest.mark.slow
 def test_every_wait_of_a_launch_has_a_limit_and_a_one_line_error(tmp_path):
     """A replay whose subscribers never come gives up after --wait-timeout (one line, exit 1)
     and fails the launch; a viewer still waiting after the required process finished is stopped
@@ -123,6 +124,7 @@ out = "${launch_dir}/view"
 """
 
 
+@pytest.mark.slow
 def test_a_failing_process_stops_the_others_and_fails_the_launch(tmp_path):
     f = _write(
         tmp_path,
@@ -141,10 +143,15 @@ path = "/nonexistent/folder"
     log, _ = proc.communicate(timeout=120)
     assert proc.returncode == 1, log
     assert "[broken] sapcu replay: error:" in log and "broken failed: stopping all" in log
-    assert "viewer exited with code" not in log or "while stopping" not in log  # the viewer stopped cleanly
+    # The viewer stopped cleanly: SIGINT'd by the launcher and exited 0 ("stopped" in the summary),
+    # not exited by itself, not with an error code while stopping, not killed after the grace.
+    assert "viewer exited with code" not in log and "killing" not in log, log
+    viewer = [line.split() for line in log.splitlines() if line.startswith("[launch]   viewer ")]
+    assert len(viewer) == 1 and viewer[0][2] == "stopped", log
     assert time.monotonic() - t0 < 100
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.0, 3.0])  # 0: the Ctrl-C lands while the processes still import
 def test_ctrl_c_stops_all_cleanly(tmp_path, delay):
     f = _write(
@@ -206,6 +213,7 @@ def test_bad_launch_files_are_input_errors(tmp_path, text, message):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_bad_launch_argument_is_one_line_and_exit_2():
     proc = sapcu("launch", "launch/default.toml", "no_such_argument:=1")
     out, _ = proc.communicate(timeout=60)
@@ -224,6 +232,7 @@ def test_shipped_launch_files_parse():
         assert [s.required for s in specs] == [False] * (len(specs) - 1) + [True]
 
 
+@pytest.mark.slow
 def test_viewer_writes_pngs_and_summary_headless(tmp_path):
     """The viewer alone, fed by a test publisher: PNGs every Nth frame, input matched by seq."""
     import threading
@@ -275,7 +284,8 @@ def test_viewer_writes_pngs_and_summary_headless(tmp_path):
     assert (tmp_path / "frame_000002.png").stat().st_size > 10_000
 
 
-def test_vlp16_launch_turns_16_beams_into_64():
+@pytest.mark.slow
+def test_vlp16_launch_turns_16_beams_into_64(model):
     """launch/vlp16_to_64.toml, its commands parsed by the real CLI: a simulated VLP-16 (16
     lasers) into a node at 4x grid seeding; that node's config on that sensor's scan gives the
     scan of 64 beams: the 16 rings and 3 virtual beams above each (the top one's at its gap's
@@ -289,7 +299,6 @@ def test_vlp16_launch_turns_16_beams_into_64():
     from replay.datasets import sim_sensor
     from replay.simulate import Drive
 
-    require_model()
     specs = {s.name: s for s in load_launch(str(REPO / "launch/vlp16_to_64.toml"), ["azimuth_step:=2.0"])}
     parser = build_parser()
     sensor = sim_sensor(parser.parse_args(specs["replay"].argv))
@@ -306,10 +315,10 @@ def test_vlp16_launch_turns_16_beams_into_64():
     assert np.sum(sizes > 20) == 64, sizes
 
 
-def test_vlp16_launch_runs_to_the_end_with_4x_the_points(tmp_path):
+@pytest.mark.slow
+def test_vlp16_launch_runs_to_the_end_with_4x_the_points(model, tmp_path):
     """The launch itself, on a coarse VLP-16 (2 deg columns, 2 frames): ends by itself, nothing
     dropped or rejected, every output exactly 4x its scan."""
-    model = require_model()
     out = tmp_path / "view"
     proc = sapcu("launch", "launch/vlp16_to_64.toml", "frames:=2", "azimuth_step:=2.0", "threads:=1",
                  f"model:={model}", f"out:={out}", *_ports())  # fmt: skip

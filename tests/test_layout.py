@@ -5,6 +5,8 @@ paths of pipeline.method do not import each other (nor does what both use import
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -15,10 +17,12 @@ def _check_imports():
     return check_imports
 
 
+@pytest.mark.slow
 def test_no_import_circle():
     assert _check_imports().check() == []
 
 
+@pytest.mark.slow
 def test_no_import_across_a_wall():
     assert _check_imports().check_walls() == []
 

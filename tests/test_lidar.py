@@ -13,7 +13,7 @@ from pipeline.method.common.projector import OracleProjector
 from pipeline.method.scan.merge import DEDUP_EPS
 from pipeline.method.scan.net import OracleScanProjector
 from pipeline.method.scan.patches import split_patches
-from pipeline.method.scan.upsample import region_mask, upsample_scan
+from pipeline.method.scan.upsample import upsample_scan
 from pipeline.synthetic.surfaces import Box, Cylinder, Plane, Union
 from replay.simulate import Raycaster, Sensor
 
@@ -47,7 +47,7 @@ def oracle(seeding: str):
     return OracleScanProjector(SCENE) if seeding == "rangeimage" else OracleProjector(SCENE)
 
 
-@pytest.fixture(scope="module", params=["rangeimage", "voxel"])
+@pytest.fixture(scope="module", params=["rangeimage", pytest.param("voxel", marks=pytest.mark.slow)])  # voxel: ~40 s
 def seeding(request):
     return request.param
 
@@ -121,11 +121,23 @@ def test_exact_count_for_other_rates(scan, rate, seeding):
 
 def test_region_of_interest(scan, seeding):
     cfg = ScanConfig(rate=2, min_range=3.0, max_range=20.0, fov_deg=(-45.0, 45.0), seeding=seeding)
-    mask = region_mask(scan, cfg)
     res = upsample_scan(scan, cfg, oracle(seeding))
-    assert len(res.points) == 2 * mask.sum()
-    rng = np.linalg.norm(res.points[: mask.sum(), :3], axis=1)
+    # the count, by hand: the input points within 3-20 m and +-45 deg of azimuth, times 2
+    rng_in = np.linalg.norm(scan[:, :3].astype(np.float64), axis=1)
+    az_in = np.degrees(np.arctan2(scan[:, 1], scan[:, 0]))
+    n_in = int(((rng_in >= 3.0) & (rng_in <= 20.0) & (np.abs(az_in) <= 45.0)).sum())
+    assert 0 < n_in < len(scan) // 2 and len(res.points) == 2 * n_in
+    # every output point, new ones included, inside the region: the range image's seeds lie
+    # between kept pixels (exactly inside), the voxel seeds in a band around the kept points
+    # (at most 0.2 m beyond an azimuth border, measured 0.11 m)
+    rng = np.linalg.norm(res.points[:, :3].astype(np.float64), axis=1)
+    az = np.degrees(np.arctan2(res.points[:, 1], res.points[:, 0]).astype(np.float64))
+    beyond_m = rng * np.sin(np.radians(np.maximum(np.abs(az) - 45.0, 0.0)))
     assert rng.min() >= 3.0 and rng.max() <= 20.0
+    assert beyond_m.max() <= (1e-6 if seeding == "rangeimage" else 0.2)
+    kept = res.points[:n_in, :3].astype(np.float64)  # the kept input itself: exactly inside
+    assert np.linalg.norm(kept, axis=1).min() >= 3.0 and np.linalg.norm(kept, axis=1).max() <= 20.0
+    assert np.abs(np.degrees(np.arctan2(kept[:, 1], kept[:, 0]))).max() <= 45.0
 
 
 @pytest.mark.parametrize(

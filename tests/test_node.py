@@ -9,7 +9,8 @@ import time
 
 import numpy as np
 import pytest
-from stream_helpers import Background, endpoint, free_port, require_model, sapcu, small_sensor
+from scipy.spatial import cKDTree
+from stream_helpers import Background, endpoint, free_port, sapcu, small_sensor
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
@@ -19,11 +20,6 @@ from replay.replay import ReplayOptions, replay
 from replay.simulate import Drive
 
 pytest.importorskip("pipeline.method.scan.upsample")
-
-
-@pytest.fixture(scope="module")
-def model():
-    return require_model()
 
 
 def _params(model, **kw) -> NodeParams:
@@ -47,6 +43,7 @@ def _drain(sub, until, timeout_s=60.0):
     return clouds, stats
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["default", "scan-context"])
 def test_replay_node_subscriber_every_frame_in_order_8x(model, kind):
     if kind == "scan-context":  # the selectable scene-context model (issue 23) through the node
@@ -97,6 +94,7 @@ def test_replay_node_subscriber_every_frame_in_order_8x(model, kind):
     assert set(final) >= {"latency_ms", "points_per_s_out", "dropped", "rejected"}
 
 
+@pytest.mark.slow
 def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
     p = _params(model)
     pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=100))
@@ -140,6 +138,7 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
     assert stats[-1]["rejected"] == 4 and stats[-1]["dropped"] == r["dropped"]
 
 
+@pytest.mark.slow
 def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
     inp, out = endpoint(free_port()), endpoint(free_port())
     params = tmp_path / "node.toml"
@@ -226,6 +225,7 @@ def test_a_params_file_value_goes_through_its_options_type_and_choices(tmp_path,
         parse_with_params(args._parser, args, "node")
 
 
+@pytest.mark.slow
 def test_a_bad_params_file_value_is_one_line_and_exit_2_on_the_command_line(tmp_path):
     """The real CLI: a bad type and a bad choice in the file, and a value the node's own checks
     refuse (the file's value reaches them), each one line on stderr and exit status 2."""
@@ -294,15 +294,23 @@ def test_midpoint_method_needs_no_model_and_keeps_sapcu_the_default():
     scan = Drive(n_frames=1, seed=11, sensor=small_sensor()).scan(0)
     pts, timings = make_upsampler("midpoint", p.scan)(scan)
     assert pts.shape == (4 * len(scan), 4) and pts.dtype == np.float32 and np.isfinite(pts).all()
-    # New points lie between input points: inside the input's bounding box, reflectance in range.
-    assert (pts[:, :3].min(0) >= scan[:, :3].min(0) - 1e-4).all() and (
-        pts[:, :3].max(0) <= scan[:, :3].max(0) + 1e-4
-    ).all()
+    # New points lie between input points: each output point is an input point or the midpoint
+    # of two, i.e. 2p - a is an input point for one of p's 16 nearest inputs a (a midpoint's
+    # two ends are at equal distance from it, the nearest inputs to it on this scan).
+    tree = cKDTree(scan[:, :3].astype(np.float64))
+    p3 = pts[:, :3].astype(np.float64)
+    kept = tree.query(p3)[0] < 1e-4
+    _, near = tree.query(p3[~kept], 16)
+    mirrored = 2 * p3[~kept, None] - scan[near, :3]
+    assert (tree.query(mirrored.reshape(-1, 3))[0].reshape(-1, 16).min(1) < 1e-3).all()
+    assert (~kept).sum() >= len(pts) - len(scan)  # at least the 3x new points are midpoints
+    # reflectance interpolated from neighbours: within the input's range
     assert pts[:, 3].min() >= scan[:, 3].min() - 1e-6 and pts[:, 3].max() <= scan[:, 3].max() + 1e-6
     with pytest.raises(wire.InputError, match="midpoint needs"):
         make_upsampler("midpoint", p.scan)(scan[:5])
 
 
+@pytest.mark.slow
 def test_a_rejected_numbered_frame_is_counted_once_not_also_as_a_gap():
     """published = frames_in + rejected + seq_gaps: a frame of the stream that is rejected (NaN
     in its points) advances the seq the node expects, so only frames that never came are gaps."""
@@ -338,3 +346,74 @@ def test_a_rejected_numbered_frame_is_counted_once_not_also_as_a_gap():
     s = stats[-1]
     assert node.error is None and s["rejected_by_reason"] == {"non_finite": 1}
     assert (s["frames_in"], s["rejected"], s["seq_gaps"]) == (4, 1, 2), s
+
+
+def _node_outputs(p: NodeParams, messages: list, timeout_s: float = 120.0) -> tuple[list, list]:
+    """Run an in-process node on params p, send messages (lists of frames) one at a time, each
+    once the previous one's output is out, and return the clouds (seq, stamp, frame_id, n,
+    points) and the fields of each output."""
+    pub = sockets.make_pub(p.input)
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    clouds, fields = [], []
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=90), "node never subscribed"
+        assert sub.poll(90_000), "node never published stats"  # our subscription is in place
+        for msg in messages:
+            pub.send(msg)
+            deadline, frames = time.monotonic() + timeout_s, None
+            while frames is None and time.monotonic() < deadline:
+                got = sockets.recv_frames(sub, 100)
+                frames = got if got is not None and wire.topic_of(got) == wire.TOPIC_UPSAMPLED else None
+            assert frames is not None, "no output for a scan"
+            c = wire.decode(frames)
+            clouds.append((c.seq, c.stamp_ns, c.frame_id, c.n_points, np.array(c.points)))
+            fields.append(tuple(c.fields))
+    finally:
+        stop.set()
+        node.join(30)
+        pub.close()
+        sub.close(0)
+    assert node.error is None, node.error
+    return clouds, fields
+
+
+@pytest.mark.slow
+def test_an_x_y_z_cloud_is_upsampled_as_the_scan_with_intensity_0(model):
+    """A cloud of the three fields x, y, z (docs/wire_format.md: intensity 0 where absent)
+    through the node: the output has x, y, z, intensity, 8x the points, the same points as the
+    same scan sent with a 0 intensity column, and reflectance 0 throughout."""
+    scan = Drive(n_frames=1, seed=12, sensor=small_sensor()).scan(0)
+    xyz, zeroed = np.ascontiguousarray(scan[:, :3]), scan.copy()
+    zeroed[:, 3] = 0.0
+    p = _params(model)
+    clouds, fields = _node_outputs(
+        p,
+        [
+            wire.encode(wire.TOPIC_POINTS, xyz, seq=0, stamp_ns=5, fields=("x", "y", "z")),
+            wire.encode(wire.TOPIC_POINTS, zeroed, seq=1, stamp_ns=6),
+        ],
+    )
+    (seq3, stamp3, _, n3, pts3), (_, _, _, n4, pts4) = clouds
+    assert fields == [wire.DEFAULT_FIELDS, wire.DEFAULT_FIELDS]
+    assert (seq3, stamp3) == (0, 5) and n3 == n4 == 8 * len(scan)
+    np.testing.assert_array_equal(pts3, pts4)
+    assert (pts3[:, 3] == 0).all()
+    np.testing.assert_array_equal(pts3[: len(scan), :3], xyz)  # the input's points kept, first
+
+
+@pytest.mark.slow
+def test_the_node_publishes_what_upsample_scan_writes_for_the_same_scan(model, cli, tmp_path):
+    """One scan two ways, the same parameters (8x, one thread): the node's output cloud and
+    `sapcu upsample-scan`'s output file hold the same points, bit for bit."""
+    scan = Drive(n_frames=1, seed=13, sensor=small_sensor()).scan(0)
+    src, out = tmp_path / "000000.bin", tmp_path / "up.bin"
+    scan.astype("<f4").tofile(src)
+    r = cli("upsample-scan", src, "-r", "8", "-o", out, "--threads", "1", *(["--model", model] if model else []))
+    assert r.returncode == 0, r.stderr
+    written = np.fromfile(out, "<f4").reshape(-1, 4)
+    clouds, _ = _node_outputs(_params(model), [wire.encode(wire.TOPIC_POINTS, scan, seq=0, stamp_ns=1)])
+    published = clouds[0][4]
+    assert len(written) == len(published) == 8 * len(scan)
+    np.testing.assert_array_equal(published, written)

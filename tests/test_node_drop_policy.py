@@ -48,6 +48,7 @@ def _burst(n: int, **kw):
     return [c[0] for c in clouds], stats[-1], node.result
 
 
+@pytest.mark.slow
 def test_newest_policy_publishes_the_newest_scan_of_a_burst_and_counts_the_stale_ones():
     n = 20
     seqs, s, final = _burst(n)
@@ -59,6 +60,7 @@ def test_newest_policy_publishes_the_newest_scan_of_a_burst_and_counts_the_stale
     assert final["dropped"] == s["dropped"]
 
 
+@pytest.mark.slow
 def test_fifo_policy_publishes_every_scan_of_a_burst_in_order():
     n = 8  # fits: one in the worker, up to 7 waiting in a queue of 8
     seqs, s, _ = _burst(n, drop_policy="fifo", queue_size=8)
@@ -67,6 +69,7 @@ def test_fifo_policy_publishes_every_scan_of_a_burst_in_order():
     assert s["queue_peak"] >= 2  # the scans did wait for the node: a queue, not a node keeping up
 
 
+@pytest.mark.slow
 def test_fifo_policy_keeps_order_and_counts_scans_that_find_its_queue_full():
     n, size = 20, 3
     seqs, s, _ = _burst(n, drop_policy="fifo", queue_size=size)

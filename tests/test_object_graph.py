@@ -14,7 +14,7 @@ from pipeline.method.common.config import ObjectConfig, UpsampleConfig
 from pipeline.method.common.geometry import UnitCube
 from pipeline.method.common.projector import OracleProjector
 from pipeline.method.common.sampling import target_count
-from pipeline.method.objects.kernels import seed_frames, seed_neighbours
+from pipeline.method.objects.kernels import seed_neighbours
 from pipeline.method.objects.net import (
     K_SEED,
     ObjectNet,
@@ -58,12 +58,13 @@ class _Flat:
 
 
 @pytest.mark.parametrize("rate", [1.0, 1.37, 2.2, 4.0, 5.5, 16.0])
-def test_exact_count_on_surface_for_any_rate(torus, rate):
+def test_exact_count_on_surface_for_any_rate(torus, rate, mesh_distance):
     surface = Torus()
     res = upsample(torus, ObjectConfig(rate=rate), OracleGraphProjector(surface))
     assert res.points.shape == (target_count(len(torus), rate), 3)
     assert res.points.dtype == np.float32
-    assert np.abs(surface.distance(res.points.astype(np.float64))).max() < 1e-5
+    dist, sag = mesh_distance(surface.mesh(), res.points)  # the torus's mesh, not the oracle's formula
+    assert dist.max() < sag + 1e-5
     assert len(np.unique(res.points, axis=0)) == len(res.points)
 
 
@@ -111,9 +112,22 @@ def test_seed_frames_are_rotations_that_reproduce_the_offsets(torus):
     assert np.allclose(back, g.points[si.idx] - seeds[:, None], atol=1e-5)
     # e3 points to the side the neighbours lie on
     assert (si.off[:, :, 2].mean(1) >= -1e-6).all()
-    # the kernel is the documented function of its inputs
-    off, nrm, s, frame = seed_frames(g.points, np.ascontiguousarray(g.frames[:, 2]), si.idx, seeds)
-    assert np.array_equal(off, si.off) and np.array_equal(frame, si.frame)
+    # the frame is seed_inputs' documented one, rebuilt here in numpy: e3 the mean of the
+    # neighbours' normals signed like the nearest one's, flipped towards the mean offset; e1 the
+    # tangent part of the offset to the nearest input; e2 = e3 x e1; s the RMS offset
+    offs = g.points[si.idx] - seeds[:, None]
+    nrm = g.frames[:, 2][si.idx]
+    e3 = (nrm * np.sign(np.einsum("skc,sc->sk", nrm, nrm[:, 0]))[..., None]).sum(1)
+    e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
+    e3 *= np.where(np.einsum("sc,sc->s", offs.mean(1), e3) < 0, -1.0, 1.0)[:, None]
+    e1 = offs[:, 0] - np.einsum("sc,sc->s", offs[:, 0], e3)[:, None] * e3
+    ok = np.linalg.norm(e1, axis=1) > 1e-6  # the nearest input not right above the seed
+    assert ok.mean() > 0.99
+    e1 = e1[ok] / np.linalg.norm(e1[ok], axis=1, keepdims=True)
+    np.testing.assert_allclose(f[ok, 2], e3[ok], atol=1e-9)
+    np.testing.assert_allclose(f[ok, 0], e1, atol=1e-6)
+    np.testing.assert_allclose(f[ok, 1], np.cross(e3[ok], e1), atol=1e-6)
+    np.testing.assert_allclose(si.s, np.sqrt((offs**2).sum(2).mean(1)), rtol=1e-9)
 
 
 def test_cpu_kernels_equal_the_torch_heads(torus):
@@ -142,7 +156,11 @@ def test_shipped_model_moves_seeds_onto_the_surface(torus):
     before = np.abs(Torus().distance(frame.from_unit(seeds))).mean()
     after = np.abs(Torus().distance(frame.from_unit(out))).mean()
     assert after < 0.5 * before
-    assert np.isfinite(err).all() and (err >= 0).all()
+    # The expected error ranks the seeds: the quarter it trusts least is off the torus by more,
+    # on average, than the quarter it trusts most (measured: 2.5x).
+    actual = np.abs(Torus().distance(frame.from_unit(out)))
+    lo, hi = np.quantile(err, [0.25, 0.75])
+    assert np.isfinite(err).all() and actual[err >= hi].mean() > 1.5 * actual[err <= lo].mean()
 
 
 def test_shipped_model_beats_no_projection_end_to_end(torus):
@@ -196,11 +214,12 @@ def test_method_and_projector_must_match(sphere):
         upsample(sphere, ObjectConfig(4, UpsampleConfig(method="voxels")), OracleGraphProjector(Sphere()))
 
 
-def test_paper_method_still_runs_as_the_reference(sphere):
+def test_paper_method_still_runs_as_the_reference(sphere, mesh_distance):
     res = upsample(sphere, ObjectConfig(2.5, UpsampleConfig(method="paper")), OracleProjector(Sphere()))
     assert len(res.points) == target_count(len(sphere), 2.5)
     assert res.voxel > 0  # the paper's voxel grid was used
-    assert np.abs(Sphere().distance(res.points.astype(np.float64))).max() < 1e-4
+    dist, sag = mesh_distance(Sphere().mesh(), res.points)
+    assert dist.max() < sag + 1e-4
 
 
 def test_graph_frames_equal_the_numpy_definition(torus):
@@ -216,6 +235,7 @@ def test_graph_frames_equal_the_numpy_definition(torus):
     assert np.allclose(g.point_off, local, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_bench_objects_runs_both_methods_and_the_default_beats_midpoint(tmp_path):
     """`sapcu bench objects` on a one-shape split (a sphere mesh, uniform samples): the default
     method and --method paper both give exact counts; the default has a lower CD and P2F than

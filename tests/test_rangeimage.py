@@ -301,9 +301,20 @@ def test_bad_scan_model_files(tmp_path):
         load_scan_net(tmp_path / "junk.pt")
 
 
-def test_shipped_scan_model_loads():
+def test_shipped_scan_model_loads_and_projects_onto_the_scene(scan, mesh_distance):
+    """The shipped model, on seeds of a scan it never saw: its points lie on the scene's mesh
+    (mean 6 mm, 99th percentile 0.12 m measured; a random net of the same shape: 28 mm, 0.25 m),
+    with the seeds' worst percent pulled in (0.20 m before)."""
     proj = load_scan_net(device="cpu")
     assert proj.meta.get("trained_by") == "sapcu train-scan"
+    xyz, _ = scan
+    img = RangeImage.from_points(xyz)
+    seeds = triangle_seeds(img, surface_triangles(img, TriangleTests()), 3 * len(xyz))
+    out, err = proj.project(img, proj.encode(img), seeds.corners, seeds.xyz, seeds.bary)
+    before, _ = mesh_distance(SCENE.mesh(), seeds.xyz)
+    after, _ = mesh_distance(SCENE.mesh(), out)
+    assert after.mean() < 0.01 and np.percentile(after, 99) < 0.75 * np.percentile(before, 99)
+    assert np.isfinite(err).all()
 
 
 def test_one_blas_thread_holds_numbas_blas_to_one_thread():

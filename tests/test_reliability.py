@@ -20,6 +20,8 @@ from node.node import NodeParams, UpsamplerNode
 from pipeline.method.common.config import ScanConfig
 from replay.replay import ReplayOptions, replay
 
+pytestmark = pytest.mark.slow  # every test here starts processes or sockets, or takes seconds
+
 
 def _good(seq=0, n=100, fields=wire.DEFAULT_FIELDS, topic=wire.TOPIC_POINTS):
     pts = np.random.default_rng(seq).normal(size=(n, len(fields))).astype(np.float32)
@@ -155,28 +157,47 @@ def test_replay_node_and_subscriber_restarts_reconnect_by_themselves():
     assert "Traceback" not in log
 
 
-def test_a_subscriber_that_never_reads_does_not_slow_the_node():
+def _forty_frames(with_stuck: bool):
+    """40 frames of a looped replay through a pull-mode midpoint node, read by one subscriber,
+    beside one that never reads when with_stuck: (seqs read, frames the stuck one holds,
+    seconds from the first frame read to the 40th, the node's result)."""
     p = midpoint_node(credit=endpoint(free_port()), max_frames=40)
     ds = MemoryDrive(3, seed=2)
-    stuck = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED], opts=sockets.SocketOptions(rcvhwm=1))
+    stuck = (
+        sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED], opts=sockets.SocketOptions(rcvhwm=1)) if with_stuck else None
+    )
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
-    p.wait_subscribers = 2  # one subscription each covers the output topic
+    p.wait_subscribers = 2 if with_stuck else 1  # one subscription each covers the output topic
     node, rep, stop_all = _pull_node_and_replay(p, ds, loop=True)
     try:
-        clouds, _ = recv_until(sub, lambda c, s: len(c) >= 40, 45)
+        clouds, _ = recv_until(sub, lambda c, s: len(c) >= 1, 45)
+        t0 = time.monotonic()
+        rest, _ = recv_until(sub, lambda c, s: len(c) >= 40 - len(clouds), 45)
+        seconds = time.monotonic() - t0
+        clouds += rest
         node.join(20)
     finally:
         stop_all()
         n_stuck = 0
-        while sockets.recv_frames(stuck, 0) is not None:
+        while stuck is not None and sockets.recv_frames(stuck, 0) is not None:
             n_stuck += 1
-        stuck.close(0)
+        if stuck is not None:
+            stuck.close(0)
         sub.close(0)
     assert node.error is None and not node.is_alive()
-    seqs = [c[0] for c in clouds]
-    assert seqs == list(range(40))  # the reading subscriber got every frame, in order
-    assert node.result["frames_out"] == 40 and node.result["send_dropped"] == 0
+    return [c[0] for c in clouds], n_stuck, seconds, node.result
+
+
+def test_a_subscriber_that_never_reads_does_not_slow_the_node():
+    """The same 40 frames with and without a subscriber that never reads: every frame reaches
+    the reader, in order, and no slower than without the stuck one (within 1.5x + 1 s: a
+    blocked send would stall the node for good, a slowed one would show here)."""
+    seqs0, _, alone_s, _ = _forty_frames(with_stuck=False)
+    seqs, n_stuck, stuck_s, result = _forty_frames(with_stuck=True)
+    assert seqs0 == seqs == list(range(40))  # the reading subscriber got every frame, in order
+    assert result["frames_out"] == 40 and result["send_dropped"] == 0
     assert n_stuck < 40  # the stuck one only holds what its queues took: the rest were dropped for it
+    assert stuck_s < 1.5 * alone_s + 1.0, (stuck_s, alone_s)
 
 
 def test_pull_mode_drops_nothing_when_the_source_is_slower_than_the_credit_timeout():

@@ -99,6 +99,7 @@ def _collect(ep, n, timeout_ms=20000):
     return out
 
 
+@pytest.mark.slow
 def test_start_stop_loop_and_fixed_rate():
     ds = SimDrive(Drive(n_frames=4, seed=4, sensor=small_sensor()))
     ep, stop = endpoint(free_port()), threading.Event()
@@ -121,6 +122,7 @@ def test_start_stop_loop_and_fixed_rate():
     assert got[-1][0] - got[0][0] >= 3 / 20.0 * 0.9  # 20 Hz: never faster than the rate
 
 
+@pytest.mark.slow
 def test_pull_mode_sends_one_frame_per_credit():
     ds = SimDrive(Drive(n_frames=5, seed=5, sensor=small_sensor()))
     ep, credit_ep, stop = endpoint(free_port()), endpoint(free_port()), threading.Event()
@@ -163,6 +165,7 @@ def _recv_seq(sub, timeout_ms=20000):
     return ("end", wire.decode_end(frames).last_seq) if wire.is_end(frames) else wire.decode(frames).seq
 
 
+@pytest.mark.slow
 def test_a_retry_resends_the_lost_frame_never_an_extra_one():
     """The consumer's retry names the last seq it received: a frame sent after it is sent again
     (it was lost), a retry repeating a credit the replay still holds brings nothing, and a retry
@@ -215,6 +218,7 @@ def test_a_retry_resends_the_lost_frame_never_an_extra_one():
     assert r.ended and r.end_acked
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args, message",
     [

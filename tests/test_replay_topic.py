@@ -58,6 +58,7 @@ def _ended(msgs) -> bool:
     return any(kind == "end" for _, kind, _ in msgs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "topic, node_topic",
     [
@@ -104,6 +105,7 @@ def test_a_foreign_bag_replays_frames_and_end_on_one_topic(velodyne_bag, caplog,
         assert any("(its default)" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.slow
 def test_a_node_on_another_topic_fails_the_wait_with_one_line_naming_both(velodyne_bag):
     """The node's default input topic against a /velodyne_points bag, no --topic: the replay
     sends nothing and exits 1 after --wait-timeout, naming the topic it publishes and what the

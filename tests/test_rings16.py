@@ -4,8 +4,6 @@ metrics on a synthetic sphere; the same figures as the reference scorer on the d
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +40,7 @@ def test_pixels_rows_and_the_16_beam_input():
     assert len(sp) == 16 * 2048
 
 
+@pytest.mark.slow
 def test_baselines_and_the_cost_of_an_empty_pixel():
     """On a sphere every row has the same range: both baselines are exact, and a prediction that
     adds nothing pays the whole range (10 m) in each of the 48 missing rows: MAE 7.5 m, less the
@@ -68,6 +67,7 @@ def test_baselines_and_the_cost_of_an_empty_pixel():
     assert R.score(R.pred_image(np.vstack([far, sx * 1.1]), sx), gt)["MAE"] < empty_cost  # 11 m: kept
 
 
+@pytest.mark.slow
 @needs_shared
 def test_same_figures_as_the_reference_scorer():
     ref = json.loads(REF.read_text())
@@ -80,32 +80,21 @@ def test_same_figures_as_the_reference_scorer():
         assert row["n_sparse"] == want["n_sparse"]
         for k in ("MAE", "CD", "IoU", "P", "R", "F1"):
             assert row[k] == pytest.approx(want[k], rel=1e-9, abs=1e-12), (row["scan"], row["method"], k)
-    lin = next(s for s in res["summary"] if s["method"] == "linear")
-    assert lin["MAE"] == pytest.approx(1.511, abs=5e-4) and lin["IoU"] == pytest.approx(0.282, abs=5e-4)
+    # the mean over the two scans, as the reference scorer's own summary gives it
+    for got in res["summary"]:
+        want = next(s for s in ref["summary"] if s["method"] == got["method"])
+        for k in ("MAE", "CD", "IoU", "P", "R", "F1"):
+            assert got[k] == pytest.approx(want[k], rel=1e-9, abs=1e-12), (got["method"], k)
 
 
+@pytest.mark.slow
 @needs_shared
-def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(tmp_path):
+def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(cli, tmp_path):
     """The 16-beam input written by --emit-inputs, scored back as a prediction, is the
     input-only image; a missing scan is one line, exit 2."""
 
     def sapcu(*a):
-        return subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "pipeline.app.cli",
-                "bench",
-                "rings16",
-                "--data",
-                str(SHARED / "data"),
-                *map(str, a),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            cwd=Path(__file__).resolve().parents[1],
-        )
+        return cli("bench", "rings16", "--data", SHARED / "data", *a, timeout=300)
 
     p = sapcu("--scans", "full/000000", "--emit-inputs", tmp_path / "in")
     assert p.returncode == 0 and (tmp_path / "in" / "full_000000_rings16.bin").is_file(), p.stderr
@@ -123,6 +112,10 @@ def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(tmp_path):
     res = json.loads((tmp_path / "r.json").read_text())
     inp = next(r for r in res["rows"] if r["method"] == "input")
     assert inp["empty_frac"] == 1.0 and inp["MAE"] == pytest.approx(inp["mae_empty"], rel=1e-6)
-    assert "| linear | 1.437 |" in p.stdout
+    # linear's row: the reference scorer's figures for full_000000, in the JSON and the table
+    want = next(r for r in json.loads(REF.read_text())["rows"] if (r["scan"], r["method"]) == ("full_000000", "linear"))
+    lin = next(r for r in res["rows"] if r["method"] == "linear")
+    assert all(lin[k] == pytest.approx(want[k], rel=1e-9) for k in ("MAE", "CD", "IoU", "P", "R", "F1")), lin
+    assert f"| linear | {want['MAE']:.3f} |" in p.stdout, p.stdout
     p = sapcu("--scans", "full/999999", "--methods", "linear")
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "full/999999" in p.stderr

@@ -11,6 +11,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from stream_helpers import REPO, Background, MemoryDrive, endpoint, free_port, sapcu
 
 from msgs import sockets, wire
@@ -99,6 +100,7 @@ def _balanced(s, sent):
     return s["frames_out"] + s["dropped"] + s["rejected"] + s["failed"] + s["gave_up"] + s["seq_gaps"] == sent
 
 
+@pytest.mark.slow
 def test_frames_lost_in_transport_are_counted_and_the_end_comes_out_of_the_merger():
     """A publisher that skips seq numbers (frames lost before the distributor, also the last
     ones, which only the end names): the distributor counts them as seq_gaps, the merger forwards
@@ -146,6 +148,7 @@ def test_frames_lost_in_transport_are_counted_and_the_end_comes_out_of_the_merge
     assert end.last_seq == clouds[-1] and c["input_last_seq"] == n - 1 and c["input_frames"] == n
 
 
+@pytest.mark.slow
 def test_two_workers_share_the_work_in_seq_order_and_every_scan_is_accounted_for():
     eps, sub, stop, threads = _pipeline(2)
     merger, dist, *workers = threads
@@ -181,6 +184,7 @@ def test_two_workers_share_the_work_in_seq_order_and_every_scan_is_accounted_for
     assert stats["workers"] == 2
 
 
+@pytest.mark.slow
 def test_a_killed_worker_costs_at_most_its_job_and_the_stream_goes_on():
     eps, sub, stop, threads = _pipeline(1, window=4, timeout_s=1.0)
     killed = sapcu(
@@ -219,8 +223,16 @@ def test_a_killed_worker_costs_at_most_its_job_and_the_stream_goes_on():
     try:
         clouds, stats = _collect(sub, lambda c, s: s["workers"] == 2 and len(c) >= 10, 40)
         assert stats and stats["workers"] == 2, "the worker process never joined"
+        # Frozen first (SIGSTOP): its pending "ready" gets it the next job (or it froze holding
+        # one), which it never returns; the merger gives that job up after timeout_s. Only then
+        # SIGKILL: the killed worker provably held a job.
+        gave_up_before = stats["gave_up"]
+        killed.send_signal(signal.SIGSTOP)
+        held, frozen = _collect(sub, lambda c, s: s["gave_up"] > gave_up_before, 30)
+        assert frozen and frozen["gave_up"] == gave_up_before + 1, frozen
         killed.send_signal(signal.SIGKILL)
         killed.wait(10)
+        clouds += held
         n_before = len(clouds)
         more, _ = _collect(sub, lambda c, s: len(c) >= 20, 30)
         rep_stop.set()
@@ -239,7 +251,7 @@ def test_a_killed_worker_costs_at_most_its_job_and_the_stream_goes_on():
     seqs = [c[0] for c in clouds + more]
     assert seqs == sorted(seqs)
     assert stats is not None and _balanced(stats, len(sent)), stats
-    assert stats["gave_up"] <= 1  # at most the job the killed worker held
+    assert stats["gave_up"] == gave_up_before + 1  # the job the killed worker held, and no other
 
 
 def test_scaleout_launch_file_lists_distributor_workers_and_merger():
@@ -254,6 +266,7 @@ def test_scaleout_launch_file_lists_distributor_workers_and_merger():
     assert any("--method" in s.argv and "sapcu" in s.argv for s in specs if s.command == "worker")
 
 
+@pytest.mark.slow
 def test_scaleout_launch_runs_to_completion_as_processes(tmp_path):
     out = tmp_path / "view"
     ports = [f"{k}_port:={free_port()}" for k in ("input", "output", "work", "results")]

@@ -228,6 +228,7 @@ def test_train_context_on_a_scan_file_writes_a_model_the_scan_path_loads(tmp_pat
     assert len(upsample_scan(sparse, cfg2, proj).points) == 4 * len(sparse)
 
 
+@pytest.mark.slow
 def test_train_context_cli_refuses_a_missing_scan_in_one_line(tmp_path):
     import subprocess
     import sys

@@ -7,8 +7,6 @@ fit its format refused with one line through the real CLI."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,18 +31,7 @@ from replay.datasets import Bag, BinFile, open_one
 from replay.scanfiles import read_scan, scale_intensity
 from replay.sensors import SENSORS, sensor_profile
 
-REPO = Path(__file__).resolve().parents[1]
 BEAMS = 32
-
-
-def sapcu(*args, timeout=600):
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline.app.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=REPO,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -246,9 +233,10 @@ def test_each_sensor_profile_simulates_its_beams(name):
     assert int(ring.max()) + 1 <= beams and np.unique(ring).size >= beams - 2  # a beam may see only sky
 
 
-def test_train_scan_takes_a_column_major_sweep(tmp_path, nuscenes):
+@pytest.mark.slow
+def test_train_scan_takes_a_column_major_sweep(cli, tmp_path, nuscenes):
     """Issue 24's failing command: train-scan on a 32-beam column-major sweep (with its rings)."""
-    r = sapcu(
+    r = cli(
         "train-scan", "--scenes", "0", "--scans", nuscenes[0], "--init", "pipeline/models/sapcu_scan.pt",
         "--steps", "3", "--out", tmp_path / "nus",
     )  # fmt: skip
@@ -256,17 +244,19 @@ def test_train_scan_takes_a_column_major_sweep(tmp_path, nuscenes):
     assert "1/1 frames" in r.stdout and (tmp_path / "nus" / "model.pt").is_file()
 
 
-def test_upsample_scan_cli_on_a_nuscenes_sweep(tmp_path, nuscenes):
+@pytest.mark.slow
+def test_upsample_scan_cli_on_a_nuscenes_sweep(cli, tmp_path, nuscenes):
     out = tmp_path / "out.bin"
-    r = sapcu("upsample-scan", nuscenes[0], "-r", "4", "-o", out)
+    r = cli("upsample-scan", nuscenes[0], "-r", "4", "-o", out)
     assert r.returncode == 0, r.stderr
     n = len(np.fromfile(nuscenes[0], "<f4")) // 5
     assert len(np.fromfile(out, "<f4")) // 4 == 4 * n  # every point in range: floor(4 n)
     assert "rings from data (ring field)" in r.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensor", ["vlp16", "os1-128", "vlp32c"])
-def test_upsample_scan_cli_on_pcd_files_of_each_sensor(tmp_path, sensor, os128):
+def test_upsample_scan_cli_on_pcd_files_of_each_sensor(cli, tmp_path, sensor, os128):
     """A VLP-16 PCD with a Velodyne ring field, an OS1-128 organised PCD (no ring field: rows),
     a VLP-32C (non-uniform beams) ring field: exact counts floor(4 n) at 4x, rings from the data."""
     if sensor == "os1-128":
@@ -280,23 +270,24 @@ def test_upsample_scan_cli_on_pcd_files_of_each_sensor(tmp_path, sensor, os128):
         write_pcd(tmp_path / "scan.pcd", _pcd_columns(pts, laser, len(SENSORS[sensor]["elevations_deg"])))
         n, note = len(pts), "rings from data (ring field)"
     out = tmp_path / "out.bin"
-    r = sapcu("upsample-scan", tmp_path / "scan.pcd", "-r", "4", "-o", out)
+    r = cli("upsample-scan", tmp_path / "scan.pcd", "-r", "4", "-o", out)
     assert r.returncode == 0, r.stderr
     assert len(np.fromfile(out, "<f4")) // 4 == 4 * n and note in r.stdout, r.stdout
 
 
-def test_bench_speed_times_a_nuscenes_sweep_with_its_rings(tmp_path, nuscenes):
+@pytest.mark.slow
+def test_bench_speed_times_a_nuscenes_sweep_with_its_rings(cli, tmp_path, nuscenes):
     """`sapcu bench speed --scans` reads the file by its format (not as KITTI rows) and times it
     with its ring column; a bad --sensor is one line, exit 2."""
-    from pipeline.app import cli
+    from pipeline.app.cli import main
 
     js = tmp_path / "speed.json"
     args = ["bench", "speed", "--scans", str(nuscenes[0]), "--rate", "4", "--repeat", "1", "--no-midpoint"]
-    assert cli.main([*args, "--json", str(js)]) == 0
+    assert main([*args, "--json", str(js)]) == 0
     row = json.loads(js.read_text())["rows"][0]
     assert row["scan"].endswith("/sweep") and row["rings_from"] == "data" and row["n_out"] == 4 * row["n_in"]
     assert row["surface_mean"] < 0.05  # the ring-major mesh of the column-major sweep: metres
-    r = sapcu("bench", "speed", "--sensor", "no-such", "--repeat", "1")
+    r = cli("bench", "speed", "--sensor", "no-such", "--repeat", "1")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "unknown sensor 'no-such'" in r.stderr
 
 
@@ -351,17 +342,18 @@ def test_bad_files_are_refused_in_one_line_by_each_reader(tmp_path, sweep, case)
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["upsample-scan", "train-scan"])
-def test_bad_files_through_the_cli(tmp_path, sweep, command):
+def test_bad_files_through_the_cli(cli, tmp_path, sweep, command):
     """The real CLI: one line on stderr, exit 2, no traceback, for every bad file."""
     cases = _bad_files(tmp_path, sweep)
     if command == "train-scan":  # the same readers: one of each kind of fault is enough
         cases = {k: cases[k] for k in ("nuscenes_layout", "pcd_missing_x", "pcd_truncated")}
     for case, (path, message) in cases.items():
         if command == "upsample-scan":
-            r = sapcu("upsample-scan", path, "-r", "4", "-o", tmp_path / "o.bin")
+            r = cli("upsample-scan", path, "-r", "4", "-o", tmp_path / "o.bin")
         else:
-            r = sapcu("train-scan", "--scenes", "0", "--scans", path, "--steps", "1", "--out", tmp_path / case)
+            r = cli("train-scan", "--scenes", "0", "--scans", path, "--steps", "1", "--out", tmp_path / case)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and message in lines[0], (case, r.returncode, r.stderr)
 
@@ -425,6 +417,7 @@ def test_wire_ring_must_be_beam_ids():
         wire.encode(wire.TOPIC_POINTS, cols, seq=0, stamp_ns=0, fields=("x", "y", "z", "intensity", "ring"))
 
 
+@pytest.mark.slow
 def test_scan_folder_replay_node_uses_the_rings_of_the_data(tmp_path, nuscenes, os128):
     """files -> replay (version 2, ring UINT16) -> node -> subscriber: a nuScenes sweep and an
     organised OS1-128 PCD, the node's rings from the data (stats rings_from), exact counts; a

@@ -169,6 +169,7 @@ def test_onto_rays_meets_the_tangent_plane():
     np.testing.assert_allclose(np.cross(out, ray), 0.0, atol=1e-9)  # on its ray
 
 
+@pytest.mark.slow
 def test_cli_grid_seeding_and_a_bad_rate(tmp_path, scan):
     """`sapcu upsample-scan --seeding grid` with the shipped networks writes 4n points; a rate
     that is not a whole number of beams is one line on stderr, exit 2."""

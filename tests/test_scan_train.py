@@ -48,6 +48,7 @@ def test_the_scan_labels_itself(full_scan):
     assert ep.point_off.shape[1:] == (8, 3) and np.isfinite(ep.off).all()
 
 
+@pytest.mark.slow
 def test_short_run_lowers_losses_and_writes_a_model(tmp_path):
     cfg = ScanTrainConfig(
         out=str(tmp_path / "run"),

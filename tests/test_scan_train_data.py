@@ -162,6 +162,7 @@ def test_training_on_four_kinds_of_dataset(datasets, tmp_path):
 
 
 # ------------------------------------------------------------------------------ --mix, --init, progress
+@pytest.mark.slow
 @needs_kitti
 def test_mix_sets_the_share_of_steps_on_scans(tmp_path):
     cfg = tiny(tmp_path, scenes=1, frames=1, decimations=("beams:4",), mix=0.25, steps=200)
@@ -203,6 +204,7 @@ def _sapcu(*args, **kw):
     )
 
 
+@pytest.mark.slow
 @needs_kitti
 def test_a_killed_run_resumes_to_the_same_model(tmp_path):
     args = [

@@ -55,6 +55,7 @@ def _outside_address() -> str | None:
     return None if ip.startswith("127.") else ip
 
 
+@pytest.mark.slow
 def test_a_default_bind_is_not_reachable_from_another_interface_and_an_explicit_one_is_announced(caplog):
     port = free_port()
     pub = sockets.make_pub(endpoint(port))
@@ -96,6 +97,7 @@ def keys(tmp_path):
     return k, allowed
 
 
+@pytest.mark.slow
 def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
     k, allowed = keys
     secure = dict(curve_allow=str(allowed))
@@ -140,6 +142,7 @@ def test_curve_only_peers_with_an_allowed_key_receive_anything(keys):
     assert leaked == [None, None]  # the wrong key and no key: nothing at all
 
 
+@pytest.mark.slow
 def test_curve_misconfiguration_is_one_clear_input_error(keys, tmp_path):
     k, allowed = keys
     ep = endpoint(free_port())
@@ -153,6 +156,7 @@ def test_curve_misconfiguration_is_one_clear_input_error(keys, tmp_path):
         sockets.make_sub(ep, ["/x"], opts=sockets.SocketOptions(curve_secret=str(tmp_path / "missing")))
 
 
+@pytest.mark.slow
 def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
     limit = 64 << 10
     p = NodeParams(
@@ -193,6 +197,7 @@ def test_an_oversized_message_is_dropped_and_the_node_keeps_running():
     assert stats[-1]["connections_left"] == 0  # the sender never left
 
 
+@pytest.mark.slow
 def test_a_publisher_that_leaves_is_counted_apart_from_a_connection_that_broke():
     """connections_dropped is for a connection ZeroMQ cut (and the node made again); a publisher
     that simply closed (ZeroMQ retries it by itself) counts as connections_left, and a new
@@ -240,6 +245,7 @@ def _until(cond, timeout_s: float, step=None) -> bool:
     return cond()
 
 
+@pytest.mark.slow
 def test_a_connection_cut_before_its_guard_first_looks_is_made_again():
     """The cause of the oversized-message test's flakes beside a busy CPU: the node's receiver
     thread made its ConnectionGuard (a monitor) after the socket had connected, so when the

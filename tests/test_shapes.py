@@ -101,6 +101,7 @@ def _cast(scene, origin, dirs):
     return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
 
 
+@pytest.mark.slow
 def test_street_scene_is_a_metric_street_around_the_sensor():
     mesh = street_scene(4, half_length=25.0)
     assert same_mesh(mesh, street_scene(4, half_length=25.0))

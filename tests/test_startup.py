@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from stream_helpers import REPO, Background, endpoint, free_port, require_model, small_sensor
+from stream_helpers import REPO, Background, endpoint, free_port, small_sensor
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode, scan_array
@@ -40,7 +40,7 @@ def _kernels():
 @pytest.mark.parametrize(
     "fields", [("x", "y", "z", "intensity"), ("x", "y", "z"), ("x", "y", "z", "intensity", "ring")]
 )
-def test_after_the_warm_up_a_real_scan_compiles_no_kernel(fields):
+def test_after_the_warm_up_a_real_scan_compiles_no_kernel(model, fields):
     """The first frame from the wire (read-only, each layout, version 2's ring included) finds
     every kernel signature it needs compiled by node.startup.warm_up: nothing is compiled on
     the first frame."""
@@ -48,7 +48,6 @@ def test_after_the_warm_up_a_real_scan_compiles_no_kernel(fields):
     from node.startup import warm_up
     from replay.simulate import Drive
 
-    model = require_model()
     upsample = make_upsampler("sapcu", ScanConfig(rate=8.0), model=model)
     warm_up(upsample)
     before = {k: len(d.signatures) for k, d in _kernels().items()}
@@ -90,10 +89,10 @@ def test_the_cache_moves_to_a_user_folder_when_the_package_folder_is_not_writabl
     assert kernel_cache.configure([pkg], [good]) == str(tmp_path / "mine")  # the user's choice stands
 
 
-def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(tmp_path):
+@pytest.mark.slow
+def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(model, tmp_path):
     """What a read-only install does: the package's cache files (filled at set-up) copied into a
     user folder, where a fresh process loads each kernel the warm-up needs (0 cache misses)."""
-    model = require_model()
     scan_dir = kernel_cache.METHOD_DIR / "scan"  # the kernels the warm-up compiles (objects': when first used)
     assert scan_dir in kernel_cache.KERNEL_DIRS
     if not list((scan_dir / "__pycache__").glob("kernels.*.nbi")):
@@ -117,6 +116,7 @@ def test_a_cache_seeded_from_the_package_loads_every_kernel_without_compiling(tm
     assert all(p.startswith(str(tmp_path)) for p in paths), paths
 
 
+@pytest.mark.slow
 def test_the_node_reports_its_start_up_seconds_in_its_stats():
     p = NodeParams(
         input=endpoint(free_port()),

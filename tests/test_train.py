@@ -36,6 +36,7 @@ def _rows(path):
         return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(fh)]
 
 
+@pytest.mark.slow
 def test_short_run_lowers_the_loss(run):
     _, out, _ = run
     rows = _rows(out / "loss.csv")
@@ -82,6 +83,7 @@ def test_pool_is_cached_and_deterministic(run):
 
 
 # ------------------------------------------------------------------ the graph method's networks
+@pytest.mark.slow
 def test_graph_training_from_the_cli_gives_a_working_model(tmp_path):
     """`sapcu train --method graph`: pretext clouds of procedural meshes, labelled by the meshes;
     the model file loads, differs from a fresh network, and upsamples to the exact count."""

@@ -59,12 +59,14 @@ def test_seeds_lie_in_the_band(inputs, name):
 
 
 @pytest.mark.parametrize("name", SURFACES)
-def test_output_on_surface_exact_count_and_uniform(inputs, name):
+def test_output_on_surface_exact_count_and_uniform(inputs, name, mesh_distance):
     surface = SURFACES[name]
     res = upsample(inputs[name], ObjectConfig(4, PAPER), OracleProjector(surface))
     assert res.points.shape == (8192, 3) and res.points.dtype == np.float32
-    size = np.ptp(inputs[name], axis=0).max()
-    assert surface.distance(res.points).mean() < 1e-3 * size
+    # every point on the shape's triangle mesh (an expectation independent of the oracle's
+    # closest_point), within the mesh's chord sag (0 on the box's flat faces)
+    dist, sag = mesh_distance(surface.mesh(), res.points, rho=np.inf if name == "box" else 0.3)
+    assert dist.max() < sag + 1e-5
     reference = surface.sample_poisson(len(res.points), seed=5)
     assert nn_cv(res.points) < 1.5 * nn_cv(reference)
     # Coverage: no part of the surface is left without output nearby.
@@ -74,23 +76,25 @@ def test_output_on_surface_exact_count_and_uniform(inputs, name):
 
 
 @pytest.mark.parametrize("rate", [1, 1.5, 2, 5.5, 8])
-def test_exact_count_for_any_rate(rate):
+def test_exact_count_for_any_rate(rate, mesh_distance):
     surface = Torus()
     x = surface.sample_poisson(512, seed=2)
     res = upsample(x, ObjectConfig(rate, PAPER), OracleProjector(surface))
     assert len(res.points) == target_count(512, rate) == int(np.floor(rate * 512))
-    assert surface.distance(res.points).max() < 1e-5
+    dist, sag = mesh_distance(surface.mesh(), res.points)  # the torus's mesh, not the oracle's formula
+    assert dist.max() < sag + 1e-5
 
 
-def test_fps_thinning_gives_exact_count_on_surface():
+def test_fps_thinning_gives_exact_count_on_surface(mesh_distance):
     surface = Sphere()
     x = surface.sample_poisson(512, seed=3)
     res = upsample(x, ObjectConfig(3.3, PAPER.replace(thinning="fps")), OracleProjector(surface))
     assert len(res.points) == int(np.floor(3.3 * 512))
-    assert surface.distance(res.points).max() < 1e-5
+    dist, sag = mesh_distance(surface.mesh(), res.points)
+    assert dist.max() < sag + 1e-5
 
 
-def test_too_few_seeds_refines_the_grid():
+def test_too_few_seeds_refines_the_grid(mesh_distance):
     """A coarse grid that cannot give N points is refined until it can, never short."""
     surface = Sphere()
     x = surface.sample_poisson(256, seed=4)
@@ -98,7 +102,8 @@ def test_too_few_seeds_refines_the_grid():
     res = upsample(x, ObjectConfig(64, cfg), OracleProjector(surface))
     assert res.tries > 1 and res.voxel < 0.02
     assert len(res.points) == 64 * 256
-    assert surface.distance(res.points).max() < 1e-5
+    dist, sag = mesh_distance(surface.mesh(), res.points)
+    assert dist.max() < sag + 1e-5
 
 
 def test_deterministic_for_a_seed():

@@ -80,7 +80,26 @@ def test_decode_rejects_with_one_line_reason(frames, reason):
     with pytest.raises(wire.WireError, match=reason) as err:
         wire.decode(frames)
     assert "\n" not in str(err.value)
-    assert isinstance(err.value, wire.InputError)
+    # counted under the reason docs/wire_format.md gives the rule it breaks (rules 1-5)
+    assert err.value.reason == COUNTED_AS[reason]
+
+
+COUNTED_AS = {  # message -> the REASONS key of the rule, read from docs/wire_format.md
+    "expected 3 frames": "frames",  # rule 1
+    "not utf-8 JSON": "header",  # rule 2
+    "not a JSON object": "header",  # rule 2
+    "unsupported schema version": "version",  # rule 2
+    "schema": "schema",  # rule 2
+    "seq must be a non-negative integer": "header",  # rule 3
+    "stamp_ns must be a non-negative integer": "header",  # rule 3
+    "data frame is 160 bytes": "size",  # rule 5
+    "row_step": "layout",  # rule 4
+    "big-endian": "layout",  # rule 4
+    "point_step": "layout",  # rule 4
+    "FLOAT64": "layout",  # rule 4
+    "offset": "layout",  # rule 4
+    "duplicate": "layout",  # rule 4
+}
 
 
 @pytest.mark.parametrize(
@@ -195,6 +214,7 @@ def page_subscriber(endpoint: str, topic: str, n: int, timeout_ms: int = 20000) 
     return out
 
 
+@pytest.mark.slow
 def test_page_subscriber_decodes_replayed_simulated_drive():
     from stream_helpers import endpoint, free_port
 
