@@ -119,3 +119,27 @@ def test_cli_scores_a_pred_dir_and_rejects_a_bad_scan(cli, tmp_path):
     assert f"| linear | {want['MAE']:.3f} |" in p.stdout, p.stdout
     p = sapcu("--scans", "full/999999", "--methods", "linear")
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "full/999999" in p.stderr
+
+
+@pytest.mark.slow
+def test_scan_methods_sapcu_and_grid_on_the_sphere(tmp_path, capsys):
+    """The bench's product methods (the shipped scan model) on a 64-beam scan of a 10 m sphere:
+    4x the 16 x 2048 input points each; the grid seeding puts a point in every missing pixel
+    at the sphere's range (sapcu_grid, interp_grid: no empty pixel, MAE < 5 cm, where an empty
+    pixel costs 10 m), the range-image seeding fills part of them (MAE below the input alone's)."""
+    from pipeline.app.cli import main
+
+    (tmp_path / "kitti" / "full").mkdir(parents=True)
+    sphere_scan().tofile(tmp_path / "kitti" / "full" / "000000.bin")
+    js = tmp_path / "r.json"
+    methods = ["sapcu", "sapcu_grid", "interp_grid"]
+    assert main(["bench", "rings16", "--data", str(tmp_path), "--methods", *methods, "--json", str(js)]) == 0
+    rows = {r["method"]: r for r in json.loads(js.read_text())["rows"]}
+    assert set(rows) == set(methods)
+    empty_cost = 7.5 * 1023 / 1024  # the input alone (test_baselines_and_the_cost_of_an_empty_pixel)
+    for m, r in rows.items():
+        assert r["n_pred"] == 4 * 16 * 2048, (m, r["n_pred"])
+    for m in ("sapcu_grid", "interp_grid"):
+        assert rows[m]["empty_frac"] < 0.01 and rows[m]["MAE"] < 0.05, rows[m]
+    assert rows["sapcu"]["MAE"] < 0.5 * empty_cost and rows["sapcu"]["CD"] < 0.01, rows["sapcu"]
+    assert "| sapcu_grid |" in capsys.readouterr().out
