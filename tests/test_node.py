@@ -17,7 +17,7 @@ from node.node import NodeParams, UpsamplerNode
 from pipeline.method.common.config import ScanConfig
 from replay.datasets import SimDrive
 from replay.replay import ReplayOptions, replay
-from replay.simulate import Drive
+from replay.simulate import Drive, Sensor, _hdl64_elevations
 
 pytest.importorskip("pipeline.method.scan.upsample")
 
@@ -140,29 +140,39 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
 
 @pytest.mark.slow
 def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
+    """SIGTERM while the node upsamples a scan: a 32-beam scan (~28k points) at 8x takes ~0.17 s
+    on one core, several of the 20 ms stats periods; the signal goes out at the first stats that
+    count it received (frames_in 1) and not out (frames_out 0, no cloud yet), so it lands
+    mid-frame. The frame still comes out, and the node exits 0."""
     inp, out = endpoint(free_port()), endpoint(free_port())
     params = tmp_path / "node.toml"
-    params.write_text(f'input = "{inp}"\noutput = "{out}"\nstats-period = 0.2\nthreads = 1\nmodel = "{model}"\n')
+    params.write_text(
+        f'input = "{inp}"\noutput = "{out}"\nstats-period = 0.02\nthreads = 1\nrate = 8.0\nmodel = "{model}"\n'
+    )
     pub = sockets.make_pub(inp)
     sub = sockets.make_sub(out, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     proc = sapcu("node", "--params", str(params))
-    scan = Drive(n_frames=1, seed=10, sensor=small_sensor()).scan(0)
+    el = _hdl64_elevations()
+    scan = Drive(
+        n_frames=1, seed=10, sensor=Sensor(elevations_deg=list(np.linspace(el[0], el[-1], 32)), azimuth_step_deg=0.4)
+    ).scan(0)
     try:
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=90), "node never subscribed"
         assert sub.poll(60_000), "node never published stats"
         pub.send(wire.encode(wire.TOPIC_POINTS, scan, seq=3, stamp_ns=4))
-        clouds, stats = _drain(sub, lambda c, s: s and s[-1]["frames_in"] == 1, timeout_s=30)
-        proc.send_signal(signal.SIGTERM)  # while upsampling the scan (or just after: kernels warmed at start-up)
-        if not clouds:
-            clouds, _ = _drain(sub, lambda c, s: c, timeout_s=120)
+        before, stats = _drain(sub, lambda c, s: c or (s and s[-1]["frames_in"] == 1), timeout_s=60)
+        in_flight = not before and stats and stats[-1]["frames_in"] == 1 and stats[-1]["frames_out"] == 0
+        proc.send_signal(signal.SIGTERM)
+        clouds, _ = _drain(sub, lambda c, s: c, timeout_s=120)
         log, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
         pub.close()
         sub.close(0)
+    assert in_flight, (before, stats[-1:])
     assert proc.returncode == 0, log
-    assert [c[0] for c in clouds] == [3]
+    assert [c[0] for c in clouds] == [3] and clouds[0][3] == 8 * len(scan)
     assert "upsampler stopped" in log and "frames_out=1" in log and "Traceback" not in log
 
 
