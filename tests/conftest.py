@@ -1,6 +1,6 @@
-"""Fixtures the tests share: the repository and ../shared paths, the CLI run as a real process
-(to completion, or started and always reaped), fresh loopback endpoints, the small simulated
-sensor, the projector model, a fake PU-GAN split on disk, and distances to a mesh.
+"""Fixtures the tests share: ../shared (or a skip), the CLI run as a real process (to
+completion, or started and always reaped), the projector model, a fake PU-GAN split on disk,
+and distances to a triangle mesh.
 
 The helpers behind them stay importable from tests/ (stream_helpers, data_helpers,
 format_writers) for the classes and builders a test calls with its own arguments.
@@ -39,11 +39,6 @@ def run_cli(*args, timeout: float = 600, cwd: Path = REPO, env: dict | None = No
 
 
 @pytest.fixture(scope="session")
-def repo() -> Path:
-    return REPO
-
-
-@pytest.fixture(scope="session")
 def shared() -> Path:
     """../shared (dev KITTI scans, PU-GAN, reference scorers); the test skips without it."""
     if not (SHARED / "data").is_dir():
@@ -75,22 +70,6 @@ def spawn():
         if p.poll() is None:
             p.kill()
         p.communicate(timeout=30)
-
-
-@pytest.fixture
-def loopback():
-    """A function returning a fresh tcp://127.0.0.1:PORT endpoint at each call."""
-    from stream_helpers import endpoint, free_port
-
-    return lambda: endpoint(free_port())
-
-
-@pytest.fixture(scope="session")
-def small_sensor():
-    """stream_helpers.small_sensor(): 8 beams, 2 deg azimuth steps (~1.4k points a scan)."""
-    from stream_helpers import small_sensor
-
-    return small_sensor()
 
 
 @pytest.fixture(scope="module")

@@ -337,7 +337,7 @@ def test_vlp16_launch_runs_to_the_end_with_4x_the_points(model, tmp_path):
 
 
 @pytest.mark.slow
-def test_kitti_folder_launch_runs_a_real_folder_to_the_end(model, shared, tmp_path):
+def test_kitti_folder_launch_runs_a_real_folder_to_the_end(model, shared, spawn, tmp_path):
     """launch/kitti_folder.toml run, not only parsed, on the dev split's two camera-FOV KITTI
     scans: it ends by itself, nothing dropped or rejected, and the node put out 8x the points
     the two files hold (counted from the files: 16 bytes a point)."""
@@ -346,13 +346,10 @@ def test_kitti_folder_launch_runs_a_real_folder_to_the_end(model, shared, tmp_pa
         pytest.skip(f"no {folder}")
     n_in = sum(f.stat().st_size // 16 for f in folder.glob("*.bin"))
     out = tmp_path / "view"
-    proc = sapcu("launch", "launch/kitti_folder.toml", f"path:={folder}", "threads:=1", f"model:={model}",
+    # spawn: killed and reaped by the fixture if the launch hangs past the timeout below
+    proc = spawn("launch", "launch/kitti_folder.toml", f"path:={folder}", "threads:=1", f"model:={model}",
                  f"out:={out}", *_ports())  # fmt: skip
-    try:
-        log, _ = proc.communicate(timeout=400)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    log, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0 and "every process finished" in log and "Traceback" not in log, log
     stopped = next(line for line in log.splitlines() if "upsampler stopped:" in line)
     counts = dict(kv.split("=") for kv in stopped.split("stopped: ")[1].split())
