@@ -288,3 +288,72 @@ def test_a_connection_cut_before_its_guard_first_looks_is_made_again():
         sub.close(0)
         late_sub.close(0)
         pub.close()
+
+
+class _Relay(threading.Thread):
+    """A TCP relay on loopback: accepts one connection on .port and joins it to 127.0.0.1:target,
+    keeping every byte that travels target -> client (what an eavesdropper on the wire sees)."""
+
+    def __init__(self, target: int):
+        super().__init__(daemon=True)
+        self.target, self.seen, self.stop = target, bytearray(), threading.Event()
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.start()
+
+    def run(self):
+        import select
+
+        self.listener.settimeout(20)
+        client, _ = self.listener.accept()
+        server = socket.create_connection(("127.0.0.1", self.target))
+        peer = {client: server, server: client}
+        with client, server:
+            while not self.stop.is_set():
+                for s in select.select([client, server], [], [], 0.05)[0]:
+                    data = s.recv(65536)
+                    if not data:
+                        return
+                    if s is server:
+                        self.seen += data
+                    peer[s].sendall(data)
+
+
+def _through_relay(pub_opts, sub_opts) -> tuple[list | None, bytes, bytes]:
+    """One scan with a marker frame_id from a publisher to a subscriber that connects through a
+    _Relay: (the frames received, every byte the publisher sent on the wire, the points' bytes)."""
+    port = free_port()
+    pub = sockets.make_pub(endpoint(port), opts=pub_opts)
+    relay = _Relay(port)
+    sub = sockets.make_sub(endpoint(relay.port), [wire.TOPIC_POINTS], opts=sub_opts)
+    try:
+        assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=20), "no subscription came through"
+        pts = np.random.default_rng(0).normal(size=(200, 4)).astype(np.float32)
+        pub.send(wire.encode(wire.TOPIC_POINTS, pts, seq=1, stamp_ns=1, frame_id="plaintext-marker-7c1f"))
+        got = sockets.recv_frames(sub, 15_000)
+        frames = None if got is None else [bytes(f) for f in got]
+    finally:
+        sub.close(0)
+        pub.close()
+        relay.stop.set()
+        relay.join(5)
+        relay.listener.close()
+    return frames, bytes(relay.seen), pts.tobytes()
+
+
+@pytest.mark.slow
+def test_curve_encrypts_the_stream_on_the_wire(keys):
+    """What travels between a CURVE publisher and its admitted subscriber, read off a relay
+    between them: the subscriber gets the scan, and neither its header (topic, schema, the
+    frame_id) nor its point bytes appear in the bytes on the wire; the same setup without CURVE
+    shows all three (the relay would have seen them)."""
+    k, allowed = keys
+    server = sockets.SocketOptions(curve_secret=str(k / "node.key_secret"), curve_allow=str(allowed))
+    client = sockets.SocketOptions(curve_secret=str(k / "viewer.key_secret"), curve_server=str(k / "node.key"))
+    secret = [b"plaintext-marker-7c1f", b"sapcu.pointcloud2", wire.TOPIC_POINTS.encode()]
+    frames, wire_bytes, pts = _through_relay(server, client)
+    assert frames is not None and b"plaintext-marker-7c1f" in frames[1] and frames[2] == pts  # delivered
+    assert len(wire_bytes) > len(pts)  # the scan went through the relay ...
+    assert not any(s in wire_bytes for s in secret) and pts[:64] not in wire_bytes  # ... encrypted
+    frames, wire_bytes, pts = _through_relay(None, None)
+    assert frames is not None and all(s in wire_bytes for s in secret) and pts[:64] in wire_bytes
