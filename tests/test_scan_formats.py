@@ -474,10 +474,14 @@ def test_scan_folder_replay_node_uses_the_rings_of_the_data(tmp_path, nuscenes, 
     assert stats[-1]["rejected"] == 0
 
 
+@pytest.mark.slow
 def test_sim_sweeps_writes_nuscenes_sweeps_the_readers_take_with_their_lasers_as_rings(tmp_path):
     """scripts/sim_sweeps.py: a VLP-16 street as .pcd.bin files that read back with 16 rings from
     the ring field, column by column (each laser's returns not contiguous); the street the bench
     scores (seed 0) is refused with one line."""
+    import subprocess
+    import sys
+
     from replay.scanfiles import read_scan
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "sim_sweeps.py"
