@@ -204,9 +204,14 @@ class Publisher:
 
         A PUB socket drops a message for each subscriber whose queue is full (SNDHWM) on its own,
         so one slow or vanished subscriber costs the others nothing; they see it as a seq gap.
+        The frames are copied into ZeroMQ's own buffers (a few ms for an 8x full scan): sent
+        zero-copy, a message still queued when the process exits (a node's last output after
+        SIGTERM, within the socket's linger) was read by ZeroMQ's I/O thread from Python
+        buffers the interpreter's teardown had freed, and the process died (SIGSEGV, or SIGABRT
+        "Bad address (src/tcp.cpp)"; tests/test_node.py's SIGTERM test under load).
         """
         try:
-            self.sock.send_multipart(frames, copy=False, flags=zmq.NOBLOCK)
+            self.sock.send_multipart(frames, copy=True, flags=zmq.NOBLOCK)
             return True
         except zmq.Again:
             return False

@@ -218,7 +218,9 @@ class Distributor:
             self.seen.discard(ident)
             job = self.pending[0]
             try:
-                self.router.send_multipart([ident, self.epoch, _job(job), *self.pending[1]], copy=False)
+                self.router.send_multipart(
+                    [ident, self.epoch, _job(job), *self.pending[1]], copy=True
+                )  # as Publisher.send
                 self.counts["dispatched"] += 1
                 # Every job id reaches the merger in order on this one pipe (sent or skip): it
                 # knows exactly which results to wait for.
@@ -274,7 +276,7 @@ def run_worker(p: WorkerParams, stop: threading.Event, projector=None) -> dict:
                 push.send_multipart([SKIP, epoch, job, result])
             else:
                 counts["done"] += 1
-                push.send_multipart([DONE, epoch, job, *result], copy=False)
+                push.send_multipart([DONE, epoch, job, *result], copy=True)  # as Publisher.send
             dealer.send(READY)
             t_ready = time.monotonic()
             if p.max_jobs and counts["jobs"] >= p.max_jobs:

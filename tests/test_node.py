@@ -138,12 +138,6 @@ def test_bad_messages_rejected_counted_node_keeps_running_newest_wins(model):
     assert stats[-1]["rejected"] == 4 and stats[-1]["dropped"] == r["dropped"]
 
 
-@pytest.mark.xfail(
-    reason="product bug (reported, issue 26 item 6): SIGTERM'd mid-frame, the node logs frames_out=1 and then "
-    "dies at exit (SIGSEGV / SIGABRT 'Bad address (src/tcp.cpp:227)'), the cloud sometimes never sent; "
-    "remove this mark once the node's shutdown keeps its last output alive until sent",
-    strict=False,
-)
 @pytest.mark.slow
 def test_sigterm_finishes_the_frame_in_flight_and_exits_0(model, tmp_path):
     """SIGTERM while the node upsamples a scan: a 32-beam scan (~28k points) at 8x takes ~0.17 s
