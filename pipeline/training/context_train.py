@@ -141,6 +141,11 @@ def bin_holes(
         below[:-d] |= occ[d:]
     r, cc = np.nonzero(~occ & above & below & dropped[:, None] & in_arc[None, :])
     el, az = el0 + r * height, (cc + 0.5) * (2 * np.pi / cols)
+    return _unit_rays(el, az)
+
+
+def _unit_rays(el: np.ndarray, az: np.ndarray) -> np.ndarray:
+    """(A, 3) unit rays at elevations el (A,) and azimuths az (A,), rad."""
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
 
 
@@ -156,7 +161,7 @@ def absences(scan: FullScan, arc: np.ndarray, label_rows: np.ndarray) -> np.ndar
     r, c = np.nonzero(~near & label_rows[:, None] & in_arc[None, :])
     el = cim.el[r, c]  # the ring's own elevation there
     az = (cim.col0 + c + 0.5) * (2 * np.pi / cim.width)
-    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    return _unit_rays(el, az)
 
 
 def make_batch(scan: FullScan, rng: np.random.Generator, cfg: ContextTrainConfig) -> Batch | None:

@@ -57,8 +57,8 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     top, bottom = img.ring == 0, img.ring == img.ring.max()
     step = np.maximum(along_ring_step(img)[img.ring], 1e-4)  # (N,) rad, each point's ring's
     above = _present(img, nb[:, 4], ~top, step)[order]
-    below = _present(img, nb[:, 6], ~bottom, step)[order]
-    below_here = _present(img, nb[:, 6], ~bottom, step, NEAR_STEPS)[order]
+    below_gap = _gap_to(img, nb[:, 6], ~bottom)
+    below, below_here = (below_gap <= HOLE_STEPS * step)[order], (below_gap <= NEAR_STEPS * step)[order]
     nb_up, nb_down = nb[order][:, 4:6], nb[order][:, 6:8]  # in range-image order, as the seeds
     up = _spawn(img, order, nb_up, above, nb_down, below, beams, upward=True)
     # Downward seeds only above the holes of the ring below (elsewhere that gap holds the ring
@@ -79,14 +79,17 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     return GridSeeds(tri, bary, ray, start, hole, key)
 
 
-def _present(
-    img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray, steps: float = HOLE_STEPS
-) -> np.ndarray:
-    """(N,) bool: the neighbouring ring has a point within `steps` along-ring steps (step (N,)
-    rad) of each point's azimuth (other (N,): that ring's azimuth-nearest point, the point itself
-    if none)."""
+def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """(N,) bool: the neighbouring ring has a point within HOLE_STEPS along-ring steps (step (N,)
+    rad) of each point's azimuth (`_gap_to`)."""
+    return _gap_to(img, other, ring_exists) <= HOLE_STEPS * step
+
+
+def _gap_to(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray) -> np.ndarray:
+    """(N,) float64 rad: from each point's azimuth to the neighbouring ring's azimuth-nearest
+    point other (N,) (the point itself if none); inf where that ring does not exist or has none."""
     gap = np.abs((img.azimuth[other] - img.azimuth + np.pi) % (2 * np.pi) - np.pi)
-    return ring_exists & (other != np.arange(len(other))) & (gap <= steps * step)
+    return np.where(ring_exists & (other != np.arange(len(other))), gap, np.inf)
 
 
 def _spawn(
