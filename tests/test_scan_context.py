@@ -300,11 +300,11 @@ def test_the_elevation_bin_pretext_keeps_every_other_row_of_a_uniform_image_not_
         np.cos(t) * scan[:, 1] - np.sin(t) * scan[:, 2],
         np.sin(t) * scan[:, 1] + np.cos(t) * scan[:, 2],
     )
-    cfg = ContextTrainConfig(beams=(2,), beams_p=1.0, bins_p=1.0, block_p=0.0, min_range=0.5)
+    image = (-26.0, 4.0, 41, 1024)  # a fixed grid of 0.75-deg rows, not anchored at the data
+    cfg = ContextTrainConfig(beams=(2,), beams_p=1.0, bins_p=1.0, block_p=0.0, min_range=0.5, bins_image=image)
     full = FullScan.of("tilted", xyz, cfg)
     keep, label_rows, _ = decimation(full, np.ones(len(full.xyz), bool), np.random.default_rng(0), cfg)
-    height = np.median(-np.diff(full.cim.row_el))
-    bins = np.round((full.img.elevation - full.img.elevation.min()) / height).astype(int)
+    bins = np.round((np.degrees(full.img.elevation) + 26.0) / 0.75).astype(int)
     assert len(np.unique(bins[keep] % 2)) == 1 and 0.3 < keep.mean() < 0.7
     rings_cut = [r for r in np.unique(full.img.ring) if 0 < keep[full.img.ring == r].mean() < 1]
     assert len(rings_cut) >= len(BEAMS) // 2  # rings split between kept and dropped rows
@@ -317,22 +317,21 @@ def test_bin_holes_label_the_uniform_image_pixels_where_no_laser_fell():
     surface goes on; the holes lie at that bin's own elevation, only when the decimation
     dropped that bin, and never in a pixel that holds a return."""
     from pipeline.training.config import ContextTrainConfig
-    from pipeline.training.context_train import FullScan, bin_holes
+    from pipeline.training.context_train import FullScan, bin_holes, bins_grid
 
     beams = np.r_[np.arange(2.0, -7.5, -1.0), np.arange(-9.0, -19.5, -1.0)]  # no beam at -8
     full = FullScan.of("gap", scan_of(beams).astype(np.float64)[:, :3], ContextTrainConfig())
-    el = full.img.elevation
-    height = np.radians(1.0)
-    bins = np.round((el - el.min()) / height).astype(np.int64)
+    grid = bins_grid((-19.0, 2.0, 22, full.cim.width // 2))  # 1-deg rows, pixels of two along-ring steps
+    el0, height, n_bins, cols = grid
+    bins = np.round((full.img.elevation - el0) / height).astype(np.int64)
     gap_bin = int(round((-8.0 + 19.0) / 1.0))
     everywhere = np.ones(len(full.xyz), bool)
-    odd = np.arange(bins.max() + 1) % 2 == 1
+    odd = np.arange(n_bins) % 2 == 1
     gap_dropped = odd if gap_bin % 2 else ~odd
-    holes = bin_holes(full, everywhere, bins, float(el.min()), height, gap_dropped)
+    holes = bin_holes(full, everywhere, bins, grid, gap_dropped)
     assert len(holes) > 200  # the ground and the walls at -8 deg, all around
     assert np.allclose(np.degrees(np.arcsin(holes[:, 2])), -8.0, atol=1e-3)
-    assert len(bin_holes(full, everywhere, bins, float(el.min()), height, ~gap_dropped)) == 0
-    cols = full.cim.width // 2  # pixels of two along-ring steps
+    assert len(bin_holes(full, everywhere, bins, grid, ~gap_dropped)) == 0
     pix = bins * cols + np.floor(full.img.azimuth * cols / (2 * np.pi)).astype(np.int64) % cols
     hole_az = np.arctan2(holes[:, 1], holes[:, 0]) % (2 * np.pi)
     hole_pix = gap_bin * cols + np.floor(hole_az * cols / (2 * np.pi)).astype(np.int64) % cols

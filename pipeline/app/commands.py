@@ -361,6 +361,7 @@ def cmd_train_context(args) -> int:
         "frames",
         "mix",
         "bins_p",
+        "bins_image",
         "steps",
         "lr",
         "queries",
@@ -396,6 +397,15 @@ def add_train_context_options(p) -> None:
         default=d["bins_p"].default,
         help="share of the ring decimations that keep rows of a uniform-elevation image instead "
         "(the range-image protocol's input)",
+    )
+    p.add_argument(
+        "--bins-image",
+        type=float,
+        nargs=4,
+        default=d["bins_image"].default,
+        metavar=("DOWN", "UP", "ROWS", "COLS"),
+        help="the uniform image of --bins-p: lowest and highest rows' elevations (deg), rows, columns "
+        "(default: the HDL-64E's, KITTI's range-image convention)",
     )
     p.add_argument("--steps", type=int, default=d["steps"].default)
     p.add_argument("--lr", type=float, default=d["lr"].default)

@@ -104,6 +104,9 @@ class ContextTrainConfig:
     random: tuple = (2, 4, 8)
     beams_p: float = 0.65  # share of beams decimations (the rest random)
     bins_p: float = 0.0  # share of those on uniform elevation bins instead of rings
+    # The bins' uniform image: its lowest and highest rows' elevations (deg), rows, columns. A
+    # fixed grid, as a range-image protocol's: the HDL-64E's (KITTI's +2 / -24.8 deg, 64 x 1024).
+    bins_image: tuple = (-24.8, 2.0, 64, 1024)
     block_p: float = 0.3
     arc_deg: tuple = (60.0, 180.0)  # azimuth crop of 360-degree scans
     full_p: float = 0.1  # share of 360-degree scans kept whole (circular padding)

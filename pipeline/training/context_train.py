@@ -94,16 +94,16 @@ def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: C
     beams = rng.random() < cfg.beams_p
     holes = np.zeros((0, 3))
     if beams and cfg.bins_p > 0 and rng.random() < cfg.bins_p:  # (no draw at bins_p 0: the same runs as before)
-        # every k-th row of a uniform-elevation range image (the range-image protocol's 16 of 64):
-        # the rows hold pieces of several rings where rings wander in elevation
+        # every k-th row of the uniform-elevation image (the range-image protocol's 16 of 64):
+        # its rows hold pieces of several rings where rings wander in elevation. The image is
+        # the sensor's fixed grid, so a bin the lasers skip is the same bin in every scan.
         k = int(rng.choice(cfg.beams))
-        el = scan.img.elevation
-        height = float(np.median(-np.diff(scan.cim.row_el))) if n_rows > 1 else 1.0
-        bins = np.round((el - el.min()) / max(height, 1e-6)).astype(np.int64)
+        el0, height, n_bins, cols = bins_grid(cfg.bins_image)
+        bins = np.round((scan.img.elevation - el0) / height).astype(np.int64)
         phase = int(rng.integers(k))
-        keep = arc & (bins % k == phase)
+        keep = arc & (bins % k == phase) & (bins >= 0) & (bins < n_bins)
         label_rows = np.ones(n_rows, bool)
-        holes = bin_holes(scan, arc, bins, float(el.min()), height, (np.arange(bins.max() + 1) % k) != phase)
+        holes = bin_holes(scan, arc, bins, (el0, height, n_bins, cols), (np.arange(n_bins) % k) != phase)
     elif beams:
         k = int(rng.choice(cfg.beams))
         kept_rows = (np.arange(n_rows) % k) == rng.integers(k)
@@ -120,19 +120,25 @@ def decimation(scan: FullScan, arc: np.ndarray, rng: np.random.Generator, cfg: C
     return keep, label_rows, holes
 
 
-def bin_holes(
-    scan: FullScan, arc: np.ndarray, bins: np.ndarray, el0: float, height: float, dropped: np.ndarray
-) -> np.ndarray:
+def bins_grid(image: tuple) -> tuple[float, float, int, int]:
+    """(lowest row's elevation rad, row height rad, rows, columns) of a uniform image given as
+    (lowest, highest row's elevation deg, rows, columns)."""
+    down, up, rows, cols = image
+    return np.radians(down), np.radians(up - down) / max(int(rows) - 1, 1), int(rows), int(cols)
+
+
+def bin_holes(scan: FullScan, arc: np.ndarray, bins: np.ndarray, grid: tuple, dropped: np.ndarray) -> np.ndarray:
     """(B, 3) unit rays through the centres of the uniform-elevation image's empty pixels that
     have a return within two bins above and below in their column: where no laser of the full
     scan fell although the surface goes on (rings wander across bins). A denser sensor's image
     of the range-image protocol has these holes, so they are labels of "no return" at the
-    bins' own elevations. bins (N,) each point's bin (height rad from el0 rad), dropped
-    (bins,) bool the bins the decimation dropped; pixels of two along-ring steps, in the arc."""
-    cols = max(scan.cim.width // 2, 1)
+    bins' own elevations. bins (N,) each point's row of the image grid (`bins_grid`: el0, row
+    height rad, rows, columns), dropped (rows,) bool the rows the decimation dropped; in the arc."""
+    el0, height, n_bins, cols = grid
     c = np.floor(scan.img.azimuth * cols / (2 * np.pi)).astype(np.int64) % cols
-    occ = np.zeros((int(bins.max()) + 1, cols), bool)
-    occ[bins, c] = True
+    inside = (bins >= 0) & (bins < n_bins)
+    occ = np.zeros((n_bins, cols), bool)
+    occ[bins[inside], c[inside]] = True
     in_arc = np.zeros(cols, bool)
     in_arc[c[arc]] = True
     above, below = np.zeros_like(occ), np.zeros_like(occ)
