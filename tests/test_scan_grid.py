@@ -209,3 +209,36 @@ def test_the_exact_count_takes_seeds_on_rays_without_a_return_last(n):
         empty = np.flatnonzero(~np.isfinite(err))
         assert set(got) == set(finite) | set(empty[np.argsort(key[empty])[: n - len(finite)]])
     assert set(choose(key, n)) == set(np.argsort(key)[:n])  # no errors: the keys alone
+
+
+def _constant_context(residual: float):
+    """A ContextProjector whose every ray holds a return at exp(residual) x the chord's range."""
+    import torch
+
+    from pipeline.method.scan.context import ContextNet, ContextProjector
+
+    net = ContextNet()
+    out = net.head[-1]
+    with torch.no_grad():
+        out.weight.zero_()
+        bias = out.bias.view(2, net.spec.sub_rows, 3)
+        bias[..., 0] = residual / net.spec.residual_scale
+        bias[..., 1] = 5.0  # return log-odds
+        bias[..., 2] = 0.0  # expected error 1 m
+    return ContextProjector(net, device="cpu")
+
+
+def test_with_a_context_model_a_hole_seed_keeps_its_start_and_the_others_take_its_range(scan):
+    """The context model gives the range of the seeds between two rings; above the top ring (a
+    hole: no ring on the far side) the seed keeps its start, the near surface's range, which
+    measured better than the model's there (docs/scan_context.md)."""
+    cfg = ScanConfig(rate=4, seeding="grid")
+    plain = upsample_scan(scan, cfg, _constant_context(0.0)).points[len(scan) :, :3]
+    far = upsample_scan(scan, cfg, _constant_context(np.log(1.1))).points[len(scan) :, :3]
+    assert len(plain) == len(far) == 3 * len(scan)
+    ratio = np.linalg.norm(far, axis=1) / np.linalg.norm(plain, axis=1)
+    above = elevation_deg(plain) > TOP + 0.1 * STEP
+    between = elevation_deg(plain) < TOP - 0.1 * STEP
+    assert above.sum() > 100 and between.sum() > 1000
+    assert np.allclose(ratio[above], 1.0, atol=1e-6)
+    assert np.median(np.abs(ratio[between] - 1.1)) < 1e-3

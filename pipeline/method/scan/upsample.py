@@ -229,6 +229,10 @@ def upsample_grid(
         if context:  # hole seeds too: the model sees the scene around them
             start = seeds.start.astype(np.float32)
             p, err = projector.project(img, feats, seeds.tri, start, seeds.bary, batch_size=cfg.upsample.batch_size)
+            # A hole seed keeps its start (the near surface's plane, or its range): the model
+            # decides whether its ray holds a return, but its range there measured worse than
+            # the plane (docs/scan_context.md, "What the context model buys on the grid").
+            p[seeds.hole] = start[seeds.hole]
             chosen = choose(seeds.key, target_new, err)
             projected = p[chosen].astype(np.float64)
         else:  # seeds between two rings; a hole's seeds stay where they start
