@@ -336,3 +336,21 @@ def test_one_blas_thread_holds_numbas_blas_to_one_thread():
     with one_blas_thread():
         assert set(scipy_blas().values()) == {1}
     assert scipy_blas() == before
+
+
+def test_threads_for_runs_small_stages_on_one_thread():
+    """Below PARALLEL_MIN_ITEMS a stage's kernels run on one numba thread, from it on all of
+    them; the count is back after either, also when the stage raises."""
+    import numba
+
+    from pipeline.method.scan.kernels import PARALLEL_MIN_ITEMS, threads_for
+
+    before = numba.get_num_threads()
+    with threads_for(PARALLEL_MIN_ITEMS - 1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with threads_for(PARALLEL_MIN_ITEMS):
+        assert numba.get_num_threads() == before
+    with pytest.raises(InputError), threads_for(10):
+        raise InputError("a stage's bad input")
+    assert numba.get_num_threads() == before

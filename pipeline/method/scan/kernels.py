@@ -18,10 +18,11 @@ defaults).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import numpy as np
-from numba import config, njit, prange
+from numba import config, get_num_threads, njit, prange, set_num_threads
 
 from pipeline.method.common import kernel_cache
 
@@ -33,6 +34,25 @@ config.THREADING_LAYER = "omp"
 
 SEED_BLOCK = 128  # seeds per block: rows of each layer's matrix product
 POINT_BLOCK = 16  # input points per encoder block (x 8 neighbours = 128 rows)
+ZERO = np.float32(0.0)  # ReLU's floor: a float32 literal keeps the loops in float32
+PARALLEL_MIN_ITEMS = 1_000_000  # points / triangles / seeds below which a geometry kernel runs on one thread
+
+
+@contextlib.contextmanager
+def threads_for(items: int):
+    """A context in which the kernels run on one thread when `items` (what the stage loops over:
+    points, triangles, seeds) is below PARALLEL_MIN_ITEMS, else on all of numba's threads.
+    A parallel region pays for waking its other threads, and on a loaded 2-core machine that
+    outweighs a few milliseconds of work: a FOV scan's geometry stages (19k points, 212k seeds)
+    measured 2-6x faster on one thread there (docs/benchmarks.md). The network kernels, tens of
+    milliseconds a scan, keep all threads."""
+    before = get_num_threads()
+    if items < PARALLEL_MIN_ITEMS:
+        set_num_threads(1)
+    try:
+        yield
+    finally:
+        set_num_threads(before)
 
 
 def one_blas_thread():
@@ -60,7 +80,7 @@ def _add_bias_relu(h, b, m, relu=True):
     for r in range(m):
         for o in range(h.shape[1]):
             v = h[r, o] + b[o]
-            h[r, o] = max(v, 0.0) if relu else v
+            h[r, o] = max(v, ZERO) if relu else v
 
 
 @njit(inline="always", fastmath=True)
@@ -114,15 +134,16 @@ def encode_points(xyz, nb, W1, b1, W2, b2, Wo, bo, post):
         np.dot(x, W1, h1)
         _add_bias_relu(h1, b1, m * k)
         np.dot(h1, W2, h2)
-        _add_bias_relu(h2, b2, m * k)
-        for l in range(m):  # max || mean over the K neighbours
+        # max || mean over the K neighbours of relu(h2 + b2), row by row (contiguous features)
+        for l in range(m):
+            for j in range(k):
+                r = l * k + j
+                for o in range(h):
+                    v = max(h2[r, o] + b2[o], ZERO)
+                    pool[l, o] = v if j == 0 else max(pool[l, o], v)
+                    pool[l, h + o] = v if j == 0 else pool[l, h + o] + v
             for o in range(h):
-                mx, sm = h2[l * k, o], 0.0
-                for j in range(k):
-                    v = h2[l * k + j, o]
-                    mx = max(mx, v)
-                    sm += v
-                pool[l, o], pool[l, h + o] = mx, sm / k
+                pool[l, h + o] /= k
         np.dot(pool, Wo, res)
         _add_bias_relu(res, bo, m, False)
         np.dot(res, post, cols)
@@ -136,12 +157,11 @@ def _first_layer(x, W1, pre, col, tri, bary, s0, m, b1, h1):
     descriptor rows were applied per input point (encode_points' post) and are mixed here."""
     np.dot(x, W1, h1)
     for r in range(m):
-        for v in range(3):
-            w = bary[s0 + r, v]
-            row = pre[tri[s0 + r, v]]
-            for o in range(h1.shape[1]):
-                h1[r, o] += w * row[col + o]
-    _add_bias_relu(h1, b1, m)
+        w0, w1, w2 = bary[s0 + r, 0], bary[s0 + r, 1], bary[s0 + r, 2]
+        p0, p1, p2 = pre[tri[s0 + r, 0]], pre[tri[s0 + r, 1]], pre[tri[s0 + r, 2]]
+        for o in range(h1.shape[1]):
+            v = h1[r, o] + b1[o] + w0 * p0[col + o] + w1 * p1[col + o] + w2 * p2[col + o]
+            h1[r, o] = max(v, ZERO)
 
 
 @njit(inline="always", fastmath=True)
@@ -162,7 +182,7 @@ def _seed_input(xyz, tri, bary, s_i, r, seed, fr, off, x, scale):
             bary[s_i, 0] * xyz[tri[s_i, 0], a] + bary[s_i, 1] * xyz[tri[s_i, 1], a] + bary[s_i, 2] * xyz[tri[s_i, 2], a]
         )
     _ray_frame(seed[r], fr[r])
-    ss = 0.0
+    ss = ZERO
     for v, ov in enumerate((o0, o1, o2)):
         q = xyz[tri[s_i, ov]]
         d0, d1, d2 = q[0] - seed[r, 0], q[1] - seed[r, 1], q[2] - seed[r, 2]
@@ -170,11 +190,12 @@ def _seed_input(xyz, tri, bary, s_i, r, seed, fr, off, x, scale):
             off[v, a] = fr[r, a, 0] * d0 + fr[r, a, 1] * d1 + fr[r, a, 2] * d2
             ss += off[v, a] ** 2
         x[r, 9 + v] = bary[s_i, ov]
-    s = max(np.sqrt(ss / 3), 1e-6)
+    s = max(np.sqrt(ss / np.float32(3.0)), np.float32(1e-6))  # float32 sqrt and log: cheaper
     scale[r] = s
+    inv = np.float32(1.0) / s
     for v in range(3):
         for a in range(3):
-            x[r, 3 * v + a] = off[v, a] / s
+            x[r, 3 * v + a] = off[v, a] * inv
     x[r, 12] = np.log(s)
 
 

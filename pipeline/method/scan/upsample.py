@@ -153,12 +153,13 @@ def upsample_rangeimage(
 ) -> ScanResult:
     """The default path on the points of the region of interest pts (n, 4), in firing order
     (rings (n,): their rings from the data, or None)."""
-    from pipeline.method.scan.kernels import assemble
+    from pipeline.method.scan.kernels import assemble, threads_for
 
     n = len(pts)
-    with timer.stage("rings"):
+    with timer.stage("rings"), threads_for(n):
         img = _range_image(pts, rings)
-    with timer.stage("triangles"):
+        img.neighbours  # noqa: B018 -- made here, on threads_for's threads; encode reads them
+    with timer.stage("triangles"), threads_for(n):
         T = surface_triangles(img, cfg.tests)
         if len(T) == 0 and target_new > 0:
             raise InputError("scan: no surface triangles between its rings (too sparse or all occlusion edges)")
@@ -167,7 +168,7 @@ def upsample_rangeimage(
     seeds = projected = error = None
     count = cfg.oversample * target_new
     for _ in range(MAX_TRIES):  # one retry loop: more seeds if too few survive
-        with timer.stage("seeds"):
+        with timer.stage("seeds"), threads_for(int(count)):
             # A retry continues every triangle's sequence: only the extra seeds are projected.
             more = triangle_seeds(
                 img, T, count, unit=target_new, seed=cfg.upsample.seed, after=None if seeds is None else seeds.per
@@ -194,7 +195,7 @@ def upsample_rangeimage(
             raise InputError(f"scan: only {len(error)} seeds after {MAX_TRIES} tries, {target_new} needed")
         rest = np.setdiff1d(np.arange(len(error)), keep)
         keep = np.sort(np.r_[keep, rest[np.argsort(error[rest], kind="stable")[: target_new - len(keep)]]])
-    with timer.stage("thin"):
+    with timer.stage("thin"), threads_for(len(error)):
         # The smallest keys: the same fraction of every triangle, less where f_d is unsure of its
         # seeds (key + confidence x expected error / max_error); in seed order (a mask, not a
         # sort: linear time), so the gathers below run in memory order.
