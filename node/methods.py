@@ -20,8 +20,8 @@ METHODS = ("sapcu", "midpoint")
 
 def make_upsampler(method: str, cfg: ScanConfig, projector=None, model: str = ""):
     """A callable (scan (N, 4) float32 (x, y, z metres, reflectance), rings (N,) from the data or
-    None) -> ((M, 4) float32, {stage: s}); `sapcu`'s also keeps `ring_source`, where the last
-    scan's rings came from.
+    None) -> ((M, 4) float32, or (M, 5) with a beam id column (sapcu, --seeding grid), {stage: s});
+    `sapcu`'s also keeps `ring_source`, where the last scan's rings came from.
 
     Raises InputError (the node counts it as rejected) for a scan the method cannot take.
     """
@@ -63,9 +63,11 @@ class SapcuUpsampler:
         return res
 
     def __call__(self, scan: np.ndarray, rings: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
-        """The node's form: ((M, 4) float32, {stage: s} without the total)."""
+        """The node's form: ((M, 4) float32, or (M, 5) with each point's beam id (ScanResult.ring,
+        whole numbers) as a fifth column where the seeding gives one; {stage: s} without the total)."""
         res = self.upsample(scan, rings)
-        return res.points, {k: v for k, v in res.timings.items() if k != "total"}
+        pts = res.points if res.ring is None else np.column_stack([res.points, res.ring.astype(np.float32)])
+        return pts, {k: v for k, v in res.timings.items() if k != "total"}
 
 
 def midpoint_scan(scan: np.ndarray, cfg: ScanConfig) -> tuple[np.ndarray, dict[str, float]]:

@@ -231,12 +231,14 @@ def scan_array(cloud: wire.Cloud) -> np.ndarray:
     return wire.scan_columns(cloud.points, cloud.fields)
 
 
-def output_fields(cloud: wire.Cloud) -> tuple[str, ...]:
+def output_fields(cloud: wire.Cloud, ring: bool = False) -> tuple[str, ...]:
     """The fields of the upsampled cloud of an input cloud: x, y, z and the input's reflectance
-    name (intensity by default). No ring: the range image's new points lie on the triangles
-    between two rings, on no beam of the sensor (docs/wire_format.md, "Version 2")."""
+    name (intensity by default), then `ring` where the upsampler gives each point a beam (ring:
+    --seeding grid; the range image's new points lie on the triangles between two rings, on no
+    beam: docs/wire_format.md, "Version 2")."""
     f = cloud.fields
-    return f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
+    base = f[:4] if len(f) > 3 and f[3] not in wire.OPTIONAL_FIELDS else wire.DEFAULT_FIELDS
+    return (*base, "ring") if ring else base
 
 
 @dataclass
@@ -296,7 +298,12 @@ def process(scan: Scan, upsample, output_topic: str, rejects: RateLimitedLog) ->
     c = scan.cloud
     try:
         msg = wire.encode(
-            output_topic, points, seq=seq, stamp_ns=c.stamp_ns, frame_id=c.frame_id, fields=output_fields(c)
+            output_topic,
+            points,
+            seq=seq,
+            stamp_ns=c.stamp_ns,
+            frame_id=c.frame_id,
+            fields=output_fields(c, ring=points.shape[1] > 4),  # a fifth column: the beam ids
         )
     except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
         log.error("output of seq %d not publishable: %s", seq, exc)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import threading
@@ -22,9 +23,9 @@ from replay.simulate import Drive, Sensor, _hdl64_elevations
 pytest.importorskip("pipeline.method.scan.upsample")
 
 
-def _params(model, **kw) -> NodeParams:
+def _params(model, scan: ScanConfig | None = None, **kw) -> NodeParams:
     a, b = endpoint(free_port()), endpoint(free_port())
-    return NodeParams(input=a, output=b, stats_period=0.3, scan=ScanConfig(rate=8.0), model=model, **kw)
+    return NodeParams(input=a, output=b, stats_period=0.3, scan=scan or ScanConfig(rate=8.0), model=model, **kw)
 
 
 def _drain(sub, until, timeout_s=60.0):
@@ -358,10 +359,12 @@ def test_a_rejected_numbered_frame_is_counted_once_not_also_as_a_gap():
     assert (s["frames_in"], s["rejected"], s["seq_gaps"]) == (4, 1, 2), s
 
 
-def _node_outputs(p: NodeParams, messages: list, timeout_s: float = 120.0) -> tuple[list, list]:
+def _node_outputs(
+    p: NodeParams, messages: list, timeout_s: float = 120.0, raw: list | None = None
+) -> tuple[list, list]:
     """Run an in-process node on params p, send messages (lists of frames) one at a time, each
     once the previous one's output is out, and return the clouds (seq, stamp, frame_id, n,
-    points) and the fields of each output."""
+    points) and the fields of each output (raw: a list to append each output's frames to)."""
     pub = sockets.make_pub(p.input)
     sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
     stop = threading.Event()
@@ -380,6 +383,8 @@ def _node_outputs(p: NodeParams, messages: list, timeout_s: float = 120.0) -> tu
             c = wire.decode(frames)
             clouds.append((c.seq, c.stamp_ns, c.frame_id, c.n_points, np.array(c.points)))
             fields.append(tuple(c.fields))
+            if raw is not None:
+                raw.append([bytes(f) for f in frames])
     finally:
         stop.set()
         node.join(30)
@@ -427,3 +432,38 @@ def test_the_node_publishes_what_upsample_scan_writes_for_the_same_scan(model, c
     published = clouds[0][4]
     assert len(written) == len(published) == 8 * len(scan)
     np.testing.assert_array_equal(published, written)
+
+
+@pytest.mark.slow
+def test_a_grid_seeding_node_publishes_each_points_beam_as_a_version_2_ring(model, tmp_path):
+    """--seeding grid through the node: the upsampled cloud is version 2, x, y, z, intensity,
+    ring (UINT16 at offset 16, point_step 18), 4x the points, the input's on beams 4 i + 3 and
+    every beam the one upsample_scan gives the same scan; a bag recorded from it keeps the field.
+    The default seeding's output of the same scan stays version 1, x, y, z, intensity."""
+    from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
+    from replay import bag
+    from replay.datasets import Bag
+
+    scan = Drive(n_frames=1, seed=14, sensor=small_sensor()).scan(0)
+    msg = wire.encode(wire.TOPIC_POINTS, scan, seq=3, stamp_ns=9)
+    grid, raw = ScanConfig(rate=4.0, seeding="grid"), []
+    clouds, fields = _node_outputs(_params(model, scan=grid), [msg], raw=raw)
+    pts, head = clouds[0][4], json.loads(raw[0][1])
+    assert head["version"] == wire.decode(raw[0]).version == 2 and fields == [(*wire.DEFAULT_FIELDS, "ring")]
+    assert head["fields"][4] == {"name": "ring", "offset": 16, "datatype": wire.UINT16, "count": 1}
+    assert head["point_step"] == 18 and len(pts) == 4 * len(scan)
+    np.testing.assert_array_equal(pts[: len(scan), 4] % 4, 3)
+    want = upsample_scan(scan, grid, load_scan_projector(grid, model or None)).ring
+    np.testing.assert_array_equal(pts[:, 4], want)
+
+    path = tmp_path / "grid_bag"
+    with bag.BagRecorder(path) as rec:
+        rec.write_frames(raw[0], log_time_ns=1)
+    (f,) = list(Bag(str(path)))
+    assert f.fields == (*wire.DEFAULT_FIELDS, "ring")
+    again = wire.encode(f.topic, f.points, seq=f.seq, stamp_ns=f.stamp_ns, frame_id=f.frame_id, fields=f.fields)
+    assert [bytes(x) for x in again] == raw[0]
+
+    raw = []
+    _, fields = _node_outputs(_params(model, scan=ScanConfig(rate=4.0)), [msg], raw=raw)
+    assert fields == [wire.DEFAULT_FIELDS] and json.loads(raw[0][1])["version"] == 1

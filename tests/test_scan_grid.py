@@ -129,6 +129,66 @@ def test_non_uniform_beams_get_three_virtual_beams_in_each_gap_of_its_own_size()
     assert wide.sum() > 0.9 * 3 * np.sum(laser == len(el) - 1)  # filled: 3 points per bottom-ring point
 
 
+def test_each_point_carries_its_beam_of_the_denser_sensor(scan, result):
+    """ScanResult.ring: the 4x sensor's 56 beams top first, 3 above the top ring (0, 1, 2), input
+    ring i on beam 4 i + 3, each new point on the beam at its elevation: beam b at TOP + (3 - b)
+    STEP / 4. The range-image seeding's points lie on no beam: no ring."""
+    assert result.ring.dtype == np.uint16 and result.ring.shape == (len(result.points),)
+    beam = np.round(3 - 4 * (elevation_deg(result.points[:, :3]) - TOP) / STEP)
+    np.testing.assert_array_equal(result.ring, beam)
+    np.testing.assert_array_equal(result.ring[: len(scan)] % 4, 3)
+    assert set(np.unique(result.ring)) == set(range(4 * RINGS))
+    assert upsample_scan(scan, ScanConfig(rate=2), OracleScanProjector(SCENE)).ring is None
+
+
+def test_the_beams_go_into_a_pcd_file_and_not_into_a_kitti_bin(tmp_path, scan, result):
+    """write_points with the ring: a .pcd file's `ring` field (UINT16), read back by the scan
+    reader as the points' rings, and a .ply's uint16 property; a KITTI .bin stays 4 float32 columns."""
+    from pipeline.method.common.io import write_points
+    from replay.scanfiles import read_scan
+
+    write_points(tmp_path / "up.pcd", result.points, result.ring)
+    back = read_scan(str(tmp_path / "up.pcd"))
+    assert back.fields == ("x", "y", "z", "intensity", "ring") and back.rings_from == "ring field"
+    np.testing.assert_array_equal(back.points[:, :4], result.points)
+    np.testing.assert_array_equal(back.points[:, 4], result.ring)
+    assert b"FIELDS x y z ring intensity\nSIZE 4 4 4 2 4\nTYPE F F F U F" in (tmp_path / "up.pcd").read_bytes()
+    write_points(tmp_path / "up.ply", result.points, result.ring)
+    assert b"property float intensity\nproperty uint16 ring\nend_header" in (tmp_path / "up.ply").read_bytes()[:400]
+    write_points(tmp_path / "up.bin", result.points, result.ring)
+    np.testing.assert_array_equal(np.fromfile(tmp_path / "up.bin", "<f4").reshape(-1, 4), result.points)
+
+
+def _beams_in_elevation_order(ring, xyz):
+    """True when every point of beam b is above every point of beam b + 1 (ring (M,), xyz (M, 3))."""
+    el = elevation_deg(xyz)
+    beams = np.unique(ring)
+    lo = np.full(beams.max() + 1, np.inf)
+    hi = np.full(beams.max() + 1, -np.inf)
+    np.minimum.at(lo, ring, el)
+    np.maximum.at(hi, ring, el)
+    return bool(np.all(lo[beams[:-1]] > hi[beams[1:]])) and np.array_equal(beams, np.arange(len(beams)))
+
+
+def test_beams_are_numbered_in_elevation_order_on_uneven_beams_with_a_hole():
+    """VLP-32C's uneven beams below -1 deg at 3x, ring 13 with a 40 deg hole (its gap with ring
+    12 filled downwards from ring 12): 3 R beams, each one's points all above the next one's, the
+    downward seeds in the hole on ring 12's beams below it (3 * 13 - 1 + 1, + 2)."""
+    from replay.sensors import SENSORS
+
+    el = np.array([e for e in SENSORS["vlp32c"]["elevations_deg"] if e <= -1.0])
+    full, laser = scan_of(el, lasers=True)
+    az = np.degrees(np.arctan2(full[:, 1], full[:, 0]))
+    keep = ~((laser == 13) & (az > 100) & (az < 140))
+    scan = full[keep]
+    res = upsample_scan(scan, ScanConfig(rate=3, seeding="grid"), OracleScanProjector(SCENE), rings=laser[keep])
+    assert _beams_in_elevation_order(res.ring, res.points[:, :3]) and res.ring.max() == 3 * len(el) - 1
+    new, ring = res.points[len(scan) :, :3], res.ring[len(scan) :]
+    a = np.degrees(np.arctan2(new[:, 1], new[:, 0]))
+    in_hole = (a > 105) & (a < 135) & (elevation_deg(new) < el[12]) & (elevation_deg(new) > el[13])
+    assert in_hole.sum() > 2 * 0.8 * (30 / 0.4) and set(np.unique(ring[in_hole])) == {39, 40}
+
+
 @pytest.mark.parametrize("rate", [1.0, 2.5])
 def test_a_rate_that_is_not_a_whole_number_of_beams_is_rejected(scan, rate):
     with pytest.raises(InputError, match="whole number"):
@@ -171,8 +231,9 @@ def test_onto_rays_meets_the_tangent_plane():
 
 @pytest.mark.slow
 def test_cli_grid_seeding_and_a_bad_rate(tmp_path, scan):
-    """`sapcu upsample-scan --seeding grid` with the shipped networks writes 4n points; a rate
-    that is not a whole number of beams is one line on stderr, exit 2."""
+    """`sapcu upsample-scan --seeding grid` with the shipped networks writes 4n points (a .bin:
+    4 columns; a .pcd: with the ring field); a rate that is not a whole number of beams is one
+    line on stderr, exit 2."""
     import subprocess
     import sys
 
@@ -191,6 +252,15 @@ def test_cli_grid_seeding_and_a_bad_rate(tmp_path, scan):
     assert np.median(SCENE.distance(got[len(scan) :, :3])) < 0.02  # the learned networks, not the oracle
     r = run("-r", "2.5")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "whole number" in r.stderr
+    out = tmp_path / "out.pcd"  # run reads out when called; a format with fields: the beams as ring
+    r = run("-r", "4")
+    assert r.returncode == 0, r.stderr
+    from replay.scanfiles import read_scan
+
+    back = read_scan(str(out))
+    assert back.fields[-1] == "ring" and len(back.points) == len(got)
+    np.testing.assert_array_equal(back.points[:, :4], got)  # the same points as the .bin
+    np.testing.assert_array_equal(back.points[: len(scan), 4] % 4, 3)
 
 
 @pytest.mark.parametrize("n", [0, 150, 600, 1000])

@@ -232,7 +232,7 @@ def cmd_upsample_scan(args) -> int:
         raise InputError(f"--engine {args.engine} runs datasets; {args.input} is one scan file")
     scan, rings, rings_from = read_scan_input(args.input)
     res = ScanUpsampler(cfg, args.model).upsample(scan, rings)
-    write_points(args.output, res.points)
+    write_points(args.output, res.points, res.ring)
     print(f"{args.input}: {len(scan)} -> {len(res.points)} points -> {args.output}")
     print(format_timings(res.timings) + ring_note(res.ring_source, rings_from))
     return 0

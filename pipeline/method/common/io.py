@@ -107,8 +107,10 @@ def _with_channels(pts: np.ndarray, channels: int) -> np.ndarray:
     return np.hstack([pts, pad])
 
 
-def write_points(path: str | os.PathLike, pts: np.ndarray) -> None:
-    """Write (N, 3|4) points; .bin always gets 4 float32 columns (reflectance 0 if absent)."""
+def write_points(path: str | os.PathLike, pts: np.ndarray, ring: np.ndarray | None = None) -> None:
+    """Write (N, 3|4) points; .bin always gets 4 float32 columns (reflectance 0 if absent).
+    ring (N,) uint16 beam ids (grid seeding's ScanResult.ring): a `ring` field in .pcd / .ply,
+    the formats with named fields; the others take no ring."""
     path = Path(path)
     suffix = _suffix(path, writing=True)
     if path.parent and not path.parent.exists():
@@ -127,6 +129,8 @@ def write_points(path: str | os.PathLike, pts: np.ndarray) -> None:
             cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(pts[:, :3])))
             if pts.shape[1] > 3:
                 cloud.point.intensity = o3d.core.Tensor(np.ascontiguousarray(pts[:, 3:4]))
+            if ring is not None:
+                cloud.point.ring = o3d.core.Tensor(np.asarray(ring, np.uint16).reshape(-1, 1))
             if not o3d.t.io.write_point_cloud(str(path), cloud):
                 raise OSError("open3d refused to write it")
     except OSError as exc:

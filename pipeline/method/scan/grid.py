@@ -19,6 +19,11 @@ does not go through the networks (the gap's far side has no surface to read): it
 the plane of p and the ring on its other side meets the beam, at p's range where that plane
 runs off, and at p's range above the top ring. The seeds beyond the exact count floor(r n) - n
 are dropped evenly along the rings, the ranges copied for want of a plane first.
+
+Each point is on a beam of the denser sensor (`beam_of_ring`, GridSeeds.beam): its R r beams
+numbered by elevation, top first, the r - 1 above the top ring 0 .. r - 2, input ring i (ring 0
+the top) beam (i + 1) r - 1, the seed k (k = 0 .. r - 2, at (k + 1) / r of the gap) of ring i
+(i + 1) r - 1 - (k + 1) upwards, (i + 1) r - 1 + (k + 1) downwards.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ class GridSeeds:
     start: np.ndarray  # (S, 3) float64 metres: on the chord (bary on tri), or extrapolated at a hole
     hole: np.ndarray  # (S,) bool: no ring on the far side (start extrapolates the near surface)
     key: np.ndarray  # (S,) float64 selection key: the smallest floor(r n) - n are kept
+    beam: np.ndarray  # (S,) int64 the seed's beam of the denser sensor, top first (module docstring)
 
 
 def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
@@ -76,7 +82,23 @@ def grid_seeds(img: RangeImage, rate: float) -> GridSeeds:
     # they are the first to go. Held-out dev scan full/000001, 16 -> 64 beams (before the top
     # ring's copy): MAE 1.37 m, IoU 0.250; with every hole seed last instead, 1.52 m, 0.251.
     key = (np.arange(len(tri)) * GOLDEN) % 1.0 + copied
-    return GridSeeds(tri, bary, ray, start, hole, key)
+    beam = np.concatenate([_seed_beams(img.ring[order], beams, 1), _seed_beams(img.ring[order[spawns]], beams, -1)])
+    return GridSeeds(tri, bary, ray, start, hole, key, beam)
+
+
+def beam_of_ring(ring: np.ndarray, beams: int) -> np.ndarray:
+    """(N,) int64 beam of the denser sensor (beams virtual beams per ring, top first) of points
+    on input rings ring (N,) (ring 0 the top): (ring + 1) (beams + 1) - 1, after the `beams`
+    beams above the top ring (0 .. beams - 1) and those of each gap above the ring."""
+    return (np.asarray(ring, np.int64) + 1) * (beams + 1) - 1
+
+
+def _seed_beams(ring: np.ndarray, beams: int, up: int) -> np.ndarray:
+    """(M * beams,) int64 beams of the seeds `_spawn` makes from points on rings ring (M,),
+    point-major as it makes them: seed k at (k + 1) / (beams + 1) of the gap above (up = 1, a
+    smaller beam id) or below (up = -1) the ring (grid_fill's elevations)."""
+    k = np.arange(1, beams + 1)
+    return (beam_of_ring(ring, beams)[:, None] - up * k[None]).ravel()
 
 
 def _present(img: RangeImage, other: np.ndarray, ring_exists: np.ndarray, step: np.ndarray) -> np.ndarray:

@@ -63,6 +63,9 @@ class ScanResult:
     seeds: int = 0
     patches: int = 0  # patches (voxel path) or surface triangles (range image)
     ring_source: str = ""  # range-image paths: where the rings came from (rangeimage.RING_SOURCES)
+    # (M,) uint16 beam of each point on the denser sensor, top first (grid seeding: grid.beam_of_ring),
+    # None for the other seedings (their new points lie on no beam) or past 65536 beams
+    ring: np.ndarray | None = None
 
 
 def region_mask(scan: np.ndarray, cfg: ScanConfig) -> np.ndarray:
@@ -213,8 +216,9 @@ def upsample_grid(
     virtual beams per ring, one point per input point and beam. No outlier test: a denser
     sensor's pixel gets its point whatever f_d expects of it, unless the projector sees the
     scene (pipeline.method.scan.context): then every seed goes through it first, and those on
-    rays it expects to hold no return are the last chosen for the exact count."""
-    from pipeline.method.scan.grid import choose, grid_seeds, onto_rays
+    rays it expects to hold no return are the last chosen for the exact count. Each point
+    keeps its beam of the denser sensor (ScanResult.ring, pipeline.method.scan.grid.beam_of_ring)."""
+    from pipeline.method.scan.grid import beam_of_ring, choose, grid_seeds, onto_rays
     from pipeline.method.scan.kernels import assemble
 
     n = len(pts)
@@ -251,7 +255,10 @@ def upsample_grid(
     with timer.stage("thin"):  # the name the other paths give their last stage
         tri, bary, ray, start = (a[chosen] for a in (seeds.tri, seeds.bary, seeds.ray, seeds.start))
         out = assemble(pts, onto_rays(start, projected, ray), np.arange(target_new), tri, bary)
-    return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source)
+        beams = beam_count(cfg.rate)
+        ring = np.concatenate([beam_of_ring(img.ring, beams), seeds.beam[chosen]])
+        ring = ring.astype(np.uint16) if len(img.ring_elevation) * (beams + 1) <= 65536 else None
+    return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source, ring)
 
 
 def _range_image(pts: np.ndarray, rings=None) -> RangeImage:
