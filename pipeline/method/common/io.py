@@ -22,7 +22,7 @@ FORMATS = (".xyz", ".txt", ".npy", ".bin", ".ply", ".pcd")
 
 def _suffix(path: Path, writing: bool = False) -> str:
     if path.name.lower().endswith(".pcd.bin"):  # 5 float32 a point: not a KITTI .bin (replay/scanfiles.py)
-        if writing:  # an output has no ring column to fill nuScenes' fifth one
+        if writing:  # no nuScenes writer: .pcd keeps a grid output's ring (ScanResult.ring)
             raise InputError(f"{path}: .pcd.bin is nuScenes' 5-column sweep layout; write .bin, .pcd or .npy")
         raise InputError(f"{path}: a nuScenes sweep (.pcd.bin) is a scan: use sapcu upsample-scan")
     suffix = path.suffix.lower()
