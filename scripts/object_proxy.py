@@ -23,7 +23,7 @@ import open3d as o3d
 from pipeline.bench.metrics import MeshDistance, object_scores
 from pipeline.method.common.config import ObjectConfig
 from pipeline.method.objects.baselines import object_midpoint, object_midpoint_4x4x
-from pipeline.method.objects.net import OracleGraphProjector, load_object_projector
+from pipeline.method.objects.net import GraphProjector, OracleGraphProjector, load_object_projector
 from pipeline.method.objects.upsample import upsample
 from pipeline.synthetic.shapes import shape_library
 
@@ -40,11 +40,9 @@ class MeshSurface:
         return self.scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
 
 
-class Flat:
-    method = "graph"
-
-    def project(self, g, seeds, anchors=None, frame=None, timings=None):
-        return seeds.copy(), np.zeros(len(seeds))
+class Flat(GraphProjector):
+    def project_with_directions(self, g, seeds, anchors=None, frame=None, timings=None):
+        return seeds.copy(), np.zeros(len(seeds)), np.zeros_like(seeds)
 
 
 def proxy_set(n: int, seed: int = 777) -> list[dict]:

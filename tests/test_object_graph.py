@@ -17,6 +17,7 @@ from pipeline.method.common.sampling import target_count
 from pipeline.method.objects.kernels import seed_neighbours
 from pipeline.method.objects.net import (
     K_SEED,
+    GraphProjector,
     ObjectNet,
     ObjectProjector,
     OracleGraphProjector,
@@ -48,13 +49,11 @@ def _nn_cv(points):
     return d.std() / d.mean()
 
 
-class _Flat:
+class _Flat(GraphProjector):
     """No projection: the seeds as they are (what the networks must beat)."""
 
-    method = "graph"
-
-    def project(self, g, seeds, anchors=None, frame=None, timings=None):
-        return seeds.copy(), np.zeros(len(seeds))
+    def project_with_directions(self, g, seeds, anchors=None, frame=None, timings=None):
+        return seeds.copy(), np.zeros(len(seeds)), np.zeros_like(seeds)
 
 
 @pytest.mark.parametrize("rate", [1.0, 1.37, 2.2, 4.0, 5.5, 16.0])
@@ -297,6 +296,91 @@ def test_plane_test_keeps_a_thin_parts_two_sides_as_dense_as_one_sheet():
     # on one flat sheet every offset lies in the plane: the test drops nothing
     flat = pts[:4000]
     assert np.array_equal(eliminate(flat, 1000, 0.8, nrm[:4000], 0.5), eliminate(flat, 1000, 0.8))
+
+
+def test_plane_agree_trusts_a_pca_normal_its_own_projection_confirms():
+    """plane_normals: a projection's PCA normal counts where the inputs are flat, or (with
+    plane_agree) where its f_n direction lies along it; a direction across it, or none, adds
+    nothing. On a box, whose edges and corners the flatness gate leaves out."""
+    from pipeline.method.objects.upsample import PLANAR, plane_normals
+    from pipeline.synthetic.surfaces import Box
+
+    x = Box(half=(0.3, 0.3, 0.3)).sample_poisson(2048, seed=1)
+    g = build_graph(UnitCube.fit(x).to_unit(x).astype(np.float64))
+    var = (g.point_off**2).mean(1)
+    flat = var[:, 2] / var.sum(1) < PLANAR
+    kept = g.points[~flat][:200] + 1e-4  # near inputs the gate does not trust
+    assert len(kept) == 200
+    near = g.tree.query(kept, 1)[1]
+    assert not flat[near].any()
+    pca = g.frames[near, 2]
+    across = np.cross(pca, g.frames[near, 0])  # unit, perpendicular to the normal
+    cfg = UpsampleConfig(with_input=False)
+    assert not plane_normals(g, kept, pca, cfg).any()  # plane_agree 0: the gate alone
+    on = plane_normals(g, kept, -pca, cfg.replace(plane_agree=0.95))  # sign free
+    assert np.allclose(on, pca)
+    assert not plane_normals(g, kept, across, cfg.replace(plane_agree=0.95)).any()
+    assert not plane_normals(g, kept, np.zeros_like(pca), cfg.replace(plane_agree=0.95)).any()
+    both = plane_normals(g, kept, pca, cfg.replace(with_input=True, plane_agree=0.95))
+    assert both.shape == (len(g.points) + len(kept), 3)
+    assert np.array_equal(np.abs(both[: len(g.points)]).sum(1) > 0, flat)  # inputs: the gate alone
+
+
+def test_plane_agree_reaches_the_graph_methods_elimination(sphere):
+    """The projector's directions reach the thinning: on a box (edges the flatness gate leaves
+    out; the oracle's direction is the face normal) a loose agreement changes the output, a
+    strict one does not (45 degrees off at an edge); on a sphere every input is flat: no change."""
+    from pipeline.synthetic.surfaces import Box
+
+    x = Box(half=(0.3, 0.3, 0.3)).sample_poisson(2048, seed=1)
+    proj = OracleGraphProjector(Box(half=(0.3, 0.3, 0.3)))
+    out = {a: upsample(x, ObjectConfig(4, UpsampleConfig(plane_agree=a)), proj).points for a in (0.0, 0.5, 0.98)}
+    assert all(len(o) == 4 * len(x) for o in out.values())
+    assert not np.array_equal(out[0.5], out[0.0])
+    assert np.array_equal(out[0.98], out[0.0])
+    proj = OracleGraphProjector(Sphere())
+    a, b = (upsample(sphere, ObjectConfig(4, UpsampleConfig(plane_agree=t)), proj).points for t in (0.9, 0.0))
+    assert np.array_equal(a, b)
+
+
+def test_relax_evens_the_output_on_the_surface_and_keeps_the_inputs(sphere):
+    """relax_steps (issue 27): with the exact projector the relaxed output is still on the sphere,
+    more even than the thinned one (nearest-neighbour spread), and every input point in it stays
+    bit for bit; the other points moved."""
+    proj = OracleGraphProjector(Sphere())
+    a, b = (upsample(sphere, ObjectConfig(4, UpsampleConfig(relax_steps=s)), proj).points for s in (0, 5))
+    assert a.shape == b.shape == (4 * len(sphere), 3) and b.dtype == np.float32
+    assert np.abs(np.linalg.norm(b, axis=1) - 1).max() < 1e-5
+    assert _nn_cv(b) < 0.85 * _nn_cv(a)
+    inputs = {tuple(p) for p in sphere.astype(np.float32)}
+    is_input = np.array([tuple(p) in inputs for p in a])
+    assert is_input.sum() > len(sphere) // 2
+    assert np.array_equal(a[is_input], b[is_input])
+    spacing = np.median(cKDTree(a).query(a, 2)[0][:, 1])
+    assert np.median(np.linalg.norm(a - b, axis=1)[~is_input]) > 0.02 * spacing
+
+
+def test_quadric_patches_fit_a_quadric_surface_exactly():
+    """kernels.quadric_patches on samples of z = 0.3 x^2 - 0.2 x y + 0.5 y^2: the fitted height
+    field, evaluated at a query point's place in its frame, lands on the surface, far closer
+    than its own linear part (a plane) does."""
+    from pipeline.method.objects.kernels import quadric_patches
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1, 1, (400, 2))  # spacing ~0.1
+    surf = lambda u, v: 0.3 * u * u - 0.2 * u * v + 0.5 * v * v  # noqa: E731
+    pts = np.c_[xy, surf(xy[:, 0], xy[:, 1])]
+    q = np.c_[rng.uniform(-0.5, 0.5, (50, 2)), np.zeros(50)]
+    q[:, 2] = surf(q[:, 0], q[:, 1])
+    _, nbk = cKDTree(pts).query(q, 12)
+    h = np.full(len(q), 0.05)
+    mu, rows, c = quadric_patches(pts, np.ascontiguousarray(nbk, np.int64), h, q)
+    u, v, z = np.einsum("mrc,mc->rm", rows, q - mu) / h
+    fit = c[:, 0] * u * u + c[:, 1] * u * v + c[:, 2] * v * v + c[:, 3] * u + c[:, 4] * v + c[:, 5]
+    plane = np.abs(z - c[:, 3] * u - c[:, 4] * v - c[:, 5]).max()  # its linear part misses by this...
+    assert plane > 0.02
+    assert np.abs(fit - z).max() < 0.15 * plane  # ... the fit by far less (a tilted quadric is one to 2nd order)
+    assert np.allclose(np.abs(rows[:, 2, 2]), 1, atol=0.2)  # e3 about the surface's normal
 
 
 def test_plane_tau_reaches_the_graph_methods_elimination(sphere):

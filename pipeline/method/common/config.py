@@ -56,6 +56,16 @@ class UpsampleConfig:
     # objects.upsample.PLANAR); 0 = off, every pair within the radius counts (issue 27: 0.5 chosen on the
     # tune split; docs/object_experiments.md).
     plane_tau: float = 0.5
+    # graph: a projected candidate's PCA normal also counts for that test where it agrees with
+    # the seed's own learned projection direction f_n (|n . f_n| > plane_agree), not only where
+    # the inputs are flat (objects.upsample.plane_normals); 0 = off, the flatness gate alone.
+    # Issue 27: 0.98 gained 4x CD on both splits, lost 16x CD on report (docs/object_experiments.md).
+    plane_agree: float = 0.0
+    # graph: tangent repulsion steps on the thinned output (objects.upsample.relax): each
+    # projected point is pushed from its nearer output neighbours within its tangent plane and
+    # kept on a quadric fitted to its nearest inputs; the inputs stay. 0 = off (issue 27: 5
+    # chosen on the tune split, confirmed on report; docs/object_experiments.md).
+    relax_steps: int = 5
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

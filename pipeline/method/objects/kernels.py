@@ -415,3 +415,127 @@ def eigh3(cov):
             out[i, k, 1] = v[k, o1]
             out[i, k, 2] = v[k, o2]
     return out
+
+
+@numba.njit(cache=True)
+def quadric_patches(inputs, nbk, h, x):
+    """A height field z = c0 u^2 + c1 u v + c2 v^2 + c3 u + c4 v + c5 over each point x (M, 3)'s
+    nearest inputs nbk (M, K) int64 (Gaussian weights of their distance, width 1.5 h (M,), the
+    nearest input's spacing): centre mu (M, 3) (the weighted mean), frame (M, 3, 3) rows e1, e2,
+    e3 (weighted PCA, e3 the normal) and c (M, 6), (u, v, z) in the frame / h."""
+    m, k = nbk.shape
+    mu = np.zeros((m, 3))
+    cov = np.zeros((m, 3, 3))
+    w = np.empty((m, k))
+    for i in range(m):
+        sw = 0.0
+        for j in range(k):
+            d = 0.0
+            for c in range(3):
+                t = inputs[nbk[i, j], c] - x[i, c]
+                d += t * t
+            w[i, j] = np.exp(-d / (1.5 * h[i]) ** 2)
+            sw += w[i, j]
+            for c in range(3):
+                mu[i, c] += w[i, j] * inputs[nbk[i, j], c]
+        for c in range(3):
+            mu[i, c] /= sw
+        for j in range(k):
+            for a in range(3):
+                ta = inputs[nbk[i, j], a] - mu[i, a]
+                for b in range(3):
+                    cov[i, a, b] += w[i, j] * ta * (inputs[nbk[i, j], b] - mu[i, b])
+    vec = eigh3(cov)
+    frame = np.empty((m, 3, 3))
+    coef = np.zeros((m, 6))
+    ata = np.empty((6, 6))
+    atb = np.empty(6)
+    row = np.empty(6)
+    loc = np.empty(3)
+    for i in range(m):
+        for c in range(3):  # rows: largest, middle, smallest eigenvector
+            frame[i, 0, c] = vec[i, c, 2]
+            frame[i, 1, c] = vec[i, c, 1]
+            frame[i, 2, c] = vec[i, c, 0]
+        ata[:] = 0.0
+        atb[:] = 0.0
+        for j in range(k):
+            wj = w[i, j]
+            loc[:] = 0.0
+            for r in range(3):
+                for c in range(3):
+                    loc[r] += (inputs[nbk[i, j], c] - mu[i, c]) * frame[i, r, c]
+                loc[r] /= h[i]
+            u, v = loc[0], loc[1]
+            row[0], row[1], row[2], row[3], row[4], row[5] = u * u, u * v, v * v, u, v, 1.0
+            for a in range(6):
+                atb[a] += wj * row[a] * loc[2]
+                for b in range(6):
+                    ata[a, b] += wj * row[a] * row[b]
+        for a in range(6):
+            ata[a, a] += 1e-6
+        _solve_spd(ata, atb, coef[i])
+    return mu, frame, coef
+
+
+@numba.njit(cache=True)
+def _solve_spd(a, b, out):
+    """out = a^-1 b for a symmetric positive definite n x n a (Cholesky; a and b are overwritten)."""
+    n = len(b)
+    for j in range(n):
+        d = a[j, j]
+        for q in range(j):
+            d -= a[j, q] * a[j, q]
+        d = np.sqrt(max(d, 1e-300))
+        a[j, j] = d
+        for r in range(j + 1, n):
+            t = a[r, j]
+            for q in range(j):
+                t -= a[r, q] * a[j, q]
+            a[r, j] = t / d
+    for r in range(n):  # L y = b
+        t = b[r]
+        for q in range(r):
+            t -= a[r, q] * b[q]
+        b[r] = t / a[r, r]
+    for r in range(n - 1, -1, -1):  # L^T x = y
+        t = b[r]
+        for q in range(r + 1, n):
+            t -= a[q, r] * out[q]
+        out[r] = t / a[r, r]
+
+
+@numba.njit(cache=True)
+def repel_tangent(x, nb, normals, movable, spacing, step):
+    """One repulsion step (in place) of points x (M, 3) from those of their neighbours nb (M, K)
+    int64 (M = none) now closer than spacing: each movable point moves by step x spacing x the
+    sum of unit offsets from them weighted by (1 - d / spacing), less its component along its
+    unit normal (M, 3). All moves are computed before any is applied."""
+    m, k = nb.shape
+    delta = np.zeros((m, 3))
+    off = np.empty(3)
+    for i in range(m):
+        if not movable[i]:
+            continue
+        for a in range(k):
+            j = nb[i, a]
+            if j >= m:
+                continue
+            d = 0.0
+            for c in range(3):
+                off[c] = x[i, c] - x[j, c]
+                d += off[c] * off[c]
+            d = np.sqrt(d)
+            if d >= spacing or d <= 0:
+                continue
+            wgt = (1.0 - d / spacing) / d
+            for c in range(3):
+                delta[i, c] += wgt * off[c]
+        dn = 0.0
+        for c in range(3):
+            dn += delta[i, c] * normals[i, c]
+        for c in range(3):
+            delta[i, c] = step * spacing * (delta[i, c] - dn * normals[i, c])
+    for i in range(m):
+        for c in range(3):
+            x[i, c] += delta[i, c]

@@ -228,10 +228,23 @@ class ObjectNet(nn.Module):
         return n, out[:, 0], out[:, 1]
 
 
-class ObjectProjector:
-    """The trained ObjectNet behind the object pipeline's `method="graph"` (CPU torch)."""
+class GraphProjector:
+    """What the graph method reads of a projector: `project_with_directions(g, seeds, anchors,
+    frame, timings)` -> projected (S, 3) float64, expected error (S,) float64 (units of the
+    nearest input's h) and unit projection directions (S, 3) float64 (0 = none; the plane
+    test's agreement gate, upsample.plane_normals); `project` is its first two."""
 
     method = "graph"
+
+    def project(self, g: CloudGraph, seeds: np.ndarray, anchors=None, frame=None, timings: dict | None = None):
+        return self.project_with_directions(g, seeds, anchors, frame, timings)[:2]
+
+    def project_with_directions(self, g, seeds, anchors=None, frame=None, timings=None):
+        raise NotImplementedError
+
+
+class ObjectProjector(GraphProjector):
+    """The trained ObjectNet behind the object pipeline's `method="graph"` (CPU torch)."""
 
     def __init__(self, net: ObjectNet, meta: dict | None = None, threads: int = 1):
         self.net = net.eval()
@@ -241,12 +254,14 @@ class ObjectProjector:
         self.threads = threads
 
     @torch.inference_mode()
-    def project(self, g: CloudGraph, seeds: np.ndarray, anchors=None, frame=None, timings: dict | None = None):
+    def project_with_directions(
+        self, g: CloudGraph, seeds: np.ndarray, anchors=None, frame=None, timings: dict | None = None
+    ):
         """Seeds (S, 3) with their anchors (S, 2) (`frame` unused) -> projected points (S, 3)
-        float64 and the expected error (S,) float64 >= 0, in units of h of the seed's nearest
-        input (its local input spacing). Descriptors once for the whole cloud (torch), then
+        float64, the expected error (S,) float64 >= 0, in units of h of the seed's nearest
+        input (its local input spacing), and f_n's unit direction (S, 3) (sign free: the seed
+        moved by d along it), cloud frame. Descriptors once for the whole cloud (torch), then
         the heads over all seeds at once (numba geometry in kernels, torch layers)."""
-
         prev = torch.get_num_threads()
         if self.threads and self.threads != prev:
             torch.set_num_threads(self.threads)
@@ -281,7 +296,7 @@ class ObjectProjector:
         if timings is not None:
             for k, v in (("seed inputs", t1 - t0), ("encode", t2 - t1), ("f_n+f_d", t3 - t2)):
                 timings[k] = timings.get(k, 0.0) + v
-        return projected, err
+        return projected, err, move
 
     def save(self, path: str | Path, meta: dict | None = None) -> None:
         state = {k: v.detach().cpu() for k, v in self.net.state_dict().items()}
@@ -300,17 +315,21 @@ def load_object_projector(path: str | Path | None = None) -> ObjectProjector:
     return ObjectProjector(net, meta)
 
 
-class OracleGraphProjector:
+class OracleGraphProjector(GraphProjector):
     """Exact closest points of an analytic surface (given in the cloud's original frame): tests
     the graph path's geometry without learning. `frame` (UnitCube) maps the cloud frame to it."""
-
-    method = "graph"
 
     def __init__(self, surface):
         self.surface = surface
 
-    def project(self, g: CloudGraph, seeds: np.ndarray, anchors=None, frame=None, timings: dict | None = None):
+    def project_with_directions(
+        self, g: CloudGraph, seeds: np.ndarray, anchors=None, frame=None, timings: dict | None = None
+    ):
+        """The closest points (S, 3), zero errors (S,) and the unit seed-to-closest-point
+        directions (S, 3) (zero for a seed on the surface), as ObjectProjector's."""
         world = frame.from_unit(seeds) if frame is not None else seeds
         cp = self.surface.closest_point(world)
         out = frame.to_unit(cp).astype(np.float64) if frame is not None else np.asarray(cp, np.float64)
-        return out, np.zeros(len(seeds))
+        move = out - seeds
+        ln = np.linalg.norm(move, axis=1, keepdims=True)
+        return out, np.zeros(len(seeds)), np.where(ln > 1e-12, move / np.maximum(ln, 1e-12), 0.0)

@@ -5,7 +5,8 @@ for any real rate >= 1, by one of two methods (`cfg.method`):
 
 * "graph" (default, issue 9; `pipeline.method.objects.net`): normalise -> kNN graph (once) -> seeds on
   the graph's edges and fan triangles, ~1.5 per new point -> descriptors per input point (once)
-  -> f_n / f_d heads per seed -> outliers (f_d's expected error) -> thin (sample elimination).
+  -> f_n / f_d heads per seed -> outliers (f_d's expected error) -> thin (sample elimination)
+  -> relax (tangent repulsion on quadric patches of the inputs, issue 27).
   `projector` is an `ObjectProjector` (or `OracleGraphProjector`).
 * "paper" (the reference): normalise -> voxel-band seeds (2.1) -> per-seed networks over k raw
   neighbours (2.2) -> outliers (2.3) -> denormalise + thin (2.4). `projector` is a
@@ -33,6 +34,10 @@ from pipeline.method.common.voxel_seeds import band_for, choose_grid, refine_vox
 PLANAR = 0.1  # plane test: an input is on a sheet when its neighbours lie this flat (see upsample_graph)
 PARALLEL = 0.7  # plane test: normals closer than acos(0.7) = 46 deg are one sheet's two sides, not a crease
 METHODS = ("graph", "paper")
+RELAX_INPUTS = 12  # relax: the inputs each output point's height field is fitted to
+RELAX_NEIGHBOURS = 8  # relax: the nearest output points (within RELAX_REACH spacings at the start)...
+RELAX_REACH = 1.5  # ... each one is pushed from, when closer than one spacing
+RELAX_STEP = 0.2  # relax: a step's length per unit of summed push, in output spacings
 
 
 @dataclass
@@ -174,6 +179,66 @@ def upsample(points: np.ndarray, cfg: ObjectConfig | None = None, projector=None
     return UpsampleResult(out, timer.seconds, seeds=len(seeds), voxel=voxel, tries=attempt)
 
 
+def plane_normals(g, kept: np.ndarray, dirs: np.ndarray, cfg: UpsampleConfig) -> np.ndarray:
+    """The plane test's normal of each thinning candidate (C, 3) (unit, sign free; 0 = never
+    across): the inputs' first when cfg.with_input, then the projections kept (P, 3) (unit
+    frame), each with its nearest input's PCA normal (the graph's frames). A PCA normal is
+    trusted where the inputs are flat (mean squared neighbour offset along it < PLANAR of all;
+    a sheet, both sides included; on a limb thinner than the neighbourhood it can lie along the
+    limb) and, with cfg.plane_agree > 0, for a projection whose f_n direction dirs (P, 3)
+    agrees with it (|n . dir| > plane_agree): its own seed saw that surface."""
+    var = (g.point_off**2).mean(1)
+    flat = var[:, 2] / var.sum(1) < PLANAR
+    near = g.tree.query(kept, 1)[1]
+    pca = g.frames[near, 2]
+    ok = flat[near]
+    if cfg.plane_agree > 0:
+        ok = ok | (np.abs((pca * dirs).sum(1)) > cfg.plane_agree)
+    normals = pca * ok[:, None]
+    if cfg.with_input:
+        normals = np.vstack([g.frames[:, 2] * flat[:, None], normals])
+    return normals
+
+
+def relax(out: np.ndarray, g, frame: UnitCube, area: float, steps: int) -> np.ndarray:
+    """The thinned output (N, 3) float32 (input frame) after `steps` tangent repulsion steps
+    (cfg.relax_steps; issue 27): each output point that is not an input point is pushed from
+    its RELAX_NEIGHBOURS nearest output points closer than the hexagonal spacing of N points
+    on `area` (the input's area estimate, input frame, of which 0.8 is used as in thinning),
+    within its tangent plane, then moved along its normal by the height change of a quadric
+    fitted to its RELAX_INPUTS nearest inputs (kernels.quadric_patches) between where it was
+    and where it went: it stays where the network put it across the surface, and on the patch
+    along it. Input points (exact surface samples) stay. Returns (N, 3) float32."""
+    from pipeline.method.objects.kernels import quadric_patches, radius_neighbours, repel_tangent, seed_neighbours
+
+    x0 = frame.to_unit(out).astype(np.float64)
+    d1, near = g.tree.query(x0, 1)
+    movable = d1 > 1e-6 * (1 + g.h[near])  # the inputs, up to float32 rounding, stay
+    idx = np.flatnonzero(movable)
+    k = min(RELAX_INPUTS, g.nb.shape[1] + 1)  # the nearest among its nearest input's graph neighbours
+    nbk = seed_neighbours(g.points, g.nb, np.repeat(np.asarray(near, np.int64)[idx, None], 2, 1), x0[idx], k)
+    h = g.h[nbk[:, 0]]
+    mu, rows, coef = quadric_patches(g.points, nbk, h, x0[idx])
+    normal = np.zeros_like(x0)
+    normal[idx] = rows[:, 2]
+    spacing = math.sqrt(2 * 0.8 * area / frame.scale**2 / (math.sqrt(3) * len(x0)))
+    x = x0.copy()
+    nb, _ = radius_neighbours(x, RELAX_REACH * spacing, RELAX_NEIGHBOURS)  # once: the points move little
+    for _ in range(steps):
+        repel_tangent(x, nb, normal, movable, spacing, RELAX_STEP)
+
+    def height(p):  # the patch's height (units of h) at p's place in its frame
+        u, v, _ = np.einsum("mrc,mc->rm", rows, p - mu) / h
+        return (
+            coef[:, 0] * u * u + coef[:, 1] * u * v + coef[:, 2] * v * v + coef[:, 3] * u + coef[:, 4] * v + coef[:, 5]
+        )
+
+    x[idx] += ((height(x[idx]) - height(x0[idx])) * h)[:, None] * normal[idx]
+    out = out.copy()
+    out[idx] = frame.from_unit(x[idx]).astype(np.float32)  # the inputs stay bit for bit
+    return out
+
+
 def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConfig) -> UpsampleResult:
     """The "graph" method (issue 9, `pipeline.method.objects.net`): one kNN graph, seeds on its edges
     and fan triangles, descriptors once per input point, f_n / f_d heads per seed.
@@ -182,7 +247,8 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
     seed's nearest input) off
     the surface are dropped; if fewer than the new points needed remain, the most confident
     dropped ones are taken back, so the count is always exact. The input points are kept as
-    candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n)."""
+    candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n) and
+    cfg.relax_steps tangent repulsion steps even the thinned points out (`relax`)."""
     from pipeline.method.objects.net import build_graph, graph_seeds
 
     points = _check(points, rate, cfg, cfg.tri_neighbours)
@@ -199,7 +265,7 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
         # without the inputs as candidates, seed for one more rate step: (r + 1 - 1) n >= r n
         seeds, anchors = graph_seeds(g, rate if cfg.with_input else rate + 1.0, max(cfg.graph_oversample, 1.0), rng)
     proj_times: dict[str, float] = {}
-    projected, err = projector.project(g, seeds, anchors, frame=frame, timings=proj_times)
+    projected, err, dirs = projector.project_with_directions(g, seeds, anchors, frame=frame, timings=proj_times)
     timer.merge(proj_times)
     with timer.stage("outliers"):
         finite = np.isfinite(projected).all(1) & np.isfinite(err)
@@ -224,18 +290,10 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
             # the input's area from the graph's own 10th-neighbour distances (estimate_area's k)
             k = min(10, g.nb.shape[1])
             kth = np.linalg.norm(g.points[g.nb[:, k - 1]] - g.points, axis=1)
-            normals = None
-            if cfg.plane_tau > 0:  # a projection's normal: its nearest input's (the graph's frames)
-                # a PCA normal is trusted only where the inputs are flat (mean squared neighbour
-                # offset along it < PLANAR of all; a sheet, both sides included):
-                # on a limb thinner than the neighbourhood the normal can lie along the limb
-                var = (g.point_off**2).mean(1)
-                flat = var[:, 2] / var.sum(1) < PLANAR
-                nrm = g.frames[:, 2] * flat[:, None]  # 0: never across
-                normals = nrm[g.tree.query(kept, 1)[1]]
-                if cfg.with_input:
-                    normals = np.vstack([nrm, normals])
-            out = thin(
-                world, target, cfg, float(point_areas(kth, k).sum()) * frame.scale**2, fast=True, normals=normals
-            )
+            normals = plane_normals(g, kept, dirs[keep], cfg) if cfg.plane_tau > 0 else None
+            area = float(point_areas(kth, k).sum()) * frame.scale**2
+            out = thin(world, target, cfg, area, fast=True, normals=normals)
+    if cfg.relax_steps > 0 and len(world) > target:
+        with timer.stage("relax"):
+            out = relax(out, g, frame, area, cfg.relax_steps)
     return UpsampleResult(out, timer.seconds, seeds=len(seeds), voxel=0.0, tries=1)
