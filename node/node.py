@@ -271,7 +271,7 @@ class Outcome:
     status: str
     msg: list | None = None
     n_out: int = 0  # output points
-    timings_ms: dict[str, float] = field(default_factory=dict)  # upsampler stages, upsample, encode
+    timings_ms: dict[str, float] = field(default_factory=dict)  # upsampler stages, upsample, serialize
     ring_source: str = ""  # where the scan's rings came from (sapcu), "" when unknown
 
 
@@ -308,7 +308,7 @@ def process(scan: Scan, upsample, output_topic: str, rejects: RateLimitedLog) ->
     except wire.WireError as exc:  # e.g. a non-finite output point: never publish it
         log.error("output of seq %d not publishable: %s", seq, exc)
         return Outcome("failed")
-    lat["encode"] = (time.perf_counter() - t1) * 1e3
+    lat["serialize"] = (time.perf_counter() - t1) * 1e3  # not "encode": the scan path's stage of that name
     return Outcome("done", msg, int(points.shape[0]), lat, source)
 
 

@@ -93,6 +93,10 @@ def test_replay_node_subscriber_every_frame_in_order_8x(model, kind):
     final = stats[-1]
     assert final["frames_out"] == n and final["points_in"] == sum(len(ds.frame(i).points) for i in range(n))
     assert set(final) >= {"latency_ms", "points_per_s_out", "dropped", "rejected"}
+    # every stage under its own name: the scan path's network encoder is not the message's bytes
+    stages = final["latency_ms"]
+    assert {"decode", "queue", "encode", "f_n+f_d", "upsample", "serialize", "end_to_end"} <= set(stages)
+    assert stages["encode"] + stages["f_n+f_d"] <= stages["upsample"] < stages["end_to_end"]
 
 
 @pytest.mark.slow
