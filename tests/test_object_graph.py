@@ -343,21 +343,53 @@ def test_plane_agree_reaches_the_graph_methods_elimination(sphere):
     assert np.array_equal(a, b)
 
 
-def test_relax_evens_the_output_on_the_surface_and_keeps_the_inputs(sphere):
-    """relax_steps (issue 27): with the exact projector the relaxed output is still on the sphere,
-    more even than the thinned one (nearest-neighbour spread), and every input point in it stays
-    bit for bit; the other points moved."""
+def test_relax_closes_gaps_on_the_surface_and_keeps_the_inputs(sphere):
+    """relax (issue 27, the default relax_steps / RELAX_RADIUS): with the exact projector the
+    relaxed output is still on the sphere, every input point in it stays bit for bit, the other
+    points moved, and it covers the sphere better: against a denser Poisson sample of it the
+    Chamfer distance falls by more than 2 % and the worst gap by more than 10 % (radius 1, 5
+    steps, the first default: 1.4 % and 5 %). Its nearest-neighbour spread is not the
+    criterion: the wider radius packs some pairs closer while it fills the holes
+    (docs/object_experiments.md)."""
     proj = OracleGraphProjector(Sphere())
-    a, b = (upsample(sphere, ObjectConfig(4, UpsampleConfig(relax_steps=s)), proj).points for s in (0, 5))
+    a = upsample(sphere, ObjectConfig(4, UpsampleConfig(relax_steps=0)), proj).points
+    b = upsample(sphere, ObjectConfig(4), proj).points
+    assert UpsampleConfig().relax_steps > 0
     assert a.shape == b.shape == (4 * len(sphere), 3) and b.dtype == np.float32
     assert np.abs(np.linalg.norm(b, axis=1) - 1).max() < 1e-5
-    assert _nn_cv(b) < 0.85 * _nn_cv(a)
     inputs = {tuple(p) for p in sphere.astype(np.float32)}
     is_input = np.array([tuple(p) in inputs for p in a])
     assert is_input.sum() > len(sphere) // 2
     assert np.array_equal(a[is_input], b[is_input])
     spacing = np.median(cKDTree(a).query(a, 2)[0][:, 1])
     assert np.median(np.linalg.norm(a - b, axis=1)[~is_input]) > 0.02 * spacing
+    ref = Sphere().sample_poisson(8192, seed=7)
+
+    def chamfer_and_gap(p):
+        to_ref, to_out = cKDTree(ref).query(p)[0], cKDTree(p).query(ref)[0]
+        return (to_ref**2).mean() + (to_out**2).mean(), to_out.max()
+
+    (cd_a, gap_a), (cd_b, gap_b) = chamfer_and_gap(a), chamfer_and_gap(b)
+    assert cd_b < 0.98 * cd_a  # 3.4 % (the first default: 1.4 %)
+    assert gap_b < 0.9 * gap_a
+
+
+def test_radius_neighbours_are_the_k_nearest_within_the_radius():
+    """kernels.radius_neighbours against a KD-tree: per point the same set of the k nearest
+    others closer than the radius (fewer where fewer are), the same distances, M = none; on a
+    clustered cloud (many points per cell, some cells empty) and with k both binding and not."""
+    from pipeline.method.objects.kernels import radius_neighbours
+
+    rng = np.random.default_rng(5)
+    x = np.vstack([rng.normal(c, 0.05, (300, 3)) for c in rng.uniform(-1, 1, (5, 3))])
+    tree = cKDTree(x)
+    for radius, k in ((0.02, 4), (0.05, 8), (0.2, 12)):
+        nb, dist = radius_neighbours(x, radius, k)
+        d, j = tree.query(x, k + 1, distance_upper_bound=radius)
+        d, j = d[:, 1:], np.where(np.isinf(d[:, 1:]), len(x), j[:, 1:])
+        assert np.array_equal(np.sort(nb, 1), np.sort(j, 1))
+        assert np.allclose(np.sort(dist, 1), d)
+        assert 0 < (nb < len(x)).sum(1).mean() < k or radius == 0.2
 
 
 def test_quadric_patches_fit_a_quadric_surface_exactly():

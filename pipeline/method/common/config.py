@@ -63,9 +63,10 @@ class UpsampleConfig:
     plane_agree: float = 0.0
     # graph: tangent repulsion steps on the thinned output (objects.upsample.relax): each
     # projected point is pushed from its nearer output neighbours within its tangent plane and
-    # kept on a quadric fitted to its nearest inputs; the inputs stay. 0 = off (issue 27: 5
-    # chosen on the tune split, confirmed on report; docs/object_experiments.md).
-    relax_steps: int = 5
+    # kept on a quadric fitted to its nearest inputs; the inputs stay. 0 = off (issue 27: 5 steps
+    # of radius 1 spacing, then 3 of radius 1.4 (upsample.RELAX_RADIUS), chosen on the tune
+    # split, confirmed on report; docs/object_experiments.md).
+    relax_steps: int = 3
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

@@ -244,7 +244,8 @@ def _lower_bound(a, x):
 def radius_neighbours(points, radius, k):
     """The (up to) k nearest neighbours of each point (M, 3) within `radius`, in no order:
     (M, k) int64 (M = none) and distances (M, k) float64 (inf = none), from a uniform grid of
-    side `radius` (cells sorted by packed key, one binary search per row of 3 cells)."""
+    side `radius` (cells sorted by packed key; the points visited in that order, one binary
+    search per row of 3 cells per occupied cell, the sorted points contiguous)."""
     m = len(points)
     lo = np.empty(3)
     for c in range(3):
@@ -252,49 +253,59 @@ def radius_neighbours(points, radius, k):
     cells = np.empty((m, 3), np.int64)
     keys = np.empty(m, np.int64)
     for i in range(m):
-        for c in range(3):
-            cells[i, c] = int((points[i, c] - lo[c]) / radius)
+        for c in range(3):  # >= 1: (min - lo) / radius can round below 1, and cell - 1 must not wrap
+            cells[i, c] = max(int((points[i, c] - lo[c]) / radius), 1)
         keys[i] = (cells[i, 0] << 42) | (cells[i, 1] << 21) | cells[i, 2]
     order = np.argsort(keys)
     sk = keys[order]
+    sp = np.empty((m, 3))
+    for a in range(m):
+        for c in range(3):
+            sp[a, c] = points[order[a], c]
     nb = np.full((m, k), m, np.int64)
     dist = np.full((m, k), np.inf)
     r2 = radius * radius
-    for i in range(m):
+    first = np.empty(9, np.int64)
+    stop = np.empty(9, np.int64)
+    for a0 in range(m):
+        i = order[a0]
+        if a0 == 0 or sk[a0] != sk[a0 - 1]:  # a new cell: its 9 rows' ranges in the sorted keys
+            r = 0
+            for dx in range(-1, 2):
+                for dy in range(-1, 2):
+                    base = ((cells[i, 0] + dx) << 42) | ((cells[i, 1] + dy) << 21)
+                    first[r] = _lower_bound(sk, base | (cells[i, 2] - 1))
+                    stop[r] = _lower_bound(sk, (base | (cells[i, 2] + 1)) + 1)
+                    r += 1
         cnt = 0
         worst = 0
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                base = ((cells[i, 0] + dx) << 42) | ((cells[i, 1] + dy) << 21)
-                a = _lower_bound(sk, base | (cells[i, 2] - 1))
-                hi = base | (cells[i, 2] + 1)
-                while a < m and sk[a] <= hi:
-                    j = order[a]
-                    a += 1
-                    if j == i:
-                        continue
-                    d = 0.0
-                    for c in range(3):
-                        t = points[i, c] - points[j, c]
-                        d += t * t
-                    if d >= r2:
-                        continue
-                    d = np.sqrt(d)
-                    if cnt < k:
-                        nb[i, cnt] = j
-                        dist[i, cnt] = d
-                        cnt += 1
-                        if cnt == k:
-                            worst = 0
-                            for b in range(1, k):
-                                if dist[i, b] > dist[i, worst]:
-                                    worst = b
-                    elif d < dist[i, worst]:  # keep the k nearest
-                        nb[i, worst] = j
-                        dist[i, worst] = d
-                        for b in range(k):
+        for r in range(9):
+            for a in range(first[r], stop[r]):
+                if a == a0:
+                    continue
+                d = 0.0
+                for c in range(3):
+                    t = sp[a0, c] - sp[a, c]
+                    d += t * t
+                if d >= r2:
+                    continue
+                d = np.sqrt(d)
+                j = order[a]
+                if cnt < k:
+                    nb[i, cnt] = j
+                    dist[i, cnt] = d
+                    cnt += 1
+                    if cnt == k:
+                        worst = 0
+                        for b in range(1, k):
                             if dist[i, b] > dist[i, worst]:
                                 worst = b
+                elif d < dist[i, worst]:  # keep the k nearest
+                    nb[i, worst] = j
+                    dist[i, worst] = d
+                    for b in range(k):
+                        if dist[i, b] > dist[i, worst]:
+                            worst = b
     return nb, dist
 
 

@@ -35,9 +35,10 @@ PLANAR = 0.1  # plane test: an input is on a sheet when its neighbours lie this 
 PARALLEL = 0.7  # plane test: normals closer than acos(0.7) = 46 deg are one sheet's two sides, not a crease
 METHODS = ("graph", "paper")
 RELAX_INPUTS = 12  # relax: the inputs each output point's height field is fitted to
-RELAX_NEIGHBOURS = 8  # relax: the nearest output points (within RELAX_REACH spacings at the start)...
-RELAX_REACH = 1.5  # ... each one is pushed from, when closer than one spacing
-RELAX_STEP = 0.2  # relax: a step's length per unit of summed push, in output spacings
+RELAX_RADIUS = 1.4  # relax: the repulsion radius, in hexagonal spacings of N points on 0.8 of the area
+RELAX_NEIGHBOURS = 8  # relax: the nearest output points (within RELAX_REACH radii at the start)...
+RELAX_REACH = 1.2  # ... each one is pushed from, when closer than one radius
+RELAX_STEP = 0.2  # relax: a step's length per unit of summed push, in radii
 
 
 @dataclass
@@ -203,12 +204,12 @@ def plane_normals(g, kept: np.ndarray, dirs: np.ndarray, cfg: UpsampleConfig) ->
 def relax(out: np.ndarray, g, frame: UnitCube, area: float, steps: int) -> np.ndarray:
     """The thinned output (N, 3) float32 (input frame) after `steps` tangent repulsion steps
     (cfg.relax_steps; issue 27): each output point that is not an input point is pushed from
-    its RELAX_NEIGHBOURS nearest output points closer than the hexagonal spacing of N points
-    on `area` (the input's area estimate, input frame, of which 0.8 is used as in thinning),
-    within its tangent plane, then moved along its normal by the height change of a quadric
-    fitted to its RELAX_INPUTS nearest inputs (kernels.quadric_patches) between where it was
-    and where it went: it stays where the network put it across the surface, and on the patch
-    along it. Input points (exact surface samples) stay. Returns (N, 3) float32."""
+    its RELAX_NEIGHBOURS nearest output points closer than RELAX_RADIUS hexagonal spacings of N
+    points on `area` (the input's area estimate, input frame, of which 0.8 is used as in
+    thinning), within its tangent plane, then moved along its normal by the height change of
+    a quadric fitted to its RELAX_INPUTS nearest inputs (kernels.quadric_patches) between where
+    it was and where it went: it stays where the network put it across the surface, and on the
+    patch along it. Input points (exact surface samples) stay. Returns (N, 3) float32."""
     from pipeline.method.objects.kernels import quadric_patches, radius_neighbours, repel_tangent, seed_neighbours
 
     x0 = frame.to_unit(out).astype(np.float64)
@@ -221,11 +222,11 @@ def relax(out: np.ndarray, g, frame: UnitCube, area: float, steps: int) -> np.nd
     mu, rows, coef = quadric_patches(g.points, nbk, h, x0[idx])
     normal = np.zeros_like(x0)
     normal[idx] = rows[:, 2]
-    spacing = math.sqrt(2 * 0.8 * area / frame.scale**2 / (math.sqrt(3) * len(x0)))
+    radius = RELAX_RADIUS * math.sqrt(2 * 0.8 * area / frame.scale**2 / (math.sqrt(3) * len(x0)))
     x = x0.copy()
-    nb, _ = radius_neighbours(x, RELAX_REACH * spacing, RELAX_NEIGHBOURS)  # once: the points move little
+    nb, _ = radius_neighbours(x, RELAX_REACH * radius, RELAX_NEIGHBOURS)  # once: the points move little
     for _ in range(steps):
-        repel_tangent(x, nb, normal, movable, spacing, RELAX_STEP)
+        repel_tangent(x, nb, normal, movable, radius, RELAX_STEP)
 
     def height(p):  # the patch's height (units of h) at p's place in its frame
         u, v, _ = np.einsum("mrc,mc->rm", rows, p - mu) / h
