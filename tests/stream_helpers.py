@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -97,6 +98,29 @@ class Background(threading.Thread):
             self.result = self.fn(*self.args, **self.kwargs)
         except BaseException as exc:  # surfaced by the test via .error
             self.error = exc
+
+
+@contextmanager
+def node_in_process(p, sndhwm: int | None = None):
+    """An in-process UpsamplerNode on params p between a publisher on its input (send high-water
+    mark sndhwm, else the sockets' default) and a subscriber to its clouds and stats: yields (pub, sub, node), a Background
+    whose .result is the node's final counters; on leaving, the node is stopped and joined, the
+    sockets closed, and its error raised."""
+    from msgs import sockets, wire
+    from node.node import UpsamplerNode
+
+    pub = sockets.make_pub(p.input, opts=None if sndhwm is None else sockets.SocketOptions(sndhwm=sndhwm))
+    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
+    stop = threading.Event()
+    node = Background(UpsamplerNode(p).run, stop)
+    try:
+        yield pub, sub, node
+    finally:
+        stop.set()
+        node.join(30)
+        pub.close()
+        sub.close(0)
+    assert node.error is None, node.error
 
 
 class MemoryDrive:

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
-from stream_helpers import Background, endpoint, free_port, sapcu, small_sensor
+from stream_helpers import Background, endpoint, free_port, node_in_process, sapcu, small_sensor
 
 from msgs import sockets, wire
 from node.node import NodeParams, UpsamplerNode
@@ -369,12 +369,8 @@ def _node_outputs(
     """Run an in-process node on params p, send messages (lists of frames) one at a time, each
     once the previous one's output is out, and return the clouds (seq, stamp, frame_id, n,
     points) and the fields of each output (raw: a list to append each output's frames to)."""
-    pub = sockets.make_pub(p.input)
-    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
-    stop = threading.Event()
-    node = Background(UpsamplerNode(p).run, stop)
     clouds, fields = [], []
-    try:
+    with node_in_process(p) as (pub, sub, _):
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=90), "node never subscribed"
         assert sub.poll(90_000), "node never published stats"  # our subscription is in place
         for msg in messages:
@@ -389,12 +385,6 @@ def _node_outputs(
             fields.append(tuple(c.fields))
             if raw is not None:
                 raw.append([bytes(f) for f in frames])
-    finally:
-        stop.set()
-        node.join(30)
-        pub.close()
-        sub.close(0)
-    assert node.error is None, node.error
     return clouds, fields
 
 

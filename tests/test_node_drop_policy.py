@@ -4,14 +4,11 @@ order while they fit its queue, and counts the ones that found it full."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
-from stream_helpers import Background, midpoint_node, recv_until
+from stream_helpers import midpoint_node, node_in_process, recv_until
 
 from msgs import sockets, wire
-from node.node import UpsamplerNode
 from node.startup import warm_scan
 
 
@@ -20,13 +17,9 @@ def _burst(n: int, **kw):
     node with params kw; returns (seqs published in arrival order, the stats once every scan is
     accounted for (frames_out + dropped == n), the node's final counters)."""
     p = midpoint_node(socket=sockets.SocketOptions(rcvhwm=256), **kw)  # no loss before the node's queue
-    pub = sockets.make_pub(p.input, opts=sockets.SocketOptions(sndhwm=256))
-    sub = sockets.make_sub(p.output, [wire.TOPIC_UPSAMPLED, wire.TOPIC_STATS])
-    stop = threading.Event()
-    node = Background(UpsamplerNode(p).run, stop)
     scan = np.array(warm_scan())  # ~5.8k points: tens of ms a scan for the midpoint method
     msgs = [[bytes(f) for f in wire.encode(wire.TOPIC_POINTS, scan, seq=s, stamp_ns=s)] for s in range(n)]
-    try:
+    with node_in_process(p, sndhwm=256) as (pub, sub, node):
         assert pub.wait_for_subscribers(wire.TOPIC_POINTS, 1, timeout_s=60), "node never subscribed"
         assert sub.poll(60_000), "node never published stats"  # it is running: its socket is connected
         for m in msgs:
@@ -36,12 +29,6 @@ def _burst(n: int, **kw):
             return stats and stats[-1]["frames_in"] == n and stats[-1]["frames_out"] + stats[-1]["dropped"] == n
 
         clouds, stats = recv_until(sub, accounted, 120)
-    finally:
-        stop.set()
-        node.join(30)
-        pub.close()
-        sub.close(0)
-    assert node.error is None, node.error
     assert stats and accounted(clouds, stats), stats[-1:] or "no stats"
     # every output counted in those stats was published before them, on the same socket
     assert len(clouds) == stats[-1]["frames_out"]
