@@ -437,3 +437,53 @@ def test_plane_tau_reaches_the_graph_methods_elimination(sphere):
             for t in (0.5, 0.0)
         )
         assert np.array_equal(a, b)
+
+
+def test_input_bias_orders_the_elimination_not_its_count():
+    """kernels.eliminate_graph's bias: all ones is Yuksel's order bit for bit; 1.5 on a quarter
+    of the candidates (the inputs' place in `thin`) keeps about half as many of them (measured
+    259 of 1000 against 515), the count exact and the output still spread (nearest-neighbour
+    minimum within 10 % of the plain order's)."""
+    from pipeline.method.objects.upsample import eliminate
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(0, 1, 4000), rng.uniform(0, 1, 4000), np.zeros(4000)]
+    plain = eliminate(pts, 2000, 0.8)
+    assert np.array_equal(plain, eliminate(pts, 2000, 0.8, bias=np.ones(4000)))
+    bias = np.ones(4000)
+    bias[:1000] = 1.5
+    biased = eliminate(pts, 2000, 0.8, bias=bias)
+    assert len(biased) == 2000
+    first = cKDTree(pts[:1000])
+
+    def kept_first(out):
+        return int((first.query(out)[0] == 0).sum())
+
+    assert kept_first(biased) < 0.6 * kept_first(plain)
+    gap = [cKDTree(o).query(o, 2)[0][:, 1].min() for o in (plain, biased)]
+    assert gap[1] > 0.9 * gap[0]
+    with pytest.raises(ValueError, match="bias"):
+        eliminate(pts, 2000, 0.8, bias=np.ones(10))
+
+
+def test_input_bias_keeps_fewer_inputs_and_a_thin_plate_denser():
+    """UpsampleConfig.input_bias reaches the graph method's thinning (issue 27, off by default):
+    with the shipped model on a cube beside a plate 0.02 thick (thinner than the input spacing:
+    the 2048 inputs give it 0.211 of the points for 0.262 of the area), 1.5 keeps fewer of the
+    inputs and gives the plate more of the output than 1 (measured 0.214 against 0.207); a
+    non-positive value is an InputError."""
+    from pipeline.synthetic.surfaces import Box, Union
+
+    shape = Union((Box(half=(0.3, 0.3, 0.3)), Box(half=(0.3, 0.3, 0.01), centre=(0.0, 0.0, -0.6))))
+    x = shape.sample_poisson(2048, seed=1)
+    proj = load_object_projector()
+    assert UpsampleConfig().input_bias == 1.0
+    out = {b: upsample(x, ObjectConfig(4, UpsampleConfig(input_bias=b)), proj).points for b in (1.0, 1.5)}
+    assert all(len(o) == 4 * len(x) for o in out.values())
+    inputs = cKDTree(x.astype(np.float32))
+    kept = {b: int((inputs.query(o)[0] < 1e-7).sum()) for b, o in out.items()}
+    assert kept[1.5] < 0.9 * kept[1.0]
+    share = {b: (o[:, 2] < -0.45).mean() for b, o in out.items()}
+    assert share[1.5] > share[1.0] + 0.004
+    with pytest.raises(InputError, match="input_bias"):
+        upsample(x, ObjectConfig(4, UpsampleConfig(input_bias=0.0)), proj)

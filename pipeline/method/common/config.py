@@ -67,6 +67,13 @@ class UpsampleConfig:
     # of radius 1 spacing, then 3 of radius 1.4 (upsample.RELAX_RADIUS), chosen on the tune
     # split, confirmed on report; docs/object_experiments.md).
     relax_steps: int = 3
+    # graph: the order of sample elimination: an input candidate's weight counts input_bias times
+    # when the heaviest candidate is picked for removal (its neighbours' weights are not changed),
+    # so with > 1, where an input and a projection are about as crowded, the input goes first.
+    # 1 = off (Yuksel's order). Issue 27: 1.5 (a plateau from 1.2 to 4 on the tune split) keeps
+    # ~1500 of the 2048 inputs at 4x instead of ~1850, thins thin parts less and gained 4x CD on
+    # tune (-1.4 %, mostly m32), not on report (-0.1 %, P2F +7 %): off (docs/object_experiments.md).
+    input_bias: float = 1.0
     # Seeds sampling (paper 2.1), unit-cube frame.
     voxel: float = 0.004  # l: finest voxel side (paper value)
     band: tuple[float, float] = (0.011, 0.015)  # [D_l, D_u]

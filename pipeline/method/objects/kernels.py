@@ -165,12 +165,13 @@ def rotate_by_normal(off, nrm, n):
 
 
 @numba.njit(cache=True)
-def eliminate_graph(nb, dist, n_out, r_max, r_min, alpha):
+def eliminate_graph(nb, dist, n_out, r_max, r_min, alpha, bias):
     """Weighted sample elimination (Yuksel 2015) of M points down to n_out, given each point's
     neighbours within 2 r_max: nb (M, K) int64 (M = none) and their distances dist (M, K). A
     point's weight is the sum over its neighbours of (1 - max(d, r_min) / (2 r_max))^alpha; the
-    heaviest is removed and its neighbours' weights lowered (a lazy max-heap; weights only
-    fall) until n_out remain. Returns the kept indices (n_out,) int64, ascending."""
+    point of the largest weight x bias (M,) (> 0; all 1: Yuksel's order) is removed and its
+    neighbours' weights lowered (a lazy max-heap; weights only fall) until n_out remain.
+    Returns the kept indices (n_out,) int64, ascending."""
     m, k = nb.shape
     if n_out >= m:
         return np.arange(m)
@@ -183,13 +184,13 @@ def eliminate_graph(nb, dist, n_out, r_max, r_min, alpha):
                 w = (1.0 - max(dist[i, a], r_min) / two_r) ** alpha
                 wgt[i, a] = w
                 weight[i] += w
-    heap = [(-weight[i], i) for i in range(m)]
+    heap = [(-weight[i] * bias[i], i) for i in range(m)]
     heapq.heapify(heap)
     alive = np.ones(m, np.bool_)
     left = m
     while left > n_out and len(heap) > 0:
         w, i = heapq.heappop(heap)
-        if not alive[i] or -w != weight[i]:
+        if not alive[i] or -w != weight[i] * bias[i]:
             continue  # removed already, or a stale entry
         alive[i] = False
         left -= 1
@@ -197,7 +198,7 @@ def eliminate_graph(nb, dist, n_out, r_max, r_min, alpha):
             j = nb[i, a]
             if j < m and alive[j] and wgt[i, a] > 0:
                 weight[j] -= wgt[i, a]
-                heapq.heappush(heap, (-weight[j], j))
+                heapq.heappush(heap, (-weight[j] * bias[j], j))
     return np.nonzero(alive)[0]
 
 

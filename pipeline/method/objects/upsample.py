@@ -70,6 +70,8 @@ def _check(points: np.ndarray, rate: float, cfg: UpsampleConfig, min_points: int
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {cfg.method!r}")
     if cfg.thinning not in ("poisson", "fps"):
         raise InputError(f"thinning must be 'poisson' or 'fps', got {cfg.thinning!r}")
+    if not (isinstance(cfg.input_bias, (int, float)) and math.isfinite(cfg.input_bias) and cfg.input_bias > 0):
+        raise InputError(f"input_bias must be a number > 0, got {cfg.input_bias!r}")
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate >= 1):
         raise InputError(f"rate must be a number >= 1, got {rate!r}")
     points = validate_cloud(points, min_points=min_points, what="input cloud")[:, :3]
@@ -79,14 +81,21 @@ def _check(points: np.ndarray, rate: float, cfg: UpsampleConfig, min_points: int
 
 
 def eliminate(
-    candidates: np.ndarray, target: int, area: float, normals: np.ndarray | None = None, plane_tau: float = 0.0
+    candidates: np.ndarray,
+    target: int,
+    area: float,
+    normals: np.ndarray | None = None,
+    plane_tau: float = 0.0,
+    bias: np.ndarray | None = None,
 ) -> np.ndarray:
     """`target` of candidates (C, 3) float64 as (target, 3) float64 by weighted sample
     elimination with open3d's parameters (alpha 8, r_max = 2 sqrt(A / (2 sqrt(3) N)), r_min =
     r_max / 2 (1 - (N / C)^1.5)) but neighbours from a uniform grid (kernels): linear
     time, ~3x faster than open3d's KD-tree version at 11k candidates, same figures on the oracle
     shapes. `area` as for poisson_eliminate (pass an under-estimate). With normals (C, 3) and
-    plane_tau > 0, pairs across a thin part are not neighbours (kernels.drop_across)."""
+    plane_tau > 0, pairs across a thin part are not neighbours (kernels.drop_across). bias (C,)
+    (> 0, default all 1) scales each candidate's weight where the heaviest is picked for removal
+    (kernels.eliminate_graph): > 1 goes earlier."""
     from pipeline.method.objects.kernels import drop_across, eliminate_graph, radius_neighbours
 
     pts = np.ascontiguousarray(candidates[:, :3], np.float64)
@@ -98,8 +107,12 @@ def eliminate(
         if normals.shape != pts.shape:
             raise ValueError(f"normals {normals.shape} for candidates {pts.shape}")
         drop_across(pts, np.ascontiguousarray(normals, np.float64), nb, dist, plane_tau, PARALLEL)
+    if bias is None:
+        bias = np.ones(len(pts))
+    elif bias.shape != (len(pts),):
+        raise ValueError(f"bias {bias.shape} for candidates {pts.shape}")
     r_min = r * (1 - (target / len(pts)) ** 1.5)
-    keep = eliminate_graph(nb, dist, target, r, r_min, 8.0)
+    keep = eliminate_graph(nb, dist, target, r, r_min, 8.0, np.ascontiguousarray(bias, np.float64))
     return pts[keep]
 
 
@@ -110,14 +123,18 @@ def thin(
     area: float,
     fast: bool = False,
     normals: np.ndarray | None = None,
+    n_inputs: int = 0,
 ) -> np.ndarray:
     """Exactly `target` of candidates (C, 3) float64 (C >= target) as (target, 3) float32:
     sample elimination (cfg.thinning "poisson"; `area` the input's surface area, of which 0.8 is
     passed as a safe under-estimate, see poisson_eliminate; `fast`: the grid version, `eliminate`,
-    which reads the candidates' normals (C, 3) when cfg.plane_tau > 0) or FPS from a seeded
-    random start."""
+    which reads the candidates' normals (C, 3) when cfg.plane_tau > 0 and orders the first
+    n_inputs candidates, the input points, by cfg.input_bias x their weight) or FPS from a
+    seeded random start."""
     if cfg.thinning == "poisson" and fast:
-        return eliminate(candidates, target, 0.8 * area, normals, cfg.plane_tau).astype(np.float32)
+        bias = np.ones(len(candidates))
+        bias[:n_inputs] = cfg.input_bias
+        return eliminate(candidates, target, 0.8 * area, normals, cfg.plane_tau, bias).astype(np.float32)
     if cfg.thinning == "poisson":
         return poisson_eliminate(candidates, target, 0.8 * area).astype(np.float32)
     start = np.random.default_rng(cfg.seed).integers(len(candidates))
@@ -248,7 +265,8 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
     seed's nearest input) off
     the surface are dropped; if fewer than the new points needed remain, the most confident
     dropped ones are taken back, so the count is always exact. The input points are kept as
-    candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n) and
+    candidates (cfg.with_input), then sample elimination (or FPS) thins to floor(r n) (with
+    cfg.input_bias > 1, an input before a projection of about the same weight; off), and
     cfg.relax_steps tangent repulsion steps even the thinned points out (`relax`)."""
     from pipeline.method.objects.net import build_graph, graph_seeds
 
@@ -293,7 +311,7 @@ def upsample_graph(points: np.ndarray, rate: float, projector, cfg: UpsampleConf
             kth = np.linalg.norm(g.points[g.nb[:, k - 1]] - g.points, axis=1)
             normals = plane_normals(g, kept, dirs[keep], cfg) if cfg.plane_tau > 0 else None
             area = float(point_areas(kth, k).sum()) * frame.scale**2
-            out = thin(world, target, cfg, area, fast=True, normals=normals)
+            out = thin(world, target, cfg, area, fast=True, normals=normals, n_inputs=n if cfg.with_input else 0)
     if cfg.relax_steps > 0 and len(world) > target:
         with timer.stage("relax"):
             out = relax(out, g, frame, area, cfg.relax_steps)
