@@ -74,8 +74,17 @@ def _upsample_config(args, base: UpsampleConfig | None = None) -> UpsampleConfig
 
 
 def register(sub) -> None:
-    """Add upsample, upsample-scan, train, train-scan, train-context and demo, one parser builder each."""
-    for add in (_add_upsample, _add_upsample_scan, _add_train, _add_train_scan, _add_train_context, _add_demo):
+    """Add upsample, upsample-scan, train, train-scan, train-context, train-image and demo, one parser
+    builder each."""
+    for add in (
+        _add_upsample,
+        _add_upsample_scan,
+        _add_train,
+        _add_train_scan,
+        _add_train_context,
+        _add_train_image,
+        _add_demo,
+    ):
         add(sub)
 
 
@@ -347,6 +356,61 @@ def cmd_train_scan(args) -> int:
         open_sources(path)
     train_scan(cfg, resume=args.resume, progress=sys.stderr.isatty())
     return 0
+
+
+def _add_train_image(sub) -> None:
+    p = sub.add_parser(
+        "train-image",
+        help="train the sensor-image model (a CNN over a denser sensor's range image that fills the rows "
+        "the input lacks; `--seeding grid --model`) on raw scans and/or simulated streets (self-supervised: "
+        "dropped rows)",
+    )
+    add_train_image_options(p)
+    p.set_defaults(func=cmd_train_image)
+
+
+def cmd_train_image(args) -> int:
+    from pipeline.training.config import ImageTrainConfig
+    from pipeline.training.image_train import train_image
+
+    keys = ("out", "scans", "scan_frames", "scenes", "frames", "grid", "keep_every", "other_p", "steps", "lr")
+    train_image(ImageTrainConfig(**{k: getattr(args, k) for k in keys + ("seed", "threads", "init")}))
+    return 0
+
+
+def add_train_image_options(p) -> None:
+    """`sapcu train-image`'s options (defaults: pipeline.training.config.ImageTrainConfig)."""
+    from pipeline.training.config import ImageTrainConfig
+
+    d = ImageTrainConfig.__dataclass_fields__
+    p.add_argument("--out", default=d["out"].default, help="run folder: model.pt, loss.csv, config.json")
+    p.add_argument(
+        "--scans",
+        nargs="*",
+        default=[],
+        metavar="PATH",
+        help="full-resolution scans whose dropped rows label the model: KITTI .bin files, .bin folders, "
+        "KITTI raw drives or odometry sequences, bags, any format upsample-scan reads",
+    )
+    p.add_argument("--scan-frames", type=int, default=d["scan_frames"].default, help="frames per dataset (0 = all)")
+    p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
+    p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
+    p.add_argument(
+        "--grid",
+        type=float,
+        nargs=4,
+        default=d["grid"].default,
+        metavar=("DOWN", "UP", "ROWS", "COLS"),
+        help="the denser sensor's image: lowest and highest rows' elevations (deg), rows, columns "
+        "(default: the HDL-64E's, KITTI's range-image convention)",
+    )
+    p.add_argument("--keep-every", type=int, default=d["keep_every"].default, help="one row in K kept (4: 16 -> 64)")
+    p.add_argument("--other-p", type=float, default=d["other_p"].default, help="share of crops keeping 1 in 2..8")
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--lr", type=float, default=d["lr"].default)
+    p.add_argument("--seed", type=int, default=d["seed"].default)
+    p.add_argument("--threads", type=int, default=d["threads"].default, help="torch CPU threads (0 = all cores)")
+    p.add_argument("--init", default=None, help="a sensor-image model to fine-tune")
 
 
 def cmd_train_context(args) -> int:

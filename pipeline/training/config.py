@@ -3,7 +3,8 @@ for its help when it builds the parser, and importing torch for that cost every 
 command 1.4 s. TrainConfig: the paper's per-seed networks (pipeline.training.train);
 ObjectTrainConfig: the graph method's (pipeline.training.object_train); ScanTrainConfig: the scan
 networks (pipeline.training.scan_train); ContextTrainConfig: the scene-context range model
-(pipeline.training.context_train)."""
+(pipeline.training.context_train); ImageTrainConfig: the sensor-image model
+(pipeline.training.image_train)."""
 
 from __future__ import annotations
 
@@ -120,3 +121,31 @@ class ContextTrainConfig:
     threads: int = 1
     init: str | None = None
     spec: dict = field(default_factory=lambda: _spec("scan.context", "ContextSpec"))
+
+
+@dataclass
+class ImageTrainConfig:
+    """`sapcu train-image`: the sensor-image model (pipeline.training.image_train)."""
+
+    out: str = "runs/img"
+    scans: tuple = ()  # full-resolution scans / datasets (pipeline.training.scan_sources)
+    scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
+    scenes: int = 4  # simulated streets (seeds 1000..; none is the demo's drive)
+    frames: int = 1  # scans per street
+    # The sensor image (the output's grid): lowest and highest rows' elevations (deg), rows,
+    # columns; by default the HDL-64E's of KITTI, the range-image protocol's.
+    grid: tuple = (-24.8, 2.0, 64, 1024)
+    keep_every: int = 4  # one row in keep_every kept (16 -> 64 beams) ...
+    other_p: float = 0.3  # ... or, on this share of the steps, one in k = 2..8
+    phase_p: float = 0.5  # share of the steps keeping the lowest row (else any phase)
+    crop: int = 256  # columns per training crop
+    batch: int = 2  # crops per step
+    steps: int = 1500
+    lr: float = 2e-3
+    absent_weight: float = 3.0  # weight of the return / no-return loss against metres of range
+    min_range: float = 1.0
+    max_range: float = 120.0
+    seed: int = 0
+    threads: int = 0
+    init: str | None = None
+    spec: dict = field(default_factory=lambda: _spec("scan.image_model", "ImageSpec"))

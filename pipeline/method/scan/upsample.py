@@ -13,7 +13,10 @@ seams; a batch of consecutive seeds is a tile of the range image (the patches of
 
 Sensor grid (`seeding="grid"`, pipeline.method.scan.grid): the scan a sensor with r times the
 beams would make, r - 1 virtual beams per ring, one seed per input point and beam, projected by
-the same networks and put back on its beam; for range-image outputs (16 -> 64 beams).
+the same networks and put back on its beam; for range-image outputs (16 -> 64 beams). With a
+sensor-image model (`--model models/sapcu_image.pt`, pipeline.method.scan.image_model) the
+denser sensor is that model's grid, whose CNN fills the rows the input lacks (upsample_image):
+on the 16 -> 64 beam benchmark the one that pays (docs/scan_context.md).
 
 Reference (`seeding="voxel"`, the paper's seeding over patches, issue 4):
 
@@ -100,17 +103,20 @@ def load_scan_projector(cfg: ScanConfig, model: str | None = None):
     """The projector the configured seeding reads: for "rangeimage" and "grid", the encode-once
     per-seed networks of pipeline.method.scan.net (models/sapcu_scan.pt) by default, or the file
     `model` names, whichever kind it holds (those networks, or a scene-context range model of
-    pipeline.method.scan.context, e.g. models/sapcu_context.pt: not the default, as it does not
-    yet beat them, docs/scan_context.md); for "voxel" the paper's per-seed networks."""
+    pipeline.method.scan.context, e.g. models/sapcu_context.pt, or a sensor-image model of
+    pipeline.method.scan.image_model, models/sapcu_image.pt, for "grid": selectable, as each fits
+    one kind of output, docs/scan_context.md); for "voxel" the paper's per-seed networks."""
     if cfg.seeding == "voxel":
         from pipeline.method.common.projector import load_projector
 
         return load_projector(model or None, device=cfg.upsample.device)
     from pipeline.method.common.networks import model_format
-    from pipeline.method.scan import context, net
+    from pipeline.method.scan import context, image_model, net
 
     if model and model_format(model) == context.FORMAT:
         return context.load_context_projector(model, device=cfg.upsample.device)
+    if model and model_format(model) == image_model.FORMAT:
+        return image_model.load_image_projector(model, device=cfg.upsample.device)
     return net.load_scan_net(model or None, device=cfg.upsample.device)
 
 
@@ -124,13 +130,14 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         raise InputError(f"seeding must be one of {', '.join(SEEDINGS)}, got {cfg.seeding!r}")
     if not (math.isfinite(cfg.rate) and cfg.rate >= 1):
         raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
-    if cfg.seeding == "grid":
+    if projector is None:
+        projector = load_scan_projector(cfg)
+    image = cfg.seeding == "grid" and getattr(projector, "image_model", False)
+    if cfg.seeding == "grid" and not image:
         beam_count(cfg.rate)  # a whole number of virtual beams per ring, before any work
     scan = validate_cloud(scan, min_points=1, what="scan")
     if scan.shape[1] < 4:
         scan = np.hstack([scan[:, :3], np.zeros((len(scan), 1), np.float32)])
-    if projector is None:
-        projector = load_scan_projector(cfg)
     timer = StageTimer()
     t_start = time.perf_counter()
     with timer.stage("region"):
@@ -146,6 +153,7 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
             )
         target_new = target_count(n, cfg.rate) - n
     path = {"rangeimage": upsample_rangeimage, "grid": upsample_grid, "voxel": upsample_voxel}[cfg.seeding]
+    path = upsample_image if image else path
     res = path(pts, target_new, cfg, projector, timer, rings)
     res.timings["total"] = time.perf_counter() - t_start
     return res
@@ -260,6 +268,29 @@ def upsample_grid(
         ring = np.concatenate([beam_of_ring(img.ring, beams), seeds.beam[chosen]])
         ring = ring.astype(np.uint16) if len(img.ring_elevation) * (beams + 1) <= 65536 else None
     return ScanResult(out, timer.seconds, n, len(seeds.key), len(img.ring_elevation), img.ring_source, ring)
+
+
+def upsample_image(
+    pts: np.ndarray, target_new: int, cfg: ScanConfig, projector, timer: StageTimer, rings=None
+) -> ScanResult:
+    """The grid seeding with a sensor-image model (pipeline.method.scan.image_model) on the
+    region's points pts (n, 4): the model's grid is the denser sensor, its pixels in the rows
+    the input does not cover are the seeds; the exact count goes to those it expects to hold a
+    return (`place_points`). Each point's ring is its row of that grid, top first; reflectance
+    from the 3 nearest input points. The data's rings are not needed (the grid bins by elevation)."""
+    from pipeline.method.scan.image_model import place_points
+
+    grid = projector.grid
+    with timer.stage("encode"):
+        pred = projector.predict(pts[:, :3])
+    with timer.stage("seeds"):
+        xyz, row, _ = place_points(pred, grid, target_new)
+    with timer.stage("thin"):  # the name the other paths give their last stage
+        refl = interpolate_reflectance(build_tree(pts[:, :3]), pts[:, 3], xyz)
+        out = np.vstack([pts, np.hstack([xyz, refl[:, None]]).astype(np.float32)])
+        in_row = grid.pixels(pts[:, :3])[0]
+        ring = (grid.rows - 1 - np.clip(np.r_[in_row, row], 0, grid.rows - 1)).astype(np.uint16)
+    return ScanResult(out, timer.seconds, len(pts), int(pred.fill.sum()), 0, "sensor grid", ring)
 
 
 def _range_image(pts: np.ndarray, rings=None) -> RangeImage:
