@@ -239,3 +239,32 @@ def test_a_grid_node_with_an_image_model_publishes_4x_with_each_point_s_row_as_r
     want = upsample_scan(sparse, cfg, untrained)
     np.testing.assert_allclose(np.asarray(c.points)[:, :4], want.points, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(c.points)[:, 4], want.ring)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "args, what",
+    [
+        (["--scans", "MISSING/no.bin"], "no.bin"),
+        (["--grid", "2", "-24.8", "64", "1024"], "sensor grid"),
+    ],
+)
+def test_train_image_cli_refuses_bad_input_in_one_line(tmp_path, args, what):
+    import subprocess
+    import sys
+
+    args = [a.replace("MISSING", str(tmp_path)) for a in args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.app.cli",
+        "train-image",
+        "--scenes",
+        "0",
+        "--out",
+        str(tmp_path / "r"),
+        *args,
+    ]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and what in lines[0] and "Traceback" not in p.stderr

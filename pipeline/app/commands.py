@@ -378,39 +378,55 @@ def cmd_train_image(args) -> int:
     return 0
 
 
-def add_train_image_options(p) -> None:
-    """`sapcu train-image`'s options (defaults: pipeline.training.config.ImageTrainConfig)."""
-    from pipeline.training.config import ImageTrainConfig
-
-    d = ImageTrainConfig.__dataclass_fields__
+def _add_raw_scan_training_options(p, d, what: str) -> None:
+    """The options train-context and train-image share (d: their config's dataclass fields):
+    the run folder and the raw scans / simulated streets they label themselves from."""
     p.add_argument("--out", default=d["out"].default, help="run folder: model.pt, loss.csv, config.json")
     p.add_argument(
         "--scans",
         nargs="*",
         default=[],
         metavar="PATH",
-        help="full-resolution scans whose dropped rows label the model: KITTI .bin files, .bin folders, "
-        "KITTI raw drives or odometry sequences, bags, any format upsample-scan reads",
+        help=f"full-resolution scans whose {what} label the model: KITTI .bin files, .bin folders, "
+        "KITTI raw drives or odometry sequences, bags",
     )
     p.add_argument("--scan-frames", type=int, default=d["scan_frames"].default, help="frames per dataset (0 = all)")
     p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
     p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
+
+
+def _add_image_option(p, flag: str, default, what: str) -> None:
+    """A uniform-elevation range image's DOWN UP ROWS COLS option."""
     p.add_argument(
-        "--grid",
+        flag,
         type=float,
         nargs=4,
-        default=d["grid"].default,
+        default=default,
         metavar=("DOWN", "UP", "ROWS", "COLS"),
-        help="the denser sensor's image: lowest and highest rows' elevations (deg), rows, columns "
+        help=f"{what}: lowest and highest rows' elevations (deg), rows, columns "
         "(default: the HDL-64E's, KITTI's range-image convention)",
     )
-    p.add_argument("--keep-every", type=int, default=d["keep_every"].default, help="one row in K kept (4: 16 -> 64)")
-    p.add_argument("--other-p", type=float, default=d["other_p"].default, help="share of crops keeping 1 in 2..8")
+
+
+def _add_run_options(p, d, model: str) -> None:
+    """--steps --lr --seed --threads --init of train-context and train-image."""
     p.add_argument("--steps", type=int, default=d["steps"].default)
     p.add_argument("--lr", type=float, default=d["lr"].default)
     p.add_argument("--seed", type=int, default=d["seed"].default)
     p.add_argument("--threads", type=int, default=d["threads"].default, help="torch CPU threads (0 = all cores)")
-    p.add_argument("--init", default=None, help="a sensor-image model to fine-tune")
+    p.add_argument("--init", default=None, help=f"a {model} to fine-tune")
+
+
+def add_train_image_options(p) -> None:
+    """`sapcu train-image`'s options (defaults: pipeline.training.config.ImageTrainConfig)."""
+    from pipeline.training.config import ImageTrainConfig
+
+    d = ImageTrainConfig.__dataclass_fields__
+    _add_raw_scan_training_options(p, d, "dropped rows")
+    _add_image_option(p, "--grid", d["grid"].default, "the denser sensor's image")
+    p.add_argument("--keep-every", type=int, default=d["keep_every"].default, help="one row in K kept (4: 16 -> 64)")
+    p.add_argument("--other-p", type=float, default=d["other_p"].default, help="share of crops keeping 1 in 2..8")
+    _add_run_options(p, d, "sensor-image model")
 
 
 def cmd_train_context(args) -> int:
@@ -442,18 +458,7 @@ def add_train_context_options(p) -> None:
     from pipeline.training.config import ContextTrainConfig
 
     d = ContextTrainConfig.__dataclass_fields__
-    p.add_argument("--out", default=d["out"].default, help="run folder: model.pt, loss.csv, config.json")
-    p.add_argument(
-        "--scans",
-        nargs="*",
-        default=[],
-        metavar="PATH",
-        help="full-resolution scans whose decimations they label: KITTI .bin files, .bin folders, "
-        "KITTI raw drives or odometry sequences, bags",
-    )
-    p.add_argument("--scan-frames", type=int, default=d["scan_frames"].default, help="frames per dataset (0 = all)")
-    p.add_argument("--scenes", type=int, default=d["scenes"].default, help="simulated streets (0 = --scans only)")
-    p.add_argument("--frames", type=int, default=d["frames"].default, help="scans per street")
+    _add_raw_scan_training_options(p, d, "decimations")
     p.add_argument("--mix", type=float, default=d["mix"].default, help="share of steps on --scans")
     p.add_argument(
         "--bins-p",
@@ -462,21 +467,9 @@ def add_train_context_options(p) -> None:
         help="share of the ring decimations that keep rows of a uniform-elevation image instead "
         "(the range-image protocol's input)",
     )
-    p.add_argument(
-        "--bins-image",
-        type=float,
-        nargs=4,
-        default=d["bins_image"].default,
-        metavar=("DOWN", "UP", "ROWS", "COLS"),
-        help="the uniform image of --bins-p: lowest and highest rows' elevations (deg), rows, columns "
-        "(default: the HDL-64E's, KITTI's range-image convention)",
-    )
-    p.add_argument("--steps", type=int, default=d["steps"].default)
-    p.add_argument("--lr", type=float, default=d["lr"].default)
+    _add_image_option(p, "--bins-image", d["bins_image"].default, "the uniform image of --bins-p")
     p.add_argument("--queries", type=int, default=d["queries"].default, help="labelled rays per step")
-    p.add_argument("--seed", type=int, default=d["seed"].default)
-    p.add_argument("--threads", type=int, default=d["threads"].default, help="torch CPU threads (0 = all cores)")
-    p.add_argument("--init", default=None, help="a context model to fine-tune")
+    _add_run_options(p, d, "context model")
 
 
 def cmd_demo(args) -> int:

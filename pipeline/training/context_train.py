@@ -21,10 +21,8 @@ model reads only the sparse scan. No dense ground truth, no other sensor, no mes
 
 from __future__ import annotations
 
-import csv
 import json
 import math
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,6 +33,7 @@ from pipeline.errors import InputError
 from pipeline.method.scan.context import LOG_R0, ContextImage, ContextNet, ContextProjector, ContextSpec, context_image
 from pipeline.method.scan.rangeimage import RangeImage, rings_look_valid
 from pipeline.training.config import ContextTrainConfig
+from pipeline.training.steps import optimise, run_steps
 
 
 @dataclass
@@ -272,32 +271,19 @@ def train_context(cfg: ContextTrainConfig, log=print) -> Path:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
-    t0, step, window = time.perf_counter(), 0, []
-    with open(out / "loss.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "loss", "nll", "bce", "mae_m", "seconds"])
-        while step < cfg.steps:
-            pool = real if real and (not sim or rng.random() < cfg.mix) else sim
-            b = make_batch(pool[int(rng.integers(len(pool)))], rng, cfg)
-            if b is None:
-                continue
-            loss, parts = batch_loss(net, b, cfg)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            step += 1
-            window.append([float(loss.detach()), parts["nll"], parts["bce"], parts["mae"]])
-            if step % 50 == 0 or step == cfg.steps:
-                m = np.mean(window, 0)
-                w.writerow([step, *np.round(m, 5), round(time.perf_counter() - t0, 1)])
-                fh.flush()
-                window = []
-                if step % 500 == 0 or step == cfg.steps:
-                    log(f"step {step}/{cfg.steps} loss {m[0]:.4f} nll {m[1]:.4f} bce {m[2]:.4f} mae {m[3]:.3f} m")
-                    _save(net, out / "model.pt", cfg, step, time.perf_counter() - t0)
-    log(f"wrote {out / 'model.pt'} ({time.perf_counter() - t0:.1f} s)")
+
+    def step() -> list[float] | None:
+        pool = real if real and (not sim or rng.random() < cfg.mix) else sim
+        b = make_batch(pool[int(rng.integers(len(pool)))], rng, cfg)
+        if b is None:
+            return None
+        loss, parts = batch_loss(net, b, cfg)
+        optimise(loss, net, opt, sched)
+        return [float(loss.detach()), parts["nll"], parts["bce"], parts["mae"]]
+
+    save = lambda done, seconds: _save(net, out / "model.pt", cfg, done, seconds)  # noqa: E731
+    seconds = run_steps(cfg.steps, step, out / "loss.csv", ["loss", "nll", "bce", "mae_m"], save, log)
+    log(f"wrote {out / 'model.pt'} ({seconds:.1f} s)")
     return out / "model.pt"
 
 

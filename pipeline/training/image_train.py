@@ -14,9 +14,7 @@ cross-entropy), the columns the scan covers only. No dense ground truth, no othe
 
 from __future__ import annotations
 
-import csv
 import json
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,6 +34,7 @@ from pipeline.method.scan.image_model import (
     scan_image,
 )
 from pipeline.training.config import ImageTrainConfig
+from pipeline.training.steps import optimise, run_steps
 
 
 @dataclass
@@ -135,28 +134,16 @@ def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
-    t0, window = time.perf_counter(), []
-    with open(out / "loss.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "loss", "l1_m", "bce", "seconds"])
-        for step in range(1, cfg.steps + 1):
-            crops = [make_crop(scans[int(rng.integers(len(scans)))], rng, cfg) for _ in range(cfg.batch)]
-            loss, parts = batch_loss(net, crops, cfg)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            window.append([float(loss.detach()), parts["l1"], parts["bce"]])
-            if step % 50 == 0 or step == cfg.steps:
-                m = np.mean(window, 0)
-                w.writerow([step, *np.round(m, 5), round(time.perf_counter() - t0, 1)])
-                fh.flush()
-                window = []
-                if step % 250 == 0 or step == cfg.steps:
-                    log(f"step {step}/{cfg.steps} loss {m[0]:.4f} l1 {m[1]:.3f} m bce {m[2]:.4f}")
-                    _save(net, out / "model.pt", cfg, step, time.perf_counter() - t0)
-    log(f"wrote {out / 'model.pt'} ({time.perf_counter() - t0:.1f} s)")
+
+    def step() -> list[float]:
+        crops = [make_crop(scans[int(rng.integers(len(scans)))], rng, cfg) for _ in range(cfg.batch)]
+        loss, parts = batch_loss(net, crops, cfg)
+        optimise(loss, net, opt, sched)
+        return [float(loss.detach()), parts["l1"], parts["bce"]]
+
+    save = lambda done, seconds: _save(net, out / "model.pt", cfg, done, seconds)  # noqa: E731
+    seconds = run_steps(cfg.steps, step, out / "loss.csv", ["loss", "l1_m", "bce"], save, log, log_every=250)
+    log(f"wrote {out / 'model.pt'} ({seconds:.1f} s)")
     return out / "model.pt"
 
 

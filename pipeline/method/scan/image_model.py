@@ -53,6 +53,12 @@ class SensorGrid:
     rows: int = 64
     cols: int = 1024
 
+    def __post_init__(self):
+        if not (self.up > self.down and self.rows >= 4 and self.cols >= 16):
+            raise InputError(
+                f"sensor grid {self.down} {self.up} {self.rows} {self.cols}: want DOWN < UP (deg), >= 4 rows, >= 16 columns"
+            )
+
     @property
     def step(self) -> float:
         """Elevation between rows, rad."""
