@@ -109,9 +109,10 @@ def input_rows(img: np.ndarray) -> np.ndarray:
 
 
 def network_input(img: np.ndarray, offset: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The CNN's input of a range image img (R, C) metres (its returns' offsets within their rows
-    offset (R, C), `scan_image`) whose rows kept (R,) bool are the input's: (IN_CHANNELS, R, C) float32, the start's log range / 10 m (R, C) float32 and where
-    it has one (R, C) bool. The start of a pixel between two input rows is the inverse range
+    """The CNN's input of a range image img (R, C) metres (its returns' offsets within their
+    rows offset (R, C), `scan_image`) whose rows kept (R,) bool are the input's:
+    (IN_CHANNELS, R, C) float32, the start's log range / 10 m (R, C) float32 and where it has
+    one (R, C) bool. The start of a pixel between two input rows is the inverse range
     lerped between their pixels in its column (on a flat ground the ground), the one that has a
     return where the other has none; below the lowest and above the highest input row, that
     row's. Channels: input row, return, log range, start, start present, row height, position
