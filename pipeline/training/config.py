@@ -130,7 +130,7 @@ class ImageTrainConfig:
     out: str = "runs/img"
     scans: tuple = ()  # full-resolution scans / datasets (pipeline.training.scan_sources)
     scan_frames: int = 8  # frames read per dataset, evenly spaced (0 = all)
-    scenes: int = 4  # simulated streets (seeds 1000..; none is the demo's drive)
+    scenes: int = 2  # simulated streets (seeds 1000..; none is the demo's drive)
     frames: int = 1  # scans per street
     # The sensor image (the output's grid): lowest and highest rows' elevations (deg), rows,
     # columns; by default the HDL-64E's of KITTI, the range-image protocol's.
@@ -140,7 +140,7 @@ class ImageTrainConfig:
     phase_p: float = 0.5  # share of the steps keeping the lowest row (else any phase)
     crop: int = 256  # columns per training crop
     batch: int = 2  # crops per step
-    steps: int = 1500
+    steps: int = 2000  # the shipped model: 3 runs of 2000, each --init the last (pipeline/models/README.md)
     lr: float = 2e-3
     absent_weight: float = 3.0  # weight of the return / no-return loss against metres of range
     min_range: float = 1.0

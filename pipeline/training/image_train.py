@@ -9,7 +9,7 @@ any phase. The dropped rows' pixels are the labels: their returns label the rang
 rays (L1 in metres, as the range-image protocol's MAE), their empty pixels "no return" (binary
 cross-entropy), the columns the scan covers only. No dense ground truth, no other sensor, no mesh.
 
-    sapcu train-image --out runs/img --scans A.bin B.bin --scenes 4 --steps 1500
+    sapcu train-image --out runs/img --scans A.bin B.bin --scenes 2 --steps 2000
 """
 
 from __future__ import annotations
