@@ -21,7 +21,6 @@ model reads only the sparse scan. No dense ground truth, no other sensor, no mes
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,7 +32,7 @@ from pipeline.errors import InputError
 from pipeline.method.scan.context import LOG_R0, ContextImage, ContextNet, ContextProjector, ContextSpec, context_image
 from pipeline.method.scan.rangeimage import RangeImage, rings_look_valid
 from pipeline.training.config import ContextTrainConfig
-from pipeline.training.steps import optimise, run_steps
+from pipeline.training.steps import optimise, run_steps, start_run
 
 
 @dataclass
@@ -258,19 +257,13 @@ def load_full_scans(cfg: ContextTrainConfig, log=print) -> tuple[list[FullScan],
 
 def train_context(cfg: ContextTrainConfig, log=print) -> Path:
     """Train (or fine-tune from cfg.init) and write OUT/model.pt, loss.csv, config.json."""
-    from pipeline.method.common.options import apply_threads
     from pipeline.method.scan.context import load_context_projector
 
-    apply_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    rng, out = start_run(cfg)
     real, sim = load_full_scans(cfg, log)
     net = load_context_projector(cfg.init).net.train() if cfg.init else ContextNet(ContextSpec(**cfg.spec))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
 
     def step() -> list[float] | None:
         pool = real if real and (not sim or rng.random() < cfg.mix) else sim

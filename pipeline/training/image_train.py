@@ -14,7 +14,6 @@ cross-entropy), the columns the scan covers only. No dense ground truth, no othe
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from pipeline.method.scan.image_model import (
     scan_image,
 )
 from pipeline.training.config import ImageTrainConfig
-from pipeline.training.steps import optimise, run_steps
+from pipeline.training.steps import optimise, run_steps, start_run
 
 
 @dataclass
@@ -120,20 +119,14 @@ def batch_loss(net: ImageNet, crops: list, cfg: ImageTrainConfig) -> tuple[torch
 
 def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     """Train (or fine-tune from cfg.init) and write OUT/model.pt, loss.csv, config.json."""
-    from pipeline.method.common.options import apply_threads
     from pipeline.method.scan.image_model import load_image_projector
 
-    apply_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    rng, out = start_run(cfg)
     spec = ImageSpec(**{**cfg.spec, "grid": list(cfg.grid)})
     net = load_image_projector(cfg.init).net.train() if cfg.init else ImageNet(spec)
     scans = load_scans(cfg, net.spec.sensor_grid, log)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
 
     def step() -> list[float]:
         crops = [make_crop(scans[int(rng.integers(len(scans)))], rng, cfg) for _ in range(cfg.batch)]

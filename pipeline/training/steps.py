@@ -1,14 +1,30 @@
-"""The step loop train-context and train-image share: optimise, average, log, checkpoint."""
+"""What train-context and train-image share: the run's start, the step loop (optimise,
+average, log, checkpoint)."""
 
 from __future__ import annotations
 
 import csv
+import json
 import time
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
+
+
+def start_run(cfg) -> tuple[np.random.Generator, Path]:
+    """Threads, seeds and the run folder with config.json, for a training config cfg (its
+    threads, seed, out): (the run's random generator, the folder)."""
+    from pipeline.method.common.options import apply_threads
+
+    apply_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
+    return np.random.default_rng(cfg.seed), out
 
 
 def optimise(loss: torch.Tensor, net: torch.nn.Module, opt, sched, clip: float = 5.0) -> None:
