@@ -116,7 +116,7 @@ def test_the_exact_count_goes_to_the_pixels_expecting_a_return(count):
     rng = np.random.default_rng(0)
     sure = rng.random((GRID.rows, GRID.cols)) < 0.6
     pred = _prediction(sure)
-    xyz, row, p = place_points(pred, GRID, count)
+    xyz, row = place_points(pred, GRID, count)
     assert len(xyz) == len(row) == count
     r, c, d = GRID.pixels(xyz)
     assert (r == row).all() and np.allclose(d, 10.0) and pred.fill[r, c].all()
@@ -132,7 +132,7 @@ def test_the_exact_count_goes_to_the_pixels_expecting_a_return(count):
 
 def test_a_small_count_fills_the_middle_of_each_gap_first():
     pred = _prediction(np.ones((GRID.rows, GRID.cols), bool))
-    _, row, _ = place_points(pred, GRID, 512 * 15)
+    _, row = place_points(pred, GRID, 512 * 15)
     assert set(np.unique(row)) == set(range(2, 62, 4))  # the middles of the 15 gaps between rows 0 .. 60
 
 
@@ -159,6 +159,12 @@ def test_grid_path_with_an_image_model_exact_count_rows_and_rings(sparse, untrai
     assert np.allclose(new[:, 3], 0.5)  # reflectance from the input's
     ground = (row >= 5) & (row <= 7)
     assert np.median(np.abs(new[ground, 2] - GROUND)) < 0.02  # the start lies on the ground
+
+
+@pytest.mark.parametrize("seeding", ["rangeimage", "voxel"])
+def test_an_image_model_on_another_seeding_is_one_clear_error(sparse, untrained, seeding):
+    with pytest.raises(InputError, match="use --seeding grid"):
+        upsample_scan(sparse, ScanConfig(rate=4.0, seeding=seeding), untrained)
 
 
 def test_model_file_loads_by_its_format_and_a_wrong_file_is_one_error(tmp_path, untrained):

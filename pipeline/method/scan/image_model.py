@@ -34,6 +34,7 @@ from torch import nn
 
 from pipeline.errors import InputError
 from pipeline.method.common.networks import load_model_file
+from pipeline.method.scan.grid import GOLDEN
 
 IMAGE_MODEL = Path(__file__).parents[2] / "models" / "sapcu_image.pt"
 FORMAT = "sapcu-scan-image-1"
@@ -108,6 +109,20 @@ def input_rows(img: np.ndarray) -> np.ndarray:
     return (img > 0).sum(1) >= MIN_ROW_SHARE * occupied
 
 
+def gaps(kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each row's place between the input rows kept (R,) bool: the input row at or below it a
+    (R,) int64, the one at or above it b (R,) and its position t (R,) float32 from a (0) to b
+    (1); below the lowest input row and above the highest, both that row and t = 0."""
+    rows = np.arange(len(kept))
+    krows = np.flatnonzero(kept)
+    if len(krows) == 0:
+        krows = np.array([0])
+    a = krows[np.clip(np.searchsorted(krows, rows, side="right") - 1, 0, len(krows) - 1)]
+    b = krows[np.clip(np.searchsorted(krows, rows, side="left"), 0, len(krows) - 1)]
+    t = np.where(b > a, (rows - a) / np.maximum(b - a, 1), 0.0).astype(np.float32)
+    return a, b, t
+
+
 def network_input(img: np.ndarray, offset: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The CNN's input of a range image img (R, C) metres (its returns' offsets within their
     rows offset (R, C), `scan_image`) whose rows kept (R,) bool are the input's:
@@ -119,15 +134,10 @@ def network_input(img: np.ndarray, offset: np.ndarray, kept: np.ndarray) -> tupl
     in the gap, gap length, return in the input row below / above, offset within the row."""
     R, C = img.shape
     rows = np.arange(R)
-    krows = np.flatnonzero(kept)
-    if len(krows) == 0:
-        krows = np.array([0])
     inp = np.where(kept[:, None], img, 0).astype(np.float32)
-    ia = np.clip(np.searchsorted(krows, rows, side="right") - 1, 0, len(krows) - 1)
-    ib = np.clip(np.searchsorted(krows, rows, side="left"), 0, len(krows) - 1)
-    a, b = krows[ia], krows[ib]
+    a, b, t = gaps(kept)
     gap = np.maximum(b - a, 1)
-    t = np.where(b > a, (rows - a) / gap, 0.0).astype(np.float32)[:, None]
+    t = t[:, None]
     ra, rb = inp[a], inp[b]
     both = (ra > 0) & (rb > 0)
     inv = (1 - t) / np.maximum(ra, 1e-3) + t / np.maximum(rb, 1e-3)
@@ -226,7 +236,6 @@ class ImageProjector:
     """Runs an ImageNet on a scan (torch on `device`, CUDA when present); `predict` gives the
     range and return probability of every pixel it should fill."""
 
-    sees_context = True
     image_model = True  # pipeline.method.scan.upsample routes the grid seeding to upsample_image
 
     def __init__(self, net: ImageNet, device: str = "auto", meta: dict | None = None):
@@ -266,16 +275,16 @@ def load_image_projector(path: str | Path | None = None, device: str = "auto") -
     return ImageProjector(net, device=device, meta=meta)
 
 
-def place_points(pred: ImagePrediction, grid: SensorGrid, count: int, seed: int = 0):
+def place_points(pred: ImagePrediction, grid: SensorGrid, count: int) -> tuple[np.ndarray, np.ndarray]:
     """The exact count: `count` new points on the pixels to fill, those the model expects to
     hold a return (p >= 0.5) first. With fewer such pixels than points each gets several, evenly
     spread across its azimuth bin (a denser sensor fires several times per bin: KITTI's HDL-64E
     ~2 per bin of 1024; at most MAX_PER_PIXEL, else one InputError); with more, the nearest the gap's middle first (a sparser fill keeps the
     rows between the input's), golden-ratio steps within a row. Returns points (count, 3)
-    float64 metres, their rows (count,) int64 and the p of their pixel (count,)."""
+    float64 metres and their rows (count,) int64."""
     rows, cols = np.nonzero(pred.fill)
     if count <= 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.float32)
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
     if count > MAX_PER_PIXEL * len(rows):
         raise InputError(
             f"scan: {count} new points for {len(rows)} pixels of the sensor image's rows the input lacks "
@@ -283,11 +292,7 @@ def place_points(pred: ImagePrediction, grid: SensorGrid, count: int, seed: int 
             "rows to a sparser scan; for this one use the scan networks (no --model)"
         )
     p = pred.p[rows, cols]
-    krows = np.flatnonzero(pred.kept)
-    below = krows[np.clip(np.searchsorted(krows, rows) - 1, 0, max(len(krows) - 1, 0))] if len(krows) else rows
-    above = krows[np.clip(np.searchsorted(krows, rows), 0, max(len(krows) - 1, 0))] if len(krows) else rows
-    t = np.where(above > below, (rows - below) / np.maximum(above - below, 1), 0.0)
-    key = np.abs(t - 0.5) + (np.arange(len(rows)) * 0.6180339887498949 % 1.0) * 1e-3
+    key = np.abs(gaps(pred.kept)[2][rows] - 0.5) + (np.arange(len(rows)) * GOLDEN % 1.0) * 1e-3
     order = np.lexsort((key, p < 0.5))
     sure = int((p >= 0.5).sum())
     n_pix = min(count, sure) if sure else min(count, len(rows))
@@ -299,4 +304,4 @@ def place_points(pred: ImagePrediction, grid: SensorGrid, count: int, seed: int 
     frac = (k + 0.5) / np.repeat(per, per)
     r, c = rows[pix_of], cols[pix_of]
     xyz = grid.rays(r, c + frac) * pred.range[r, c][:, None].astype(np.float64)
-    return xyz, r, p[pix_of]
+    return xyz, r

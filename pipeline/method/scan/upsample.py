@@ -132,7 +132,9 @@ def upsample_scan(scan: np.ndarray, cfg: ScanConfig | None = None, projector=Non
         raise InputError(f"rate must be >= 1, got {cfg.rate!r}")
     if projector is None:
         projector = load_scan_projector(cfg)
-    image = cfg.seeding == "grid" and getattr(projector, "image_model", False)
+    image = getattr(projector, "image_model", False)
+    if image and cfg.seeding != "grid":
+        raise InputError(f"a sensor-image model fills a denser sensor's grid: use --seeding grid, not {cfg.seeding!r}")
     if cfg.seeding == "grid" and not image:
         beam_count(cfg.rate)  # a whole number of virtual beams per ring, before any work
     scan = validate_cloud(scan, min_points=1, what="scan")
@@ -284,7 +286,7 @@ def upsample_image(
     with timer.stage("encode"):
         pred = projector.predict(pts[:, :3])
     with timer.stage("seeds"):
-        xyz, row, _ = place_points(pred, grid, target_new)
+        xyz, row = place_points(pred, grid, target_new)
     with timer.stage("thin"):  # the name the other paths give their last stage
         refl = interpolate_reflectance(build_tree(pts[:, :3]), pts[:, 3], xyz)
         out = np.vstack([pts, np.hstack([xyz, refl[:, None]]).astype(np.float32)])
