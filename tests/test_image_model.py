@@ -203,6 +203,9 @@ def test_train_image_on_a_scan_file_writes_a_model_the_grid_path_loads(tmp_path)
     assert proj.grid == GRID and proj.meta["train"]["steps"] == 4
     sparse = dense[np.isin(GRID.pixels(dense[:, :3])[0], np.arange(0, 64, 4))]
     assert len(upsample_scan(sparse, ScanConfig(rate=4.0, seeding="grid"), proj).points) == 4 * len(sparse)
+    other = dict(out=str(tmp_path / "run2"), init=str(model), grid=(-30.0, 10.0, 32, 512))
+    with pytest.raises(InputError, match="is not --grid"):  # a fine-tune keeps its model's grid
+        train_image(ImageTrainConfig(**{**cfg.__dict__, **other}), log=lambda *_: None)
 
 
 def test_train_image_refuses_scans_that_miss_the_grid(tmp_path):

@@ -124,6 +124,8 @@ def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     rng, out = start_run(cfg)
     spec = ImageSpec(**{**cfg.spec, "grid": list(cfg.grid)})
     net = load_image_projector(cfg.init).net.train() if cfg.init else ImageNet(spec)
+    if net.spec.sensor_grid != spec.sensor_grid:  # a fine-tune keeps its model's grid
+        raise InputError(f"--init {cfg.init}: its grid {net.spec.grid} is not --grid {list(cfg.grid)}")
     scans = load_scans(cfg, net.spec.sensor_grid, log)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
