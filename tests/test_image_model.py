@@ -16,10 +16,13 @@ from pipeline.method.scan.image_model import (
     ImageProjector,
     ImageSpec,
     SensorGrid,
+    fit_lasers,
     input_rows,
+    laser_channels,
     network_input,
     place_points,
     scan_image,
+    with_lasers,
 )
 from pipeline.method.scan.upsample import load_scan_projector, upsample_scan
 from pipeline.synthetic.surfaces import Box, Plane, Union
@@ -102,6 +105,42 @@ def test_the_start_between_input_rows_lies_on_a_flat_ground(sparse):
     assert has2[6, cols].all() and np.allclose(np.exp(log_start2[6, cols] + np.log(10.0)), img[4, cols], rtol=1e-5)
 
 
+def test_with_a_laser_table_the_start_is_the_ground_at_the_pixel_s_own_laser(untrained):
+    """Lasers up to 0.4 rows off their rows' centres, each its own way, and 0.15 m above the
+    origin (as KITTI's HDL-64E's sit): the start lerped at each pixel's own laser's elevation,
+    between the elevations the input returns lie at, is the ground there; at the rows' centres
+    it is not."""
+    rows = np.arange(64)[::-1]  # top first
+    el = GRID.down + (rows + (rows * 0.37) % 0.8 - 0.4) * np.degrees(GRID.step)
+    dirs = Sensor(elevations_deg=list(el), azimuth_step_deg=0.35).directions()
+    origin = np.array([0, 0, 0.15], np.float32)
+    t, _ = Raycaster(Plane(GROUND, (-40, 40), (-40, 40)).mesh()).cast(origin, dirs)
+    ok = np.isfinite(t) & (t < 25)
+    pts = origin + dirs[ok] * t[ok, None]
+    lasers = np.c_[el, np.full(64, 0.15)]  # the sensor's table (on a flat ground alone fit_lasers cannot tell e from h)
+    full = scan_image(pts, GRID)[0]
+    keep = np.isin(GRID.pixels(pts)[0], np.arange(0, 64, 4))
+    img, offset = scan_image(pts[keep], GRID)
+    kept = input_rows(img)
+    sel = ~kept[:, None] & (full > 0) & (full > 8)  # the far ground, where a row's height is metres of range
+    sel[np.flatnonzero(kept).max() :] = False  # between input rows
+    starts = []
+    for table in (None, lasers):
+        _, log_start, has = network_input(img, offset, kept, GRID, table)
+        assert has[sel].all()
+        starts.append(np.exp(log_start + np.log(10.0)))
+    centre, laser_at = (np.median(np.abs(s[sel] - full[sel])) for s in starts)
+    assert sel.sum() > 500 and laser_at < 0.02 and laser_at < centre / 5, (laser_at, centre)
+    # The new points (an untrained model answers the start) lie on the ground, each at its laser.
+    heights = []
+    for proj in (untrained, ImageProjector(with_lasers(untrained.net, lasers), device="cpu")):
+        pred = proj.predict(pts[keep])
+        new, row = place_points(pred, GRID, int(pred.fill.sum()))
+        far = (np.linalg.norm(new, axis=1) > 8) & (row < np.flatnonzero(kept).max())  # between input rows
+        heights.append(np.median(np.abs(new[far, 2] - GROUND)))
+    assert heights[1] < 0.01 and heights[1] < heights[0] / 5, heights
+
+
 def _prediction(p_sure: np.ndarray) -> ImagePrediction:
     """A prediction on GRID: rows 0, 4, ... kept, every other pixel to fill at 10 m, p from p_sure (R, C) bool."""
     kept = np.arange(GRID.rows) % 4 == 0
@@ -128,6 +167,74 @@ def test_the_exact_count_goes_to_the_pixels_expecting_a_return(count):
         assert sure[r, c].all()  # several per pixel, never in one expecting none
         per = np.bincount(r * GRID.cols + c)[np.unique(r * GRID.cols + c)]
         assert per.max() - per.min() <= 1 and len(per) == n_sure
+
+
+def test_fit_lasers_finds_each_laser_s_elevation_and_vertical_offset():
+    """Lasers h metres above the sensor's origin, seen from the origin, climb with h / range:
+    the fit gives back each laser's elevation and offset from the points alone."""
+    rng = np.random.default_rng(0)
+    truth = np.array([[1.5, 0.20], [-3.0, 0.12], [-12.0, 0.16]])
+    pts, ring = [], []
+    for k, (e, h) in enumerate(truth):
+        d = rng.uniform(3, 60, 400)  # horizontal range of each return from the laser, metres
+        az = rng.uniform(0, 2 * np.pi, 400)
+        pts.append(np.c_[d * np.cos(az), d * np.sin(az), h + d * np.tan(np.radians(e))])
+        ring.append(np.full(400, k))
+    fit = fit_lasers(np.vstack(pts), np.concatenate(ring))
+    np.testing.assert_allclose(fit, truth, atol=1e-6)
+
+
+def test_laser_channels_count_the_lasers_a_row_holds_at_that_range():
+    grid = SensorGrid(-10.0, 10.0, 21, 16)  # rows 1 deg apart, row i at -10 + i deg
+    lasers = np.array([[0.0, 0.0], [0.3, 0.0], [-5.2, 0.5]])  # two in row 10, one climbing with 1 / range
+    start = np.full((grid.rows, grid.cols), 10.0)
+    start[:, 8:] = 0  # no start: no channels
+    ch = laser_channels(lasers, grid, start)
+    assert ch.shape == (3, grid.rows, grid.cols)
+    assert ch[0, 10, 0] == 1.0 and ch[1, 10, 0] == pytest.approx(0.0, abs=1e-3)  # 2 lasers / 2, the lowest at 0
+    assert ch[0, 9, 0] == 0 and ch[2, 9, 0] == pytest.approx(1.0, abs=1e-3)  # none: the nearest 1 row up
+    # 0.5 m above the origin at 10 m horizontal: -5.2 deg climbs to atan(tan(-5.2 deg) + 0.05), row 7.9
+    row = np.degrees(np.arctan(np.tan(np.radians(-5.2)) + 0.5 / (10 * np.cos(np.radians(-2))))) + 10
+    assert ch[0, 8, 0] == 0.5 and ch[1, 8, 0] == pytest.approx(row - 8, abs=0.02)
+    assert not ch[:, :, 8:].any()
+
+
+def test_a_model_grown_to_read_the_laser_channels_answers_as_before_whatever_they_say(untrained):
+    """Fine-tuning a model without a laser table grows its input: the new weights are 0."""
+    grown = with_lasers(untrained.net, np.array([[0.0, 0.1], [-10.0, 0.2]]))
+    assert grown.spec.in_channels == untrained.net.spec.in_channels + 3
+    torch.manual_seed(1)
+    old, extra = torch.randn(1, untrained.net.spec.in_channels, 16, 64), torch.randn(1, 3, 16, 64)
+    torch.nn.init.normal_(untrained.net.out.weight)  # an answer that depends on the input
+    grown.out.weight.data.copy_(untrained.net.out.weight)
+    with torch.no_grad():
+        a, b = untrained.net(old), grown(torch.cat([old, extra], 1))
+    torch.nn.init.zeros_(untrained.net.out.weight)  # the fixture stays untrained
+    torch.testing.assert_close(a, b)
+
+
+def test_the_shipped_model_carries_the_hdl64e_s_laser_table():
+    """pipeline/models/sapcu_image.pt: KITTI's HDL-64E's 64 lasers, top first, +2 .. -25 deg,
+    each 0.1-0.25 m off the sensor's axis (fitted on its training's full scan)."""
+    from pipeline.method.scan.image_model import load_image_projector
+
+    lasers = np.asarray(load_image_projector(device="cpu").net.spec.lasers)
+    assert lasers.shape == (64, 2) and (np.diff(lasers[:, 0]) < 0).all()
+    assert 1.5 < lasers[0, 0] < 2.5 and -25.5 < lasers[-1, 0] < -24.5
+    assert ((lasers[:, 1] > 0.1) & (lasers[:, 1] < 0.25)).all()
+
+
+def test_the_network_sees_tens_of_pixels_around_each_seed():
+    """The shipped network's receptive field (issue 23: >= ~30 x 30 pixels): one output pixel
+    depends on every row of the 64-row image and on 265 columns."""
+    torch.manual_seed(0)
+    net = ImageNet(ImageSpec())
+    torch.nn.init.normal_(net.out.weight)
+    x = torch.zeros(1, net.spec.in_channels, 64, 512, requires_grad=True)
+    net(x)[0, 1, 32, 256].backward()
+    g = x.grad.abs().sum((0, 1))
+    rows, cols = torch.nonzero(g.sum(1)).flatten(), torch.nonzero(g.sum(0)).flatten()
+    assert (rows.min(), rows.max()) == (0, 63) and int(cols.max() - cols.min()) + 1 == 265
 
 
 def test_a_small_count_fills_the_middle_of_each_gap_first():
@@ -201,6 +308,7 @@ def test_train_image_on_a_scan_file_writes_a_model_the_grid_path_loads(tmp_path)
     assert rows[0].startswith("step,loss") and rows[-1].startswith("4,")
     proj = load_scan_projector(ScanConfig(seeding="grid"), str(model))
     assert proj.grid == GRID and proj.meta["train"]["steps"] == 4
+    assert len(proj.net.spec.lasers) == 64 and proj.net.spec.in_channels == 14  # the scan's 64 beams
     sparse = dense[np.isin(GRID.pixels(dense[:, :3])[0], np.arange(0, 64, 4))]
     assert len(upsample_scan(sparse, ScanConfig(rate=4.0, seeding="grid"), proj).points) == 4 * len(sparse)
     other = dict(out=str(tmp_path / "run2"), init=str(model), grid=(-30.0, 10.0, 32, 512))
@@ -256,6 +364,8 @@ def test_a_grid_node_with_an_image_model_publishes_4x_with_each_point_s_row_as_r
     [
         (["--scans", "MISSING/no.bin"], "no.bin"),
         (["--grid", "2", "-24.8", "64", "1024"], "sensor grid"),
+        (["--spec", "{channels: 8}"], "not JSON"),
+        (["--spec", '{"width": 8}'], "want a JSON object of some of"),
     ],
 )
 def test_train_image_cli_refuses_bad_input_in_one_line(tmp_path, args, what):

@@ -374,8 +374,27 @@ def cmd_train_image(args) -> int:
     from pipeline.training.image_train import train_image
 
     keys = ("out", "scans", "scan_frames", "scenes", "frames", "grid", "keep_every", "other_p", "steps", "lr")
-    train_image(ImageTrainConfig(**{k: getattr(args, k) for k in keys + ("seed", "threads", "init")}))
+    cfg = ImageTrainConfig(
+        **{k: getattr(args, k) for k in keys + ("seed", "threads", "init")}, lasers=not args.no_lasers
+    )
+    cfg.spec = _spec_overrides(cfg.spec, args.spec)
+    train_image(cfg)
     return 0
+
+
+def _spec_overrides(spec: dict, text: str | None) -> dict:
+    """The network spec with --spec's JSON object over it, or one InputError naming what is wrong."""
+    import json
+
+    if not text:
+        return spec
+    try:
+        over = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"--spec {text!r}: not JSON ({e.msg})") from None
+    if not isinstance(over, dict) or set(over) - set(spec):
+        raise InputError(f"--spec {text!r}: want a JSON object of some of {sorted(spec)}")
+    return {**spec, **over}
 
 
 def _add_raw_scan_training_options(p, d, what: str) -> None:
@@ -426,6 +445,18 @@ def add_train_image_options(p) -> None:
     _add_image_option(p, "--grid", d["grid"].default, "the denser sensor's image")
     p.add_argument("--keep-every", type=int, default=d["keep_every"].default, help="one row in K kept (4: 16 -> 64)")
     p.add_argument("--other-p", type=float, default=d["other_p"].default, help="share of crops keeping 1 in 2..8")
+    p.add_argument(
+        "--no-lasers",
+        action="store_true",
+        help="no laser table: the network is not told where the sensor's lasers fall (an ablation)",
+    )
+    p.add_argument(
+        "--spec",
+        default=None,
+        metavar="JSON",
+        help="the network, over the defaults (pipeline.method.scan.image_model.ImageSpec), e.g. "
+        "'{\"dilations\": [[1, 1], [1, 1]]}'; a fine-tune (--init) keeps its model's",
+    )
     _add_run_options(p, d, "sensor-image model")
 
 

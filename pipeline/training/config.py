@@ -143,6 +143,9 @@ class ImageTrainConfig:
     steps: int = 2000  # the shipped model: 3 runs of 2000, each --init the last (pipeline/models/README.md)
     lr: float = 2e-3
     absent_weight: float = 3.0  # weight of the return / no-return loss against metres of range
+    # Fit the sensor's laser table on the full-resolution scans and show the network where its
+    # lasers fall (image_model.laser_channels); a fine-tune of a model without one grows it.
+    lasers: bool = True
     min_range: float = 1.0
     max_range: float = 120.0
     seed: int = 0

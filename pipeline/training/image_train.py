@@ -8,6 +8,9 @@ one row in `keep_every` (on a share `other_p` of the crops one in k = 2..8), at 
 any phase. The dropped rows' pixels are the labels: their returns label the range along their
 rays (L1 in metres, as the range-image protocol's MAE), their empty pixels "no return" (binary
 cross-entropy), the columns the scan covers only. No dense ground truth, no other sensor, no mesh.
+The sensor's laser table (image_model.fit_lasers) is fitted on the same raw scans, per laser the
+median over the ones showing every laser (360-degree scans), and kept in the model; a simulated
+street's sensor has its own.
 
     sapcu train-image --out runs/img --scans A.bin B.bin --scenes 2 --steps 2000
 """
@@ -28,9 +31,11 @@ from pipeline.method.scan.image_model import (
     ImageProjector,
     ImageSpec,
     SensorGrid,
+    fit_lasers,
     input_rows,
     network_input,
     scan_image,
+    with_lasers,
 )
 from pipeline.training.config import ImageTrainConfig
 from pipeline.training.steps import optimise, run_steps, start_run
@@ -39,12 +44,15 @@ from pipeline.training.steps import optimise, run_steps, start_run
 @dataclass
 class BinnedScan:
     """One full-resolution scan on the sensor grid: image (rows, cols) float32 metres (0: no
-    return), its returns' offsets within their rows (rows, cols) and the columns it covers (cols,) bool."""
+    return), its returns' offsets within their rows (rows, cols), the columns it covers (cols,)
+    bool and its sensor's laser table (K, 2) (`fit_lasers`; the real scans share the model's)."""
 
     name: str
     image: np.ndarray
     offset: np.ndarray
     columns: np.ndarray
+    lasers: np.ndarray | None = None
+    real: bool = True
 
 
 def binned(name: str, xyz: np.ndarray, grid: SensorGrid, cfg: ImageTrainConfig) -> BinnedScan | None:
@@ -58,36 +66,57 @@ def binned(name: str, xyz: np.ndarray, grid: SensorGrid, cfg: ImageTrainConfig) 
     return BinnedScan(name, img, offset, cols)
 
 
-def load_scans(cfg: ImageTrainConfig, grid: SensorGrid, log=print) -> list[BinnedScan]:
-    """The real scans of cfg.scans, then cfg.scenes simulated streets (cfg.frames scans each)."""
+def load_scans(cfg: ImageTrainConfig, grid: SensorGrid, log=print) -> tuple[list[BinnedScan], np.ndarray]:
+    """The real scans of cfg.scans, then cfg.scenes simulated streets (cfg.frames scans each),
+    and the laser table of the sensor the model learns (`real_lasers`; the simulated one's
+    without real scans)."""
+    from pipeline.method.scan.rangeimage import scan_rings
     from pipeline.training.scan_sources import frames_of, open_sources
     from replay.simulate import Drive
 
     scans: list[BinnedScan] = []
+    tables: list[np.ndarray] = []
     for path in cfg.scans:
         for name, src in open_sources(path):
             before = len(scans)
-            for i, xyz, _ in frames_of(src, cfg.scan_frames):
-                s = binned(f"{name}[{i}]", np.asarray(xyz, np.float64), grid, cfg)
+            for i, xyz, rings in frames_of(src, cfg.scan_frames):
+                xyz = np.asarray(xyz, np.float64)
+                s = binned(f"{name}[{i}]", xyz, grid, cfg)
                 if s is not None:
                     scans.append(s)
+                    tables.append(fit_lasers(xyz, scan_rings(xyz) if rings is None else rings))
             if len(scans) == before:
                 raise InputError(f"--scans {name}: no scan covering 8 rows of the sensor grid")
             log(f"{name}: {len(scans) - before} scans")
+    lasers = real_lasers(tables)
+    for s in scans:
+        s.lasers = lasers
     for k in range(cfg.scenes):
         drive = Drive(n_frames=max(cfg.frames, 1) * 5, seed=1000 + k)
         for f in range(cfg.frames):
-            s = binned(f"street{k}[{f * 5}]", drive.scan(f * 5)[:, :3].astype(np.float64), grid, cfg)
+            pts, laser = drive.sweep(f * 5)
+            s = binned(f"street{k}[{f * 5}]", pts[:, :3].astype(np.float64), grid, cfg)
             if s is not None:
+                s.lasers, s.real = fit_lasers(pts[:, :3], laser), False
                 scans.append(s)
     if not scans:
         raise InputError("train-image: no training scans (give --scans or --scenes > 0)")
-    return scans
+    return scans, lasers if lasers is not None else scans[-1].lasers
 
 
-def make_crop(scan: BinnedScan, rng: np.random.Generator, cfg: ImageTrainConfig):
-    """One labelled crop: network input (IN_CHANNELS, R, crop), start log range (R, crop),
-    target ranges (R, crop) metres (0: no return) and the labelled pixels (R, crop) bool."""
+def real_lasers(tables: list[np.ndarray]) -> np.ndarray | None:
+    """The real sensor's laser table (K, 2): per laser the median over the scans that show the
+    most lasers (full 360-degree scans; a camera-FOV crop misses the lowest), None without any."""
+    if not tables:
+        return None
+    most = max(len(t) for t in tables)
+    return np.median(np.stack([t for t in tables if len(t) == most]), 0)
+
+
+def make_crop(scan: BinnedScan, rng: np.random.Generator, cfg: ImageTrainConfig, grid: SensorGrid, lasers: bool):
+    """One labelled crop: network input (channels, R, crop; with `lasers` the scan's laser
+    channels), start log range (R, crop), target ranges (R, crop) metres (0: no return) and the
+    labelled pixels (R, crop) bool."""
     R, C = scan.image.shape
     covered = np.flatnonzero(scan.columns)
     idx = (np.arange(cfg.crop) + covered[rng.integers(len(covered))] - cfg.crop // 2) % C
@@ -99,7 +128,7 @@ def make_crop(scan: BinnedScan, rng: np.random.Generator, cfg: ImageTrainConfig)
     rows = np.arange(R)
     sparse = np.where(((rows - phase) % k == 0)[:, None], target, 0)
     kept = input_rows(sparse)  # as inference finds them: an empty kept row is a row to fill
-    x, log_start, _ = network_input(sparse, offset, kept)
+    x, log_start, _ = network_input(sparse, offset, kept, grid, scan.lasers if lasers else None)
     labelled = ~kept[:, None] & cols[None, :]
     return x, log_start, np.ascontiguousarray(target), labelled
 
@@ -126,12 +155,19 @@ def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     net = load_image_projector(cfg.init).net.train() if cfg.init else ImageNet(spec)
     if net.spec.sensor_grid != spec.sensor_grid:  # a fine-tune keeps its model's grid
         raise InputError(f"--init {cfg.init}: its grid {net.spec.grid} is not --grid {list(cfg.grid)}")
-    scans = load_scans(cfg, net.spec.sensor_grid, log)
+    scans, fitted = load_scans(cfg, net.spec.sensor_grid, log)
+    if cfg.lasers and not net.spec.lasers:  # a new model, or one that had no laser table yet
+        net = with_lasers(net, fitted).train()
+    for s in scans:  # the real scans are the model's sensor
+        s.lasers = np.asarray(net.spec.lasers) if s.real else s.lasers
+    use_lasers = bool(net.spec.lasers)
+    log(f"laser table: {len(net.spec.lasers)} lasers" if use_lasers else "no laser table")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
 
     def step() -> list[float]:
-        crops = [make_crop(scans[int(rng.integers(len(scans)))], rng, cfg) for _ in range(cfg.batch)]
+        pick = [scans[int(rng.integers(len(scans)))] for _ in range(cfg.batch)]
+        crops = [make_crop(s, rng, cfg, net.spec.sensor_grid, use_lasers) for s in pick]
         loss, parts = batch_loss(net, crops, cfg)
         optimise(loss, net, opt, sched)
         return [float(loss.detach()), parts["l1"], parts["bce"]]
