@@ -180,7 +180,8 @@ def test_fit_lasers_finds_each_laser_s_elevation_and_vertical_offset():
         az = rng.uniform(0, 2 * np.pi, 400)
         pts.append(np.c_[d * np.cos(az), d * np.sin(az), h + d * np.tan(np.radians(e))])
         ring.append(np.full(400, k))
-    fit = fit_lasers(np.vstack(pts), np.concatenate(ring))
+    stray = np.array([[1.0, 0.0, 5.0]] * 3)  # a ring of 3 points: too few to fit, left out
+    fit = fit_lasers(np.vstack([*pts, stray]), np.concatenate([*ring, [3, 3, 3]]))
     np.testing.assert_allclose(fit, truth, atol=1e-6)
 
 

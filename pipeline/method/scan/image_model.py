@@ -194,9 +194,10 @@ def fit_lasers(xyz: np.ndarray, ring: np.ndarray) -> np.ndarray:
     """The sensor's laser table from one full-resolution scan, xyz (N, 3) metres with its rings
     (N,) (0 = top): (K, 2) float64, each laser's elevation far away (deg) and its vertical
     offset h (m), by least squares of tan(elevation) = tan(e) + h / horizontal range over its
-    points beyond 2 m. A laser sits off the sensor's axis, so its points' elevation seen from
-    the origin grows with h / range: KITTI's HDL-64E has h = 0.12-0.21 m, which moves a laser
-    across one to four rows of a 0.43 deg grid between 20 m and 3 m; the fit leaves 0.002 deg."""
+    points beyond 2 m (rings with under 10 such points left out). A laser sits off the
+    sensor's axis, so its points' elevation seen from the origin grows with h / range: KITTI's
+    HDL-64E has h = 0.12-0.21 m, which moves a laser across one to four rows of a 0.43 deg grid
+    between 20 m and 3 m; the fit leaves 0.002 deg."""
     xyz = np.asarray(xyz, np.float64)
     rxy = np.hypot(xyz[:, 0], xyz[:, 1])
     m = rxy > 2.0
@@ -206,7 +207,7 @@ def fit_lasers(xyz: np.ndarray, ring: np.ndarray) -> np.ndarray:
     det = np.where(np.abs(n * suu - su * su) > 1e-12, n * suu - su * su, np.inf)
     h = (n * sut - su * st) / det
     a = (st - h * su) / np.maximum(n, 1)
-    return np.c_[np.degrees(np.arctan(a)), h]
+    return np.c_[np.degrees(np.arctan(a)), h][n >= 10]  # a ring with fewer points tells nothing
 
 
 def laser_channels(lasers: np.ndarray, grid: SensorGrid, start: np.ndarray) -> np.ndarray:
