@@ -156,7 +156,7 @@ def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     if net.spec.sensor_grid != spec.sensor_grid:  # a fine-tune keeps its model's grid
         raise InputError(f"--init {cfg.init}: its grid {net.spec.grid} is not --grid {list(cfg.grid)}")
     scans, fitted = load_scans(cfg, net.spec.sensor_grid, log)
-    if cfg.lasers and not net.spec.lasers:  # a new model, or one that had no laser table yet
+    if cfg.lasers and not net.spec.lasers and len(fitted):  # a new model, or one without a table yet
         net = with_lasers(net, fitted).train()
     for s in scans:  # the real scans are the model's sensor
         s.lasers = np.asarray(net.spec.lasers) if s.real else s.lasers
