@@ -45,14 +45,14 @@ from pipeline.training.steps import optimise, run_steps, start_run
 class BinnedScan:
     """One full-resolution scan on the sensor grid: image (rows, cols) float32 metres (0: no
     return), its returns' offsets within their rows (rows, cols), the columns it covers (cols,)
-    bool and its sensor's laser table (K, 2) (`fit_lasers`; the real scans share the model's)."""
+    bool and its sensor's laser table (K, 2) (`fit_lasers`; a simulated street's own, None for
+    a real scan until train_image gives it the model's)."""
 
     name: str
     image: np.ndarray
     offset: np.ndarray
     columns: np.ndarray
     lasers: np.ndarray | None = None
-    real: bool = True
 
 
 def binned(name: str, xyz: np.ndarray, grid: SensorGrid, cfg: ImageTrainConfig) -> BinnedScan | None:
@@ -88,20 +88,18 @@ def load_scans(cfg: ImageTrainConfig, grid: SensorGrid, log=print) -> tuple[list
             if len(scans) == before:
                 raise InputError(f"--scans {name}: no scan covering 8 rows of the sensor grid")
             log(f"{name}: {len(scans) - before} scans")
-    lasers = real_lasers(tables)
-    for s in scans:
-        s.lasers = lasers
     for k in range(cfg.scenes):
         drive = Drive(n_frames=max(cfg.frames, 1) * 5, seed=1000 + k)
         for f in range(cfg.frames):
             pts, laser = drive.sweep(f * 5)
             s = binned(f"street{k}[{f * 5}]", pts[:, :3].astype(np.float64), grid, cfg)
             if s is not None:
-                s.lasers, s.real = fit_lasers(pts[:, :3], laser), False
+                s.lasers = fit_lasers(pts[:, :3], laser)
                 scans.append(s)
     if not scans:
         raise InputError("train-image: no training scans (give --scans or --scenes > 0)")
-    return scans, lasers if lasers is not None else scans[-1].lasers
+    lasers = real_lasers(tables)
+    return scans, lasers if lasers is not None else scans[-1].lasers  # no real scan: all simulated
 
 
 def real_lasers(tables: list[np.ndarray]) -> np.ndarray | None:
@@ -159,7 +157,7 @@ def train_image(cfg: ImageTrainConfig, log=print) -> Path:
     if cfg.lasers and not net.spec.lasers and len(fitted):  # a new model, or one without a table yet
         net = with_lasers(net, fitted).train()
     for s in scans:  # the real scans are the model's sensor
-        s.lasers = np.asarray(net.spec.lasers) if s.real else s.lasers
+        s.lasers = np.asarray(net.spec.lasers) if s.lasers is None else s.lasers
     use_lasers = bool(net.spec.lasers)
     log(f"laser table: {len(net.spec.lasers)} lasers" if use_lasers else "no laser table")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -165,7 +165,7 @@ def network_input(
     extra = []
     if lasers is not None and len(lasers):
         extra = list(laser_channels(np.asarray(lasers, np.float64), grid, np.where(has, start, 0)))
-        at = rows[:, None] + np.where(extra[0] > 0, extra[1], 0)  # the pixel's laser, in rows
+        at = laser_row(extra)
         lo, hi = a[:, None] + offset[a], b[:, None] + offset[b]  # the input returns' elevations
         span = (b > a)[:, None] & (hi - lo > 0.5)
         start = np.where(span, lerp_start(np.clip((at - lo) / np.where(span, hi - lo, 1), -0.5, 1.5)), start)
@@ -188,6 +188,12 @@ def network_input(
         *extra,
     ]
     return np.stack([np.asarray(p, np.float32) for p in parts]), log_start, has
+
+
+def laser_row(channels: np.ndarray) -> np.ndarray:
+    """(R, C) float64 the elevation, in rows, of each pixel's laser (its lowest one) from its
+    laser channels (LASER_CHANNELS, R, C) (`laser_channels`); the row's centre where it holds none."""
+    return np.arange(len(channels[0]))[:, None] + np.where(channels[0] > 0, channels[1], 0)
 
 
 def fit_lasers(xyz: np.ndarray, ring: np.ndarray) -> np.ndarray:
@@ -221,7 +227,7 @@ def laser_channels(lasers: np.ndarray, grid: SensorGrid, start: np.ndarray) -> n
     # In tan(elevation), to first order about the pixel's row: rows = (tan - tan_row) cos^2 / step.
     tan_row, scale = np.tan(el_row)[:, None], (np.cos(el_row) ** 2 / grid.step)[:, None]
     inv = np.where(start > 0, 1 / np.maximum(start * np.cos(el_row)[:, None], 1e-3), 0).astype(np.float32)
-    base = ((-tan_row) * scale).astype(np.float32) + np.zeros((1, C), np.float32)
+    base = ((-tan_row) * scale).astype(np.float32)
     scale = scale.astype(np.float32)
     count = np.zeros((R, C), np.float32)
     lowest = np.full((R, C), np.inf, np.float32)
@@ -344,11 +350,8 @@ class ImageProjector:
         p = (1 / (1 + np.exp(-out[1]))).astype(np.float32)
         cols = (img > 0).any(0)
         cols = cols | np.roll(cols, 1) | np.roll(cols, -1)  # the input's columns and one each side
-        at_row = None
-        if self.net.spec.lasers:  # the new point goes where the laser is, not the row's centre
-            at_row = (np.arange(len(kept))[:, None] + np.where(x[IN_CHANNELS] > 0, x[IN_CHANNELS + 1], 0)).astype(
-                np.float32
-            )
+        # The new point goes where the pixel's laser is, not to its row's centre.
+        at_row = laser_row(x[IN_CHANNELS:]).astype(np.float32) if self.net.spec.lasers else None
         return ImagePrediction(rng, p, ~kept[:, None] & cols[None, :], kept, at_row)
 
     def save(self, path: str | Path, meta: dict | None = None) -> None:
